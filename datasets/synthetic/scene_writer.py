@@ -1,0 +1,211 @@
+"""Simulate one synthetic scene and write its sensor files; return its nuScenes table rows.
+
+Runs in a worker process: it writes only files that belong to its own scene (named by scene
+and timestamp), and returns the table rows, which the parent merges in scene order. So the
+world is byte-identical whatever the number of workers.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from nuscenes.utils.data_classes import Box as DevkitBox
+from nuscenes.utils.geometry_utils import points_in_box
+from pyquaternion import Quaternion
+
+from .. import geometry
+from .config import SynthConfig
+from .layout import ANNOTATION_Z0, BODY_MARGIN, WORLD_OFFSET, SceneLayout, build_scene
+from .sensors import CAMERAS, boxes_at, ego_from_lidar, image_size, layout_from_ego_at, simulate_sweep
+from .render import render_camera
+
+#: nuScenes visibility levels by the share of an agent seen (upper bounds).
+VISIBILITY_LEVELS = ((0.4, "1"), (0.6, "2"), (0.8, "3"), (1.01, "4"))
+#: Below this speed (m/s) an agent carries its "still" attribute.
+STILL_SPEED = 0.2
+
+
+def token(*parts: object) -> str:
+    """A deterministic 32-hex token, like nuScenes' (md5 of the parts)."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def global_from_layout() -> np.ndarray:
+    return geometry.transform_from_yaw(0.0, (WORLD_OFFSET[0], WORLD_OFFSET[1], 0.0))
+
+
+def sensor_token(seed: int, channel: str) -> str:
+    return token(seed, "sensor", channel)
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    dataroot: str
+    scene_index: int
+    seed: int
+    cfg: SynthConfig
+
+    @property
+    def name(self) -> str:
+        return f"scene-{self.scene_index + 1:04d}"
+
+
+def _pose_record(tok: str, timestamp: int, global_from_x: np.ndarray) -> dict:
+    return {
+        "token": tok,
+        "timestamp": timestamp,
+        "rotation": geometry.quaternion_from_rotation(global_from_x),
+        "translation": [float(v) for v in global_from_x[:3, 3]],
+    }
+
+
+def _devkit_box(center, size_wlh, yaw) -> DevkitBox:
+    return DevkitBox(list(center), list(size_wlh), Quaternion(geometry.quaternion_from_yaw(yaw)))
+
+
+def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
+    """Simulate and write one scene. Returns {table name: rows} for this scene's records."""
+    cfg, seed, name = job.cfg, job.seed, job.name
+    layout = build_scene(name, np.random.default_rng([seed, job.scene_index, 0]), cfg)
+    logfile = f"synth-s{seed}-{name}"
+    tables: dict[str, list[dict]] = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sample_annotation", "instance")}
+    log_token, scene_token = token(seed, name, "log"), token(seed, name, "scene")
+    tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth-ego", "date_captured": "2020-09-13", "location": "synthetic-crossing"})
+
+    # Calibration, one set per log as in nuScenes.
+    g_from_l = global_from_layout()
+    lidar_cs = token(seed, name, "cs", "LIDAR_TOP")
+    e_from_lidar = ego_from_lidar(cfg)
+    tables["calibrated_sensor"].append(
+        {"token": lidar_cs, "sensor_token": sensor_token(seed, "LIDAR_TOP"), "translation": list(cfg.lidar_translation),
+         "rotation": geometry.quaternion_from_rotation(e_from_lidar), "camera_intrinsic": []}
+    )
+    width, height = image_size(cfg.image_scale)
+    for cam in CAMERAS:
+        e_from_c = cam.ego_from_camera()
+        tables["calibrated_sensor"].append(
+            {"token": token(seed, name, "cs", cam.channel), "sensor_token": sensor_token(seed, cam.channel),
+             "translation": list(cam.translation), "rotation": geometry.quaternion_from_rotation(e_from_c),
+             "camera_intrinsic": cam.intrinsics(cfg.image_scale).tolist()}
+        )
+
+    t0_us = cfg.start_timestamp_us + job.scene_index * 1_000_000_000
+    agent_tokens = [token(seed, name, "instance", a.key) for a in layout.agents]
+    colors = [a.color_bgr for a in layout.agents] + [s.color_bgr for s in layout.solids]
+    truth_sweeps, samples, annotations_by_agent = [], [], {i: [] for i in range(len(layout.agents))}
+    lidar_sd, cam_sd = [], {c.channel: [] for c in CAMERAS}
+
+    for k in range(cfg.n_sweeps):
+        t = k / cfg.sweep_hz
+        ts = t0_us + int(round(t * 1e6))
+        keyframe = k % cfg.keyframe_every == 0
+        sweep = simulate_sweep(layout, t, cfg, np.random.default_rng([seed, job.scene_index, 1, k]))
+        folder = "samples" if keyframe else "sweeps"
+        rel = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
+        os.makedirs(os.path.join(job.dataroot, folder, "LIDAR_TOP"), exist_ok=True)
+        sweep.points.T.astype(np.float32).tofile(os.path.join(job.dataroot, rel))
+        sd_tok = token(seed, name, "sd", "LIDAR_TOP", k)
+        global_from_ego = g_from_l @ layout_from_ego_at(layout, t)
+        sample_tok = token(seed, name, "sample", k // cfg.keyframe_every)  # sweeps point at the preceding sample
+        tables["ego_pose"].append(_pose_record(sd_tok, ts, global_from_ego))
+        lidar_sd.append({"token": sd_tok, "sample_token": sample_tok, "ego_pose_token": sd_tok, "calibrated_sensor_token": lidar_cs,
+                         "timestamp": ts, "fileformat": "pcd", "is_key_frame": keyframe, "height": 0, "width": 0, "filename": rel})
+
+        states = [a.trajectory.state(t) for a in layout.agents]
+        ego = layout.ego.state(t)
+        truth_sweeps.append({
+            "timestamp": ts, "sample_data_token": sd_tok, "is_key_frame": keyframe,
+            "ego": {**ego, "x": ego["x"] + WORLD_OFFSET[0], "y": ego["y"] + WORLD_OFFSET[1]},
+            "agents": {agent_tokens[i]: {**s, "x": s["x"] + WORLD_OFFSET[0], "y": s["y"] + WORLD_OFFSET[1],
+                                         "lidar_hits": int(sweep.agent_hits[i]), "visibility": float(sweep.agent_visibility[i])}
+                       for i, s in enumerate(states)},
+        })
+        if not keyframe:
+            continue
+        samples.append({"token": sample_tok, "timestamp": ts, "scene_token": scene_token})
+
+        for cam in CAMERAS:
+            t_cam = t + cam.offset_ms * 1e-3
+            ts_cam = t0_us + int(round(t_cam * 1e6))
+            layout_from_camera = layout_from_ego_at(layout, t_cam) @ cam.ego_from_camera()
+            image = render_camera(layout, boxes_at(layout, t_cam), colors, layout_from_camera, cam.intrinsics(cfg.image_scale), (width, height))
+            rel_img = f"samples/{cam.channel}/{logfile}__{cam.channel}__{ts_cam}.jpg"
+            os.makedirs(os.path.join(job.dataroot, "samples", cam.channel), exist_ok=True)
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            if not ok:
+                raise RuntimeError(f"JPEG encoding failed for {rel_img}")
+            with open(os.path.join(job.dataroot, rel_img), "wb") as f:
+                f.write(buf.tobytes())
+            cam_tok = token(seed, name, "sd", cam.channel, k)
+            tables["ego_pose"].append(_pose_record(cam_tok, ts_cam, g_from_l @ layout_from_ego_at(layout, t_cam)))
+            cam_sd[cam.channel].append({"token": cam_tok, "sample_token": sample_tok, "ego_pose_token": cam_tok,
+                                        "calibrated_sensor_token": token(seed, name, "cs", cam.channel), "timestamp": ts_cam,
+                                        "fileformat": "jpg", "is_key_frame": True, "height": height, "width": width, "filename": rel_img})
+
+        # Annotations: agents near the ego, with nuScenes' definition of num_lidar_pts.
+        points_global = geometry.transform_points(global_from_ego @ e_from_lidar, sweep.points[:3].astype(np.float64))
+        ego_xy = global_from_ego[:2, 3]
+        for i, (agent, s) in enumerate(zip(layout.agents, states)):
+            center = (s["x"] + WORLD_OFFSET[0], s["y"] + WORLD_OFFSET[1], ANNOTATION_Z0 + agent.size_wlh[2] / 2)
+            if np.hypot(center[0] - ego_xy[0], center[1] - ego_xy[1]) > cfg.annotation_range_m:
+                continue
+            n_pts = int(points_in_box(_devkit_box(center, agent.size_wlh, s["yaw"]), points_global).sum())
+            vis = next(level for bound, level in VISIBILITY_LEVELS if sweep.agent_visibility[i] < bound)
+            attribute = agent.attribute_moving if s["speed"] > STILL_SPEED else agent.attribute_still
+            annotations_by_agent[i].append({
+                "token": token(seed, name, "ann", agent.key, k), "sample_token": sample_tok, "instance_token": agent_tokens[i],
+                "visibility_token": vis, "attribute_tokens": [token("attribute", attribute)],
+                "translation": [float(v) for v in center], "size": [float(v) for v in agent.size_wlh],
+                "rotation": geometry.quaternion_from_yaw(s["yaw"]), "num_lidar_pts": n_pts, "num_radar_pts": 0,
+            })
+
+    _link(samples)
+    _link(lidar_sd)
+    for rows in cam_sd.values():
+        _link(rows)
+    tables["sample"] = samples
+    tables["sample_data"] = lidar_sd + [r for c in CAMERAS for r in cam_sd[c.channel]]
+    for i, agent in enumerate(layout.agents):
+        anns = annotations_by_agent[i]
+        if not anns:
+            continue
+        _link(anns)
+        tables["sample_annotation"].extend(anns)
+        tables["instance"].append({"token": agent_tokens[i], "category_token": token("category", agent.category), "nbr_annotations": len(anns),
+                                   "first_annotation_token": anns[0]["token"], "last_annotation_token": anns[-1]["token"]})
+    tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(samples), "first_sample_token": samples[0]["token"],
+                            "last_sample_token": samples[-1]["token"], "name": name,
+                            "description": f"synthetic crossing, ego {layout.ego_plan}, seed {seed}"})
+    _write_truth(job, layout, agent_tokens, truth_sweeps)
+    return tables
+
+
+def _link(rows: list[dict]) -> None:
+    """Fill the prev/next chain of time-ordered records."""
+    for i, row in enumerate(rows):
+        row["prev"] = rows[i - 1]["token"] if i > 0 else ""
+        row["next"] = rows[i + 1]["token"] if i + 1 < len(rows) else ""
+
+
+def _write_truth(job: SceneJob, layout: SceneLayout, agent_tokens: list[str], sweeps: list[dict]) -> None:
+    """Exact per-sweep agent states beside the tables: ``<version>/truth/<scene>.json``."""
+    agents = {
+        tok: {"key": a.key, "category": a.category, "agent_class": a.agent_class.value, "size_wlh": list(a.size_wlh),
+              "annotation_z0": ANNOTATION_Z0, "body_margin": BODY_MARGIN, "color_bgr": list(a.color_bgr)}
+        for tok, a in zip(agent_tokens, layout.agents)
+    }
+    solids = [{"center": [s.center[0] + WORLD_OFFSET[0], s.center[1] + WORLD_OFFSET[1]], "length": s.length, "width": s.width,
+               "height": s.height, "yaw": s.yaw} for s in layout.solids]
+    doc = {
+        "scene": job.name, "seed": job.seed, "ego_plan": layout.ego_plan,
+        "units": "metres, m/s, rad, rad/s; global frame; agent x, y = box centre; timestamps in microseconds",
+        "agents": agents, "solids": solids, "sweeps": sweeps,
+    }
+    folder = os.path.join(job.dataroot, job.cfg.version, "truth")
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, f"{job.name}.json"), "w") as f:
+        json.dump(doc, f, separators=(",", ":"))

@@ -1,0 +1,1 @@
+"""dogm_filter: see ../shared/DESIGN.md (built in a later issue)."""

@@ -1,0 +1,1 @@
+"""lss_seg: see ../shared/DESIGN.md (built in a later issue)."""

@@ -1,0 +1,1 @@
+"""model: see ../shared/DESIGN.md (built in a later issue)."""

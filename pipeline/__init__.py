@@ -1,0 +1,1 @@
+"""pipeline: ground truth, allo-centric crops, Zarr shards, the stage runner and the CLI (top floor)."""

@@ -1,0 +1,168 @@
+"""The ``dogmflow`` command line. Each stage adds its subcommand here; ``dogmflow --help`` lists them."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from collections import Counter
+
+log = logging.getLogger("dogmflow")
+
+
+def _open_adapter(dataset: str, dataroot: str, version: str):
+    from datasets.lyft_adapter import LyftAdapter
+    from datasets.nuscenes_adapter import NuScenesAdapter
+
+    if dataset == "lyft":
+        return LyftAdapter(dataroot=dataroot, version=version)
+    return NuScenesAdapter(dataroot=dataroot, version=version)
+
+
+def _scene_summary(scene) -> dict:
+    classes = Counter(b.agent_class.value for f in scene.keyframes for b in f.boxes)
+    first = scene.keyframes[0] if scene.keyframes else scene.frames[0]
+    sweep = first.load_lidar()
+    return {
+        "scene": scene.name,
+        "frames": len(scene.frames),
+        "keyframes": len(scene.keyframes),
+        "duration_s": round(scene.duration_s, 2),
+        "sweep_hz": round((len(scene.frames) - 1) / scene.duration_s, 2) if scene.duration_s else None,
+        "cameras": len(first.cameras),
+        "points_first_keyframe": int(sweep.points.shape[1]),
+        "annotations": dict(sorted(classes.items())),
+    }
+
+
+def _print_summaries(rows: list[dict]) -> None:
+    print(f"{'scene':<14}{'frames':>7}{'keyfr':>7}{'dur s':>7}{'Hz':>6}{'cams':>5}{'points':>8}  annotations (all keyframes)")
+    for r in rows:
+        print(f"{r['scene']:<14}{r['frames']:>7}{r['keyframes']:>7}{r['duration_s']:>7}{r['sweep_hz'] or 0:>6}"
+              f"{r['cameras']:>5}{r['points_first_keyframe']:>8}  {r['annotations']}")
+
+
+def _inspect(adapter, split: str, out: str | None) -> tuple[list[dict], list]:
+    """Load every scene of ``split``, print a summary, and write overview pictures to ``out``."""
+    import cv2
+
+    from datasets.adapter import iter_scenes
+    from pipeline.overview import scene_overview
+
+    rows, failures = [], []
+    names = adapter.scene_names(split)
+    for scene in iter_scenes(adapter, names, failures=failures):
+        rows.append(_scene_summary(scene))
+        if out:
+            os.makedirs(out, exist_ok=True)
+            path = os.path.join(out, f"overview_{scene.name}.png")
+            cv2.imwrite(path, scene_overview(scene))
+            rows[-1]["overview"] = path
+    _print_summaries(rows)
+    for name, reason in failures:
+        print(f"SKIPPED {name}: {reason}")
+    return rows, failures
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from datasets.synthetic import SynthConfig, generate_world
+
+    cfg = SynthConfig.small() if args.small else SynthConfig()
+    summary = generate_world(args.out, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
+    print(f"wrote {len(summary.scenes)} scenes to {summary.dataroot} (version {summary.version}) in {summary.seconds:.1f} s, "
+          f"{summary.bytes_on_disk / 1e6:.1f} MB; splits {summary.splits}")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    adapter = _open_adapter(args.dataset, args.dataroot, args.version)
+    split = args.split or adapter.splits()[0]
+    _, failures = _inspect(adapter, split, args.out)
+    return 1 if failures and not args.allow_failures else 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from nuscenes.nuscenes import NuScenes
+
+    from datasets.synthetic import SynthConfig, generate_world
+
+    start = time.perf_counter()
+    world = os.path.join(args.out, "world")
+    cfg = SynthConfig()
+    wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
+    config_path = os.path.join(world, "synth_config.json")
+    if os.path.exists(config_path) and json.load(open(config_path)) == wanted:
+        print(f"[1/3] reusing the synthetic world in {world} (same seed and config)")
+    else:
+        print(f"[1/3] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
+        summary = generate_world(world, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
+        print(f"      {summary.seconds:.1f} s, {summary.bytes_on_disk / 1e6:.1f} MB on disk")
+
+    print(f"[2/3] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
+    nusc = NuScenes(version=cfg.version, dataroot=world, verbose=False)
+    counts = {t: len(getattr(nusc, t)) for t in ("scene", "sample", "sample_data", "sample_annotation", "instance", "ego_pose")}
+    print("      " + ", ".join(f"{n} {t}" for t, n in counts.items()))
+
+    print("[3/3] reading every scene through dogmflow's nuScenes adapter")
+    adapter = _open_adapter("nuscenes", world, cfg.version)
+    pictures = os.path.join(args.out, "pictures")
+    rows, failures = [], []
+    for split in adapter.splits():
+        r, f = _inspect(adapter, split, pictures)
+        rows += r
+        failures += f
+    for r in rows:
+        print(f"overview picture: {r['overview']}")
+    print(f"demo done in {time.perf_counter() - start:.1f} s")
+    return 1 if failures else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dogmflow", description="DOGM scene forecasting: from raw driving logs to a trained predictor.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="write a synthetic world as a nuScenes dataroot, with exact truth")
+    p.add_argument("--out", required=True, help="output dataroot")
+    p.add_argument("--scenes", type=int, default=2, help="number of 20 s scenes")
+    p.add_argument("--seed", type=int, default=0, help="the same seed gives the same bytes")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (one scene each)")
+    p.add_argument("--small", action="store_true", help="6 s scenes, 360 rays per ring: for quick tests")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("inspect", help="load a dataset through dogmflow's adapters; print a summary and draw overviews")
+    p.add_argument("--dataroot", required=True, help="as nuscenes-devkit takes it")
+    p.add_argument("--version", required=True, help="table folder, e.g. v1.0-mini, v1.0-trainval, v1.01-train")
+    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    p.add_argument("--split", help="split to read (default: the adapter's first)")
+    p.add_argument("--out", help="folder for overview PNGs")
+    p.add_argument("--allow-failures", action="store_true", help="exit 0 even if some scenes were skipped")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--scenes", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except Exception as exc:  # a clean message for known input errors; tracebacks with -v
+        from datasets.errors import DatasetError
+
+        if isinstance(exc, DatasetError) and not args.verbose:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())
