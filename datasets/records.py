@@ -131,7 +131,7 @@ class Frame:
     def load_lidar(self, nonfinite: str = "drop") -> LidarSweep:
         """Read the sweep and bring it into the ego frame (see :func:`~datasets.sensor_io.read_lidar_bin`)."""
         raw, n_dropped = read_lidar_bin(self.lidar_path, scene=self.scene, nonfinite=nonfinite)
-        points = geometry.transform_points(self.ego_from_lidar, raw[:3].astype(np.float64)).astype(np.float32)
+        points = geometry.transform_points(self.ego_from_lidar, raw[:3])
         return LidarSweep(points=points, intensity=raw[3].copy(), origin=self.sensor_origin, n_dropped=n_dropped)
 
 

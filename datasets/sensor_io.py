@@ -26,7 +26,8 @@ def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop")
     :param scene: scene name, for error messages.
     :param nonfinite: what to do with points holding NaN or inf: ``"drop"`` them (counted and
         logged) or ``"raise"`` a :class:`DatasetError`.
-    :return: (points <np.float32: 5, n> in the LiDAR frame, number of non-finite points dropped).
+    :return: (points <np.float32: 5, n> in the LiDAR frame (a transposed view of the file's rows),
+        number of non-finite points dropped).
         An empty file is a valid empty sweep (n = 0).
     """
     if nonfinite not in ("drop", "raise"):
@@ -49,7 +50,7 @@ def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop")
             raise DatasetError(f"{n_bad} of {points.shape[1]} LiDAR points hold NaN or inf", path=path, scene=scene)
         log.warning("scene %r: %s: dropped %d of %d LiDAR points holding NaN or inf", scene, path, n_bad, points.shape[1])
         points = points[:, finite]
-    return np.ascontiguousarray(points), n_bad
+    return points, n_bad
 
 
 def read_image_rgb(path: str, scene: str | None = None) -> np.ndarray:

@@ -90,7 +90,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     world = os.path.join(args.out, "world")
-    cfg = SynthConfig()
+    cfg = SynthConfig.small() if args.small else SynthConfig()
     wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
     config_path = os.path.join(world, "synth_config.json")
     if os.path.exists(config_path) and json.load(open(config_path)) == wanted:
@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--small", action="store_true", help="a light world (6 s scenes, fewer rays), for tests")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -212,10 +212,13 @@ def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_hal
     agents.append(Agent("car-oncoming", "vehicle.car", car, _lane_drive(v * (t_x - 4.0), 1.75, np.pi, v), _color(rng)))
 
     # A car ahead in the ego's other lane brakes to a stop at the stop line, waits, drives on.
-    v, decel, t_brake = rng.uniform(7, 9), rng.uniform(2.0, 3.0), rng.uniform(2.0, 4.0)
+    # Timed as shares of the scene, so that a short test scene still holds the whole manoeuvre.
+    duration = cfg.scene_duration_s
+    v, t_brake = rng.uniform(7, 9), rng.uniform(0.1, 0.2) * duration
+    decel = max(rng.uniform(2.0, 3.0), v / (0.25 * duration))
     x_stop, t_stop = -13.0, t_brake + v / decel
     x_start = x_stop - v * v / (2 * decel) - v * t_brake
-    phases = ((t_brake, -decel), (t_stop + 3.0, 2.0), (t_stop + 7.0, 0.0))
+    phases = ((t_brake, -decel), (t_stop + 0.15 * duration, 2.0), (t_stop + 0.15 * duration + 4.0, 0.0))
     agents.append(Agent("car-braking", "vehicle.car", car, _lane_drive(x_start, other_lane_y, 0.0, v, phases), _color(rng)))
 
     # From the cross road, northbound outer lane, turning right into the eastbound outer lane.

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -73,7 +74,9 @@ def generate_world(out: str, n_scenes: int = 2, seed: int = 0, cfg: SynthConfig 
     results: list[dict] = []
     with tqdm(total=n_scenes, desc="synth scenes", unit="scene") as bar:
         if workers > 1 and n_scenes > 1:
-            with ProcessPoolExecutor(max_workers=min(workers, n_scenes)) as pool:
+            # spawn, not fork: a forked child of a process whose Numba threads already ran dies.
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(workers, n_scenes), mp_context=ctx) as pool:
                 for rows in pool.map(generate_scene, jobs):  # ordered: same bytes whatever the pool
                     results.append(rows)
                     bar.update()
