@@ -61,7 +61,7 @@ class DevkitTablesAdapter(DatasetAdapter):
     """Shared reader of nuScenes-format tables. Use a subclass; override the hooks below.
 
     :param dataroot: the folder holding ``<version>/`` and the sensor files.
-    :param version: the table folder name, e.g. ``'v1.0-mini'``.
+    :param version: the table folder name, e.g. ``'v1.0-mini'``; default :attr:`default_version`.
     :param cameras: camera channels attached to keyframes (default :attr:`default_cameras`);
         each must be a camera channel of the ``sensor`` table.
     :param velocity_overrides: ``{annotation_token: [vx, vy] | None}`` global m/s, preferred over
@@ -74,16 +74,21 @@ class DevkitTablesAdapter(DatasetAdapter):
     #: the LiDAR whose sweeps make the frames; other LiDARs of the log are ignored.
     lidar_channel: ClassVar[str] = "LIDAR_TOP"
     default_cameras: ClassVar[tuple[str, ...]] = SURROUND_CAMERAS
+    #: the table folder used when none is given
+    default_version: ClassVar[str] = ""
 
     def __init__(
         self,
         dataroot: str | os.PathLike[str],
-        version: str,
+        version: str | None = None,
         cameras: Sequence[str] | None = None,
         velocity_overrides: Mapping[str, Sequence[float] | None] | None = None,
         verbose: bool = False,
     ) -> None:
         self.dataroot = os.fspath(dataroot)
+        version = version or self.default_version
+        if not version:
+            raise DatasetError("no table version given (e.g. 'v1.0-mini')", path=self.dataroot)
         self.version = version
         self.table_root = os.path.join(self.dataroot, version)
         self._check_layout()

@@ -33,9 +33,6 @@ Quirks, and what this adapter does about them:
 """
 from __future__ import annotations
 
-import os
-from typing import Mapping, Sequence
-
 from .categories import AgentClass, lyft_agent_class
 from .devkit_tables import SURROUND_CAMERAS, DevkitTablesAdapter
 
@@ -56,16 +53,7 @@ class LyftAdapter(DevkitTablesAdapter):
 
     name = "lyft"
     default_cameras = SURROUND_CAMERAS
-
-    def __init__(
-        self,
-        dataroot: str | os.PathLike[str],
-        version: str = "v1.01-train",
-        cameras: Sequence[str] | None = None,
-        velocity_overrides: Mapping[str, Sequence[float] | None] | None = None,
-        verbose: bool = False,
-    ) -> None:
-        super().__init__(dataroot, version, cameras=cameras, velocity_overrides=velocity_overrides, verbose=verbose)
+    default_version = "v1.01-train"
 
     def agent_class(self, category: str) -> AgentClass:
         return lyft_agent_class(category)

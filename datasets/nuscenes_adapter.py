@@ -16,9 +16,6 @@ Splits:
 """
 from __future__ import annotations
 
-import os
-from typing import Mapping, Sequence
-
 from .categories import AgentClass, nuscenes_agent_class
 from .devkit_tables import SURROUND_CAMERAS, DevkitTablesAdapter
 
@@ -44,16 +41,7 @@ class NuScenesAdapter(DevkitTablesAdapter):
 
     name = "nuscenes"
     default_cameras = SURROUND_CAMERAS
-
-    def __init__(
-        self,
-        dataroot: str | os.PathLike[str],
-        version: str = "v1.0-mini",
-        cameras: Sequence[str] | None = None,
-        velocity_overrides: Mapping[str, Sequence[float] | None] | None = None,
-        verbose: bool = False,
-    ) -> None:
-        super().__init__(dataroot, version, cameras=cameras, velocity_overrides=velocity_overrides, verbose=verbose)
+    default_version = "v1.0-mini"
 
     def agent_class(self, category: str) -> AgentClass:
         return nuscenes_agent_class(category)
