@@ -1,0 +1,84 @@
+"""Defaults of the DOGM filter: one dataclass, one comment per setting, saved with every output.
+
+Units: metres, seconds, m/s. Particle state is (x, y, vx, vy) in the ego frame of the current
+sweep, in metres and m/s (never cells: see ../shared/dogm-notes.md on cells/s reported as m/s).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from datasets.grid import GridSpec
+
+
+@dataclass(frozen=True)
+class DogmConfig:
+    # --- grid -----------------------------------------------------------------------------------
+    rows: int = 1000  # H: cells along x (forward is row 0), DESIGN.md
+    cols: int = 1000  # W: cells along y (left is column 0)
+    resolution: float = 0.1  # m per cell: 100 x 100 m around the ego (paper §V-A)
+
+    # --- particles ------------------------------------------------------------------------------
+    n_particles: int = 1_000_000  # persistent particles V after resampling
+    n_births: int = 100_000  # newborn particles V_b per sweep, spread by the birth mass
+    seed: int = 0  # particle RNG seed: same scene + seed = bit-identical output
+    p_survival: float = 0.99  # persistence probability p_S per sweep
+    sigma_pos_m: float = 0.15  # position random walk, m per sqrt(s): 4.7 cm per 0.1 s sweep
+    sigma_accel_mps2: float = 3.0  # velocity noise per sweep = this (m/s^2) x dt: 0.3 m/s at 10 Hz
+    p_birth: float = 0.02  # birth probability p_B: share of new occupied mass given to newborns
+    sigma_birth_vel_mps: float = 4.0  # newborn velocity spread N(0, sigma^2) per axis (m/s)
+    max_speed_mps: float = 30.0  # newborn and predicted speeds are clipped to this
+    max_cell_mass: float = 0.999  # predicted occupied mass per cell is capped below 1
+
+    # --- occupancy ------------------------------------------------------------------------------
+    free_decay_per_s: float = 0.6  # free mass kept after 1 s without a measurement (delta^dt)
+    mass_eps: float = 1e-5  # clamp of measurement masses away from 0 and 1, so that K < 1
+
+    # --- four states (see states.py) ------------------------------------------------------------
+    dynamic_mahalanobis2: float = 4.0  # mu^T Sigma^-1 mu above this: the velocity is not zero
+    dynamic_min_speed_mps: float = 0.5  # ... and faster than this (DESIGN.md's dynamic speed)
+    velocity_var_floor: float = 0.01  # (m/s)^2 added to the cell's velocity variance: resampled
+    #                                   copies share one velocity, and Sigma must stay invertible
+
+    # --- ground model ---------------------------------------------------------------------------
+    ground_cell_m: float = 2.0  # ground is fitted per polar/planar patch of about this size
+    ground_max_slope: float = 0.15  # steepest accepted ground between neighbouring patches (rise/run)
+    obstacle_min_height_m: float = 0.25  # a return this far above the local ground is an obstacle
+    obstacle_max_height_m: float = 3.0  # returns higher than this above the ground (canopies,
+    #                                     bridges, signs) neither block nor occupy a cell
+    ego_box_x: tuple[float, float] = (-1.2, 3.4)  # ego body in the ego frame (m): returns inside
+    ego_box_y: tuple[float, float] = (-1.1, 1.1)  # are the car itself and are removed
+
+    # --- sensor model ---------------------------------------------------------------------------
+    beam_angle_deg: float = 0.25  # angular bin of the polar scan
+    range_bin_m: float = 0.1  # radial bin of the polar scan
+    max_range_m: float = 70.0  # beyond this, cells are unknown
+    p_occupied: float = 0.9  # occupied mass at a return
+    p_free: float = 0.7  # free mass along a beam before its first return
+    range_sigma_m: float = 0.1  # spread of the occupied mass around the return (Gaussian in range)
+
+    # --- ground growing and beam details (ground.py, measurement.py) ----------------------------
+    ground_tol_m: float = 0.1  # height noise allowed on top of the slope rule when growing ground
+    ground_search_m: float = 8.0  # a ground patch may join accepted ground this far away (gaps behind cars)
+    ground_seed_z_m: float = 0.0  # ground height under the ego, ego frame (nuScenes/Lyft: origin on the road)
+    ground_band_m: float = 0.2  # |height above ground| up to this: a ground return (it proves free space)
+    obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle also get occupied mass
+    beam_gap_fill_deg: float = 0.5  # an empty beam copies its nearest-obstacle neighbour within this angle
+    #                                 (the HDL-32E fires every ~0.33 deg, coarser than beam_angle_deg)
+
+    # --- robustness -----------------------------------------------------------------------------
+    max_pose_jump_m: float = 5.0  # a pose jump larger than this between sweeps resets the filter
+
+    @property
+    def grid(self) -> GridSpec:
+        return GridSpec(rows=self.rows, cols=self.cols, resolution=self.resolution)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DogmConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown DOGM config keys {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})

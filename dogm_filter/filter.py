@@ -1,0 +1,164 @@
+"""The DOGM filter: one update per LiDAR sweep, in time order, with the full SE(2) ego motion.
+
+State lives in the ego frame of the latest sweep. Between sweeps, particles are predicted with
+constant velocity and then moved by ``ego_new_from_ego_old`` (rotation *and* translation, at
+sub-cell precision), their velocities rotated; the free-mass grid is resampled through the same
+transform. Nothing is shifted by whole cells, so a turning ego keeps walls in place.
+
+Backends: ``'numba'`` (:mod:`dogm_filter.particles`) and ``'numpy'`` (:mod:`dogm_filter.reference`),
+the same steps and the same random draws.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+
+from datasets import geometry
+from datasets.records import Frame, LidarSweep
+
+from . import particles, reference, rng, states
+from .config import DogmConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Dogm:
+    """One DOGM, in the ego frame of its sweep (grid of ``DogmConfig.grid``).
+
+    :param P: <np.float32: 4, H, W> probabilities [free, stat, dyn, unk], summing to 1 per cell.
+    :param V: <np.float32: 2, H, W> mean velocity (vx, vy) in m/s, ego frame; 0 without occupied mass.
+    :param V_cov: <np.float32: 3, H, W> velocity covariance (var_x, cov_xy, var_y), (m/s)^2.
+    :param m_occ: <np.float32: H, W> occupied mass, ``m_free`` the free mass (before the split).
+    :param reset: True if the filter restarted at this sweep (first sweep, time or pose jump).
+    """
+
+    timestamp_us: int
+    global_from_ego: np.ndarray
+    P: np.ndarray
+    V: np.ndarray
+    V_cov: np.ndarray
+    m_occ: np.ndarray
+    m_free: np.ndarray
+    reset: bool = False
+
+
+class _StepTimer:
+    """Adds the wall time of each named block to a dict."""
+
+    def __init__(self, totals: dict[str, float]) -> None:
+        self.totals = totals
+
+    @contextmanager
+    def __call__(self, name: str):
+        start = time.perf_counter()
+        yield
+        self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - start
+
+
+class DogmFilter:
+    """Particle DOGM filter (Nuss et al., IJRR 2018) on a fixed ego-centric grid."""
+
+    def __init__(self, cfg: DogmConfig | None = None, backend: str = "numba") -> None:
+        self.cfg = cfg or DogmConfig()
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
+        self.backend = backend
+        self._k = particles if backend == "numba" else reference
+        self._four_states = states.four_states if backend == "numba" else states.four_states_np
+        grid = self.cfg.grid
+        x0, y0 = grid.metres_from_cell(0, 0)
+        self._grid_args = (float(x0), float(y0), float(grid.resolution))
+        self._step = 0
+        #: seconds spent in each step, summed over updates (for bench/dogm_filter.py)
+        self.timings: dict[str, float] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: no particles, no free mass (every cell unknown)."""
+        n = self.cfg.n_particles
+        self.px, self.py = np.zeros(n, np.float32), np.zeros(n, np.float32)
+        self.vx, self.vy = np.zeros(n, np.float32), np.zeros(n, np.float32)
+        self.w = np.zeros(n)
+        self.m_free = np.zeros(self.cfg.grid.shape, np.float32)
+        self.global_from_ego: np.ndarray | None = None
+        self.timestamp_us: int | None = None
+
+    def _motion(self, global_from_ego: np.ndarray, timestamp_us: int) -> tuple[float, np.ndarray, bool]:
+        """(dt s, ego_new_from_ego_old <3, 3>, reset?) against the previous sweep."""
+        if self.global_from_ego is None:
+            return 0.0, np.eye(3), True
+        dt = (timestamp_us - self.timestamp_us) * 1e-6
+        new_from_old = geometry.se2_from_transform(geometry.invert(global_from_ego) @ self.global_from_ego)
+        jump = float(np.hypot(new_from_old[0, 2], new_from_old[1, 2]))
+        if dt <= 0:
+            log.warning("DOGM filter reset: time step %.3f s <= 0 at %d us", dt, timestamp_us)
+            return 0.0, np.eye(3), True
+        if jump > self.cfg.max_pose_jump_m:
+            log.warning("DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)", jump, dt, timestamp_us,
+                        self.cfg.max_pose_jump_m)
+            return 0.0, np.eye(3), True
+        return dt, new_from_old, False
+
+    def update(self, z_occ: np.ndarray, z_free: np.ndarray, global_from_ego: np.ndarray, timestamp_us: int) -> Dogm:
+        """One filter cycle on a measurement grid.
+
+        :param z_occ: <np.float32: H, W> occupied measurement mass, ``z_free`` the free mass;
+            both in [eps, 1 - eps] with z_occ + z_free <= 1 (see :mod:`dogm_filter.measurement`).
+        :param global_from_ego: <np.float64: 4, 4> ego pose at the sweep.
+        :param timestamp_us: sweep time, microseconds.
+        """
+        cfg, k = self.cfg, self._k
+        H, W = cfg.grid.shape
+        if z_occ.shape != (H, W) or z_free.shape != (H, W):
+            raise ValueError(f"measurement grids must be {(H, W)}, got {z_occ.shape} and {z_free.shape}")
+        dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us))
+        if reset:
+            self.reset()
+        x0, y0, res = self._grid_args
+        step = self._step
+        keys = lambda *streams: np.array([rng.stream_key(cfg.seed, step, s) for s in streams], dtype=np.uint64)  # noqa: E731
+
+        timer = _StepTimer(self.timings)
+        with timer("predict"):
+            cell = k.predict(self.px, self.py, self.vx, self.vy, self.w, new_from_old, dt, cfg.sigma_pos_m * math.sqrt(dt),
+                             cfg.sigma_accel_mps2 * dt, cfg.p_survival, cfg.max_speed_mps, keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1),
+                             x0, y0, res, H, W)
+        with timer("sort"):
+            starts, order = k.counting_sort(cell, H * W)
+        with timer("warp_free"):
+            free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), x0, y0, res, H, W).reshape(-1)
+        with timer("update"):
+            m_occ, m_free, rho_b, rho_p, w_sum = k.update_cells(
+                starts, order, self.w, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
+                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt, cfg.p_birth, cfg.max_cell_mass)
+        with timer("moments"):
+            moments = k.reweight_and_moments(starts, order, self.w, self.vx, self.vy, w_sum, rho_p, cfg.dynamic_min_speed_mps)
+        offsets = [float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0]) for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)]
+        with timer("births"):
+            born = k.births(rho_b, cfg.n_births, keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1), offsets[0],
+                            cfg.sigma_birth_vel_mps, cfg.max_speed_mps, x0, y0, res, W)
+        with timer("states"):
+            P, V, cov = self._four_states(m_occ, m_free, rho_p, *moments, cfg.dynamic_mahalanobis2, cfg.dynamic_min_speed_mps, cfg.velocity_var_floor)
+        with timer("resample"):
+            self.px, self.py, self.vx, self.vy, self.w = k.resample(self.px, self.py, self.vx, self.vy, self.w, order, *born, cfg.n_particles, offsets[1])
+
+        self.m_free = m_free.astype(np.float32).reshape(H, W)
+        self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
+        self.timestamp_us = int(timestamp_us)
+        self._step += 1
+        return Dogm(int(timestamp_us), self.global_from_ego, P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W),
+                    m_occ.astype(np.float32).reshape(H, W), self.m_free, reset)
+
+    def process(self, frame: Frame, sweep: LidarSweep | None = None) -> Dogm:
+        """Load (unless given) the frame's sweep, build its measurement grid, and update."""
+        from .measurement import measurement_grid
+
+        sweep = frame.load_lidar() if sweep is None else sweep
+        z_occ, z_free = measurement_grid(sweep, self.cfg)
+        return self.update(z_occ, z_free, frame.global_from_ego, frame.timestamp_us)

@@ -1,0 +1,287 @@
+"""Numba kernels of the particle DOGM filter (Nuss et al., IJRR 2018), one function per step.
+
+Layout: particles are structure-of-arrays, state ``px, py`` (m) and ``vx, vy`` (m/s) as
+<np.float32: n> in the ego frame of the current sweep, weights ``w`` <np.float64: n> (0 = dead).
+Cells are flattened ``r * W + c`` on the :class:`~datasets.grid.GridSpec`; kernels take the
+grid as (x0, y0, res, H, W) where (x0, y0) is the metric centre of cell (0, 0), both read off
+``GridSpec.metres_from_cell(0, 0)``, so that x = x0 - r * res, y = y0 - c * res.
+
+Every kernel is deterministic whatever the thread count: parallel loops write disjoint
+outputs, reductions run in a fixed order, and draws come from :mod:`dogm_filter.rng`.
+:mod:`dogm_filter.reference` is the same algorithm in plain NumPy.
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from .rng import normal_pair_nb, uniform_nb
+
+
+@nb.njit(parallel=True, cache=True)
+def predict(px, py, vx, vy, w, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):  # pragma: no cover
+    """Constant-velocity prediction with noise, then the SE(2) ego motion; returns each particle's cell.
+
+    :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
+    :param keys: <np.uint64: 4> stream keys: position noise pair, velocity noise pair.
+    :return: <np.int64: n> flat cell index, -1 for dead particles and those that left the grid.
+    """
+    n = px.shape[0]
+    cell = np.empty(n, dtype=np.int64)
+    c00, c01, c10, c11 = new_from_old[0, 0], new_from_old[0, 1], new_from_old[1, 0], new_from_old[1, 1]
+    t0, t1 = new_from_old[0, 2], new_from_old[1, 2]
+    for i in nb.prange(n):
+        if w[i] <= 0.0:
+            cell[i] = -1
+            continue
+        nvx, nvy = normal_pair_nb(keys[2], keys[3], i)
+        ax = vx[i] + sigma_vel * nvx
+        ay = vy[i] + sigma_vel * nvy
+        speed = np.sqrt(ax * ax + ay * ay)
+        if speed > max_speed:
+            ax *= max_speed / speed
+            ay *= max_speed / speed
+        npx, npy = normal_pair_nb(keys[0], keys[1], i)
+        bx = px[i] + vx[i] * dt + sigma_pos * npx
+        by = py[i] + vy[i] * dt + sigma_pos * npy
+        nx = c00 * bx + c01 * by + t0
+        ny = c10 * bx + c11 * by + t1
+        px[i] = nx
+        py[i] = ny
+        vx[i] = c00 * ax + c01 * ay
+        vy[i] = c10 * ax + c11 * ay
+        r = np.int64(np.floor((x0 - nx) / res + 0.5))
+        c = np.int64(np.floor((y0 - ny) / res + 0.5))
+        if r < 0 or r >= H or c < 0 or c >= W:
+            w[i] = 0.0
+            cell[i] = -1
+        else:
+            w[i] *= p_survival
+            cell[i] = r * W + c
+    return cell
+
+
+@nb.njit(cache=True)
+def counting_sort(cell, n_cells):  # pragma: no cover
+    """Particles grouped by cell: histogram, exclusive prefix sum, scatter. O(V + C).
+
+    :return: (starts <np.int64: n_cells + 1>, order <np.int64: n_alive>): the particles of cell c
+        are ``order[starts[c]:starts[c + 1]]``, in increasing particle index.
+    """
+    counts = np.zeros(n_cells + 1, dtype=np.int64)
+    for i in range(cell.shape[0]):
+        if cell[i] >= 0:
+            counts[cell[i] + 1] += 1
+    for c in range(n_cells):
+        counts[c + 1] += counts[c]
+    starts = counts.copy()
+    fill = counts[:-1].copy()
+    order = np.empty(starts[-1], dtype=np.int64)
+    for i in range(cell.shape[0]):
+        c = cell[i]
+        if c >= 0:
+            order[fill[c]] = i
+            fill[c] += 1
+    return starts, order
+
+
+@nb.njit(parallel=True, cache=True)
+def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth, max_cell_mass):  # pragma: no cover
+    """Predicted masses, Dempster-Shafer update, and the persistent / newborn split, per cell.
+
+    :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
+    :return: (m_occ, m_free, rho_b, rho_p, w_sum), each <np.float64: C>; w_sum is the predicted
+        particle weight of the cell before capping.
+    """
+    n_cells = z_occ.shape[0]
+    m_occ = np.empty(n_cells)
+    m_free = np.empty(n_cells)
+    rho_b = np.empty(n_cells)
+    rho_p = np.empty(n_cells)
+    w_sum = np.empty(n_cells)
+    for c in nb.prange(n_cells):
+        s = 0.0
+        for j in range(starts[c], starts[c + 1]):
+            s += w[order[j]]
+        w_sum[c] = s
+        mo_p = min(s, max_cell_mass)
+        mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
+        mu_p = 1.0 - mo_p - mf_p
+        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
+        zu = 1.0 - zo - zf
+        k = mf_p * zo + mo_p * zf
+        mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
+        mf = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
+        m_occ[c] = mo
+        m_free[c] = mf
+        b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
+        rho_b[c] = b
+        rho_p[c] = mo - b
+    return m_occ, m_free, rho_b, rho_p, w_sum
+
+
+@nb.njit(parallel=True, cache=True)
+def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):  # pragma: no cover
+    """Persistent weights w <- w rho_p / sum(w) per cell, then the cell's velocity moments.
+
+    :return: (mean_vx, mean_vy, var_xx, cov_xy, var_yy, fast_share), <np.float64: C> each;
+        fast_share is the share of the persistent mass moving faster than ``min_speed``.
+    """
+    n_cells = w_sum.shape[0]
+    mvx = np.zeros(n_cells)
+    mvy = np.zeros(n_cells)
+    cxx = np.zeros(n_cells)
+    cxy = np.zeros(n_cells)
+    cyy = np.zeros(n_cells)
+    fast = np.zeros(n_cells)
+    min2 = min_speed * min_speed
+    for c in nb.prange(n_cells):
+        if w_sum[c] <= 0.0:
+            continue
+        scale = rho_p[c] / w_sum[c]
+        s = sx = sy = sxx = sxy = syy = sf = 0.0
+        for j in range(starts[c], starts[c + 1]):
+            i = order[j]
+            wi = w[i] * scale
+            w[i] = wi
+            ax, ay = np.float64(vx[i]), np.float64(vy[i])
+            s += wi
+            sx += wi * ax
+            sy += wi * ay
+            sxx += wi * ax * ax
+            sxy += wi * ax * ay
+            syy += wi * ay * ay
+            if ax * ax + ay * ay > min2:
+                sf += wi
+        if s > 0.0:
+            mx, my = sx / s, sy / s
+            mvx[c], mvy[c] = mx, my
+            cxx[c] = max(sxx / s - mx * mx, 0.0)
+            cxy[c] = sxy / s - mx * my
+            cyy[c] = max(syy / s - my * my, 0.0)
+            fast[c] = sf / s
+    return mvx, mvy, cxx, cxy, cyy, fast
+
+
+@nb.njit(cache=True)
+def _systematic_cells(mass, n, offset):  # pragma: no cover
+    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
+    out = np.empty(n, dtype=np.int64)
+    total = 0.0
+    for c in range(mass.shape[0]):
+        total += mass[c]
+    if total <= 0.0 or n == 0:
+        return out[:0], total
+    step = total / n
+    c = 0
+    acc = mass[0]
+    for j in range(n):
+        pos = (j + offset) * step
+        while acc <= pos and c < mass.shape[0] - 1:
+            c += 1
+            acc += mass[c]
+        out[j] = c
+    return out, total
+
+
+@nb.njit(parallel=True, cache=True)
+def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W):  # pragma: no cover
+    """Newborn particles spread over the cells by rho_b (systematic), uniform inside their cell.
+
+    :param keys: <np.uint64: 4> streams: x, y, and the velocity pair.
+    :return: (px, py, vx, vy <np.float32: m>, w <np.float64: m>), each newborn of cell c weighing
+        rho_b[c] / (newborns in c).
+    """
+    cells, _ = _systematic_cells(rho_b, n_births, offset)
+    m = cells.shape[0]
+    per_cell = np.zeros(rho_b.shape[0], dtype=np.int64)
+    for j in range(m):
+        per_cell[cells[j]] += 1
+    bx = np.empty(m, dtype=np.float32)
+    by = np.empty(m, dtype=np.float32)
+    bvx = np.empty(m, dtype=np.float32)
+    bvy = np.empty(m, dtype=np.float32)
+    bw = np.empty(m)
+    for j in nb.prange(m):
+        c = cells[j]
+        r, col = c // W, c % W
+        bx[j] = x0 - (r + uniform_nb(keys[0], j) - 0.5) * res
+        by[j] = y0 - (col + uniform_nb(keys[1], j) - 0.5) * res
+        nx, ny = normal_pair_nb(keys[2], keys[3], j)
+        ax = sigma_birth * nx
+        ay = sigma_birth * ny
+        speed = np.sqrt(ax * ax + ay * ay)
+        if speed > max_speed:
+            ax *= max_speed / speed
+            ay *= max_speed / speed
+        bvx[j] = ax
+        bvy[j] = ay
+        bw[j] = rho_b[c] / per_cell[c]
+    return bx, by, bvx, bvy, bw
+
+
+@nb.njit(parallel=True, cache=True)
+def resample(px, py, vx, vy, w, order, bx, by, bvx, bvy, bw, n_out, offset):  # pragma: no cover
+    """Systematic resampling of persistent + newborn particles down to ``n_out``, equal weights.
+
+    The persistent particles are walked in ``order`` (grouped by cell), so the survivors come out
+    grouped by cell too: the next sweep's per-cell loops then read memory almost sequentially.
+
+    :return: (px, py, vx, vy, w) of the ``n_out`` survivors; all weights 0 if nothing is occupied.
+    """
+    n_p = order.shape[0]
+    weights = np.empty(n_p + bw.shape[0])
+    for j in range(n_p):
+        weights[j] = w[order[j]]
+    weights[n_p:] = bw
+    picks, total = _systematic_cells(weights, n_out, offset)
+    opx = np.zeros(n_out, dtype=np.float32)
+    opy = np.zeros(n_out, dtype=np.float32)
+    ovx = np.zeros(n_out, dtype=np.float32)
+    ovy = np.zeros(n_out, dtype=np.float32)
+    ow = np.zeros(n_out)
+    if picks.shape[0] == 0:
+        return opx, opy, ovx, ovy, ow
+    share = total / n_out
+    for k in nb.prange(n_out):
+        j = picks[k]
+        if j < n_p:
+            i = order[j]
+            opx[k], opy[k], ovx[k], ovy[k] = px[i], py[i], vx[i], vy[i]
+        else:
+            i = j - n_p
+            opx[k], opy[k], ovx[k], ovy[k] = bx[i], by[i], bvx[i], bvy[i]
+        ow[k] = share
+    return opx, opy, ovx, ovy, ow
+
+
+@nb.njit(parallel=True, cache=True)
+def warp_grid(src, old_from_new, x0, y0, res, H, W):  # pragma: no cover
+    """Resample a <np.float32: H, W> grid of the old ego frame into the new one (bilinear, 0 outside)."""
+    out = np.zeros((H, W), dtype=np.float32)
+    a00, a01, a10, a11 = old_from_new[0, 0], old_from_new[0, 1], old_from_new[1, 0], old_from_new[1, 1]
+    t0, t1 = old_from_new[0, 2], old_from_new[1, 2]
+    for r in nb.prange(H):
+        x = x0 - r * res
+        for c in range(W):
+            y = y0 - c * res
+            xs = a00 * x + a01 * y + t0
+            ys = a10 * x + a11 * y + t1
+            rf = (x0 - xs) / res
+            cf = (y0 - ys) / res
+            r0 = np.int64(np.floor(rf))
+            c0 = np.int64(np.floor(cf))
+            fr, fc = rf - r0, cf - c0
+            acc = 0.0
+            for dr in range(2):
+                rr = r0 + dr
+                if rr < 0 or rr >= H:
+                    continue
+                wr = fr if dr else 1.0 - fr
+                for dc in range(2):
+                    cc = c0 + dc
+                    if cc < 0 or cc >= W:
+                        continue
+                    acc += wr * (fc if dc else 1.0 - fc) * src[rr, cc]
+            out[r, c] = acc
+    return out
