@@ -25,19 +25,24 @@ class DogmConfig:
     sigma_pos_m: float = 0.15  # position random walk, m per sqrt(s): 4.7 cm per 0.1 s sweep
     sigma_accel_mps2: float = 3.0  # velocity noise per sweep = this (m/s^2) x dt: 0.3 m/s at 10 Hz
     p_birth: float = 0.02  # birth probability p_B: share of new occupied mass given to newborns
-    sigma_birth_vel_mps: float = 4.0  # newborn velocity spread N(0, sigma^2) per axis (m/s)
+    sigma_birth_vel_mps: float = 6.0  # newborn velocity spread N(0, sigma^2) per axis (m/s): wide
+    #                                   enough that 10-15 m/s cars are born near their speed
     max_speed_mps: float = 30.0  # newborn and predicted speeds are clipped to this
+    velocity_min_age: int = 2  # sweeps a particle must have survived before its velocity counts
     max_cell_mass: float = 0.999  # predicted occupied mass per cell is capped below 1
 
     # --- occupancy ------------------------------------------------------------------------------
     free_decay_per_s: float = 0.6  # free mass kept after 1 s without a measurement (delta^dt)
+    unobserved_decay_per_s: float = 0.1  # predicted occupied mass kept after 1 s unobserved
+    #                                       (0.79 per 0.1 s sweep): see particles.update_cells
     mass_eps: float = 1e-5  # clamp of measurement masses away from 0 and 1, so that K < 1
 
     # --- four states (see states.py) ------------------------------------------------------------
-    dynamic_mahalanobis2: float = 4.0  # mu^T Sigma^-1 mu above this: the velocity is not zero
+    dynamic_mahalanobis2: float = 2.0  # a segment's v^T I v above this: its velocity is not zero
     dynamic_min_speed_mps: float = 0.5  # ... and faster than this (DESIGN.md's dynamic speed)
-    velocity_var_floor: float = 0.01  # (m/s)^2 added to the cell's velocity variance: resampled
-    #                                   copies share one velocity, and Sigma must stay invertible
+    velocity_var_floor: float = 0.25  # (m/s)^2 added to the cell's velocity variance: resampled
+    #                                   copies share one velocity, so the spread of a cell's
+    #                                   particles understates its uncertainty
 
     # --- ground model ---------------------------------------------------------------------------
     ground_cell_m: float = 2.0  # ground is fitted per polar/planar patch of about this size
@@ -57,8 +62,11 @@ class DogmConfig:
     range_sigma_m: float = 0.1  # spread of the occupied mass around the return (Gaussian in range)
 
     # --- ground growing and beam details (ground.py, measurement.py) ----------------------------
-    ground_tol_m: float = 0.1  # height noise allowed on top of the slope rule when growing ground
-    ground_search_m: float = 8.0  # a ground patch may join accepted ground this far away (gaps behind cars)
+    ground_sector_deg: float = 2.0  # ground lines are grown per polar sector of this angle about the sensor
+    ground_tol_m: float = 0.1  # height noise allowed on top of the slope rules when growing ground
+    ground_search_m: float = 8.0  # a sector's ground line is fitted to its ground this far inward ...
+    ground_search_frac: float = 0.5  # ... or this fraction of the range, if farther (rings spread out)
+    ground_outlier_m: float = 0.35  # accepted ground this far off the neighbouring sectors' is dropped
     ground_seed_z_m: float = 0.0  # ground height under the ego, ego frame (nuScenes/Lyft: origin on the road)
     ground_band_m: float = 0.2  # |height above ground| up to this: a ground return (it proves free space)
     obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle also get occupied mass

@@ -70,7 +70,6 @@ class DogmFilter:
             raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
         self.backend = backend
         self._k = particles if backend == "numba" else reference
-        self._four_states = states.four_states if backend == "numba" else states.four_states_np
         grid = self.cfg.grid
         x0, y0 = grid.metres_from_cell(0, 0)
         self._grid_args = (float(x0), float(y0), float(grid.resolution))
@@ -85,6 +84,7 @@ class DogmFilter:
         self.px, self.py = np.zeros(n, np.float32), np.zeros(n, np.float32)
         self.vx, self.vy = np.zeros(n, np.float32), np.zeros(n, np.float32)
         self.w = np.zeros(n)
+        self.age = np.zeros(n, np.uint8)
         self.m_free = np.zeros(self.cfg.grid.shape, np.float32)
         self.global_from_ego: np.ndarray | None = None
         self.timestamp_us: int | None = None
@@ -126,7 +126,7 @@ class DogmFilter:
 
         timer = _StepTimer(self.timings)
         with timer("predict"):
-            cell = k.predict(self.px, self.py, self.vx, self.vy, self.w, new_from_old, dt, cfg.sigma_pos_m * math.sqrt(dt),
+            cell = k.predict(self.px, self.py, self.vx, self.vy, self.w, self.age, new_from_old, dt, cfg.sigma_pos_m * math.sqrt(dt),
                              cfg.sigma_accel_mps2 * dt, cfg.p_survival, cfg.max_speed_mps, keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1),
                              x0, y0, res, H, W)
         with timer("sort"):
@@ -136,23 +136,29 @@ class DogmFilter:
         with timer("update"):
             m_occ, m_free, rho_b, rho_p, w_sum = k.update_cells(
                 starts, order, self.w, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
-                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt, cfg.p_birth, cfg.max_cell_mass)
+                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt,
+                cfg.unobserved_decay_per_s ** dt, cfg.p_birth, cfg.max_cell_mass)
         with timer("moments"):
-            moments = k.reweight_and_moments(starts, order, self.w, self.vx, self.vy, w_sum, rho_p, cfg.dynamic_min_speed_mps)
+            moments = k.reweight_and_moments(starts, order, self.w, self.vx, self.vy, self.age, w_sum, rho_p,
+                                             cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
         offsets = [float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0]) for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)]
         with timer("births"):
-            born = k.births(rho_b, cfg.n_births, keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1), offsets[0],
+            # On a fresh start every occupied cell is newborn: seed the whole population from
+            # births, so that the velocity space is sampled 10x more densely than by V_b alone.
+            born = k.births(rho_b, cfg.n_particles if reset else cfg.n_births, keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1), offsets[0],
                             cfg.sigma_birth_vel_mps, cfg.max_speed_mps, x0, y0, res, W)
         with timer("states"):
-            P, V, cov = self._four_states(m_occ, m_free, rho_p, *moments, cfg.dynamic_mahalanobis2, cfg.dynamic_min_speed_mps, cfg.velocity_var_floor)
+            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg.grid, cfg.dynamic_mahalanobis2,
+                                           cfg.dynamic_min_speed_mps, cfg.velocity_var_floor)
         with timer("resample"):
-            self.px, self.py, self.vx, self.vy, self.w = k.resample(self.px, self.py, self.vx, self.vy, self.w, order, *born, cfg.n_particles, offsets[1])
+            self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
+                self.px, self.py, self.vx, self.vy, self.w, self.age, order, *born, cfg.n_particles, offsets[1])
 
         self.m_free = m_free.astype(np.float32).reshape(H, W)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1
-        return Dogm(int(timestamp_us), self.global_from_ego, P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W),
+        return Dogm(int(timestamp_us), self.global_from_ego, P, V, cov,
                     m_occ.astype(np.float32).reshape(H, W), self.m_free, reset)
 
     def process(self, frame: Frame, sweep: LidarSweep | None = None) -> Dogm:

@@ -19,10 +19,11 @@ from .rng import normal_pair_nb, uniform_nb
 
 
 @nb.njit(parallel=True, cache=True)
-def predict(px, py, vx, vy, w, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):  # pragma: no cover
+def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):  # pragma: no cover
     """Constant-velocity prediction with noise, then the SE(2) ego motion; returns each particle's cell.
 
     :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
+    :param age: <np.uint8: n> sweeps each particle has been predicted (0 = newborn), incremented.
     :param keys: <np.uint64: 4> stream keys: position noise pair, velocity noise pair.
     :return: <np.int64: n> flat cell index, -1 for dead particles and those that left the grid.
     """
@@ -58,6 +59,8 @@ def predict(px, py, vx, vy, w, new_from_old, dt, sigma_pos, sigma_vel, p_surviva
         else:
             w[i] *= p_survival
             cell[i] = r * W + c
+            if age[i] < 255:
+                age[i] += 1
     return cell
 
 
@@ -86,10 +89,13 @@ def counting_sort(cell, n_cells):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth, max_cell_mass):  # pragma: no cover
+def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):  # pragma: no cover
     """Predicted masses, Dempster-Shafer update, and the persistent / newborn split, per cell.
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
+    :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
+        observe (z_occ + z_free below 0.1): particles that wander into occluded or unseen space
+        fade instead of being kept there uncontradicted.
     :return: (m_occ, m_free, rho_b, rho_p, w_sum), each <np.float64: C>; w_sum is the predicted
         particle weight of the cell before capping.
     """
@@ -104,10 +110,12 @@ def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth
         for j in range(starts[c], starts[c + 1]):
             s += w[order[j]]
         w_sum[c] = s
+        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
         mo_p = min(s, max_cell_mass)
+        if zo + zf < 0.1:
+            mo_p *= unobserved_decay
         mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
         mu_p = 1.0 - mo_p - mf_p
-        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
         zu = 1.0 - zo - zf
         k = mf_p * zo + mo_p * zf
         mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
@@ -121,11 +129,16 @@ def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth
 
 
 @nb.njit(parallel=True, cache=True)
-def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):  # pragma: no cover
+def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age):  # pragma: no cover
     """Persistent weights w <- w rho_p / sum(w) per cell, then the cell's velocity moments.
 
-    :return: (mean_vx, mean_vy, var_xx, cov_xy, var_yy, fast_share), <np.float64: C> each;
-        fast_share is the share of the persistent mass moving faster than ``min_speed``.
+    Only particles of age >= ``min_age`` carry velocity: a newborn's velocity is a guess that a
+    few sweeps of landing on occupied cells have yet to confirm, and counting it biases the
+    mean toward zero at the edges where new occupancy appears.
+
+    :return: (mean_vx, mean_vy, var_xx, cov_xy, var_yy, fast_share), <np.float64: C> each; the
+        moments over the aged particles, and fast_share the share of the cell's persistent mass
+        that is aged and faster than ``min_speed``.
     """
     n_cells = w_sum.shape[0]
     mvx = np.zeros(n_cells)
@@ -139,11 +152,14 @@ def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):  # 
         if w_sum[c] <= 0.0:
             continue
         scale = rho_p[c] / w_sum[c]
-        s = sx = sy = sxx = sxy = syy = sf = 0.0
+        s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
         for j in range(starts[c], starts[c + 1]):
             i = order[j]
             wi = w[i] * scale
             w[i] = wi
+            s_all += wi
+            if age[i] < min_age:
+                continue
             ax, ay = np.float64(vx[i]), np.float64(vy[i])
             s += wi
             sx += wi * ax
@@ -159,7 +175,7 @@ def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):  # 
             cxx[c] = max(sxx / s - mx * mx, 0.0)
             cxy[c] = sxy / s - mx * my
             cyy[c] = max(syy / s - my * my, 0.0)
-            fast[c] = sf / s
+            fast[c] = sf / s_all
     return mvx, mvy, cxx, cxy, cyy, fast
 
 
@@ -221,13 +237,14 @@ def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W
 
 
 @nb.njit(parallel=True, cache=True)
-def resample(px, py, vx, vy, w, order, bx, by, bvx, bvy, bw, n_out, offset):  # pragma: no cover
+def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset):  # pragma: no cover
     """Systematic resampling of persistent + newborn particles down to ``n_out``, equal weights.
 
     The persistent particles are walked in ``order`` (grouped by cell), so the survivors come out
     grouped by cell too: the next sweep's per-cell loops then read memory almost sequentially.
 
-    :return: (px, py, vx, vy, w) of the ``n_out`` survivors; all weights 0 if nothing is occupied.
+    :return: (px, py, vx, vy, w, age) of the ``n_out`` survivors (newborns of age 0); all weights
+        0 if nothing is occupied.
     """
     n_p = order.shape[0]
     weights = np.empty(n_p + bw.shape[0])
@@ -240,19 +257,20 @@ def resample(px, py, vx, vy, w, order, bx, by, bvx, bvy, bw, n_out, offset):  # 
     ovx = np.zeros(n_out, dtype=np.float32)
     ovy = np.zeros(n_out, dtype=np.float32)
     ow = np.zeros(n_out)
+    oage = np.zeros(n_out, dtype=np.uint8)
     if picks.shape[0] == 0:
-        return opx, opy, ovx, ovy, ow
+        return opx, opy, ovx, ovy, ow, oage
     share = total / n_out
     for k in nb.prange(n_out):
         j = picks[k]
         if j < n_p:
             i = order[j]
-            opx[k], opy[k], ovx[k], ovy[k] = px[i], py[i], vx[i], vy[i]
+            opx[k], opy[k], ovx[k], ovy[k], oage[k] = px[i], py[i], vx[i], vy[i], age[i]
         else:
             i = j - n_p
             opx[k], opy[k], ovx[k], ovy[k] = bx[i], by[i], bvx[i], bvy[i]
         ow[k] = share
-    return opx, opy, ovx, ovy, ow
+    return opx, opy, ovx, ovy, ow, oage
 
 
 @nb.njit(parallel=True, cache=True)

@@ -12,7 +12,7 @@ import numpy as np
 from .rng import normal_pair_np, uniform_np
 
 
-def predict(px, py, vx, vy, w, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):
+def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):
     alive = w > 0.0
     idx = np.arange(px.shape[0])
     # float64 arithmetic on float32 storage, as the kernel does (NumPy would stay in float32).
@@ -33,6 +33,7 @@ def predict(px, py, vx, vy, w, new_from_old, dt, sigma_pos, sigma_vel, p_surviva
     px[alive], py[alive] = nx[alive], ny[alive]
     vx[alive], vy[alive] = nvx[alive], nvy[alive]
     w[:] = np.where(inside, w * p_survival, 0.0)
+    age[inside] = np.minimum(age[inside].astype(np.int64) + 1, 255)
     return np.where(inside, r * W + c, -1)
 
 
@@ -49,13 +50,14 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth, max_cell_mass):
+def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):
     n_cells = z_occ.shape[0]
     w_sum = np.bincount(_cell_of_sorted(starts), weights=w[order], minlength=n_cells)
+    zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
     mo_p = np.minimum(w_sum, max_cell_mass)
+    mo_p = np.where(zo + zf < 0.1, mo_p * unobserved_decay, mo_p)
     mf_p = np.minimum(free_decay * free_prev.astype(np.float64), 1.0 - mo_p)
     mu_p = 1.0 - mo_p - mf_p
-    zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
     zu = 1.0 - zo - zf
     k = mf_p * zo + mo_p * zf
     m_occ = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
@@ -64,12 +66,14 @@ def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, p_birth
     return m_occ, m_free, rho_b, m_occ - rho_b, w_sum
 
 
-def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):
+def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age):
     n_cells = w_sum.shape[0]
     cell = _cell_of_sorted(starts)
     scale = np.divide(rho_p, w_sum, out=np.zeros(n_cells), where=w_sum > 0)
     wi = w[order] * scale[cell]
     w[order] = wi
+    s_all = np.bincount(cell, weights=wi, minlength=n_cells)
+    wi = wi * (age[order] >= min_age)
     ax, ay = vx[order].astype(np.float64), vy[order].astype(np.float64)
     sums = [np.bincount(cell, weights=wi * q, minlength=n_cells) for q in (1.0, ax, ay, ax * ax, ax * ay, ay * ay)]
     sums.append(np.bincount(cell, weights=wi * (ax * ax + ay * ay > min_speed * min_speed), minlength=n_cells))
@@ -80,7 +84,7 @@ def reweight_and_moments(starts, order, w, vx, vy, w_sum, rho_p, min_speed):
     cxx = np.where(ok, np.maximum(sums[3] * inv - mx * mx, 0.0), 0.0)
     cxy = np.where(ok, sums[4] * inv - mx * my, 0.0)
     cyy = np.where(ok, np.maximum(sums[5] * inv - my * my, 0.0), 0.0)
-    return mx, my, cxx, cxy, cyy, sums[6] * inv
+    return mx, my, cxx, cxy, cyy, np.divide(sums[6], s_all, out=np.zeros(n_cells), where=s_all > 0)
 
 
 def _systematic_cells(mass, n, offset):
@@ -108,14 +112,15 @@ def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W
     return bx.astype(f32), by.astype(f32), (ax * scale).astype(f32), (ay * scale).astype(f32), rho_b[cells] / per_cell[cells]
 
 
-def resample(px, py, vx, vy, w, order, bx, by, bvx, bvy, bw, n_out, offset):
+def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset):
     weights = np.concatenate((w[order], bw))
     picks, total = _systematic_cells(weights, n_out, offset)
     if picks.shape[0] == 0:
         z = np.zeros(n_out, dtype=np.float32)
-        return z, z.copy(), z.copy(), z.copy(), np.zeros(n_out)
-    cat = [np.concatenate((a[order], b))[picks] for a, b in ((px, bx), (py, by), (vx, bvx), (vy, bvy))]
-    return cat[0], cat[1], cat[2], cat[3], np.full(n_out, total / n_out)
+        return z, z.copy(), z.copy(), z.copy(), np.zeros(n_out), np.zeros(n_out, dtype=np.uint8)
+    newborn_age = np.zeros(bw.shape[0], dtype=np.uint8)
+    cat = [np.concatenate((a[order], b))[picks] for a, b in ((px, bx), (py, by), (vx, bvx), (vy, bvy), (age, newborn_age))]
+    return cat[0], cat[1], cat[2], cat[3], np.full(n_out, total / n_out), cat[4]
 
 
 def warp_grid(src, old_from_new, x0, y0, res, H, W):

@@ -6,59 +6,116 @@ How, and why that way:
   unknown mass is what the sensor has not settled (never seen, occluded, or decayed since); it
   is kept as its own state, as the paper's input ``O_unk`` needs, instead of being shared out
   pignistically between free and occupied.
-- The occupied mass ``m_O`` is split into ``dyn`` and ``stat``. Only the *persistent* part
-  ``rho_p`` has a velocity estimate: newborn mass (first seen this sweep) has none yet, so it
-  counts as static until particles show it moving. Of ``rho_p``, the dynamic share is the share
-  of the cell's particle mass moving faster than ``dynamic_min_speed_mps`` (a soft, per-cell
-  probability, smooth in time), and it counts only if the mean velocity is significant against
-  the particles' own spread: ``mu^T Sigma^-1 mu > dynamic_mahalanobis2`` (Nuss et al.'s test),
-  and ``|mu| > dynamic_min_speed_mps``. So a wall, whose particles spread around zero velocity,
-  stays static, and a car whose particles agree on 8 m/s becomes dynamic.
+- The occupied mass ``m_O`` is split into ``dyn`` and ``stat`` by asking whether the thing the
+  cell belongs to moves. Cell by cell the particles cannot always tell: along a wall, or the
+  side of a car, any velocity *parallel* to the edge lands on occupied cells again (the
+  aperture problem), so the particles there drift to an arbitrary common velocity with little
+  spread, and a per-cell test (Nuss et al.'s ``mu^T Sigma^-1 mu``) reads a static wall as
+  moving. So:
+
+  1. each occupied cell's velocity estimate (mean ``mu``, covariance ``Sigma`` of its aged
+     particles) is turned into an information matrix, from which the component along the local
+     edge is projected out in proportion to how line-like the occupancy is there (structure
+     tensor coherence): an edge only tells the motion across it. Short segments (under 1-2 m,
+     a pedestrian) are exempt: their ends pin the motion along them;
+  2. the information of every cell of one connected occupied segment is summed (a car's rear
+     face pins the velocity along the car, its side the velocity across it), giving the
+     segment's fused velocity ``v`` and its information per unit mass ``I``;
+  3. the segment moves if ``v^T I v > dynamic_mahalanobis2`` and ``|v| > dynamic_min_speed_mps``.
+     In a moving segment a cell's dynamic mass is its persistent mass times the share of its
+     particles that move (newborn mass has no velocity yet and stays static); in a still
+     segment everything is static. A straight wall has no information along itself and
+     zero velocity across it, so it stays static however its particles drift.
+
 - ``free + stat + dyn + unk = 1`` by construction.
 
-``V`` is the cell's mean particle velocity (m/s, ego frame) where it has persistent mass, else 0;
-the covariance (``var_x, cov_xy, var_y``) comes with it.
+``V`` is the segment's fused velocity in moving segments, the cell's own particle mean
+elsewhere (0 without persistent mass), in m/s in the ego frame; ``V_cov`` the cell's particle
+covariance ``(var_x, cov_xy, var_y)``.
 """
 from __future__ import annotations
 
-import numba as nb
+import cv2
 import numpy as np
 
+from datasets.grid import GridSpec
 
-@nb.njit(parallel=True, cache=True)
-def four_states(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy, fast, maha2, min_speed, var_floor):  # pragma: no cover
-    """:return: (P <np.float32: 4, C> [free, stat, dyn, unk], V <np.float32: 2, C>, cov <np.float32: 3, C>)."""
-    n = m_occ.shape[0]
-    P = np.empty((4, n), dtype=np.float32)
-    V = np.zeros((2, n), dtype=np.float32)
-    cov = np.zeros((3, n), dtype=np.float32)
-    for c in nb.prange(n):
-        mo, mf = m_occ[c], m_free[c]
-        dyn = 0.0
-        if rho_p[c] > 1e-6:
-            mx, my = mvx[c], mvy[c]
-            a, b, d = cxx[c] + var_floor, cxy[c], cyy[c] + var_floor
-            det = a * d - b * b
-            d2 = (d * mx * mx - 2.0 * b * mx * my + a * my * my) / det
-            if d2 > maha2 and mx * mx + my * my > min_speed * min_speed:
-                dyn = min(rho_p[c] * fast[c], mo)
-            V[0, c], V[1, c] = mx, my
-            cov[0, c], cov[1, c], cov[2, c] = cxx[c], cxy[c], cyy[c]
-        P[0, c] = mf
-        P[1, c] = mo - dyn
-        P[2, c] = dyn
-        P[3, c] = max(1.0 - mo - mf, 0.0)
-    return P, V, cov
+#: Occupied mass above which a cell belongs to a segment.
+SEGMENT_OCCUPANCY = 0.3
+#: Segments shorter than this (m) keep their full velocity information (see four_states).
+SHORT_SEGMENT_M = 1.0
+#: Structure-tensor window, cells (0.5 m at 0.1 m).
+_TENSOR_WINDOW = 5
 
 
-def four_states_np(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy, fast, maha2, min_speed, var_floor):
-    """The same in plain NumPy (the reference backend)."""
-    a, b, d = cxx + var_floor, cxy, cyy + var_floor
-    d2 = (d * mvx**2 - 2.0 * b * mvx * mvy + a * mvy**2) / (a * d - b * b)
-    has = rho_p > 1e-6
-    moving = has & (d2 > maha2) & (mvx**2 + mvy**2 > min_speed**2)
-    dyn = np.where(moving, np.minimum(rho_p * fast, m_occ), 0.0)
+def _edge_tangents(m_occ: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit edge tangent (tx, ty) in metric axes and coherence in [0, 1] at the ``mask`` cells."""
+    img = m_occ.astype(np.float32)
+    d_row = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)  # d/d(row) = -d/dx * res
+    d_col = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)  # d/d(col) = -d/dy * res
+    win = (_TENSOR_WINDOW, _TENSOR_WINDOW)
+    jxx = cv2.boxFilter(d_row * d_row, -1, win)[mask]
+    jxy = cv2.boxFilter(d_row * d_col, -1, win)[mask]
+    jyy = cv2.boxFilter(d_col * d_col, -1, win)[mask]
+    spread = np.sqrt((jxx - jyy) ** 2 + 4 * jxy**2)
+    coherence = spread / np.maximum(jxx + jyy, 1e-12)
+    normal_angle = 0.5 * np.arctan2(2 * jxy, jxx - jyy)  # gradient direction, metric x/y (signs cancel in t t^T)
+    return -np.sin(normal_angle), np.cos(normal_angle), coherence
+
+
+def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple, grid: GridSpec,
+                maha2: float, min_speed: float, var_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States from the filter's per-cell outputs (all flat <np.float64: C>).
+
+    :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share) of the aged particles.
+    :return: (P <np.float32: 4, H, W> [free, stat, dyn, unk], V <np.float32: 2, H, W>,
+        V_cov <np.float32: 3, H, W>).
+    """
+    H, W = grid.shape
+    mvx, mvy, cxx, cxy, cyy, fast = moments
+    m_occ2 = m_occ.reshape(H, W)
+    occupied = m_occ2 > SEGMENT_OCCUPANCY
+    n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(occupied.astype(np.uint8), connectivity=8)
+    idx = np.flatnonzero(occupied.reshape(-1))
+    lab = labels.reshape(-1)[idx]
+    # A short segment (a pedestrian's face) has ends that pin its motion along it: project the
+    # tangent out only for segments longer than SHORT_SEGMENT_M, fully from twice that.
+    extent_m = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]) * grid.resolution
+    line_weight = np.clip(extent_m / SHORT_SEGMENT_M - 1.0, 0.0, 1.0)
+
+    # Per-cell information, the edge's tangent projected out by coherence.
+    tx, ty, coherence = _edge_tangents(m_occ2, occupied)
+    a, b, d = cxx[idx] + var_floor, cxy[idx], cyy[idx] + var_floor
+    det = a * d - b * b
+    ia, ib, id_ = d / det, -b / det, a / det  # Sigma^-1
+    q = coherence * line_weight[lab]  # Q = I - q t t^T
+    qxx, qxy, qyy = 1 - q * tx * tx, -q * tx * ty, 1 - q * ty * ty
+    # I_c = rho_p * Q A Q (all symmetric 2x2)
+    m00, m01 = qxx * ia + qxy * ib, qxx * ib + qxy * id_
+    m10, m11 = qxy * ia + qyy * ib, qxy * ib + qyy * id_
+    w = rho_p[idx]
+    i00 = w * (m00 * qxx + m01 * qxy)
+    i01 = w * (m00 * qxy + m01 * qyy)
+    i11 = w * (m10 * qxy + m11 * qyy)
+    ux, uy = mvx[idx], mvy[idx]
+    sums = [np.bincount(lab, weights=x, minlength=n_seg) for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)]
+    s00, s01, s11, bx, by, sw = sums
+    det_s = s00 * s11 - s01 * s01
+    ok = det_s > 1e-12
+    vx_f = np.where(ok, (s11 * bx - s01 * by) / np.where(ok, det_s, 1.0), 0.0)
+    vy_f = np.where(ok, (s00 * by - s01 * bx) / np.where(ok, det_s, 1.0), 0.0)
+    per_mass = np.maximum(sw, 1e-12)
+    d2 = (s00 * vx_f**2 + 2 * s01 * vx_f * vy_f + s11 * vy_f**2) / per_mass
+    moving = ok & (d2 > maha2) & (vx_f**2 + vy_f**2 > min_speed**2)
+    moving[0] = False  # label 0 is the background
+
+    seg_moving = moving[lab]
+    dyn = np.zeros_like(m_occ)
+    dyn[idx] = np.where(seg_moving, np.minimum(rho_p[idx] * fast[idx], m_occ[idx]), 0.0)
     P = np.stack([m_free, m_occ - dyn, dyn, np.maximum(1.0 - m_occ - m_free, 0.0)]).astype(np.float32)
-    V = np.where(has, np.stack([mvx, mvy]), 0.0).astype(np.float32)
-    cov = np.where(has, np.stack([cxx, cxy, cyy]), 0.0).astype(np.float32)
-    return P, V, cov
+    has = rho_p > 1e-6
+    V = np.where(has, np.stack([mvx, mvy]), 0.0)
+    V[0, idx[seg_moving]] = vx_f[lab[seg_moving]]
+    V[1, idx[seg_moving]] = vy_f[lab[seg_moving]]
+    cov = np.where(has, np.stack([cxx, cxy, cyy]), 0.0)
+    return P.reshape(4, H, W), V.astype(np.float32).reshape(2, H, W), cov.astype(np.float32).reshape(3, H, W)

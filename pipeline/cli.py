@@ -83,6 +83,29 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 1 if failures and not args.allow_failures else 0
 
 
+def _dogm_config(args: argparse.Namespace):
+    from dogm_filter.config import DogmConfig
+
+    overrides = {k: v for k, v in (("n_particles", args.particles), ("n_births", args.births), ("seed", args.seed)) if v is not None}
+    if args.extent is not None or args.resolution is not None:
+        resolution = args.resolution or DogmConfig.resolution
+        cells = int(round((args.extent or DogmConfig.rows * DogmConfig.resolution) / resolution))
+        overrides.update(rows=cells, cols=cells, resolution=resolution)
+    return DogmConfig(**overrides)
+
+
+def cmd_dogm(args: argparse.Namespace) -> int:
+    from dogm_filter.run import run_scene
+
+    adapter = _open_adapter(args.dataset, args.dataroot, args.version)
+    scene = adapter.load_scene(args.scene)
+    run = run_scene(scene, args.out, _dogm_config(args), keyframes_only=args.keyframes_only)
+    print(f"DOGM of {scene.name}: {run.n_frames} sweeps in {run.seconds:.1f} s "
+          f"({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep incl. I/O and pictures); "
+          f"{run.n_written} frames in {args.out}/frames, pictures in {args.out}/png, GIF {run.gif}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from nuscenes.nuscenes import NuScenes
 
@@ -140,6 +163,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for overview PNGs")
     p.add_argument("--allow-failures", action="store_true", help="exit 0 even if some scenes were skipped")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("dogm", help="run the DOGM filter over one scene; write frames, PNGs and a GIF")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", required=True)
+    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    p.add_argument("--scene", required=True, help="scene name, e.g. scene-0061")
+    p.add_argument("--out", required=True)
+    p.add_argument("--particles", type=int, help="persistent particles (default 10^6)")
+    p.add_argument("--births", type=int, help="newborn particles per sweep (default 10^5)")
+    p.add_argument("--extent", type=float, help="grid side, m (default 100)")
+    p.add_argument("--resolution", type=float, help="cell size, m (default 0.1)")
+    p.add_argument("--seed", type=int, help="particle RNG seed (default 0)")
+    p.add_argument("--keyframes-only", action="store_true", help="write frames/pictures at keyframes only")
+    p.set_defaults(func=cmd_dogm)
 
     p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")
     p.add_argument("--out", default="runs/demo")
