@@ -70,8 +70,8 @@ class DogmConfig:
     ground_seed_z_m: float = 0.0  # ground height under the ego, ego frame (nuScenes/Lyft: origin on the road)
     ground_band_m: float = 0.2  # |height above ground| up to this: a ground return (it proves free space)
     obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle also get occupied mass
-    beam_gap_fill_deg: float = 0.5  # an empty beam copies its nearest-obstacle neighbour within this angle
-    #                                 (the HDL-32E fires every ~0.33 deg, coarser than beam_angle_deg)
+    return_spread_deg: float = 0.25  # a return counts for every beam within +- this angle (about half
+    #                                  the sensor's azimuth step: HDL-32E ~0.33 deg > beam_angle_deg)
 
     # --- robustness -----------------------------------------------------------------------------
     max_pose_jump_m: float = 5.0  # a pose jump larger than this between sweeps resets the filter

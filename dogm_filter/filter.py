@@ -10,6 +10,7 @@ the same steps and the same random draws.
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import time
@@ -48,6 +49,23 @@ class Dogm:
     reset: bool = False
 
 
+def _keep_freed_memory() -> None:
+    """Let glibc keep freed blocks in the heap instead of returning them to the OS.
+
+    Every cycle allocates tens of MB of fresh arrays. Above glibc's mmap threshold (128 kB) each
+    is a new mapping whose pages fault in on first write: 5-10x the cost of the work itself
+    (measured: the states pass took 32 ms instead of 4 ms). Raising the threshold and the trim
+    threshold makes later cycles reuse warm memory. The price: the process keeps its peak heap
+    (which the filter reaches every cycle anyway). No-op off glibc.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, (1 << 31) - 1)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 class _StepTimer:
     """Adds the wall time of each named block to a dict."""
 
@@ -69,6 +87,7 @@ class DogmFilter:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
         self.backend = backend
+        _keep_freed_memory()
         self._k = particles if backend == "numba" else reference
         grid = self.cfg.grid
         x0, y0 = grid.metres_from_cell(0, 0)

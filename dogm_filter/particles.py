@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .rng import normal_pair_nb, uniform_nb
+from .rng import near_normal_nb, normal_pair_nb, uniform_nb
 
 
 @nb.njit(parallel=True, cache=True)
@@ -24,7 +24,7 @@ def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_su
 
     :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
     :param age: <np.uint8: n> sweeps each particle has been predicted (0 = newborn), incremented.
-    :param keys: <np.uint64: 4> stream keys: position noise pair, velocity noise pair.
+    :param keys: <np.uint64: 4> stream keys of the noise on x, y, vx, vy (near-normals, see rng).
     :return: <np.int64: n> flat cell index, -1 for dead particles and those that left the grid.
     """
     n = px.shape[0]
@@ -35,16 +35,14 @@ def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_su
         if w[i] <= 0.0:
             cell[i] = -1
             continue
-        nvx, nvy = normal_pair_nb(keys[2], keys[3], i)
-        ax = vx[i] + sigma_vel * nvx
-        ay = vy[i] + sigma_vel * nvy
+        ax = vx[i] + sigma_vel * near_normal_nb(keys[2], i)
+        ay = vy[i] + sigma_vel * near_normal_nb(keys[3], i)
         speed = np.sqrt(ax * ax + ay * ay)
         if speed > max_speed:
             ax *= max_speed / speed
             ay *= max_speed / speed
-        npx, npy = normal_pair_nb(keys[0], keys[1], i)
-        bx = px[i] + vx[i] * dt + sigma_pos * npx
-        by = py[i] + vy[i] * dt + sigma_pos * npy
+        bx = px[i] + vx[i] * dt + sigma_pos * near_normal_nb(keys[0], i)
+        by = py[i] + vy[i] * dt + sigma_pos * near_normal_nb(keys[1], i)
         nx = c00 * bx + c01 * by + t0
         ny = c10 * bx + c11 * by + t1
         px[i] = nx

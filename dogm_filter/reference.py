@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rng import normal_pair_np, uniform_np
+from .rng import near_normal_np, normal_pair_np, uniform_np
 
 
 def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):
@@ -17,13 +17,12 @@ def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_su
     idx = np.arange(px.shape[0])
     # float64 arithmetic on float32 storage, as the kernel does (NumPy would stay in float32).
     px64, py64, vx64, vy64 = (a.astype(np.float64) for a in (px, py, vx, vy))
-    nvx, nvy = normal_pair_np(keys[2], keys[3], idx)
-    ax, ay = vx64 + sigma_vel * nvx, vy64 + sigma_vel * nvy
+    ax, ay = vx64 + sigma_vel * near_normal_np(keys[2], idx), vy64 + sigma_vel * near_normal_np(keys[3], idx)
     speed = np.sqrt(ax * ax + ay * ay)
     scale = np.where(speed > max_speed, max_speed / np.maximum(speed, 1e-12), 1.0)
     ax, ay = ax * scale, ay * scale
-    npx, npy = normal_pair_np(keys[0], keys[1], idx)
-    bx, by = px64 + vx64 * dt + sigma_pos * npx, py64 + vy64 * dt + sigma_pos * npy
+    bx = px64 + vx64 * dt + sigma_pos * near_normal_np(keys[0], idx)
+    by = py64 + vy64 * dt + sigma_pos * near_normal_np(keys[1], idx)
     R, t = new_from_old[:2, :2], new_from_old[:2, 2]
     nx, ny = R[0, 0] * bx + R[0, 1] * by + t[0], R[1, 0] * bx + R[1, 1] * by + t[1]
     nvx, nvy = R[0, 0] * ax + R[0, 1] * ay, R[1, 0] * ax + R[1, 1] * ay

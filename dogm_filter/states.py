@@ -21,7 +21,9 @@ How, and why that way:
   2. the information of every cell of one connected occupied segment is summed (a car's rear
      face pins the velocity along the car, its side the velocity across it), giving the
      segment's fused velocity ``v`` and its information per unit mass ``I``;
-  3. the segment moves if ``v^T I v > dynamic_mahalanobis2`` and ``|v| > dynamic_min_speed_mps``.
+  3. the segment moves if ``v^T I v > dynamic_mahalanobis2`` and ``|v| > dynamic_min_speed_mps``,
+     where directions holding under a fifth of the strongest direction's information are left
+     out (a wall's few corner cells, seen for a moment while turning, do not make it slide).
      In a moving segment a cell's dynamic mass is its persistent mass times the share of its
      particles that move (newborn mass has no velocity yet and stays static); in a still
      segment everything is static. A straight wall has no information along itself and
@@ -36,6 +38,7 @@ covariance ``(var_x, cov_xy, var_y)``.
 from __future__ import annotations
 
 import cv2
+import numba as nb
 import numpy as np
 
 from datasets.grid import GridSpec
@@ -44,22 +47,58 @@ from datasets.grid import GridSpec
 SEGMENT_OCCUPANCY = 0.3
 #: Segments shorter than this (m) keep their full velocity information (see four_states).
 SHORT_SEGMENT_M = 1.0
+#: Directions with less than this share of a segment's strongest velocity information do not count.
+WEAK_INFORMATION = 0.2
 #: Structure-tensor window, cells (0.5 m at 0.1 m).
 _TENSOR_WINDOW = 5
 
 
-def _edge_tangents(m_occ: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit edge tangent (tx, ty) in metric axes and coherence in [0, 1] at the ``mask`` cells."""
-    img = m_occ.astype(np.float32)
-    d_row = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)  # d/d(row) = -d/dx * res
-    d_col = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)  # d/d(col) = -d/dy * res
-    win = (_TENSOR_WINDOW, _TENSOR_WINDOW)
-    jxx = cv2.boxFilter(d_row * d_row, -1, win)[mask]
-    jxy = cv2.boxFilter(d_row * d_col, -1, win)[mask]
-    jyy = cv2.boxFilter(d_col * d_col, -1, win)[mask]
+@nb.njit(parallel=True, cache=True)
+def _structure_tensor(m_occ, rows, cols, half):  # pragma: no cover - compiled
+    """Sobel-gradient structure tensor (J_rr, J_rc, J_cc) summed over a (2 half + 1)^2 window,
+    at the given cells only (the occupied ones: a few percent of the grid)."""
+    H, W = m_occ.shape
+    n = rows.shape[0]
+    jrr = np.zeros(n)
+    jrc = np.zeros(n)
+    jcc = np.zeros(n)
+    for k in nb.prange(n):
+        for i in range(max(rows[k] - half, 1), min(rows[k] + half + 1, H - 1)):
+            for j in range(max(cols[k] - half, 1), min(cols[k] + half + 1, W - 1)):
+                gr = (m_occ[i + 1, j - 1] + 2 * m_occ[i + 1, j] + m_occ[i + 1, j + 1]
+                      - m_occ[i - 1, j - 1] - 2 * m_occ[i - 1, j] - m_occ[i - 1, j + 1])
+                gc = (m_occ[i - 1, j + 1] + 2 * m_occ[i, j + 1] + m_occ[i + 1, j + 1]
+                      - m_occ[i - 1, j - 1] - 2 * m_occ[i, j - 1] - m_occ[i + 1, j - 1])
+                jrr[k] += gr * gr
+                jrc[k] += gr * gc
+                jcc[k] += gc * gc
+    return jrr, jrc, jcc
+
+
+@nb.njit(parallel=True, cache=True)
+def _assemble(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy):  # pragma: no cover - compiled
+    """P with everything occupied counted static, V and V_cov from the cell's own particles."""
+    n = m_occ.shape[0]
+    P = np.empty((4, n), dtype=np.float32)
+    V = np.zeros((2, n), dtype=np.float32)
+    cov = np.zeros((3, n), dtype=np.float32)
+    for c in nb.prange(n):
+        P[0, c] = m_free[c]
+        P[1, c] = m_occ[c]
+        P[2, c] = 0.0
+        P[3, c] = max(1.0 - m_occ[c] - m_free[c], 0.0)
+        if rho_p[c] > 1e-6:
+            V[0, c], V[1, c] = mvx[c], mvy[c]
+            cov[0, c], cov[1, c], cov[2, c] = cxx[c], cxy[c], cyy[c]
+    return P, V, cov
+
+
+def _edge_tangents(m_occ: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit edge tangent (tx, ty) in metric axes and coherence in [0, 1] at the given cells."""
+    jxx, jxy, jyy = _structure_tensor(m_occ, rows, cols, _TENSOR_WINDOW // 2)  # rows ~ -x, cols ~ -y: signs cancel
     spread = np.sqrt((jxx - jyy) ** 2 + 4 * jxy**2)
     coherence = spread / np.maximum(jxx + jyy, 1e-12)
-    normal_angle = 0.5 * np.arctan2(2 * jxy, jxx - jyy)  # gradient direction, metric x/y (signs cancel in t t^T)
+    normal_angle = 0.5 * np.arctan2(2 * jxy, jxx - jyy)  # gradient direction in metric x/y
     return -np.sin(normal_angle), np.cos(normal_angle), coherence
 
 
@@ -84,7 +123,7 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     line_weight = np.clip(extent_m / SHORT_SEGMENT_M - 1.0, 0.0, 1.0)
 
     # Per-cell information, the edge's tangent projected out by coherence.
-    tx, ty, coherence = _edge_tangents(m_occ2, occupied)
+    tx, ty, coherence = _edge_tangents(m_occ2, idx // W, idx % W)
     a, b, d = cxx[idx] + var_floor, cxy[idx], cyy[idx] + var_floor
     det = a * d - b * b
     ia, ib, id_ = d / det, -b / det, a / det  # Sigma^-1
@@ -104,18 +143,25 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     ok = det_s > 1e-12
     vx_f = np.where(ok, (s11 * bx - s01 * by) / np.where(ok, det_s, 1.0), 0.0)
     vy_f = np.where(ok, (s00 * by - s01 * bx) / np.where(ok, det_s, 1.0), 0.0)
+    # v^T I v per unit mass, counting only directions with at least WEAK_INFORMATION of the
+    # strongest one: a wall's few corner cells must not decide its motion along itself.
     per_mass = np.maximum(sw, 1e-12)
-    d2 = (s00 * vx_f**2 + 2 * s01 * vx_f * vy_f + s11 * vy_f**2) / per_mass
+    half_trace, half_gap = (s00 + s11) / 2, np.sqrt(((s00 - s11) / 2) ** 2 + s01**2)
+    lam_hi, lam_lo = half_trace + half_gap, half_trace - half_gap
+    angle = 0.5 * np.arctan2(2 * s01, s00 - s11)  # eigenvector of lam_hi
+    v_hi = vx_f * np.cos(angle) + vy_f * np.sin(angle)
+    v_lo = -vx_f * np.sin(angle) + vy_f * np.cos(angle)
+    floor = WEAK_INFORMATION * lam_hi
+    d2 = (np.maximum(lam_hi - floor, 0) * v_hi**2 + np.maximum(lam_lo - floor, 0) * v_lo**2) / per_mass
     moving = ok & (d2 > maha2) & (vx_f**2 + vy_f**2 > min_speed**2)
     moving[0] = False  # label 0 is the background
 
     seg_moving = moving[lab]
-    dyn = np.zeros_like(m_occ)
-    dyn[idx] = np.where(seg_moving, np.minimum(rho_p[idx] * fast[idx], m_occ[idx]), 0.0)
-    P = np.stack([m_free, m_occ - dyn, dyn, np.maximum(1.0 - m_occ - m_free, 0.0)]).astype(np.float32)
-    has = rho_p > 1e-6
-    V = np.where(has, np.stack([mvx, mvy]), 0.0)
-    V[0, idx[seg_moving]] = vx_f[lab[seg_moving]]
-    V[1, idx[seg_moving]] = vy_f[lab[seg_moving]]
-    cov = np.where(has, np.stack([cxx, cxy, cyy]), 0.0)
-    return P.reshape(4, H, W), V.astype(np.float32).reshape(2, H, W), cov.astype(np.float32).reshape(3, H, W)
+    P, V, cov = _assemble(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy)
+    dyn_idx = idx[seg_moving]
+    dyn = np.minimum(rho_p[dyn_idx] * fast[dyn_idx], m_occ[dyn_idx]).astype(np.float32)
+    P[1, dyn_idx] -= dyn
+    P[2, dyn_idx] = dyn
+    V[0, dyn_idx] = vx_f[lab[seg_moving]]
+    V[1, dyn_idx] = vy_f[lab[seg_moving]]
+    return P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W)

@@ -117,18 +117,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
     config_path = os.path.join(world, "synth_config.json")
     if os.path.exists(config_path) and json.load(open(config_path)) == wanted:
-        print(f"[1/3] reusing the synthetic world in {world} (same seed and config)")
+        print(f"[1/4] reusing the synthetic world in {world} (same seed and config)")
     else:
-        print(f"[1/3] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
+        print(f"[1/4] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
         summary = generate_world(world, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
         print(f"      {summary.seconds:.1f} s, {summary.bytes_on_disk / 1e6:.1f} MB on disk")
 
-    print(f"[2/3] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
+    print(f"[2/4] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
     nusc = NuScenes(version=cfg.version, dataroot=world, verbose=False)
     counts = {t: len(getattr(nusc, t)) for t in ("scene", "sample", "sample_data", "sample_annotation", "instance", "ego_pose")}
     print("      " + ", ".join(f"{n} {t}" for t, n in counts.items()))
 
-    print("[3/3] reading every scene through dogmflow's nuScenes adapter")
+    print("[3/4] reading every scene through dogmflow's nuScenes adapter")
     adapter = _open_adapter("nuscenes", world, cfg.version)
     pictures = os.path.join(args.out, "pictures")
     rows, failures = [], []
@@ -138,6 +138,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
         failures += f
     for r in rows:
         print(f"overview picture: {r['overview']}")
+
+    from dogm_filter.run import run_scene
+
+    first = adapter.scene_names(adapter.splits()[0])[0]
+    print(f"[4/4] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
+    run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first))
+    print(f"      {run.n_frames} sweeps in {run.seconds:.1f} s ({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep with I/O and pictures)")
+    print(f"DOGM GIF: {run.gif}  (R = unknown, G = dynamic, B = static, black = free; arrows: 0.5 s of velocity)")
     print(f"demo done in {time.perf_counter() - start:.1f} s")
     return 1 if failures else 0
 

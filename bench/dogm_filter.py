@@ -1,0 +1,120 @@
+"""Benchmark of the DOGM filter: Numba against the plain-NumPy reference, in one run.
+
+The case (issue 3): nuScenes-like sweeps of ~35 k points (the synthetic world's HDL-32E model,
+34,688 rays), 1000 x 1000 cells at 0.1 m, 10^6 particles and 10^5 births per sweep.
+
+Prints the per-step breakdown and, as its last line, one JSON object:
+
+- ``ms_per_sweep``: median wall time of one whole cycle (measurement grid + filter), Numba,
+  after warm-up; ``numpy_ms_per_sweep``: the same with the NumPy reference filter steps (the
+  measurement grid is shared); ``speedup`` = numpy / numba;
+- ``compile_s``: the first cycle's extra time (JIT compile or cache load), apart from the median;
+- ``peak_rss_mb``: peak resident memory of this process;
+- ``floor_ms``: bytes the cycle must move (per-particle and per-cell traffic of each step,
+  counted below) over the memory bandwidth measured here with a large copy;
+- ``particles``, ``cells``, ``points``.
+
+Usage: ``python bench/dogm_filter.py [--quick]`` (``--quick``: fewer sweeps, < 2 min).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
+from datasets.synthetic import SynthConfig, generate_world  # noqa: E402
+from dogm_filter.config import DogmConfig  # noqa: E402
+from dogm_filter.filter import DogmFilter  # noqa: E402
+from dogm_filter.measurement import measurement_grid  # noqa: E402
+
+# Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
+# int64 indices), counted from the kernels in dogm_filter/particles.py and states.py.
+BYTES_PER_PARTICLE = {"predict": 16 + 8 + 16 + 8 + 8, "sort": 8 + 8 + 8 + 8, "update": 8 + 8, "moments": 8 + 8 + 8 + 8,
+                      "resample": 8 + 8 + 24 + 24}
+BYTES_PER_CELL = {"sort": 16, "warp_free": 4 + 4, "update": 16 + 8 + 8 * 5, "moments": 16 + 8 * 6, "states": 8 * 9 + 4 * 9,
+                  "births": 8, "measurement": 4 * 4}
+
+
+def memory_bandwidth_gbs() -> float:
+    """Copy bandwidth (read + write) of a 256 MB array, median of 5, GB/s."""
+    src = np.ones(32 * 1024 * 1024, dtype=np.float64)
+    dst = np.empty_like(src)
+    times = []
+    for _ in range(5):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        times.append(time.perf_counter() - start)
+    return 2 * src.nbytes / statistics.median(times) / 1e9
+
+
+def run(backend: str, frames, cfg: DogmConfig) -> tuple[list[float], dict[str, float]]:
+    """Cycle times (s) of every frame, and the per-step seconds summed over all but the first."""
+    flt = DogmFilter(cfg, backend=backend)
+    times, meas = [], 0.0
+    for i, frame in enumerate(frames):
+        sweep = frame.load_lidar()
+        start = time.perf_counter()
+        z_occ, z_free = measurement_grid(sweep, cfg)
+        t_meas = time.perf_counter()
+        flt.update(z_occ, z_free, frame.global_from_ego, frame.timestamp_us)
+        times.append(time.perf_counter() - start)
+        if i == 0:  # compile / first touch: reported apart
+            flt.timings.clear()
+        else:
+            meas += t_meas - start
+    breakdown = dict(measurement=meas, **flt.timings)
+    return times, breakdown
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer sweeps (< 2 min)")
+    args = parser.parse_args()
+    n_numba, n_numpy = (8, 3) if args.quick else (30, 6)
+    cfg = DogmConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        synth = SynthConfig(scene_duration_s=(n_numba + 1) / 10.0)
+        generate_world(tmp, n_scenes=1, seed=0, cfg=synth, workers=1)
+        frames = NuScenesAdapter(tmp, synth.version).load_scene("scene-0001").frames
+        points = int(np.median([f.load_lidar().points.shape[1] for f in frames]))
+        numba_times, numba_steps = run("numba", frames[: n_numba + 1], cfg)
+        numpy_times, numpy_steps = run("numpy", frames[: n_numpy + 1], cfg)
+
+    steady = numba_times[1:]
+    ms = 1e3 * statistics.median(steady)
+    numpy_ms = 1e3 * statistics.median(numpy_times[1:])
+    cells = cfg.rows * cfg.cols
+    moved = cfg.n_particles * sum(BYTES_PER_PARTICLE.values()) + cells * sum(BYTES_PER_CELL.values())
+    bandwidth = memory_bandwidth_gbs()
+    print(f"{'step':>12} {'numba ms':>9} {'numpy ms':>9}   (mean per sweep after the first)")
+    for step in numba_steps:
+        print(f"{step:>12} {1e3 * numba_steps[step] / len(steady):9.1f} {1e3 * numpy_steps.get(step, 0) / (len(numpy_times) - 1):9.1f}")
+    figures = {
+        "ms_per_sweep": round(ms, 1),
+        "numpy_ms_per_sweep": round(numpy_ms, 1),
+        "speedup": round(numpy_ms / ms, 1),
+        "compile_s": round(numba_times[0] - statistics.median(steady), 2),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0),
+        "floor_ms": round(1e3 * moved / (bandwidth * 1e9), 1),
+        "bandwidth_gbs": round(bandwidth, 1),
+        "particles": cfg.n_particles,
+        "births": cfg.n_births,
+        "cells": cells,
+        "points": points,
+        "sweeps": len(steady),
+    }
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

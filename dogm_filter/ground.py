@@ -1,0 +1,408 @@
+"""Ground removal for 3-D LiDAR sweeps on sloped and uneven roads (../shared/dogm-notes.md).
+
+A fixed z threshold fails as soon as the road tilts: 8 % uphill puts the road 4 m above the ego
+at 50 m, and a pitched ego frame makes a flat road look sloped. So the ground is *grown* outward
+from the ego, along polar sectors about the sensor (the line-based scheme of Himmelsbach et al.,
+"Fast segmentation of 3D point clouds for ground vehicles", IV 2010), because a LiDAR's ground
+returns lie on rings whose spacing grows with range (HDL-32E on flat ground: 20, 26, 40, 79 m;
+uphill the last rings before the horizon lie ~20 m apart), and only the sector holds the right
+reference for what lies beyond such a gap.
+
+1. Points (the ego's own box and non-finite points left out) fall into bins of
+   ``cfg.ground_sector_deg`` x ``cfg.ground_cell_m`` in (azimuth, range) about the sensor. A bin
+   offers a ground candidate: the lowest height that at least ``min(3, n)`` of its points lie
+   within ``cfg.ground_tol_m`` above (a lone multipath return below the road does not drag it
+   down; a wall standing on visible road offers the road, not the wall).
+2. Each sector starts from the ego, which stands on the road: ground ``cfg.ground_seed_z_m``
+   (0 in nuScenes' ego frame, whose origin lies on the road) at range 0. Going outward, a
+   candidate is accepted when (i) its slope from the last accepted ground is below
+   ``cfg.ground_max_slope`` (+ ``ground_tol_m`` of noise), and (ii) it lies within
+   ``ground_tol_m + ground_max_slope / 2 * gap`` of the line fitted to the sector's ground over
+   the last ``max(ground_search_m, ground_search_frac * range)``: the slope may change, but not
+   all at once across a gap. So a ramp or a crest passes bin by bin, a long uphill passes ring
+   by ring, and a car roof, a wall or a car seen only by one far ring fails.
+3. An accepted bin standing more than ``cfg.ground_outlier_m`` off the median ground of the
+   sectors s-2 .. s+2 that are measured near its range is dropped, and the sector regrown
+   without it (growth that crept up a hedge, or onto people across a gap).
+4. Each sector's ground is the piecewise-linear profile through its accepted bins, sampled every
+   ``ground_cell_m / 4``; past its last accepted bin a sector takes the ground of the nearest
+   sectors (within 20 deg) measured that far, else keeps its last height. A point's ground is
+   the bilinear interpolation of the profiles in (azimuth, range): no steps at bin borders.
+
+Everything per point or per bin runs in Numba kernels: a 35k-point sweep takes 2-4 ms on 2 cores.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from datasets.records import LidarSweep
+
+from .config import DogmConfig
+
+
+# ---------------------------------------------------------------------------------------------
+# kernels
+# ---------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def _polar_of(x, y, ox, oy, n_sec, dtheta):  # pragma: no cover - compiled
+    """(fractional sector coordinate in [0, n_sec), range) of a point about (ox, oy)."""
+    dx, dy = x - ox, y - oy
+    theta = np.arctan2(dy, dx)
+    if theta < 0.0:
+        theta += 2.0 * np.pi
+    return min(theta / dtheta, n_sec - 1e-9), np.sqrt(dx * dx + dy * dy)
+
+
+@nb.njit(parallel=True, cache=True)
+def _polar_coords(x, y, ox, oy, n_sec):  # pragma: no cover - compiled
+    """(fractional sector <np.float64: n> in [0, n_sec), range <np.float64: n>) about (ox, oy)."""
+    n = x.shape[0]
+    dtheta = 2.0 * np.pi / n_sec
+    fs = np.empty(n)
+    rng = np.empty(n)
+    for i in nb.prange(n):
+        fs[i], rng[i] = _polar_of(x[i], y[i], ox, oy, n_sec, dtheta)
+    return fs, rng
+
+
+@nb.njit(cache=True)
+def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol):  # pragma: no cover - compiled
+    """Ground candidate per (sector, range bin).
+
+    :param points: <np.float32: 3, n> ego frame, metres; ``fsec``, ``rng`` <np.float64: n> their
+        polar coordinates (:func:`_polar_coords`); ``use`` <np.bool_: n> points that may be ground.
+    :return: (r <np.float64: n_sec, n_bins>, z <same>): range and height of the mean of the lowest
+        supported band of each bin, NaN where a bin has no candidate.
+    """
+    n = points.shape[1]
+    cell = np.full(n, -1, dtype=np.int64)
+    counts = np.zeros(n_sec * n_bins + 1, dtype=np.int64)
+    for i in range(n):
+        if not use[i]:
+            continue
+        k = min(int(rng[i] / cell_m), n_bins - 1)  # far points join the last bin
+        cell[i] = int(fsec[i]) * n_bins + k
+        counts[cell[i] + 1] += 1
+    # group points by bin (counting sort: O(n))
+    for k in range(n_sec * n_bins):
+        counts[k + 1] += counts[k]
+    fill = counts[:-1].copy()
+    order = np.empty(counts[-1], dtype=np.int64)
+    for i in range(n):
+        if cell[i] >= 0:
+            order[fill[cell[i]]] = i
+            fill[cell[i]] += 1
+
+    cand_r = np.full((n_sec, n_bins), np.nan)
+    cand_z = np.full((n_sec, n_bins), np.nan)
+    for b in range(n_sec * n_bins):
+        lo, hi = counts[b], counts[b + 1]
+        m = hi - lo
+        if m == 0:
+            continue
+        need = min(3, m)
+        floor = -np.inf
+        for _attempt in range(8):  # lowest z with `need` points within tol above it
+            zmin = np.inf
+            for q in range(lo, hi):
+                z = points[2, order[q]]
+                if floor < z < zmin:
+                    zmin = z
+            if zmin == np.inf:
+                break
+            sz, sr, cnt = 0.0, 0.0, 0
+            for q in range(lo, hi):
+                z = points[2, order[q]]
+                if zmin <= z <= zmin + tol:
+                    sz += z
+                    sr += rng[order[q]]
+                    cnt += 1
+            if cnt >= need:
+                cand_r[b // n_bins, b % n_bins] = sr / cnt
+                cand_z[b // n_bins, b % n_bins] = sz / cnt
+                break
+            floor = zmin  # unsupported: an outlier below the road; drop it and look higher
+    return cand_r, cand_z
+
+
+@nb.njit(cache=True)
+def _grow(cand_r, cand_z, banned, seed_z, max_slope, tol, fit_m, fit_frac):  # pragma: no cover
+    """Accept ground bins outward along every sector (module doc, step 2).
+
+    :param banned: <np.bool_: n_sec, n_bins> bins that may not be accepted (pruned before).
+    :return: accepted <np.bool_: n_sec, n_bins>.
+    """
+    n_sec, n_bins = cand_r.shape
+    accepted = np.zeros((n_sec, n_bins), dtype=np.bool_)
+    for s in range(n_sec):
+        node_r = np.empty(n_bins + 1)
+        node_z = np.empty(n_bins + 1)
+        node_r[0], node_z[0] = 0.0, seed_z  # the ego stands on the road
+        m = 1
+        for k in range(n_bins):
+            r, z = cand_r[s, k], cand_z[s, k]
+            if np.isnan(r) or banned[s, k]:
+                continue
+            r_l, z_l = node_r[m - 1], node_z[m - 1]
+            gap = max(r - r_l, 0.1)
+            if abs(z - z_l) > max_slope * gap + tol:  # (i) too steep from the last ground
+                continue
+            # (ii) the line through the sector's ground over the fit window, slope clipped
+            window = max(fit_m, fit_frac * r_l)
+            sw = sr = sz = srr = srz = 0.0
+            for q in range(m - 1, -1, -1):
+                if node_r[q] < r_l - window:
+                    break
+                sw += 1.0
+                sr += node_r[q]
+                sz += node_z[q]
+                srr += node_r[q] * node_r[q]
+                srz += node_r[q] * node_z[q]
+            var = srr - sr * sr / sw
+            if sw >= 2.0 and var > 1e-6:  # (with the seed alone the slope is unknown: (i) only)
+                slope = min(max((srz - sr * sz / sw) / var, -max_slope), max_slope)
+                pred = sz / sw + slope * (r - sr / sw)
+                if abs(z - pred) > tol + 0.5 * max_slope * gap:
+                    continue
+            node_r[m], node_z[m] = r, z
+            m += 1
+            accepted[s, k] = True
+    return accepted
+
+
+@nb.njit(cache=True)
+def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # pragma: no cover - compiled
+    """<np.float32: n_sec, n_prof> each sector's ground at ranges 0, step, 2 step, ...
+
+    Piecewise linear through (0, seed_z) and the sector's accepted bins. Past its last accepted
+    bin a sector takes the angle-weighted ground of the nearest sectors within ``reach`` on
+    either side that are measured that far, give or take ``slack`` (an uphill ring this sector
+    missed, road beyond a wall), else its last height.
+    """
+    n_sec, n_bins = cand_r.shape
+    prof = np.empty((n_sec, n_prof), dtype=np.float32)
+    r_last = np.zeros(n_sec)
+    for s in range(n_sec):
+        r0, z0 = 0.0, seed_z
+        j = 0
+        for k in range(n_bins):
+            if not accepted[s, k]:
+                continue
+            r1, z1 = cand_r[s, k], cand_z[s, k]
+            while j < n_prof and j * step <= r1:
+                prof[s, j] = z0 + (z1 - z0) * (j * step - r0) / max(r1 - r0, 1e-9)
+                j += 1
+            r0, z0 = r1, z1
+        r_last[s] = r0
+        while j < n_prof:
+            prof[s, j] = z0
+            j += 1
+    out = prof.copy()
+    r_far = r_last.max()
+    for s in range(n_sec):
+        for j in range(n_prof):
+            r = j * step - slack  # a sector's last height holds for one more bin
+            if r <= r_last[s]:
+                continue
+            left, right = -1, -1
+            for off in range(1, reach + 1):
+                if left < 0 and r_last[(s - off) % n_sec] >= r:
+                    left = off
+                if right < 0 and r_last[(s + off) % n_sec] >= r:
+                    right = off
+                if left > 0 and right > 0:
+                    break
+            if left < 0 and right < 0 and r > r_far:
+                break  # no sector is measured this far: the rest of the row keeps its last height
+            if left > 0 and right > 0:
+                w = left / (left + right)  # the right side's weight: larger the farther the left side
+                out[s, j] = (1.0 - w) * prof[(s - left) % n_sec, j] + w * prof[(s + right) % n_sec, j]
+            elif left > 0:
+                out[s, j] = prof[(s - left) % n_sec, j]
+            elif right > 0:
+                out[s, j] = prof[(s + right) % n_sec, j]
+    return out
+
+
+@nb.njit(cache=True)
+def _outliers(cand_r, cand_z, accepted, prof, step, cell_m, thr):  # pragma: no cover - compiled
+    """Accepted bins more than ``thr`` off the median ground of sectors s-2 .. s+2 at their range,
+    counting only sectors with accepted ground of their own within max(2 bins, range / 4) (a
+    profile extrapolated past its last bin is no evidence). Needs two such sectors."""
+    n_sec, n_bins = cand_r.shape
+    n_prof = prof.shape[1]
+    out = np.zeros((n_sec, n_bins), dtype=np.bool_)
+    vals = np.empty(4)
+    count = np.zeros((n_sec, n_bins + 1), dtype=np.int64)  # accepted bins before bin k, per sector
+    for s in range(n_sec):
+        for k in range(n_bins):
+            count[s, k + 1] = count[s, k] + accepted[s, k]
+    for s in range(n_sec):
+        for k in range(n_bins):
+            if not accepted[s, k]:
+                continue
+            r = cand_r[s, k]
+            near = max(2, int(np.ceil(0.25 * r / cell_m)))
+            f = min(r / step, n_prof - 1.0)
+            j = min(int(f), n_prof - 2)
+            t = f - j
+            q = 0
+            for off in range(-2, 3):
+                if off == 0:
+                    continue
+                ss = (s + off) % n_sec
+                if count[ss, min(k + near + 1, n_bins)] > count[ss, max(k - near, 0)]:
+                    vals[q] = (1.0 - t) * prof[ss, j] + t * prof[ss, j + 1]
+                    q += 1
+            if q < 2:
+                continue
+            v = np.sort(vals[:q])
+            med = v[q // 2] if q % 2 == 1 else 0.5 * (v[q // 2 - 1] + v[q // 2])
+            if abs(cand_z[s, k] - med) > thr:
+                out[s, k] = True
+    return out
+
+
+@nb.njit(parallel=True, cache=True)
+def _height_polar(fsec, rng, prof, step):  # pragma: no cover - compiled
+    """Ground height <np.float32: n> at polar coordinates (:func:`_polar_coords`): bilinear in
+    (sector centre angle, range) over the profiles; NaN where the coordinates are NaN."""
+    n = fsec.shape[0]
+    n_sec, n_prof = prof.shape
+    out = np.empty(n, dtype=np.float32)
+    for i in nb.prange(n):
+        if not (np.isfinite(fsec[i]) and np.isfinite(rng[i])):
+            out[i] = np.nan
+            continue
+        fs = fsec[i] - 0.5  # sector s's profile holds at its centre angle (s + 0.5) dtheta
+        if fs < 0.0:
+            fs += n_sec
+        s0 = int(fs)
+        ts = fs - s0
+        s0 = s0 % n_sec
+        s1 = (s0 + 1) % n_sec
+        f = min(rng[i] / step, n_prof - 1.0)
+        j = min(int(f), n_prof - 2)
+        t = f - j
+        g0 = (1.0 - t) * prof[s0, j] + t * prof[s0, j + 1]
+        g1 = (1.0 - t) * prof[s1, j] + t * prof[s1, j + 1]
+        out[i] = (1.0 - ts) * g0 + ts * g1
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GroundModel:
+    """The fitted ground of one sweep.
+
+    :param profile: <np.float32: n_sec, n_prof> ground height (ego z, metres) per sector at ranges
+        ``k * step`` from ``origin``; sector s spans azimuths [s, s+1) * 360 / n_sec deg from +x.
+    :param accepted: <np.bool_: n_sec, n_bins> bins whose ground was measured (the rest interpolated).
+    :param bin_r, bin_z: <np.float64: n_sec, n_bins> range and height of each bin's candidate (NaN: none).
+    :param origin: <np.float64: 2> (x, y) the sectors are centred on (the sensor), ego frame.
+    """
+
+    profile: np.ndarray
+    accepted: np.ndarray
+    bin_r: np.ndarray
+    bin_z: np.ndarray
+    origin: np.ndarray
+    step: float
+
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Ground height <np.float32: n> (ego z, metres) at ego-frame points x, y <n>."""
+        x = np.ascontiguousarray(x, dtype=np.float64).ravel()
+        y = np.ascontiguousarray(y, dtype=np.float64).ravel()
+        fsec, rng = _polar_coords(x, y, float(self.origin[0]), float(self.origin[1]), self.profile.shape[0])
+        return _height_polar(fsec, rng, self.profile, self.step)
+
+
+def ego_box_mask(points: np.ndarray, cfg: DogmConfig) -> np.ndarray:
+    """Returns of the ego itself: inside ``cfg.ego_box_x`` x ``cfg.ego_box_y`` at any z.
+
+    :param points: <np.float32: 3, n> ego frame, metres.
+    :return: <np.bool_: n>.
+    """
+    x, y = points[0], points[1]
+    return (x >= cfg.ego_box_x[0]) & (x <= cfg.ego_box_x[1]) & (y >= cfg.ego_box_y[0]) & (y <= cfg.ego_box_y[1])
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    if points.ndim != 2 or points.shape[0] != 3:
+        raise ValueError(f"points must be <3, n>, got shape {points.shape}")
+    return points
+
+
+def fit_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = None) -> GroundModel:
+    """Fit the ground under a sweep (module doc).
+
+    :param points: <np.float32: 3, n> x, y, z in the ego frame, metres.
+    :param origin: <2 or 3> the sensor origin in the ego frame (sweeps' ``origin``); the sectors
+        are centred there. Default: the ego origin.
+    """
+    return _fit(_as_points(points), cfg, origin)[0]
+
+
+def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.ndarray, np.ndarray]:
+    """:func:`fit_ground`, also returning the points' polar coordinates for reuse."""
+    o = np.zeros(2) if origin is None else np.asarray(origin, dtype=np.float64)[:2]
+    n_sec = int(round(360.0 / cfg.ground_sector_deg))
+    cell_m = float(cfg.ground_cell_m)
+    n_bins = int(np.ceil(cfg.max_range_m / cell_m)) + 1
+    fsec, rng = _polar_coords(points[0].astype(np.float64), points[1].astype(np.float64), o[0], o[1], n_sec)
+    use = np.isfinite(points).all(axis=0) & ~ego_box_mask(points, cfg)
+    cand_r, cand_z = _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, float(cfg.ground_tol_m))
+    step = cell_m / 4.0
+    n_prof = int(np.ceil(n_bins * cell_m / step)) + 2
+    seed = float(cfg.ground_seed_z_m)
+    banned = np.zeros(cand_r.shape, dtype=bool)
+    reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
+    args = (seed, float(cfg.ground_max_slope), float(cfg.ground_tol_m), float(cfg.ground_search_m), float(cfg.ground_search_frac))
+    accepted = _grow(cand_r, cand_z, banned, *args)
+    prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
+    for _ in range(2):  # prune outliers against the neighbouring sectors, regrow without them
+        out = _outliers(cand_r, cand_z, accepted, prof, step, cell_m, float(cfg.ground_outlier_m))
+        if not out.any():
+            break
+        banned |= out
+        accepted = _grow(cand_r, cand_z, banned, *args)
+        prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
+    return GroundModel(profile=prof, accepted=accepted, bin_r=cand_r, bin_z=cand_z, origin=o, step=step), fsec, rng
+
+
+def height_above_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = None) -> np.ndarray:
+    """Height of every point above the local ground.
+
+    :param points: <np.float32: 3, n> x, y, z in the ego frame, metres.
+    :param cfg: uses the ``ground_*`` settings, ``ego_box_x/_y`` and ``max_range_m``.
+    :param origin: the sensor origin in the ego frame (see :func:`fit_ground`).
+    :return: <np.float32: n> metres, positive above the road; NaN for non-finite points.
+    """
+    points = _as_points(points)
+    model, fsec, rng = _fit(points, cfg, origin)
+    return points[2] - _height_polar(fsec, rng, model.profile, model.step)
+
+
+def classify_returns(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a sweep into obstacle and ground returns.
+
+    Obstacles lie ``cfg.obstacle_min_height_m < h < cfg.obstacle_max_height_m`` above the local
+    ground, ground returns ``|h| <= cfg.ground_band_m``; the ego's own returns (inside its box,
+    any z) and non-finite points are neither. Returns between the two bands, far below the road
+    (multipath) or above ``obstacle_max_height_m`` (canopies, bridges) are neither as well.
+
+    :param sweep: points <np.float32: 3, n> in the ego frame, sensor origin <3>.
+    :return: (obstacle <np.bool_: n>, ground <np.bool_: n>, height <np.float32: n> metres).
+    """
+    points = _as_points(sweep.points)
+    height = height_above_ground(points, cfg, sweep.origin)
+    keep = ~ego_box_mask(points, cfg) & np.isfinite(height)
+    obstacle = keep & (height > cfg.obstacle_min_height_m) & (height < cfg.obstacle_max_height_m)
+    ground = keep & (np.abs(height) <= cfg.ground_band_m)
+    return obstacle, ground, height

@@ -1,0 +1,237 @@
+"""The particle DOGM filter against the synthetic world's exact truth, and its invariants.
+
+The world (2 scenes of 6 s, full 34,688-ray LiDAR) is made once: scene-0001 drives straight,
+scene-0002 turns left at the crossing (seed 35). The filter runs with its defaults (1000 x 1000
+cells at 0.1 m, 10^6 particles), as a user would.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from datasets import geometry
+from datasets.nuscenes_adapter import NuScenesAdapter
+from datasets.records import LidarSweep
+from datasets.synthetic import SynthConfig, generate_world
+from dogm_filter.config import DogmConfig
+from dogm_filter.filter import DogmFilter
+from dogm_filter.measurement import measurement_grid
+
+SYNTH = SynthConfig(scene_duration_s=6.0)
+SEED = 35  # scene-0001 straight, scene-0002 left turn
+CFG = DogmConfig()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("dogm") / "world")
+    generate_world(out, n_scenes=2, seed=SEED, cfg=SYNTH, workers=2)
+    adapter = NuScenesAdapter(out, SYNTH.version)
+    scenes = {n: adapter.load_scene(n) for n in ("scene-0001", "scene-0002")}
+    truth = {n: json.load(open(os.path.join(out, SYNTH.version, "truth", f"{n}.json"))) for n in scenes}
+    return out, scenes, truth
+
+
+def footprint_mask(grid, frame, center_xy, size_wl, yaw_global, margin=0.0):
+    """Cells of a global box footprint, in the frame's ego grid."""
+    ego_from_global = geometry.invert(frame.global_from_ego)
+    c = geometry.transform_points(ego_from_global, np.array([[center_xy[0]], [center_xy[1]], [0.0]]))[:, 0]
+    yaw = yaw_global + geometry.yaw_from_transform(ego_from_global)
+    corners = geometry.box_corners(c[:2], (size_wl[0] + 2 * margin, size_wl[1] + 2 * margin), yaw)
+    mask = np.zeros(grid.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(grid.pixel_from_metres(corners)).astype(np.int32), 1)
+    return mask > 0
+
+
+def run(scene, start, n, cfg=CFG, backend="numba"):
+    flt = DogmFilter(cfg, backend=backend)
+    out = [(frame, flt.process(frame)) for frame in scene.frames[start:start + n]]
+    return flt, out
+
+
+def agent_cells(truth, frame, dogm, grid, keep):
+    """{agent key: (occupied cells mask, true ego-frame velocity)} for agents passing ``keep``."""
+    sweep = next(s for s in truth["sweeps"] if s["sample_data_token"] == frame.token)
+    occupied = dogm.m_occ > 0.5
+    out = {}
+    for tok, state in sweep["agents"].items():
+        meta = truth["agents"][tok]
+        if not keep(meta, state):
+            continue
+        w, l, _ = meta["size_wlh"]
+        cells = footprint_mask(grid, frame, (state["x"], state["y"]), (w, l), state["yaw"], margin=0.1) & occupied
+        v = geometry.rotate_vectors(geometry.invert(frame.global_from_ego), np.array([[state["vx"]], [state["vy"]]]))[:, 0]
+        if cells.sum() >= 3:
+            out[meta["key"]] = (cells, v)
+    return out
+
+
+@pytest.fixture(scope="module")
+def straight_after_1s(world):
+    _, scenes, truth = world
+    _, out = run(scenes["scene-0001"], 0, 11)  # t = 0 .. 1.0 s
+    return truth["scene-0001"], out
+
+
+def test_probabilities_are_a_distribution(straight_after_1s):
+    _, out = straight_after_1s
+    for _, dogm in out[-3:]:
+        assert dogm.P.shape == (4, CFG.rows, CFG.cols) and dogm.V.shape == (2, CFG.rows, CFG.cols)
+        assert dogm.P.min() >= 0 and dogm.P.max() <= 1
+        np.testing.assert_allclose(dogm.P.sum(axis=0), 1.0, atol=1e-5)
+        assert np.all(dogm.V[:, dogm.m_occ < 1e-6] == 0)  # no velocity without occupied mass
+
+
+def test_moving_cars_are_dynamic_with_the_true_velocity(straight_after_1s):
+    truth, out = straight_after_1s
+    frame, dogm = out[-1]
+    moving = lambda m, s: m["agent_class"] == "vehicle" and s["speed"] > 3  # noqa: E731
+    seen_from_start = agent_cells(truth, out[0][0], out[0][1], CFG.grid, moving)  # filtered for the whole 1 s
+    cars = {k: v for k, v in agent_cells(truth, frame, dogm, CFG.grid, moving).items() if k in seen_from_start}
+    assert len(cars) >= 2, cars.keys()
+    report = {}
+    for key, (cells, v) in cars.items():
+        dynamic = (dogm.P[2][cells] > dogm.P[1][cells]).mean()
+        error = np.median(np.hypot(dogm.V[0][cells] - v[0], dogm.V[1][cells] - v[1]))
+        report[key] = (round(float(dynamic), 3), round(float(error), 3))
+    print("moving cars after 1 s (dynamic share, median velocity error m/s):", report)
+    for key, (dynamic, error) in report.items():
+        assert dynamic >= 0.9, (key, report)
+        assert error <= 0.5, (key, report)
+
+
+def test_walls_and_parked_cars_are_static(world, straight_after_1s):
+    truth, out = straight_after_1s
+    frame, dogm = out[-1]
+    occupied = dogm.m_occ > 0.5
+    parked = agent_cells(truth, frame, dogm, CFG.grid, lambda m, s: m["key"].startswith("car-parked"))
+    assert parked
+    for key, (cells, _) in parked.items():
+        assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95, key
+    walls = np.zeros(CFG.grid.shape, bool)
+    for solid in truth["solids"]:
+        walls |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1)
+    cells = walls & occupied
+    assert cells.sum() > 500
+    assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95
+
+
+def test_cells_behind_a_wall_are_unknown(straight_after_1s):
+    truth, out = straight_after_1s
+    frame, dogm = out[-1]
+    inside = np.zeros(CFG.grid.shape, bool)
+    for solid in truth["solids"]:
+        if min(solid["length"], solid["width"]) > 4:  # buildings: 1 m inside the face is hidden
+            inside |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"] - 2, solid["length"] - 2), solid["yaw"])
+    assert inside.sum() > 10_000
+    assert (dogm.P[3][inside] > 0.9).mean() >= 0.95
+
+
+def test_pedestrians_and_cyclists_show_up_dynamic(world):
+    _, scenes, truth = world
+    shares = {}
+    for name in ("scene-0001", "scene-0002"):
+        _, out = run(scenes[name], 20, 11)
+        frame, dogm = out[-1]
+        vulnerable = agent_cells(truth[name], frame, dogm, CFG.grid,
+                                 lambda m, s: m["agent_class"] in ("pedestrian", "cyclist") and s["speed"] > 0.9)
+        for key, (cells, _) in vulnerable.items():
+            shares[f"{name}/{key}"] = round(float((dogm.P[2][cells] > dogm.P[1][cells]).mean()), 2)
+    print("dynamic share of moving pedestrians and cyclists:", shares)
+    assert len(shares) >= 2
+    assert np.median(list(shares.values())) >= 0.5 and max(shares.values()) >= 0.8
+
+
+def test_a_turning_ego_leaves_walls_static(world):
+    _, scenes, truth = world
+    t = truth["scene-0002"]
+    yaw = np.unwrap([s["ego"]["yaw"] for s in t["sweeps"]])
+    turning = np.flatnonzero(np.abs(np.gradient(yaw)) > 0.01)
+    assert t["ego_plan"] == "left" and len(turning) > 5
+    start = max(0, turning[0] - 10)
+    _, out = run(scenes["scene-0002"], start, turning[-1] - start + 1)
+    turned = abs(yaw[turning[-1]] - yaw[start])
+    assert turned > np.deg2rad(45)
+    for frame, dogm in out[10::5]:
+        walls = np.zeros(CFG.grid.shape, bool)
+        for solid in t["solids"]:
+            walls |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1)
+        cells = walls & (dogm.m_occ > 0.5)
+        assert cells.sum() > 300
+        assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95
+
+
+# -- implementation ----------------------------------------------------------------------------------
+
+SMALL = DogmConfig(rows=200, cols=200, resolution=0.25, n_particles=40_000, n_births=4_000)
+
+
+def test_numba_and_numpy_agree_with_the_same_draws(world):
+    _, scenes, _ = world
+    frames = scenes["scene-0001"].frames[:6]
+    _, a = run(scenes["scene-0001"], 0, 6, SMALL, "numba")
+    _, b = run(scenes["scene-0001"], 0, 6, SMALL, "numpy")
+    for (_, da), (_, db) in zip(a, b):
+        np.testing.assert_allclose(da.P, db.P, atol=1e-5)
+        np.testing.assert_allclose(da.V, db.V, atol=1e-4)
+    assert len(frames) == 6 and (a[-1][1].P[2] > 0.5).any()  # something moved
+
+
+def test_same_seed_same_bits_other_seed_other_bits(world):
+    _, scenes, _ = world
+    _, a = run(scenes["scene-0001"], 0, 4, SMALL)
+    _, b = run(scenes["scene-0001"], 0, 4, SMALL)
+    _, c = run(scenes["scene-0001"], 0, 4, DogmConfig(**{**SMALL.to_dict(), "seed": 1}))
+    assert np.array_equal(a[-1][1].P, b[-1][1].P) and np.array_equal(a[-1][1].V, b[-1][1].V)
+    assert not np.array_equal(a[-1][1].P, c[-1][1].P)
+
+
+def test_empty_sweep_keeps_the_prediction_and_drifts_to_unknown(world):
+    _, scenes, _ = world
+    frames = scenes["scene-0001"].frames
+    flt, out = run(scenes["scene-0001"], 0, 5, SMALL)
+    before = out[-1][1]
+    empty = LidarSweep(points=np.zeros((3, 0), np.float32), intensity=np.zeros(0, np.float32), origin=frames[5].sensor_origin)
+    after = flt.process(frames[5], empty)
+    assert not after.reset
+    assert after.m_occ.sum() > 0.5 * before.m_occ.sum()  # occupancy is carried by the prediction
+    seen_free = before.P[0] > 0.5
+    assert (after.P[0][seen_free] < before.P[0][seen_free]).mean() > 0.9  # free mass decays ...
+    assert after.P[3][seen_free].mean() > before.P[3][seen_free].mean()  # ... toward unknown
+
+
+def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):
+    _, scenes, _ = world
+    frames = scenes["scene-0001"].frames
+    flt = DogmFilter(SMALL)
+    flt.process(frames[0])
+    assert not flt.process(frames[1]).reset
+    with caplog.at_level(logging.WARNING):
+        z_occ, z_free = measurement_grid(frames[2].load_lidar(), SMALL)
+        assert flt.update(z_occ, z_free, frames[2].global_from_ego, frames[1].timestamp_us).reset
+        jumped = frames[3].global_from_ego.copy()
+        jumped[0, 3] += 50.0
+        assert flt.update(z_occ, z_free, jumped, frames[3].timestamp_us).reset
+    assert "time step" in caplog.text and "ego moved" in caplog.text
+
+
+def test_nan_points_are_dropped_and_counted(world, tmp_path):
+    _, scenes, _ = world
+    frame = scenes["scene-0001"].frames[0]
+    raw = np.fromfile(frame.lidar_path, dtype=np.float32).reshape(-1, 5)
+    raw[:7, 0] = np.nan
+    raw[7:9, 2] = np.inf
+    path = tmp_path / "bad.pcd.bin"
+    raw.tofile(path)
+    import dataclasses
+
+    bad = dataclasses.replace(frame, lidar_path=str(path))
+    sweep = bad.load_lidar()
+    assert sweep.n_dropped == 9 and sweep.points.shape[1] == raw.shape[0] - 9
+    dogm = DogmFilter(SMALL).process(bad, sweep)
+    assert np.isfinite(dogm.P).all() and np.isfinite(dogm.V).all()
