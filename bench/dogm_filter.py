@@ -39,9 +39,9 @@ from dogm_filter.measurement import measurement_grid  # noqa: E402
 
 # Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
 # int64 indices), counted from the kernels in dogm_filter/particles.py and states.py.
-BYTES_PER_PARTICLE = {"predict": 16 + 8 + 16 + 8 + 8, "sort": 8 + 8 + 8 + 8, "update": 8 + 8, "moments": 8 + 8 + 8 + 8,
-                      "resample": 8 + 8 + 24 + 24}
-BYTES_PER_CELL = {"sort": 16, "warp_free": 4 + 4, "update": 16 + 8 + 8 * 5, "moments": 16 + 8 * 6, "states": 8 * 9 + 4 * 9,
+BYTES_PER_PARTICLE = {"predict": 16 + 8 + 1 + 16 + 8 + 1 + 8, "sort": 8 + 8 + 8 + 8,
+                      "update": 8 + 8 + 8 + 8 + 8 + 1 + 8, "resample": 8 + 8 + 8 + 25 + 25}
+BYTES_PER_CELL = {"sort": 16, "warp_free": 4 + 4, "update": 4 + 4 + 4 + 8 + 8 * 10, "states": 8 * 9 + 4 * 9,
                   "births": 8, "measurement": 4 * 4}
 
 

@@ -153,13 +153,10 @@ class DogmFilter:
         with timer("warp_free"):
             free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), x0, y0, res, H, W).reshape(-1)
         with timer("update"):
-            m_occ, m_free, rho_b, rho_p, w_sum = k.update_cells(
-                starts, order, self.w, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
-                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt,
-                cfg.unobserved_decay_per_s ** dt, cfg.p_birth, cfg.max_cell_mass)
-        with timer("moments"):
-            moments = k.reweight_and_moments(starts, order, self.w, self.vx, self.vy, self.age, w_sum, rho_p,
-                                             cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
+            m_occ, m_free, rho_b, rho_p, moments = k.update_cells(
+                starts, order, self.w, self.vx, self.vy, self.age, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
+                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt, cfg.unobserved_decay_per_s ** dt,
+                cfg.p_birth, cfg.max_cell_mass, cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
         offsets = [float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0]) for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)]
         with timer("births"):
             # On a fresh start every occupied cell is newborn: seed the whole population from

@@ -87,58 +87,27 @@ def counting_sort(cell, n_cells):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):  # pragma: no cover
-    """Predicted masses, Dempster-Shafer update, and the persistent / newborn split, per cell.
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth,
+                 max_cell_mass, min_speed, min_age):  # pragma: no cover
+    """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
+    persistent reweighting ``w <- w rho_p / sum(w)``, and the velocity moments.
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
     :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
         observe (z_occ + z_free below 0.1): particles that wander into occluded or unseen space
         fade instead of being kept there uncontradicted.
-    :return: (m_occ, m_free, rho_b, rho_p, w_sum), each <np.float64: C>; w_sum is the predicted
-        particle weight of the cell before capping.
+    :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
+        a few sweeps of landing on occupied cells have yet to confirm, and counting it biases
+        the mean toward zero at the edges where new occupancy appears.
+    :return: (m_occ, m_free, rho_b, rho_p, moments) with moments = (mean_vx, mean_vy, var_x,
+        cov_xy, var_y, fast_share), all <np.float64: C>; fast_share is the share of the cell's
+        persistent mass that is aged and faster than ``min_speed``.
     """
     n_cells = z_occ.shape[0]
     m_occ = np.empty(n_cells)
     m_free = np.empty(n_cells)
     rho_b = np.empty(n_cells)
     rho_p = np.empty(n_cells)
-    w_sum = np.empty(n_cells)
-    for c in nb.prange(n_cells):
-        s = 0.0
-        for j in range(starts[c], starts[c + 1]):
-            s += w[order[j]]
-        w_sum[c] = s
-        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
-        mo_p = min(s, max_cell_mass)
-        if zo + zf < 0.1:
-            mo_p *= unobserved_decay
-        mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
-        mu_p = 1.0 - mo_p - mf_p
-        zu = 1.0 - zo - zf
-        k = mf_p * zo + mo_p * zf
-        mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
-        mf = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
-        m_occ[c] = mo
-        m_free[c] = mf
-        b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
-        rho_b[c] = b
-        rho_p[c] = mo - b
-    return m_occ, m_free, rho_b, rho_p, w_sum
-
-
-@nb.njit(parallel=True, cache=True)
-def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age):  # pragma: no cover
-    """Persistent weights w <- w rho_p / sum(w) per cell, then the cell's velocity moments.
-
-    Only particles of age >= ``min_age`` carry velocity: a newborn's velocity is a guess that a
-    few sweeps of landing on occupied cells have yet to confirm, and counting it biases the
-    mean toward zero at the edges where new occupancy appears.
-
-    :return: (mean_vx, mean_vy, var_xx, cov_xy, var_yy, fast_share), <np.float64: C> each; the
-        moments over the aged particles, and fast_share the share of the cell's persistent mass
-        that is aged and faster than ``min_speed``.
-    """
-    n_cells = w_sum.shape[0]
     mvx = np.zeros(n_cells)
     mvy = np.zeros(n_cells)
     cxx = np.zeros(n_cells)
@@ -147,9 +116,26 @@ def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed,
     fast = np.zeros(n_cells)
     min2 = min_speed * min_speed
     for c in nb.prange(n_cells):
-        if w_sum[c] <= 0.0:
+        w_sum = 0.0
+        for j in range(starts[c], starts[c + 1]):
+            w_sum += w[order[j]]
+        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
+        mo_p = min(w_sum, max_cell_mass)
+        if zo + zf < 0.1:
+            mo_p *= unobserved_decay
+        mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
+        mu_p = 1.0 - mo_p - mf_p
+        zu = 1.0 - zo - zf
+        k = mf_p * zo + mo_p * zf
+        mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
+        m_occ[c] = mo
+        m_free[c] = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
+        b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
+        rho_b[c] = b
+        rho_p[c] = mo - b
+        if w_sum <= 0.0:
             continue
-        scale = rho_p[c] / w_sum[c]
+        scale = (mo - b) / w_sum
         s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
         for j in range(starts[c], starts[c + 1]):
             i = order[j]
@@ -174,7 +160,7 @@ def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed,
             cxy[c] = sxy / s - mx * my
             cyy[c] = max(syy / s - my * my, 0.0)
             fast[c] = sf / s_all
-    return mvx, mvy, cxx, cxy, cyy, fast
+    return m_occ, m_free, rho_b, rho_p, (mvx, mvy, cxx, cxy, cyy, fast)
 
 
 @nb.njit(cache=True)

@@ -49,7 +49,16 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth,
+                 max_cell_mass, min_speed, min_age):
+    """Masses, split, reweighting and moments: the two vectorised halves of the fused kernel."""
+    m_occ, m_free, rho_b, rho_p, w_sum = _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay,
+                                                 p_birth, max_cell_mass)
+    moments = _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age)
+    return m_occ, m_free, rho_b, rho_p, moments
+
+
+def _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):
     n_cells = z_occ.shape[0]
     w_sum = np.bincount(_cell_of_sorted(starts), weights=w[order], minlength=n_cells)
     zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
@@ -65,7 +74,7 @@ def update_cells(starts, order, w, free_prev, z_occ, z_free, free_decay, unobser
     return m_occ, m_free, rho_b, m_occ - rho_b, w_sum
 
 
-def reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age):
+def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age):
     n_cells = w_sum.shape[0]
     cell = _cell_of_sorted(starts)
     scale = np.divide(rho_p, w_sum, out=np.zeros(n_cells), where=w_sum > 0)
