@@ -4,6 +4,7 @@ Output folder::
 
     OUT/dogm_config.json             the resolved DogmConfig, scene, dataset and timings
     OUT/frames/<i>_<timestamp>.npz    P <float16: 4, H, W>, V, V_cov <float16>, global_from_ego, timestamp_us
+                                     (every sweep, or keyframes only)
     OUT/png/<i>_<timestamp>.png       RGB: R = unknown, G = dynamic, B = static, black = free; arrows
     OUT/<scene>.gif                   the PNGs as an animation
 """
@@ -48,8 +49,8 @@ def run_scene(scene: Scene, out: str, cfg: DogmConfig | None = None, keyframes_o
               backend: str = "numba") -> SceneRun:
     """Filter every sweep of ``scene`` (thinned to ``rate_hz``), write frames and pictures to ``out``.
 
-    :param keyframes_only: write frames and pictures at keyframes only (the filter still runs on
-        every sweep).
+    :param keyframes_only: write .npz frames at keyframes only (1.4 MB each at the default grid);
+        the filter still runs on every sweep and every sweep gets its picture.
     """
     cfg = cfg or DogmConfig()
     scene = scene.at_rate(rate_hz)
@@ -63,19 +64,18 @@ def run_scene(scene: Scene, out: str, cfg: DogmConfig | None = None, keyframes_o
         sweep = frame.load_lidar()
         dropped += sweep.n_dropped
         dogm = flt.process(frame, sweep)
-        if keyframes_only and not frame.is_keyframe:
-            continue
         stem = f"{i:04d}_{frame.timestamp_us}"
-        save_dogm(os.path.join(out, "frames", stem + ".npz"), dogm)
+        if frame.is_keyframe or not keyframes_only:
+            save_dogm(os.path.join(out, "frames", stem + ".npz"), dogm)
+            written += 1
         title = f"{scene.name} t={(frame.timestamp_us - t0) * 1e-6:5.1f}s{' KF' if frame.is_keyframe else ''}"
         picture = draw_dogm(dogm.P, dogm.V, cfg.grid, title=title)
         cv2.imwrite(os.path.join(out, "png", stem + ".png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
         pictures.append(picture)
-        written += 1
     seconds = time.perf_counter() - start
     gif = os.path.join(out, f"{scene.name}.gif")
     if pictures:
-        write_gif(gif, pictures, fps=rate_hz if not keyframes_only else 2.0)
+        write_gif(gif, pictures, fps=rate_hz)
     with open(os.path.join(out, "dogm_config.json"), "w") as f:
         json.dump({"scene": scene.name, "dataset": scene.dataset, "backend": backend, "rate_hz": rate_hz,
                    "frames": len(scene.frames), "written": written, "nonfinite_points_dropped": dropped,

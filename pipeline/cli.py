@@ -143,7 +143,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     first = adapter.scene_names(adapter.splits()[0])[0]
     print(f"[4/4] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
-    run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first))
+    run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first), keyframes_only=True)
     print(f"      {run.n_frames} sweeps in {run.seconds:.1f} s ({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep with I/O and pictures)")
     print(f"DOGM GIF: {run.gif}  (R = unknown, G = dynamic, B = static, black = free; arrows: 0.5 s of velocity)")
     print(f"demo done in {time.perf_counter() - start:.1f} s")
@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent", type=float, help="grid side, m (default 100)")
     p.add_argument("--resolution", type=float, help="cell size, m (default 0.1)")
     p.add_argument("--seed", type=int, help="particle RNG seed (default 0)")
-    p.add_argument("--keyframes-only", action="store_true", help="write frames/pictures at keyframes only")
+    p.add_argument("--keyframes-only", action="store_true", help="write .npz frames at keyframes only (pictures: every sweep)")
     p.set_defaults(func=cmd_dogm)
 
     p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")

@@ -42,3 +42,27 @@ def test_inspect_reads_the_real_nuscenes_keyframe(shared_dir, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "scene-0061" in printed and "34688" in printed
     assert cv2.imread(str(tmp_path / "overview_scene-0061.png")) is not None
+
+
+def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    world = tmp_path / "world"
+    assert main(["synth", "--out", str(world), "--scenes", "1", "--small", "--workers", "1", "--seed", "4"]) == 0
+    out = tmp_path / "dogm"
+    assert main(["dogm", "--dataroot", str(world), "--version", "v1.0-synthetic", "--scene", "scene-0001", "--out", str(out),
+                 "--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]) == 0
+    assert "GIF" in capsys.readouterr().out
+    frames = sorted((out / "frames").glob("*.npz"))
+    pngs = sorted((out / "png").glob("*.png"))
+    assert len(frames) == len(pngs) == 61  # 6 s at 10 Hz
+    dogm = np.load(frames[-1])
+    assert dogm["P"].shape == (4, 200, 200)
+    np.testing.assert_allclose(dogm["P"].astype(np.float32).sum(axis=0), 1.0, atol=2e-3)  # float16 storage
+    picture = cv2.imread(str(pngs[-1]))
+    assert picture.shape == (200, 200, 3) and picture[..., 2].mean() > 10  # red = unknown is there
+    assert (out / "scene-0001.gif").stat().st_size > 10_000
+    saved = json.load(open(out / "dogm_config.json"))
+    assert saved["config"]["rows"] == 200 and saved["config"]["n_particles"] == 60000 and saved["frames"] == 61

@@ -235,3 +235,31 @@ def test_nan_points_are_dropped_and_counted(world, tmp_path):
     assert sweep.n_dropped == 9 and sweep.points.shape[1] == raw.shape[0] - 9
     dogm = DogmFilter(SMALL).process(bad, sweep)
     assert np.isfinite(dogm.P).all() and np.isfinite(dogm.V).all()
+
+
+def test_real_nuscenes_sweep_boxes_occupied_free_space_up_to_them(shared_dir):
+    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+    frame = NuScenesAdapter(str(root), "v1.0-derived").load_scene("scene-0061").frames[0]
+    dogm = DogmFilter(CFG).process(frame)
+    ego_from_global = geometry.invert(frame.global_from_ego)
+    checked = 0
+    for box in frame.boxes:
+        center = geometry.transform_points(ego_from_global, box.center.reshape(3, 1))[:, 0]
+        if box.num_lidar_pts < 20 or np.hypot(*center[:2]) > 40:
+            continue
+        cells = footprint_mask(CFG.grid, frame, box.center[:2], box.size_wlh[:2], box.yaw, margin=0.1)
+        occupied = dogm.P[1] + dogm.P[2]
+        assert occupied[cells].max() > 0.5, box.category
+        # free space from the sensor (outside the ego's own body) up to 0.5 m before the box
+        origin = frame.sensor_origin[:2]
+        direction = center[:2] - origin
+        length = np.linalg.norm(direction)
+        ts = np.linspace(0, 1, 400)
+        r, c, inside = CFG.grid.cell_index(origin[0] + ts * direction[0], origin[1] + ts * direction[1])
+        enters = ts[np.argmax(cells[r, c])]  # where the ray reaches the box footprint
+        path = inside & (ts * length > 3.5) & (ts * length < enters * length - 0.5)
+        assert path.sum() > 10
+        assert (dogm.P[0][r[path], c[path]] > 0.5).mean() >= 0.8, box.category
+        checked += 1
+    assert checked >= 2
+    assert np.isfinite(dogm.P).all()
