@@ -47,7 +47,7 @@ from .config import DogmConfig
 # kernels
 # ---------------------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _polar_of(x, y, ox, oy, n_sec, dtheta):  # pragma: no cover - compiled
+def polar_of(x, y, ox, oy, n_sec, dtheta):  # pragma: no cover - compiled
     """(fractional sector coordinate in [0, n_sec), range) of a point about (ox, oy)."""
     dx, dy = x - ox, y - oy
     theta = np.arctan2(dy, dx)
@@ -64,7 +64,7 @@ def _polar_coords(x, y, ox, oy, n_sec):  # pragma: no cover - compiled
     fs = np.empty(n)
     rng = np.empty(n)
     for i in nb.prange(n):
-        fs[i], rng[i] = _polar_of(x[i], y[i], ox, oy, n_sec, dtheta)
+        fs[i], rng[i] = polar_of(x[i], y[i], ox, oy, n_sec, dtheta)
     return fs, rng
 
 

@@ -40,25 +40,12 @@ from datasets.grid import GridSpec
 from datasets.records import LidarSweep
 
 from .config import DogmConfig
-from .ground import classify_returns
+from .ground import polar_of, classify_returns
 
 
 # ---------------------------------------------------------------------------------------------
 # polar scan (Numba)
 # ---------------------------------------------------------------------------------------------
-@nb.njit(cache=True)
-def _beam_of(x, y, ox, oy, n_beams, dtheta):  # pragma: no cover - compiled
-    """(beam index, planar range from the sensor) of one point."""
-    dx, dy = x - ox, y - oy
-    theta = np.arctan2(dy, dx)
-    if theta < 0.0:
-        theta += 2.0 * np.pi
-    j = int(theta / dtheta)
-    if j >= n_beams:  # theta == 2 pi after rounding
-        j = n_beams - 1
-    return j, np.sqrt(dx * dx + dy * dy)
-
-
 @nb.njit(parallel=True, cache=True)
 def _fill_scan(scan, points, obstacle, ground, ox, oy, dr, max_range,
                sigma, depth, p_occ, p_free, spread):  # pragma: no cover - compiled
@@ -83,7 +70,8 @@ def _fill_scan(scan, points, obstacle, ground, ox, oy, dr, max_range,
     for i in range(n):
         if not (obstacle[i] or ground[i]):
             continue
-        j, r = _beam_of(points[0, i], points[1, i], ox, oy, n_beams, dtheta)
+        fj, r = polar_of(points[0, i], points[1, i], ox, oy, n_beams, dtheta)
+        j = int(fj)
         if not (r < max_range):  # also drops NaN
             continue
         beam[i], rng[i] = j, r
