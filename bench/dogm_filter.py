@@ -8,8 +8,12 @@ Prints the per-step breakdown and, as its last line, one JSON object:
 - ``ms_per_sweep``: median wall time of one whole cycle (measurement grid + filter), Numba,
   after warm-up; ``numpy_ms_per_sweep``: the same with the NumPy reference filter steps (the
   measurement grid is shared); ``speedup`` = numpy / numba;
-- ``compile_s``: the first cycle's extra time (JIT compile or cache load), apart from the median;
-- ``peak_rss_mb``: peak resident memory of this process;
+- ``compile_s``: JIT compile time of every kernel, measured in a fresh process with an empty
+  Numba cache (one cycle on a small grid); ``first_cycle_s``: the first full-size cycle's extra
+  time here (cache load, first touch of memory, the 10^6 births of a fresh start);
+- ``particle_speedup``: the same ratio over the particle steps alone (predict ... resample), the
+  part the NumPy reference re-implements (measurement grid and states are shared code);
+- ``peak_rss_mb``: peak resident memory after the Numba run (before the NumPy one);
 - ``floor_ms``: bytes the cycle must move (per-particle and per-cell traffic of each step,
   counted below) over the memory bandwidth measured here with a large copy;
 - ``particles``, ``cells``, ``points``.
@@ -23,6 +27,7 @@ import json
 import os
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -57,6 +62,34 @@ def memory_bandwidth_gbs() -> float:
     return 2 * src.nbytes / statistics.median(times) / 1e9
 
 
+COMPILE_PROBE = """
+import time, numpy as np
+from dogm_filter.config import DogmConfig
+from dogm_filter.filter import DogmFilter
+from datasets.records import LidarSweep
+cfg = DogmConfig(rows=64, cols=64, n_particles=2000, n_births=200)
+rs = np.random.default_rng(0)
+sweep = LidarSweep(points=rs.uniform(-20, 20, (3, 500)).astype(np.float32), intensity=np.zeros(500, np.float32),
+                   origin=np.array([0.9, 0.0, 1.8]))
+from dogm_filter.measurement import measurement_grid
+start = time.perf_counter()
+flt = DogmFilter(cfg)
+for k in range(2):
+    z_occ, z_free = measurement_grid(sweep, cfg)
+    flt.update(z_occ, z_free, np.eye(4), 1 + k * 100000)
+print(time.perf_counter() - start)
+"""
+
+
+def compile_seconds() -> float:
+    """Seconds to compile every kernel, in a fresh interpreter with an empty Numba cache."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=root)
+        out = subprocess.run([sys.executable, "-c", COMPILE_PROBE], env=env, capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def run(backend: str, frames, cfg: DogmConfig) -> tuple[list[float], dict[str, float]]:
     """Cycle times (s) of every frame, and the per-step seconds summed over all but the first."""
     flt = DogmFilter(cfg, backend=backend)
@@ -88,7 +121,9 @@ def main() -> None:
         frames = NuScenesAdapter(tmp, synth.version).load_scene("scene-0001").frames
         points = int(np.median([f.load_lidar().points.shape[1] for f in frames]))
         numba_times, numba_steps = run("numba", frames[: n_numba + 1], cfg)
+        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         numpy_times, numpy_steps = run("numpy", frames[: n_numpy + 1], cfg)
+    compile_s = compile_seconds()
 
     steady = numba_times[1:]
     ms = 1e3 * statistics.median(steady)
@@ -99,12 +134,17 @@ def main() -> None:
     print(f"{'step':>12} {'numba ms':>9} {'numpy ms':>9}   (mean per sweep after the first)")
     for step in numba_steps:
         print(f"{step:>12} {1e3 * numba_steps[step] / len(steady):9.1f} {1e3 * numpy_steps.get(step, 0) / (len(numpy_times) - 1):9.1f}")
+    particle_steps = ("predict", "sort", "warp_free", "update", "births", "resample")
+    particle_ratio = (sum(numpy_steps[k] for k in particle_steps) / (len(numpy_times) - 1)) / (
+        sum(numba_steps[k] for k in particle_steps) / len(steady))
     figures = {
         "ms_per_sweep": round(ms, 1),
         "numpy_ms_per_sweep": round(numpy_ms, 1),
         "speedup": round(numpy_ms / ms, 1),
-        "compile_s": round(numba_times[0] - statistics.median(steady), 2),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0),
+        "particle_speedup": round(particle_ratio, 1),
+        "compile_s": round(compile_s, 1),
+        "first_cycle_s": round(numba_times[0] - statistics.median(steady), 2),
+        "peak_rss_mb": round(rss_mb, 0),
         "floor_ms": round(1e3 * moved / (bandwidth * 1e9), 1),
         "bandwidth_gbs": round(bandwidth, 1),
         "particles": cfg.n_particles,

@@ -93,16 +93,16 @@ def transform_points(a_from_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
 
     :param a_from_b: <np.float64: 4, 4>.
     :param points_b: <np.float: 3, n> (extra rows, e.g. intensity, are refused: slice first).
-    :return: <3, n>, float32 for float32 input (LiDAR sweeps: half the memory traffic, and
-        float32 is the precision they are stored in), float64 otherwise.
+    :return: <3, n>, float32 for float32 input (the precision LiDAR sweeps are stored in),
+        float64 otherwise. The arithmetic is float64 either way: a global pose's translation is
+        thousands of metres, where float32 steps are 0.5 mm and more.
     """
     a_from_b = _check_transform(a_from_b)
     points_b = np.asarray(points_b)
     if points_b.ndim != 2 or points_b.shape[0] != 3:
         raise ValueError(f"points must be <3, n>, got shape {points_b.shape}")
-    if points_b.dtype == np.float32:
-        a_from_b = a_from_b.astype(np.float32)
-    return a_from_b[:3, :3] @ points_b + a_from_b[:3, 3:4]
+    out = a_from_b[:3, :3] @ points_b + a_from_b[:3, 3:4]
+    return out.astype(np.float32) if points_b.dtype == np.float32 else out
 
 
 def rotate_vectors(a_from_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:

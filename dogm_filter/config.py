@@ -35,11 +35,17 @@ class DogmConfig:
     free_decay_per_s: float = 0.6  # free mass kept after 1 s without a measurement (delta^dt)
     unobserved_decay_per_s: float = 0.1  # predicted occupied mass kept after 1 s unobserved
     #                                       (0.79 per 0.1 s sweep): see particles.update_cells
+    unobserved_mass: float = 0.1  # a cell whose z_occ + z_free is below this was not observed
     mass_eps: float = 1e-5  # clamp of measurement masses away from 0 and 1, so that K < 1
 
     # --- four states (see states.py) ------------------------------------------------------------
     dynamic_mahalanobis2: float = 2.0  # a segment's v^T I v above this: its velocity is not zero
     dynamic_min_speed_mps: float = 0.5  # ... and faster than this (DESIGN.md's dynamic speed)
+    segment_occupancy: float = 0.3  # cells with more occupied mass than this form the segments
+    short_segment_m: float = 1.0  # segments under this keep all their velocity information; the
+    #                               edge tangent is projected out fully from twice this length
+    weak_information: float = 0.2  # velocity directions with less than this share of a segment's
+    #                                strongest information do not count toward its motion
     velocity_var_floor: float = 0.25  # (m/s)^2 added to the cell's velocity variance: resampled
     #                                   copies share one velocity, so the spread of a cell's
     #                                   particles understates its uncertainty
@@ -74,7 +80,8 @@ class DogmConfig:
     #                                  the sensor's azimuth step: HDL-32E ~0.33 deg > beam_angle_deg)
 
     # --- robustness -----------------------------------------------------------------------------
-    max_pose_jump_m: float = 5.0  # a pose jump larger than this between sweeps resets the filter
+    max_pose_jump_m: float = 5.0  # the ego moving more than max_speed_mps * dt + this between
+    #                               sweeps (a localisation jump) resets the filter
 
     @property
     def grid(self) -> GridSpec:

@@ -92,13 +92,13 @@ class DogmFilter:
         grid = self.cfg.grid
         x0, y0 = grid.metres_from_cell(0, 0)
         self._grid_args = (float(x0), float(y0), float(grid.resolution))
-        self._step = 0
         #: seconds spent in each step, summed over updates (for bench/dogm_filter.py)
         self.timings: dict[str, float] = {}
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything: no particles, no free mass (every cell unknown)."""
+        """Forget everything: no particles, no free mass (every cell unknown); draws restart."""
+        self._step = 0
         n = self.cfg.n_particles
         self.px, self.py = np.zeros(n, np.float32), np.zeros(n, np.float32)
         self.vx, self.vy = np.zeros(n, np.float32), np.zeros(n, np.float32)
@@ -118,9 +118,9 @@ class DogmFilter:
         if dt <= 0:
             log.warning("DOGM filter reset: time step %.3f s <= 0 at %d us", dt, timestamp_us)
             return 0.0, np.eye(3), True
-        if jump > self.cfg.max_pose_jump_m:
-            log.warning("DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)", jump, dt, timestamp_us,
-                        self.cfg.max_pose_jump_m)
+        limit = self.cfg.max_speed_mps * dt + self.cfg.max_pose_jump_m
+        if jump > limit:
+            log.warning("DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)", jump, dt, timestamp_us, limit)
             return 0.0, np.eye(3), True
         return dt, new_from_old, False
 
@@ -156,7 +156,7 @@ class DogmFilter:
             m_occ, m_free, rho_b, rho_p, moments = k.update_cells(
                 starts, order, self.w, self.vx, self.vy, self.age, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
                 np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt, cfg.unobserved_decay_per_s ** dt,
-                cfg.p_birth, cfg.max_cell_mass, cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
+                cfg.unobserved_mass, cfg.p_birth, cfg.max_cell_mass, cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
         offsets = [float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0]) for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)]
         with timer("births"):
             # On a fresh start every occupied cell is newborn: seed the whole population from
@@ -164,8 +164,7 @@ class DogmFilter:
             born = k.births(rho_b, cfg.n_particles if reset else cfg.n_births, keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1), offsets[0],
                             cfg.sigma_birth_vel_mps, cfg.max_speed_mps, x0, y0, res, W)
         with timer("states"):
-            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg.grid, cfg.dynamic_mahalanobis2,
-                                           cfg.dynamic_min_speed_mps, cfg.velocity_var_floor)
+            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
                 self.px, self.py, self.vx, self.vy, self.w, self.age, order, *born, cfg.n_particles, offsets[1])

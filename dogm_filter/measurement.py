@@ -40,12 +40,23 @@ from datasets.grid import GridSpec
 from datasets.records import LidarSweep
 
 from .config import DogmConfig
-from .ground import polar_of, classify_returns
+from .ground import classify_returns
 
 
 # ---------------------------------------------------------------------------------------------
 # polar scan (Numba)
 # ---------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def _beam_of(x, y, ox, oy, n_beams, dtheta):  # pragma: no cover - compiled
+    """(beam index, planar range from the sensor) of one point. (Its twin ground.polar_of is not
+    imported: Numba's cache would not notice an edit to it from this file.)"""
+    dx, dy = x - ox, y - oy
+    theta = np.arctan2(dy, dx)
+    if theta < 0.0:
+        theta += 2.0 * np.pi
+    return min(int(theta / dtheta), n_beams - 1), np.sqrt(dx * dx + dy * dy)
+
+
 @nb.njit(parallel=True, cache=True)
 def _fill_scan(scan, points, obstacle, ground, ox, oy, dr, max_range,
                sigma, depth, p_occ, p_free, spread):  # pragma: no cover - compiled
@@ -70,8 +81,7 @@ def _fill_scan(scan, points, obstacle, ground, ox, oy, dr, max_range,
     for i in range(n):
         if not (obstacle[i] or ground[i]):
             continue
-        fj, r = polar_of(points[0, i], points[1, i], ox, oy, n_beams, dtheta)
-        j = int(fj)
+        j, r = _beam_of(points[0, i], points[1, i], ox, oy, n_beams, dtheta)
         if not (r < max_range):  # also drops NaN
             continue
         beam[i], rng[i] = j, r

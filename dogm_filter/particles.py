@@ -15,7 +15,38 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .rng import near_normal_nb, normal_pair_nb, uniform_nb
+
+
+# -- counter-based draws: the compiled twins of dogm_filter/rng.py (same bits) -----------------
+@nb.njit(cache=True, inline="always")
+def _splitmix_nb(z):  # pragma: no cover - compiled
+    """splitmix64, as rng._splitmix_np."""
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@nb.njit(cache=True, inline="always")
+def uniform_nb(key, index):  # pragma: no cover - compiled
+    z = _splitmix_nb(key + np.uint64(index))
+    return np.float64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@nb.njit(cache=True, inline="always")
+def normal_pair_nb(key_a, key_b, index):  # pragma: no cover - compiled
+    radius = np.sqrt(-2.0 * np.log(1.0 - uniform_nb(key_a, index)))
+    angle = 2.0 * np.pi * uniform_nb(key_b, index)
+    return radius * np.cos(angle), radius * np.sin(angle)
+
+
+@nb.njit(cache=True, inline="always")
+def near_normal_nb(key, index):  # pragma: no cover - compiled
+    base = np.uint64(4) * np.uint64(index)
+    total = 0.0
+    for j in range(4):
+        total += uniform_nb(key, base + np.uint64(j))
+    return (total - 2.0) * 1.7320508075688772
 
 
 @nb.njit(parallel=True, cache=True)
@@ -87,21 +118,22 @@ def counting_sort(cell, n_cells):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth,
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth,
                  max_cell_mass, min_speed, min_age):  # pragma: no cover
     """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
     persistent reweighting ``w <- w rho_p / sum(w)``, and the velocity moments.
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
     :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
-        observe (z_occ + z_free below 0.1): particles that wander into occluded or unseen space
+        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded or unseen space
         fade instead of being kept there uncontradicted.
     :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
         a few sweeps of landing on occupied cells have yet to confirm, and counting it biases
         the mean toward zero at the edges where new occupancy appears.
     :return: (m_occ, m_free, rho_b, rho_p, moments) with moments = (mean_vx, mean_vy, var_x,
-        cov_xy, var_y, fast_share), all <np.float64: C>; fast_share is the share of the cell's
-        persistent mass that is aged and faster than ``min_speed``.
+        cov_xy, var_y, fast_share, aged_share), all <np.float64: C>: the moments of the aged
+        particles, the share of the cell's persistent mass that is aged and faster than
+        ``min_speed``, and the share that is aged at all.
     """
     n_cells = z_occ.shape[0]
     m_occ = np.empty(n_cells)
@@ -114,6 +146,7 @@ def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_d
     cxy = np.zeros(n_cells)
     cyy = np.zeros(n_cells)
     fast = np.zeros(n_cells)
+    aged = np.zeros(n_cells)
     min2 = min_speed * min_speed
     for c in nb.prange(n_cells):
         w_sum = 0.0
@@ -121,7 +154,7 @@ def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_d
             w_sum += w[order[j]]
         zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
         mo_p = min(w_sum, max_cell_mass)
-        if zo + zf < 0.1:
+        if zo + zf < unobserved_mass:
             mo_p *= unobserved_decay
         mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
         mu_p = 1.0 - mo_p - mf_p
@@ -160,7 +193,8 @@ def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_d
             cxy[c] = sxy / s - mx * my
             cyy[c] = max(syy / s - my * my, 0.0)
             fast[c] = sf / s_all
-    return m_occ, m_free, rho_b, rho_p, (mvx, mvy, cxx, cxy, cyy, fast)
+            aged[c] = s / s_all
+    return m_occ, m_free, rho_b, rho_p, (mvx, mvy, cxx, cxy, cyy, fast, aged)
 
 
 @nb.njit(cache=True)

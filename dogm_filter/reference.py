@@ -49,21 +49,21 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth,
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth,
                  max_cell_mass, min_speed, min_age):
     """Masses, split, reweighting and moments: the two vectorised halves of the fused kernel."""
     m_occ, m_free, rho_b, rho_p, w_sum = _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay,
-                                                 p_birth, max_cell_mass)
+                                                 unobserved_mass, p_birth, max_cell_mass)
     moments = _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age)
     return m_occ, m_free, rho_b, rho_p, moments
 
 
-def _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, p_birth, max_cell_mass):
+def _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth, max_cell_mass):
     n_cells = z_occ.shape[0]
     w_sum = np.bincount(_cell_of_sorted(starts), weights=w[order], minlength=n_cells)
     zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
     mo_p = np.minimum(w_sum, max_cell_mass)
-    mo_p = np.where(zo + zf < 0.1, mo_p * unobserved_decay, mo_p)
+    mo_p = np.where(zo + zf < unobserved_mass, mo_p * unobserved_decay, mo_p)
     mf_p = np.minimum(free_decay * free_prev.astype(np.float64), 1.0 - mo_p)
     mu_p = 1.0 - mo_p - mf_p
     zu = 1.0 - zo - zf
@@ -92,7 +92,8 @@ def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed
     cxx = np.where(ok, np.maximum(sums[3] * inv - mx * mx, 0.0), 0.0)
     cxy = np.where(ok, sums[4] * inv - mx * my, 0.0)
     cyy = np.where(ok, np.maximum(sums[5] * inv - my * my, 0.0), 0.0)
-    return mx, my, cxx, cxy, cyy, np.divide(sums[6], s_all, out=np.zeros(n_cells), where=s_all > 0)
+    share = lambda x: np.divide(x, s_all, out=np.zeros(n_cells), where=s_all > 0)  # noqa: E731
+    return mx, my, cxx, cxy, cyy, share(sums[6]), np.where(ok, share(s), 0.0)
 
 
 def _systematic_cells(mass, n, offset):

@@ -46,14 +46,24 @@ def draw_dogm(P: np.ndarray, V: np.ndarray, grid: GridSpec, arrow_every_m: float
     return image
 
 
-def write_gif(path: str, frames_rgb: list[np.ndarray], fps: float = 10.0, max_side: int = 500) -> None:
+#: Longer side of GIF frames, pixels.
+GIF_SIDE = 500
+
+
+def fit_side(image: np.ndarray, max_side: int) -> np.ndarray:
+    """``image`` downscaled (area-averaged) so that its longer side is at most ``max_side``."""
+    h, w = image.shape[:2]
+    scale = min(1.0, max_side / max(h, w))
+    if scale == 1.0:
+        return image
+    return cv2.resize(image, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
+
+
+def write_gif(path: str, frames_rgb: list[np.ndarray], fps: float = 10.0, max_side: int = GIF_SIDE) -> None:
     """An animated GIF of RGB frames, downscaled so that the longer side is ``max_side``."""
     from PIL import Image
 
     if not frames_rgb:
         raise ValueError("no frames for the GIF")
-    h, w = frames_rgb[0].shape[:2]
-    scale = min(1.0, max_side / max(h, w))
-    size = (int(round(w * scale)), int(round(h * scale)))
-    images = [Image.fromarray(cv2.resize(f, size, interpolation=cv2.INTER_AREA)) for f in frames_rgb]
+    images = [Image.fromarray(fit_side(f, max_side)) for f in frames_rgb]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)

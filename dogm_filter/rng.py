@@ -5,10 +5,12 @@ per-(seed, k, s) key plus ``i``. So the parallel Numba kernels need no per-threa
 bit-identical whatever the thread count, and the NumPy reference reproduces every draw exactly
 (integer arithmetic; the normals then agree to float rounding). Set-up costs nothing, however
 many particles (the pitfall of per-particle RNG states).
+
+The compiled twins live in :mod:`dogm_filter.particles`, beside the kernels that inline them:
+Numba's on-disk cache only notices edits to a kernel's own file.
 """
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -59,33 +61,3 @@ def normal_pair_np(key_a: np.uint64, key_b: np.uint64, index: np.ndarray) -> tup
     radius = np.sqrt(-2.0 * np.log(1.0 - uniform_np(key_a, index)))
     angle = 2.0 * np.pi * uniform_np(key_b, index)
     return radius * np.cos(angle), radius * np.sin(angle)
-
-
-@nb.njit(cache=True, inline="always")
-def _splitmix_nb(z):  # pragma: no cover - compiled
-    z = z + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@nb.njit(cache=True, inline="always")
-def uniform_nb(key, index):  # pragma: no cover - compiled
-    z = _splitmix_nb(key + np.uint64(index))
-    return np.float64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-
-
-@nb.njit(cache=True, inline="always")
-def normal_pair_nb(key_a, key_b, index):  # pragma: no cover - compiled
-    radius = np.sqrt(-2.0 * np.log(1.0 - uniform_nb(key_a, index)))
-    angle = 2.0 * np.pi * uniform_nb(key_b, index)
-    return radius * np.cos(angle), radius * np.sin(angle)
-
-
-@nb.njit(cache=True, inline="always")
-def near_normal_nb(key, index):  # pragma: no cover - compiled
-    base = np.uint64(4) * np.uint64(index)
-    total = 0.0
-    for j in range(4):
-        total += uniform_nb(key, base + np.uint64(j))
-    return (total - 2.0) * 1.7320508075688772

@@ -24,7 +24,7 @@ from datasets.records import Scene
 
 from .config import DogmConfig
 from .filter import Dogm, DogmFilter
-from .render import draw_dogm, write_gif
+from .render import GIF_SIDE, draw_dogm, fit_side, write_gif
 
 log = logging.getLogger(__name__)
 
@@ -71,11 +71,12 @@ def run_scene(scene: Scene, out: str, cfg: DogmConfig | None = None, keyframes_o
         title = f"{scene.name} t={(frame.timestamp_us - t0) * 1e-6:5.1f}s{' KF' if frame.is_keyframe else ''}"
         picture = draw_dogm(dogm.P, dogm.V, cfg.grid, title=title)
         cv2.imwrite(os.path.join(out, "png", stem + ".png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-        pictures.append(picture)
+        pictures.append(fit_side(picture, GIF_SIDE))  # keep only the small copy: 200 sweeps x 3 MB add up
     seconds = time.perf_counter() - start
     gif = os.path.join(out, f"{scene.name}.gif")
     if pictures:
-        write_gif(gif, pictures, fps=rate_hz)
+        real_hz = (len(scene.frames) - 1) / scene.duration_s if scene.duration_s else rate_hz
+        write_gif(gif, pictures, fps=min(rate_hz, real_hz))  # a 5 Hz log plays in real time too
     with open(os.path.join(out, "dogm_config.json"), "w") as f:
         json.dump({"scene": scene.name, "dataset": scene.dataset, "backend": backend, "rate_hz": rate_hz,
                    "frames": len(scene.frames), "written": written, "nonfinite_points_dropped": dropped,

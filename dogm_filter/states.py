@@ -41,14 +41,8 @@ import cv2
 import numba as nb
 import numpy as np
 
-from datasets.grid import GridSpec
+from .config import DogmConfig
 
-#: Occupied mass above which a cell belongs to a segment.
-SEGMENT_OCCUPANCY = 0.3
-#: Segments shorter than this (m) keep their full velocity information (see four_states).
-SHORT_SEGMENT_M = 1.0
-#: Directions with less than this share of a segment's strongest velocity information do not count.
-WEAK_INFORMATION = 0.2
 #: Structure-tensor window, cells (0.5 m at 0.1 m).
 _TENSOR_WINDOW = 5
 
@@ -102,25 +96,27 @@ def _edge_tangents(m_occ: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tup
     return -np.sin(normal_angle), np.cos(normal_angle), coherence
 
 
-def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple, grid: GridSpec,
-                maha2: float, min_speed: float, var_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """States from the filter's per-cell outputs (all flat <np.float64: C>).
+def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple,
+                cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States from the filter's per-cell outputs (all flat <np.float64: C>), with the thresholds of ``cfg``.
 
-    :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share) of the aged particles.
+    :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share, aged_share), see
+        :func:`dogm_filter.particles.update_cells`.
     :return: (P <np.float32: 4, H, W> [free, stat, dyn, unk], V <np.float32: 2, H, W>,
         V_cov <np.float32: 3, H, W>).
     """
+    grid, var_floor = cfg.grid, cfg.velocity_var_floor
     H, W = grid.shape
-    mvx, mvy, cxx, cxy, cyy, fast = moments
+    mvx, mvy, cxx, cxy, cyy, fast, aged = moments
     m_occ2 = m_occ.reshape(H, W)
-    occupied = m_occ2 > SEGMENT_OCCUPANCY
+    occupied = m_occ2 > cfg.segment_occupancy
     n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(occupied.astype(np.uint8), connectivity=8)
     idx = np.flatnonzero(occupied.reshape(-1))
     lab = labels.reshape(-1)[idx]
     # A short segment (a pedestrian's face) has ends that pin its motion along it: project the
-    # tangent out only for segments longer than SHORT_SEGMENT_M, fully from twice that.
+    # tangent out only for segments longer than short_segment_m, fully from twice that.
     extent_m = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]) * grid.resolution
-    line_weight = np.clip(extent_m / SHORT_SEGMENT_M - 1.0, 0.0, 1.0)
+    line_weight = np.clip(extent_m / cfg.short_segment_m - 1.0, 0.0, 1.0)
 
     # Per-cell information, the edge's tangent projected out by coherence.
     tx, ty, coherence = _edge_tangents(m_occ2, idx // W, idx % W)
@@ -132,7 +128,7 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     # I_c = rho_p * Q A Q (all symmetric 2x2)
     m00, m01 = qxx * ia + qxy * ib, qxx * ib + qxy * id_
     m10, m11 = qxy * ia + qyy * ib, qxy * ib + qyy * id_
-    w = rho_p[idx]
+    w = rho_p[idx] * aged[idx]  # only mass that carries a velocity estimate has information
     i00 = w * (m00 * qxx + m01 * qxy)
     i01 = w * (m00 * qxy + m01 * qyy)
     i11 = w * (m10 * qxy + m11 * qyy)
@@ -143,7 +139,7 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     ok = det_s > 1e-12
     vx_f = np.where(ok, (s11 * bx - s01 * by) / np.where(ok, det_s, 1.0), 0.0)
     vy_f = np.where(ok, (s00 * by - s01 * bx) / np.where(ok, det_s, 1.0), 0.0)
-    # v^T I v per unit mass, counting only directions with at least WEAK_INFORMATION of the
+    # v^T I v per unit mass, counting only directions with at least weak_information of the
     # strongest one: a wall's few corner cells must not decide its motion along itself.
     per_mass = np.maximum(sw, 1e-12)
     half_trace, half_gap = (s00 + s11) / 2, np.sqrt(((s00 - s11) / 2) ** 2 + s01**2)
@@ -151,9 +147,9 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     angle = 0.5 * np.arctan2(2 * s01, s00 - s11)  # eigenvector of lam_hi
     v_hi = vx_f * np.cos(angle) + vy_f * np.sin(angle)
     v_lo = -vx_f * np.sin(angle) + vy_f * np.cos(angle)
-    floor = WEAK_INFORMATION * lam_hi
+    floor = cfg.weak_information * lam_hi
     d2 = (np.maximum(lam_hi - floor, 0) * v_hi**2 + np.maximum(lam_lo - floor, 0) * v_lo**2) / per_mass
-    moving = ok & (d2 > maha2) & (vx_f**2 + vy_f**2 > min_speed**2)
+    moving = ok & (d2 > cfg.dynamic_mahalanobis2) & (vx_f**2 + vy_f**2 > cfg.dynamic_min_speed_mps**2)
     moving[0] = False  # label 0 is the background
 
     seg_moving = moving[lab]

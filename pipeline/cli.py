@@ -51,18 +51,26 @@ def _inspect(adapter, split: str, out: str | None) -> tuple[list[dict], list]:
     from datasets.adapter import iter_scenes
     from pipeline.overview import scene_overview
 
+    from datasets.adapter import SceneFailure
+    from datasets.errors import DatasetError
+
     rows, failures = [], []
     names = adapter.scene_names(split)
-    for scene in iter_scenes(adapter, names, failures=failures):
-        rows.append(_scene_summary(scene))
-        if out:
-            os.makedirs(out, exist_ok=True)
-            path = os.path.join(out, f"overview_{scene.name}.png")
-            cv2.imwrite(path, scene_overview(scene))
-            rows[-1]["overview"] = path
+    # check_files: a scene with a missing sweep or image is skipped whole, before any work on it.
+    for scene in iter_scenes(adapter, names, failures=failures, check_files=True):
+        try:
+            row = _scene_summary(scene)
+            if out:
+                os.makedirs(out, exist_ok=True)
+                row["overview"] = os.path.join(out, f"overview_{scene.name}.png")
+                cv2.imwrite(row["overview"], scene_overview(scene))
+        except DatasetError as exc:  # a file that exists but is corrupt
+            failures.append(SceneFailure(scene.name, str(exc), exc))
+            continue
+        rows.append(row)
     _print_summaries(rows)
-    for name, reason in failures:
-        print(f"SKIPPED {name}: {reason}")
+    for failure in failures:
+        print(f"SKIPPED {failure.scene}: {failure.reason}")
     return rows, failures
 
 
@@ -116,7 +124,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     cfg = SynthConfig.small() if args.small else SynthConfig()
     wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
     config_path = os.path.join(world, "synth_config.json")
-    if os.path.exists(config_path) and json.load(open(config_path)) == wanted:
+    reuse = False
+    if os.path.exists(config_path):
+        with open(config_path) as f:
+            reuse = json.load(f) == wanted
+    if reuse:
         print(f"[1/4] reusing the synthetic world in {world} (same seed and config)")
     else:
         print(f"[1/4] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")

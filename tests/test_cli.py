@@ -11,7 +11,7 @@ from pipeline.cli import main
 
 def test_help_lists_the_subcommands():
     out = subprocess.run([sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True).stdout
-    for command in ("synth", "inspect", "demo"):
+    for command in ("synth", "inspect", "dogm", "demo"):
         assert command in out
 
 
@@ -66,3 +66,16 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
     assert (out / "scene-0001.gif").stat().st_size > 10_000
     saved = json.load(open(out / "dogm_config.json"))
     assert saved["config"]["rows"] == 200 and saved["config"]["n_particles"] == 60000 and saved["frames"] == 61
+
+
+def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
+    world = tmp_path / "world"
+    assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1"]) == 0
+    jpeg = sorted((world / "samples" / "CAM_BACK").glob("*scene-0002*"))[0]
+    jpeg.unlink()  # scene-0002 loses one image
+    (world / "v1.0-synthetic" / "splits.json").write_text('{"all": ["scene-0001", "scene-0002"]}')
+    capsys.readouterr()
+    assert main(["inspect", "--dataroot", str(world), "--version", "v1.0-synthetic"]) == 1
+    printed = capsys.readouterr().out
+    assert "SKIPPED scene-0002" in printed and jpeg.name in printed
+    assert "scene-0001" in printed.split("SKIPPED")[0]  # the other scene was summarised

@@ -178,7 +178,9 @@ def test_numba_and_numpy_agree_with_the_same_draws(world):
     _, b = run(scenes["scene-0001"], 0, 6, SMALL, "numpy")
     for (_, da), (_, db) in zip(a, b):
         np.testing.assert_allclose(da.P, db.P, atol=1e-5)
+        np.testing.assert_allclose(da.m_occ, db.m_occ, atol=1e-5)
         np.testing.assert_allclose(da.V, db.V, atol=1e-4)
+        np.testing.assert_allclose(da.V_cov, db.V_cov, atol=1e-3)
     assert len(frames) == 6 and (a[-1][1].P[2] > 0.5).any()  # something moved
 
 
@@ -235,6 +237,12 @@ def test_nan_points_are_dropped_and_counted(world, tmp_path):
     assert sweep.n_dropped == 9 and sweep.points.shape[1] == raw.shape[0] - 9
     dogm = DogmFilter(SMALL).process(bad, sweep)
     assert np.isfinite(dogm.P).all() and np.isfinite(dogm.V).all()
+    # The same as the sweep without those 9 points: nothing else was disturbed.
+    clean = np.fromfile(frame.lidar_path, dtype=np.float32).reshape(-1, 5)[9:]
+    clean_path = tmp_path / "clean.pcd.bin"
+    clean.tofile(clean_path)
+    reference = DogmFilter(SMALL).process(dataclasses.replace(frame, lidar_path=str(clean_path)))
+    assert np.array_equal(dogm.P, reference.P) and np.array_equal(dogm.V, reference.V)
 
 
 def test_real_nuscenes_sweep_boxes_occupied_free_space_up_to_them(shared_dir):
