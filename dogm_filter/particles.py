@@ -93,27 +93,39 @@ def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_su
     return cell
 
 
-@nb.njit(cache=True)
+@nb.njit(parallel=True, cache=True)
 def counting_sort(cell, n_cells):  # pragma: no cover
     """Particles grouped by cell: histogram, exclusive prefix sum, scatter. O(V + C).
+
+    Parallel over a few contiguous chunks of particles, each with its own histogram; chunk k
+    writes after chunks 0..k-1 within every cell, so the result is the serial one.
 
     :return: (starts <np.int64: n_cells + 1>, order <np.int64: n_alive>): the particles of cell c
         are ``order[starts[c]:starts[c + 1]]``, in increasing particle index.
     """
-    counts = np.zeros(n_cells + 1, dtype=np.int64)
-    for i in range(cell.shape[0]):
-        if cell[i] >= 0:
-            counts[cell[i] + 1] += 1
-    for c in range(n_cells):
-        counts[c + 1] += counts[c]
-    starts = counts.copy()
-    fill = counts[:-1].copy()
+    n = cell.shape[0]
+    n_chunks = 2  # one per core here; more chunks only lengthen the serial pass over cells
+    bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
+    counts = np.zeros((n_chunks, n_cells), dtype=np.int64)
+    for k in nb.prange(n_chunks):
+        for i in range(bounds[k], bounds[k + 1]):
+            if cell[i] >= 0:
+                counts[k, cell[i]] += 1
+    starts = np.zeros(n_cells + 1, dtype=np.int64)
+    for c in range(n_cells):  # per-chunk offsets inside each cell, then the cell's start
+        run = starts[c]
+        for k in range(n_chunks):
+            here = counts[k, c]
+            counts[k, c] = run
+            run += here
+        starts[c + 1] = run
     order = np.empty(starts[-1], dtype=np.int64)
-    for i in range(cell.shape[0]):
-        c = cell[i]
-        if c >= 0:
-            order[fill[c]] = i
-            fill[c] += 1
+    for k in nb.prange(n_chunks):
+        for i in range(bounds[k], bounds[k + 1]):
+            c = cell[i]
+            if c >= 0:
+                order[counts[k, c]] = i
+                counts[k, c] += 1
     return starts, order
 
 
@@ -266,7 +278,7 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
     """
     n_p = order.shape[0]
     weights = np.empty(n_p + bw.shape[0])
-    for j in range(n_p):
+    for j in nb.prange(n_p):
         weights[j] = w[order[j]]
     weights[n_p:] = bw
     picks, total = _systematic_cells(weights, n_out, offset)
