@@ -22,8 +22,9 @@ How, and why that way:
      face pins the velocity along the car, its side the velocity across it), giving the
      segment's fused velocity ``v`` and its information per unit mass ``I``;
   3. the segment moves if ``v^T I v > dynamic_mahalanobis2`` and ``|v| > dynamic_min_speed_mps``,
-     where directions holding under a fifth of the strongest direction's information are left
-     out (a wall's few corner cells, seen for a moment while turning, do not make it slide).
+     where directions holding under ``weak_information`` (a fifth) of the strongest one's
+     information are left out (a wall's few corner cells, seen for a moment while turning, do
+     not make it slide).
      In a moving segment a cell's dynamic mass is its persistent mass times the share of its
      particles that move (newborn mass has no velocity yet and stays static); in a still
      segment everything is static. A straight wall has no information along itself and
