@@ -1,0 +1,75 @@
+"""Into ego(t)'s frame: the exact SE(2) resampling of a frame's grids onto the 60 m sample crop.
+
+Every grid of a training sample is drawn in ego(t)'s frame (allo-centric: the static scene stays
+put, the ego moves) on :data:`~datasets.grid.SAMPLE_GRID` (240 x 240 at 0.25 m). A grid made in
+ego(tau)'s frame at 0.1 m is brought over by one affine map of pixel coordinates, built from the
+two :class:`~datasets.grid.GridSpec` s and ``target_from_source`` (= ego_t_from_ego_tau):
+
+- probabilities: bilinear onto an intermediate grid at the source resolution, then area-averaged
+  down to the target cells (so a 0.25 m cell is the mean of the ~6 source cells it covers);
+  outside the source grid they take ``fill`` (the DOGM's unknown: [0, 0, 0, 1]);
+- labels: nearest source cell of each target cell centre, 0 outside;
+- vectors (velocities, flows): resampled like probabilities, then rotated into the target frame.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from datasets import geometry
+from datasets.grid import GridSpec
+
+
+def _pixel_affine(target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
+    """<np.float64: 2, 3> map of source pixels (u, v) to target pixels, for ``cv2.warpAffine``."""
+    m = target.pixel_from_ego() @ geometry.se2_from_transform(target_from_source) @ np.linalg.inv(source.pixel_from_ego())
+    return m[:2]
+
+
+def resample_probabilities(grids: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec,
+                           fill: tuple[float, ...] | None = None) -> np.ndarray:
+    """Area-averaged resampling of <np.float32: C, H, W> probability grids.
+
+    :param target_from_source: <np.float64: 4, 4> between the two ego frames (its planar part is used).
+    :param fill: per-channel value outside the source grid (default 0).
+    :return: <np.float32: C, H', W'> on ``target``.
+    """
+    # Step 1: bilinear into the target frame on a fine grid whose cells tile both the source and
+    # the target cells (0.05 m for 0.1 -> 0.25 m), so that, aligned, the mean is exactly conservative.
+    factor = _fine_factor(source.resolution, target.resolution)
+    fine = GridSpec(target.rows * factor, target.cols * factor, target.resolution / factor)
+    m = _pixel_affine(target_from_source, source, fine)
+    fill = fill if fill is not None else (0.0,) * grids.shape[0]
+    out = np.empty((grids.shape[0],) + target.shape, np.float32)
+    for i, channel in enumerate(grids):
+        warped = cv2.warpAffine(np.ascontiguousarray(channel, np.float32), m, (fine.cols, fine.rows), flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill[i]))
+        # Step 2: each target cell is the mean of the factor x factor fine cells it covers.
+        out[i] = warped.reshape(target.rows, factor, target.cols, factor).mean(axis=(1, 3))
+    return out
+
+
+def _fine_factor(source_res: float, target_res: float) -> int:
+    """Target cells per fine cell: the smallest split of the source cell that divides the target cell."""
+    for k in range(1, 11):
+        factor = target_res / (source_res / k)
+        if abs(factor - round(factor)) < 1e-6 and round(factor) >= 1:
+            return int(round(factor))
+    return max(1, int(np.ceil(target_res / source_res)))
+
+
+def resample_labels(labels: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
+    """Nearest-cell resampling of integer label grids <C, H, W> or <H, W> (0 outside the source)."""
+    m = _pixel_affine(target_from_source, source, target)
+    single = labels.ndim == 2
+    stack = labels[None] if single else labels
+    out = np.stack([cv2.warpAffine(np.ascontiguousarray(ch), m, (target.cols, target.rows), flags=cv2.INTER_NEAREST,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0) for ch in stack])
+    return out[0] if single else out
+
+
+def resample_vectors(vectors: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
+    """<np.float32: 2, H, W> (x, y) vector field (m/s or m): resampled, then rotated into the target frame."""
+    moved = resample_probabilities(vectors, target_from_source, source, target)
+    rotated = geometry.rotate_vectors(target_from_source, moved.reshape(2, -1))
+    return rotated.reshape(moved.shape).astype(np.float32)
