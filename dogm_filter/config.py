@@ -39,7 +39,7 @@ class DogmConfig:
     mass_eps: float = 1e-5  # clamp of measurement masses away from 0 and 1, so that K < 1
 
     # --- four states (see states.py) ------------------------------------------------------------
-    dynamic_mahalanobis2: float = 2.0  # a segment's v^T I v above this: its velocity is not zero
+    dynamic_mahalanobis2: float = 1.0  # a segment's v^T I v above this: its velocity is not zero
     dynamic_min_speed_mps: float = 0.5  # ... and faster than this (DESIGN.md's dynamic speed)
     segment_occupancy: float = 0.3  # cells with more occupied mass than this form the segments
     short_segment_m: float = 1.0  # segments under this keep all their velocity information; the

@@ -143,8 +143,8 @@ def test_pedestrians_and_cyclists_show_up_dynamic(world):
         for key, (cells, _) in vulnerable.items():
             shares[f"{name}/{key}"] = round(float((dogm.P[2][cells] > dogm.P[1][cells]).mean()), 2)
     print("dynamic share of moving pedestrians and cyclists:", shares)
-    assert len(shares) >= 2
-    assert np.median(list(shares.values())) >= 0.5 and max(shares.values()) >= 0.8
+    assert len(shares) >= 4
+    assert min(shares.values()) >= 0.5 and np.median(list(shares.values())) >= 0.9
 
 
 def test_a_turning_ego_leaves_walls_static(world):
