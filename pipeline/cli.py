@@ -114,6 +114,23 @@ def cmd_dogm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    from pipeline.shards import verify_store
+
+    expected = None
+    if args.expected:
+        with open(args.expected) as f:
+            expected = json.load(f)
+    report = verify_store(args.store, expected)
+    for key, n in report.counts.items():
+        print(f"{key:<32}{n:>6} samples")
+    print(f"{sum(report.counts.values())} samples in {len(report.counts)} scenes")
+    for problem in report.problems:
+        print(f"PROBLEM {problem}")
+    print("verify: OK" if report.ok else f"verify: FAILED ({len(report.problems)} problems)")
+    return 0 if report.ok else 1
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from nuscenes.nuscenes import NuScenes
 
@@ -197,6 +214,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="particle RNG seed (default 0)")
     p.add_argument("--keyframes-only", action="store_true", help="write .npz frames at keyframes only (pictures: every sweep)")
     p.set_defaults(func=cmd_dogm)
+
+    p = sub.add_parser("verify", help="check a sample store: schema, shapes, ranges, sums, NaN, flow off agents, counts")
+    p.add_argument("store", help="STORE.zarr")
+    p.add_argument("--expected", help='manifest JSON {"split/scene": n_samples} to check the counts against')
+    p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")
     p.add_argument("--out", default="runs/demo")

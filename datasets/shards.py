@@ -1,0 +1,109 @@
+"""The training-sample store: Zarr v3 schema and its reader (the data contract; DESIGN.md "Shards").
+
+Layout (``SCHEMA_VERSION`` 1)::
+
+    STORE.zarr/                      root group; attrs: schema_version, grid, channels, units, ...
+      <split>/                       one group per split (train, val)
+        <scene>/                     one group per scene, written whole by one worker under a
+                                     temporary name and renamed when complete (attrs: n_samples)
+          inputs   [N, 3, 6, H, W]   float16  X = [O_unk, O_stat, O_dyn, vx, vy, S] at t-1, t-0.5, t
+          det      [N, 2, H, W]      uint8    det_veh, det_dyn at t
+          fut_veh  [N, 5, H, W]      uint8    vehicle grids at t+0.5 .. t+2.5
+          fut_flow [N, 5, 2, H, W]   float16  backward flow (x, y), metres
+          fut_ogm  [N, 5, 3, H, W]   float16  annotation-corrected [O_unk, O_stat, O_dyn]
+          fut_ped  [N, 5, 2, H, W]   uint8    pedestrian, dynamic pedestrian
+          fut_cyc  [N, 5, 2, H, W]   uint8    cyclist, dynamic cyclist
+          meta     [N, 3]            int64    keyframe index of t, timestamp of t (us), sample index
+
+One chunk is one sample; one shard is a scene's whole array, so no two workers ever write into
+the same shard file (partial concurrent writes into one Zarr shard lose data). Grids are drawn
+in ego(t)'s frame on :data:`~datasets.grid.SAMPLE_GRID`. float16 keeps probabilities to 1e-3 and
+metres/velocities to 1 cm/s at these magnitudes, at half the bytes.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DatasetError
+from .grid import SAMPLE_GRID, GridSpec
+
+SCHEMA_VERSION = 1
+N_PAST, N_FUTURE = 3, 5
+INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
+OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
+UNITS = {"O_*": "probability", "vx, vy": "m/s (ego(t) frame)", "S": "probability", "fut_flow": "m (ego(t) frame)"}
+
+
+def array_specs(grid: GridSpec = SAMPLE_GRID) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Per-sample shape (without N) and dtype of every array of the schema."""
+    H, W = grid.shape
+    return {
+        "inputs": ((N_PAST, len(INPUT_CHANNELS), H, W), "float16"),
+        "det": ((2, H, W), "uint8"),
+        "fut_veh": ((N_FUTURE, H, W), "uint8"),
+        "fut_flow": ((N_FUTURE, 2, H, W), "float16"),
+        "fut_ogm": ((N_FUTURE, len(OGM_CHANNELS), H, W), "float16"),
+        "fut_ped": ((N_FUTURE, 2, H, W), "uint8"),
+        "fut_cyc": ((N_FUTURE, 2, H, W), "uint8"),
+        "meta": ((3,), "int64"),
+    }
+
+
+def open_store(path: str):
+    """The root group, after checking that this reader knows its schema."""
+    import zarr
+
+    if not os.path.isdir(path):
+        raise DatasetError("sample store does not exist", path=path)
+    root = zarr.open_group(path, mode="r")
+    version = root.attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(f"unknown schema version {version!r}; this reader knows {SCHEMA_VERSION}", path=path)
+    return root
+
+
+def complete_scenes(root, split: str) -> list[str]:
+    """Scene groups of ``split`` that were completed (temporary ``.``-names are skipped)."""
+    if split not in root:
+        raise DatasetError(f"no split {split!r} in the store (has {sorted(root.group_keys())})")
+    return sorted(name for name in root[split].group_keys() if not name.startswith("."))
+
+
+@dataclass(frozen=True)
+class _Index:
+    scene: str
+    i: int
+
+
+class ShardDataset:
+    """A ``torch.utils.data.Dataset`` over one split: each item a dict of float32 tensors.
+
+    :param store: path of ``STORE.zarr``; :param split: ``'train'`` or ``'val'``.
+    """
+
+    def __init__(self, store: str, split: str) -> None:
+        self.store, self.split = store, split
+        root = open_store(store)
+        self.attrs = dict(root.attrs)
+        self._index = [_Index(scene, i) for scene in complete_scenes(root, split)
+                       for i in range(int(root[split][scene].attrs["n_samples"]))]
+        self._root = None  # opened lazily in each DataLoader worker
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, k: int) -> dict:
+        import torch
+        import zarr
+
+        if self._root is None:
+            self._root = zarr.open_group(self.store, mode="r")
+        entry = self._index[k]
+        group = self._root[self.split][entry.scene]
+        out = {name: torch.from_numpy(np.asarray(group[name][entry.i]).astype(np.float32 if name != "meta" else np.int64))
+               for name in array_specs()}
+        out["scene"] = entry.scene
+        return out

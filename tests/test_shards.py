@@ -1,0 +1,105 @@
+"""The Zarr v3 sample store: atomic per-scene writes, the reader, and verify catching bad stores."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from datasets.errors import DatasetError
+from datasets.shards import ShardDataset, array_specs, open_store
+from pipeline.cli import main
+from pipeline.shards import create_store, verify_store, write_scene
+
+
+def valid_samples(n, seed=0):
+    """Samples that obey the schema's invariants (probabilities, labels, flow only on vehicles)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, (shape, dtype) in array_specs().items():
+        out[name] = np.zeros((n,) + shape, dtype)
+    raw = rng.random((n, 3, 4, 240, 240)).astype(np.float32)
+    P = raw / raw.sum(axis=2, keepdims=True)  # [free, stat, dyn, unk]
+    out["inputs"][:, :, 0], out["inputs"][:, :, 1], out["inputs"][:, :, 2] = P[:, :, 3], P[:, :, 1], P[:, :, 2]
+    out["inputs"][:, :, 3:5] = rng.normal(0, 3, (n, 3, 2, 240, 240))
+    out["inputs"][:, :, 5] = rng.random((n, 3, 240, 240))
+    out["fut_veh"][:, :, 100:110, 50:60] = 1
+    out["fut_flow"][:, :, 0, 100:110, 50:60] = 2.0
+    out["fut_ogm"][:] = out["inputs"][:, :1, :3].repeat(5, axis=1)
+    out["det"][:, 0, 100:110, 50:60] = 1
+    out["meta"][:, 0] = np.arange(n)
+    return out
+
+
+@pytest.fixture()
+def store(tmp_path):
+    path = str(tmp_path / "store.zarr")
+    create_store(path, dataset="synthetic", config={"test": True})
+    write_scene(path, "train", "scene-0001", valid_samples(3))
+    write_scene(path, "train", "scene-0002", valid_samples(2, seed=1))
+    write_scene(path, "val", "scene-0003", valid_samples(2, seed=2))
+    return path
+
+
+def test_a_valid_store_verifies_and_reads_back(store):
+    report = verify_store(store, {"train/scene-0001": 3, "train/scene-0002": 2, "val/scene-0003": 2})
+    assert report.ok, report.problems
+    data = ShardDataset(store, "train")
+    assert len(data) == 5
+    item = data[4]
+    assert item["inputs"].shape == (3, 6, 240, 240) and item["fut_flow"].shape == (5, 2, 240, 240)
+    assert item["scene"] == "scene-0002"
+    expected = valid_samples(2, seed=1)["inputs"][1].astype(np.float32)
+    np.testing.assert_array_equal(item["inputs"].numpy(), expected)
+    attrs = open_store(store).attrs
+    assert attrs["schema_version"] == 1 and attrs["grid"]["rows"] == 240 and attrs["code_version"]
+
+
+def test_counts_against_the_manifest(store):
+    report = verify_store(store, {"train/scene-0001": 4, "train/scene-0002": 2, "val/scene-0003": 2, "val/scene-0009": 1})
+    assert not report.ok
+    assert any("train/scene-0001" in p for p in report.problems) and any("scene-0009" in p for p in report.problems)
+
+
+def test_an_unknown_schema_is_refused(store):
+    import zarr
+
+    zarr.open_group(store, mode="r+").attrs["schema_version"] = 99
+    with pytest.raises(DatasetError, match="unknown schema version 99"):
+        ShardDataset(store, "train")
+    assert not verify_store(store).ok
+
+
+def test_a_corrupted_shard_fails_verify_and_is_named(store, capsys):
+    shard = os.path.join(store, "train", "scene-0002", "inputs", "c", "0", "0", "0", "0", "0")
+    assert os.path.isfile(shard)
+    with open(shard, "r+b") as f:
+        f.truncate(os.path.getsize(shard) // 2)
+    assert main(["verify", store]) == 1
+    printed = capsys.readouterr().out
+    assert "PROBLEM train/scene-0002" in printed and "FAILED" in printed
+    assert "train/scene-0001" in printed  # the others are still checked
+
+
+def test_bad_values_are_caught(tmp_path):
+    path = str(tmp_path / "bad.zarr")
+    create_store(path, dataset="synthetic", config={})
+    bad = valid_samples(2)
+    bad["fut_flow"][1, 2, 1, 10, 10] = 0.5  # flow where there is no vehicle
+    bad["inputs"][0, 1, 3, 5, 5] = np.nan
+    write_scene(path, "train", "scene-0001", bad)
+    problems = " ".join(verify_store(path).problems)
+    assert "flow off agents" in problems and "NaN" in problems
+
+
+def test_an_interrupted_write_is_invisible_and_reported(store):
+    leftover = os.path.join(store, "train", ".scene-0004.partial-12345")
+    os.makedirs(leftover)
+    assert len(ShardDataset(store, "train")) == 5  # readers never see it
+    report = verify_store(store)
+    assert any("incomplete" in p for p in report.problems)
+
+
+def test_writing_a_scene_again_replaces_it(store):
+    write_scene(store, "train", "scene-0001", valid_samples(1, seed=5))
+    assert len(ShardDataset(store, "train")) == 3 and verify_store(store).ok
