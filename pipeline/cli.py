@@ -114,13 +114,79 @@ def cmd_dogm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_frames(args: argparse.Namespace) -> int:
+    from pipeline.frames import is_complete
+    from pipeline.runner import run_units
+    from pipeline.stages import frames_job
+
+    adapter = _open_adapter(args.dataset, args.dataroot, args.version)
+    cfg = _dogm_config(args)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "frames_config.json"), "w") as f:
+        json.dump({"dataset": args.dataset, "dataroot": os.path.abspath(args.dataroot), "version": args.version,
+                   "dogm_config": cfg.to_dict()}, f, indent=1)
+    units, skipped = [], 0
+    for split in adapter.splits():
+        for scene in adapter.scene_names(split):
+            if is_complete(args.out, scene) and not args.rebuild:
+                skipped += 1
+                continue
+            units.append((scene, (args.dataset, args.dataroot, args.version, scene, split, args.out, cfg.to_dict())))
+    results = run_units(frames_job, units, workers=args.workers, desc="frames")
+    failed = [r for r in results if not r.ok]
+    print(f"frames: {len(results) - len(failed)} scenes done, {skipped} already complete, {len(failed)} failed -> {args.out}")
+    for r in failed:
+        print(f"FAILED {r.name}: {r.detail}")
+    return 1 if failed else 0
+
+
+def cmd_shards(args: argparse.Namespace) -> int:
+    import zarr
+
+    from pipeline.runner import run_units
+    from pipeline.sequences import windows
+    from pipeline.shards import create_store, verify_store
+    from pipeline.stages import frames_scenes, shards_job
+
+    scenes = frames_scenes(args.frames)
+    if not scenes:
+        print(f"error: no complete scenes in {args.frames}", file=sys.stderr)
+        return 2
+    first = next(iter(scenes.values()))
+    create_store(args.out, dataset=first["dataset"], config={
+        "flow_mode": args.flow, "s_source": "ground-truth vehicle raster (ablation until the LSS stage lands)",
+        "dogm_config": first["dogm_config"], "frames": os.path.abspath(args.frames)})
+    root = zarr.open_group(args.out, mode="r")
+    units, skipped = [], 0
+    for scene, head in scenes.items():
+        if not args.rebuild and head["split"] in root and scene in root[head["split"]]:
+            skipped += 1
+            continue
+        units.append((scene, (args.frames, args.out, scene, head["split"], args.flow)))
+    results = run_units(shards_job, units, workers=args.workers, desc="shards")
+    manifest = {f"{h['split']}/{s}": len(windows(h["timestamps"])) for s, h in scenes.items()}
+    zarr.open_group(args.out, mode="r+").attrs["manifest"] = manifest  # written by this process alone
+    failed = [r for r in results if not r.ok]
+    for r in failed:
+        print(f"FAILED {r.name}: {r.detail}")
+    report = verify_store(args.out, {k: v for k, v in manifest.items() if k.split("/")[1] not in {r.name for r in failed}})
+    print(f"shards: {len(results) - len(failed)} scenes written, {skipped} already complete, {len(failed)} failed; "
+          f"{sum(report.counts.values())} samples in {args.out}; verify {'OK' if report.ok else 'FAILED'}")
+    for problem in report.problems:
+        print(f"PROBLEM {problem}")
+    return 0 if report.ok and not failed else 1
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from pipeline.shards import verify_store
 
-    expected = None
+    import zarr
+
     if args.expected:
         with open(args.expected) as f:
             expected = json.load(f)
+    else:  # the manifest the shards stage left in the root attributes, if any
+        expected = zarr.open_group(args.store, mode="r").attrs.get("manifest") if os.path.isdir(args.store) else None
     report = verify_store(args.store, expected)
     for key, n in report.counts.items():
         print(f"{key:<32}{n:>6} samples")
@@ -215,9 +281,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyframes-only", action="store_true", help="write .npz frames at keyframes only (pictures: every sweep)")
     p.set_defaults(func=cmd_dogm)
 
+    p = sub.add_parser("frames", help="DOGM filter over every scene; keyframe DOGMs, rasters, poses and boxes")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", required=True)
+    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    p.add_argument("--out", required=True, help="FRAMES folder")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--rebuild", action="store_true", help="redo complete scenes too")
+    for flag in ("--particles", "--births", "--seed"):
+        p.add_argument(flag, type=int)
+    for flag in ("--extent", "--resolution"):
+        p.add_argument(flag, type=float)
+    p.set_defaults(func=cmd_frames)
+
+    p = sub.add_parser("shards", help="windows of keyframes -> verified Zarr v3 training samples")
+    p.add_argument("--frames", required=True)
+    p.add_argument("--out", required=True, help="STORE.zarr")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--rebuild", action="store_true")
+    p.add_argument("--flow", choices=("centroid", "rigid"), default="centroid", help="backward flow of the boxes (paper: centroid)")
+    p.set_defaults(func=cmd_shards)
+
     p = sub.add_parser("verify", help="check a sample store: schema, shapes, ranges, sums, NaN, flow off agents, counts")
     p.add_argument("store", help="STORE.zarr")
-    p.add_argument("--expected", help='manifest JSON {"split/scene": n_samples} to check the counts against')
+    p.add_argument("--expected", help='manifest JSON {"split/scene": n_samples} (default: the manifest in the store)')
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")

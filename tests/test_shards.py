@@ -103,3 +103,37 @@ def test_an_interrupted_write_is_invisible_and_reported(store):
 def test_writing_a_scene_again_replaces_it(store):
     write_scene(store, "train", "scene-0001", valid_samples(1, seed=5))
     assert len(ShardDataset(store, "train")) == 3 and verify_store(store).ok
+
+
+def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import zarr
+
+    world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
+    assert main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "2", "--seed", "11"]) == 0
+    small = ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
+    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames), "--workers", "2"] + small) == 0
+    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)] + small) == 0  # all skipped
+    # shards, killed with SIGKILL once the first scene is in
+    cmd = [sys.executable, "-m", "pipeline.cli", "shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (store / "train" / "scene-0001").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (store / "train" / "scene-0001").exists()
+    written_before = sorted(p.name for p in (store / "train").iterdir()) + sorted(p.name for p in (store / "val").iterdir())
+    assert main(["shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]) == 0  # resumes
+    root = zarr.open_group(str(store), mode="r")
+    manifest = dict(root.attrs["manifest"])
+    assert sum(manifest.values()) == 3 * 6  # 6 s scenes: 13 keyframes, 6 complete windows each
+    report = verify_store(str(store), manifest)
+    assert report.ok, report.problems
+    assert report.counts == manifest  # no loss, no duplicates
+    assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
+    assert "scene-0003" not in written_before  # the kill did land midway

@@ -1,0 +1,53 @@
+"""The stage runner: scenes are independent units, run by worker processes; a bad scene never
+stops the others, and each scene's output appears only when complete (see frames.py, shards.py).
+
+Backend ``local``: a spawn-context process pool (spawn, not fork: a forked child of a process
+whose Numba threads ran dies). A Ray backend is still to come (issue 4).
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    name: str
+    ok: bool
+    detail: str  # what it produced, or why it failed
+
+
+def _guarded(func: Callable, name: str, args: tuple) -> UnitResult:
+    try:
+        return UnitResult(name, True, str(func(*args)))
+    except Exception as exc:  # reported per unit; the others go on
+        log.debug("%s failed:\n%s", name, traceback.format_exc())
+        return UnitResult(name, False, f"{type(exc).__name__}: {exc}")
+
+
+def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int = 1, desc: str = "scenes") -> list[UnitResult]:
+    """Run ``func(*args)`` for every ``(name, args)``; returns one result per unit, in input order."""
+    results: dict[str, UnitResult] = {}
+    with tqdm(total=len(units), desc=desc, unit="scene") as bar:
+        if workers <= 1 or len(units) <= 1:
+            for name, args in units:
+                results[name] = _guarded(func, name, args)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = {pool.submit(_guarded, func, name, args): name for name, args in units}
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.update()
+    for r in results.values():
+        if not r.ok:
+            log.warning("%s failed: %s", r.name, r.detail)
+    return [results[name] for name, _ in units]

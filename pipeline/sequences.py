@@ -1,0 +1,91 @@
+"""The sequences stage (``dogmflow shards``): windows of keyframes -> training samples in ego(t)'s frame.
+
+A sample at keyframe t takes the past keyframes t-1.0, t-0.5, t and the futures t+0.5 ... t+2.5 s
+of the same scene (the nearest keyframe within ``tolerance_s`` of each offset: nuScenes' 2 Hz
+keyframes hit them exactly, Woven Planet's 5 Hz ones to 0.1 s). Every grid is brought into
+ego(t)'s frame and the 60 m crop (:mod:`pipeline.allocentric`); ground truth is rasterised in
+that frame directly (:mod:`pipeline.ground_truth`).
+
+The S channel (vehicle probability) is the ground-truth vehicle raster of each past frame until
+the LSS stage lands (issue 5); ``s_source`` in the store's config says so.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from datasets import geometry
+from datasets.grid import SAMPLE_GRID, GridSpec
+from datasets.shards import N_FUTURE, N_PAST, array_specs
+
+assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
+
+from .allocentric import resample_probabilities, resample_vectors
+from .frames import ego_footprint, load_frames_scene, load_keyframe_grids
+from .ground_truth import backward_flow, correct_dogm, rasterise_agents
+
+PAST_S = (-1.0, -0.5, 0.0)
+FUTURE_S = (0.5, 1.0, 1.5, 2.0, 2.5)
+UNKNOWN_FILL = (0.0, 0.0, 0.0, 1.0)  # [free, stat, dyn, unk] outside the DOGM grid: unknown
+
+
+def windows(timestamps_us: list[int], tolerance_s: float = 0.1) -> list[list[int]]:
+    """Keyframe indices [t-1.0, t-0.5, t, t+0.5, ..., t+2.5] of every complete window."""
+    ts = np.asarray(timestamps_us, dtype=np.int64)
+    out = []
+    for k, t in enumerate(ts):
+        picks = []
+        for offset in PAST_S + FUTURE_S:
+            j = int(np.argmin(np.abs(ts - (t + offset * 1e6))))
+            if abs(ts[j] - (t + offset * 1e6)) > tolerance_s * 1e6:
+                break
+            picks.append(j)
+        if len(picks) == len(PAST_S) + len(FUTURE_S):
+            out.append(picks)
+    return out
+
+
+def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid", grid: GridSpec = SAMPLE_GRID) -> dict[str, np.ndarray]:
+    """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`."""
+    doc = load_frames_scene(frames_dir, scene)
+    keyframes = doc["keyframes"]
+    dogm_grid = GridSpec(doc["dogm_config"]["rows"], doc["dogm_config"]["cols"], doc["dogm_config"]["resolution"])
+    dyn_speed = doc["dynamic_speed_mps"]
+    specs = array_specs(grid)
+    picks = windows([kf["timestamp_us"] for kf in keyframes])
+    out = {name: np.zeros((len(picks),) + shape, dtype) for name, (shape, dtype) in specs.items()}
+    cache: dict[int, dict] = {}
+
+    def grids(k: int) -> dict:
+        if k not in cache:
+            cache[k] = load_keyframe_grids(frames_dir, scene, k)
+        return cache[k]
+
+    for n, idx in enumerate(picks):
+        t = keyframes[idx[N_PAST - 1]]
+        t_from_global = geometry.invert(t["global_from_ego"])
+        for slot, k in enumerate(idx):
+            kf = keyframes[k]
+            t_from_tau = t_from_global @ kf["global_from_ego"]
+            ego_here = geometry.transform_points(t_from_tau, np.vstack([ego_footprint(), np.zeros((1, 4))]))[:2]
+            gt = rasterise_agents(kf["boxes"], t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
+            P = resample_probabilities(grids(k)["P"].astype(np.float32), t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
+            if slot < N_PAST:
+                V = resample_vectors(grids(k)["V"].astype(np.float32), t_from_tau, dogm_grid, grid)
+                out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], gt.vehicle.astype(np.float32)])
+                if slot == N_PAST - 1:
+                    out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic])
+                continue
+            f = slot - N_PAST
+            before = keyframes[idx[slot - 1]]
+            out["fut_veh"][n, f] = gt.vehicle
+            out["fut_flow"][n, f] = backward_flow(kf["boxes"], before["boxes"], t_from_global, grid, mode=flow_mode)
+            moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
+            still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
+            corrected = correct_dogm(P, moving, still)
+            out["fut_ogm"][n, f] = np.stack([corrected[3], corrected[1], corrected[2]])
+            out["fut_ped"][n, f] = np.stack([gt.pedestrian, gt.pedestrian_dynamic])
+            out["fut_cyc"][n, f] = np.stack([gt.cyclist, gt.cyclist_dynamic])
+        out["meta"][n] = (idx[N_PAST - 1], t["timestamp_us"], n)
+    # Flow lives on vehicle cells only (the schema's invariant): the ego's cleared footprint too.
+    out["fut_flow"][np.broadcast_to((out["fut_veh"] == 0)[:, :, None], out["fut_flow"].shape)] = 0
+    return out
