@@ -11,7 +11,7 @@ import multiprocessing
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from tqdm import tqdm
 
@@ -23,14 +23,25 @@ class UnitResult:
     name: str
     ok: bool
     detail: str  # what it produced, or why it failed
+    value: Any = None  # the job's return value
 
 
 def _guarded(func: Callable, name: str, args: tuple) -> UnitResult:
     try:
-        return UnitResult(name, True, str(func(*args)))
+        value = func(*args)
+        return UnitResult(name, True, str(value), value)
     except Exception as exc:  # reported per unit; the others go on
         log.debug("%s failed:\n%s", name, traceback.format_exc())
         return UnitResult(name, False, f"{type(exc).__name__}: {exc}")
+
+
+def _one_thread_per_worker() -> None:
+    """Worker initializer: N workers on N cores, not N x (Numba's and OpenCV's own threads)."""
+    import cv2
+    import numba
+
+    numba.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int = 1, desc: str = "scenes") -> list[UnitResult]:
@@ -42,7 +53,8 @@ def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int =
                 results[name] = _guarded(func, name, args)
                 bar.update()
         else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_one_thread_per_worker) as pool:
                 futures = {pool.submit(_guarded, func, name, args): name for name, args in units}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()
