@@ -212,18 +212,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
         with open(config_path) as f:
             reuse = json.load(f) == wanted
     if reuse:
-        print(f"[1/4] reusing the synthetic world in {world} (same seed and config)")
+        print(f"[1/5] reusing the synthetic world in {world} (same seed and config)")
     else:
-        print(f"[1/4] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
+        print(f"[1/5] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
         summary = generate_world(world, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
         print(f"      {summary.seconds:.1f} s, {summary.bytes_on_disk / 1e6:.1f} MB on disk")
 
-    print(f"[2/4] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
+    print(f"[2/5] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
     nusc = NuScenes(version=cfg.version, dataroot=world, verbose=False)
     counts = {t: len(getattr(nusc, t)) for t in ("scene", "sample", "sample_data", "sample_annotation", "instance", "ego_pose")}
     print("      " + ", ".join(f"{n} {t}" for t, n in counts.items()))
 
-    print("[3/4] reading every scene through dogmflow's nuScenes adapter")
+    print("[3/5] reading every scene through dogmflow's nuScenes adapter")
     adapter = _open_adapter("nuscenes", world, cfg.version)
     pictures = os.path.join(args.out, "pictures")
     rows, failures = [], []
@@ -237,12 +237,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from dogm_filter.run import run_scene
 
     first = adapter.scene_names(adapter.splits()[0])[0]
-    print(f"[4/4] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
+    print(f"[4/5] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
     run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first), keyframes_only=True)
     print(f"      {run.n_frames} sweeps in {run.seconds:.1f} s ({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep with I/O and pictures)")
     print(f"DOGM GIF: {run.gif}  (R = unknown, G = dynamic, B = static, black = free; arrows: 0.5 s of velocity)")
+
+    frames_dir, store = os.path.join(args.out, "frames"), os.path.join(args.out, "store.zarr")
+    print(f"[5/5] frames and shards stages over every scene -> {store}")
+    common = ["--workers", str(args.workers)]
+    if args.small:  # a light filter for the test of the demo; the real demo runs the defaults
+        common += ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
+    code = main(["frames", "--dataroot", world, "--version", cfg.version, "--out", frames_dir] + common)
+    code = code or main(["shards", "--frames", frames_dir, "--out", store, "--workers", str(args.workers)])
+    code = code or main(["verify", store])
     print(f"demo done in {time.perf_counter() - start:.1f} s")
-    return 1 if failures else 0
+    return 1 if failures or code else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
