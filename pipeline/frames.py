@@ -28,11 +28,11 @@ from .ground_truth import rasterise_agents
 COMPLETE = "COMPLETE"
 
 
-def ego_footprint(length: float = 4.6, width: float = 1.9, rear_overhang: float = 1.0) -> np.ndarray:
-    """<np.float64: 2, 4> the ego's body in its own frame (origin at the rear axle), metres."""
-    from datasets import geometry
-
-    return geometry.box_corners(((length / 2) - rear_overhang, 0.0), (width, length, 1.5), 0.0)
+def ego_footprint(cfg: DogmConfig) -> np.ndarray:
+    """<np.float64: 2, 4> the ego's body in its own frame, counter-clockwise (the same box the
+    DOGM filter removes its own returns with), metres."""
+    (x0, x1), (y0, y1) = cfg.ego_box_x, cfg.ego_box_y
+    return np.array([[x1, x0, x0, x1], [y1, y1, y0, y0]], dtype=np.float64)
 
 
 def box_to_json(box: Box) -> dict:
@@ -74,7 +74,7 @@ def run_frames_scene(scene: Scene, frames_dir: str, cfg: DogmConfig, dataset: st
             continue
         k = len(keyframes)
         ego_from_global = geometry.invert(frame.global_from_ego)
-        gt = rasterise_agents(frame.boxes, ego_from_global, cfg.grid, dynamic_speed_mps, ego_footprints=[ego_footprint()])
+        gt = rasterise_agents(frame.boxes, ego_from_global, cfg.grid, dynamic_speed_mps, ego_footprints=[ego_footprint(cfg)])
         np.savez_compressed(os.path.join(tmp, f"kf_{k:03d}.npz"), P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16),
                             vehicle=gt.vehicle, vehicle_dynamic=gt.vehicle_dynamic, pedestrian=gt.pedestrian,
                             pedestrian_dynamic=gt.pedestrian_dynamic, cyclist=gt.cyclist, cyclist_dynamic=gt.cyclist_dynamic,

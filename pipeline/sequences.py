@@ -16,6 +16,7 @@ import numpy as np
 from datasets import geometry
 from datasets.grid import SAMPLE_GRID, GridSpec
 from datasets.shards import N_FUTURE, N_PAST, array_specs
+from dogm_filter.config import DogmConfig
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
@@ -48,7 +49,8 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
     """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`."""
     doc = load_frames_scene(frames_dir, scene)
     keyframes = doc["keyframes"]
-    dogm_grid = GridSpec(doc["dogm_config"]["rows"], doc["dogm_config"]["cols"], doc["dogm_config"]["resolution"])
+    dogm_cfg = DogmConfig.from_dict(doc["dogm_config"])
+    dogm_grid, ego_body = dogm_cfg.grid, np.vstack([ego_footprint(dogm_cfg), np.zeros((1, 4))])
     dyn_speed = doc["dynamic_speed_mps"]
     specs = array_specs(grid)
     picks = windows([kf["timestamp_us"] for kf in keyframes])
@@ -66,7 +68,7 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
         for slot, k in enumerate(idx):
             kf = keyframes[k]
             t_from_tau = t_from_global @ kf["global_from_ego"]
-            ego_here = geometry.transform_points(t_from_tau, np.vstack([ego_footprint(), np.zeros((1, 4))]))[:2]
+            ego_here = geometry.transform_points(t_from_tau, ego_body)[:2]
             gt = rasterise_agents(kf["boxes"], t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
             P = resample_probabilities(grids(k)["P"].astype(np.float32), t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
             if slot < N_PAST:
