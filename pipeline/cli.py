@@ -132,7 +132,7 @@ def cmd_frames(args: argparse.Namespace) -> int:
                 skipped += 1
                 continue
             units.append((scene, (args.dataset, args.dataroot, args.version, scene, split, args.out, cfg.to_dict())))
-    results = run_units(frames_job, units, workers=args.workers, desc="frames")
+    results = run_units(frames_job, units, workers=args.workers, desc="frames", backend=args.backend, address=args.address)
     failed = [r for r in results if not r.ok]
     print(f"frames: {len(results) - len(failed)} scenes done, {skipped} already complete, {len(failed)} failed -> {args.out}")
     for r in failed:
@@ -163,7 +163,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
             skipped += 1
             continue
         units.append((scene, (args.frames, args.out, scene, head["split"], args.flow)))
-    results = run_units(shards_job, units, workers=args.workers, desc="shards")
+    results = run_units(shards_job, units, workers=args.workers, desc="shards", backend=args.backend, address=args.address)
     manifest = {f"{h['split']}/{s}": len(windows(h["timestamps"])) for s, h in scenes.items()}
     zarr.open_group(args.out, mode="r+").attrs["manifest"] = manifest  # written by this process alone
     failed = [r for r in results if not r.ok]
@@ -254,6 +254,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 1 if failures or code else 0
 
 
+def _backend_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="worker processes here, or Ray tasks")
+    p.add_argument("--address", help="Ray cluster: 'auto' or HOST:PORT (default: start a local instance)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dogmflow", description="DOGM scene forecasting: from raw driving logs to a trained predictor.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -297,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="FRAMES folder")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rebuild", action="store_true", help="redo complete scenes too")
+    _backend_args(p)
     for flag in ("--particles", "--births", "--seed"):
         p.add_argument(flag, type=int)
     for flag in ("--extent", "--resolution"):
@@ -309,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rebuild", action="store_true")
     p.add_argument("--flow", choices=("centroid", "rigid"), default="centroid", help="backward flow of the boxes (paper: centroid)")
+    _backend_args(p)
     p.set_defaults(func=cmd_shards)
 
     p = sub.add_parser("verify", help="check a sample store: schema, shapes, ranges, sums, NaN, flow off agents, counts")

@@ -137,3 +137,15 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     assert report.counts == manifest  # no loss, no duplicates
     assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
     assert "scene-0003" not in written_before  # the kill did land midway
+
+
+def test_the_ray_backend_on_a_local_instance(tmp_path):
+    """frames + shards through Ray tasks on a local Ray instance this test starts."""
+    world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
+    assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1", "--seed", "12"]) == 0
+    small = ["--extent", "40", "--resolution", "0.2", "--particles", "40000", "--births", "4000"]
+    ray_args = ["--backend", "ray", "--workers", "2"]
+    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)] + small + ray_args) == 0
+    assert main(["shards", "--frames", str(frames), "--out", str(store)] + ray_args) == 0
+    report = verify_store(str(store))
+    assert report.ok and sum(report.counts.values()) == 12
