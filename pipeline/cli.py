@@ -134,6 +134,8 @@ def cmd_frames(args: argparse.Namespace) -> int:
             units.append((scene, (args.dataset, args.dataroot, args.version, scene, split, args.out, cfg.to_dict())))
     results = run_units(frames_job, units, workers=args.workers, desc="frames", backend=args.backend, address=args.address)
     failed = [r for r in results if not r.ok]
+    with open(os.path.join(args.out, "failures.json"), "w") as f:  # this run's per-scene report
+        json.dump({r.name: r.detail for r in failed}, f, indent=1)
     print(f"frames: {len(results) - len(failed)} scenes done, {skipped} already complete, {len(failed)} failed -> {args.out}")
     for r in failed:
         print(f"FAILED {r.name}: {r.detail}")
@@ -165,8 +167,10 @@ def cmd_shards(args: argparse.Namespace) -> int:
         units.append((scene, (args.frames, args.out, scene, head["split"], args.flow)))
     results = run_units(shards_job, units, workers=args.workers, desc="shards", backend=args.backend, address=args.address)
     manifest = {f"{h['split']}/{s}": len(windows(h["timestamps"])) for s, h in scenes.items()}
-    zarr.open_group(args.out, mode="r+").attrs["manifest"] = manifest  # written by this process alone
     failed = [r for r in results if not r.ok]
+    attrs = zarr.open_group(args.out, mode="r+").attrs  # written by this process alone
+    attrs["manifest"] = manifest
+    attrs["failures"] = {r.name: r.detail for r in failed}
     for r in failed:
         print(f"FAILED {r.name}: {r.detail}")
     report = verify_store(args.out, {k: v for k, v in manifest.items() if k.split("/")[1] not in {r.name for r in failed}})
@@ -190,7 +194,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
     report = verify_store(args.store, expected)
     for key, n in report.counts.items():
         print(f"{key:<32}{n:>6} samples")
-    print(f"{sum(report.counts.values())} samples in {len(report.counts)} scenes")
+    print(f"{sum(report.counts.values())} samples in {len(report.counts)} scenes; "
+          + ", ".join(f"{split} {size / 1e6:.1f} MB" for split, size in report.bytes_per_split.items()))
+    if report.balance:
+        print("class balance (share of cells): " + ", ".join(f"{k} {100 * v:.2f} %" for k, v in report.balance.items()))
     for problem in report.problems:
         print(f"PROBLEM {problem}")
     print("verify: OK" if report.ok else f"verify: FAILED ({len(report.problems)} problems)")

@@ -86,6 +86,8 @@ def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray
 class VerifyReport:
     counts: dict[str, int] = field(default_factory=dict)  # "split/scene" -> samples
     problems: list[str] = field(default_factory=list)
+    balance: dict[str, float] = field(default_factory=dict)  # share of cells per class
+    bytes_per_split: dict[str, int] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -105,16 +107,20 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
         report.problems.append(str(exc))
         return report
     specs = array_specs()
+    cells: dict[str, int] = {}
     for split in sorted(root.group_keys()):
+        split_dir = os.path.join(path, split)
+        report.bytes_per_split[split] = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(split_dir) for f in fs)
         for name in sorted(os.listdir(os.path.join(path, split))):
             if PARTIAL in name:
                 report.problems.append(f"{split}/{name}: an incomplete scene left by an interrupted run")
         for scene in sorted(k for k in root[split].group_keys() if not k.startswith(".")):
             key = f"{split}/{scene}"
             try:
-                report.counts[key] = _verify_scene(root[split][scene], key, specs, tol, report.problems)
+                report.counts[key] = _verify_scene(root[split][scene], key, specs, tol, report.problems, cells)
             except Exception as exc:  # a corrupt shard: name it, go on with the others
                 report.problems.append(f"{key}: cannot be read ({type(exc).__name__}: {exc})")
+    report.balance = {k: cells[k] / cells[k + " cells"] for k in cells if not k.endswith(" cells") and cells[k + " cells"]}
     if expected is not None:
         for key in sorted(set(expected) | set(report.counts)):
             if expected.get(key) != report.counts.get(key):
@@ -122,7 +128,13 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
     return report
 
 
-def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str]) -> int:
+def _samples(bad: np.ndarray) -> str:
+    """'samples 3, 7' for a per-sample boolean array (the first few)."""
+    idx = np.flatnonzero(bad)
+    return "samples " + ", ".join(str(i) for i in idx[:5]) + (" ..." if len(idx) > 5 else "")
+
+
+def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str], balance: dict) -> int:
     n = int(group.attrs["n_samples"])
     if n == 0:
         return 0
@@ -135,25 +147,41 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str])
         if tuple(array.shape) != (n,) + shape or str(array.dtype) != dtype:
             problems.append(f"{key}/{name}: shape {array.shape} {array.dtype}, schema says {(n,) + shape} {dtype}")
         data[name] = np.asarray(array[:])
+    per_sample = lambda x, reduce: reduce(x.reshape(n, -1), axis=1)  # noqa: E731
     for name in ("inputs", "fut_flow", "fut_ogm"):
-        if name in data and not np.isfinite(data[name].astype(np.float32)).all():
-            problems.append(f"{key}/{name}: NaN or inf")
+        if name in data:
+            bad = ~per_sample(np.isfinite(data[name].astype(np.float32)), np.all)
+            if bad.any():
+                problems.append(f"{key}/{name}: NaN or inf in {_samples(bad)}")
     if "inputs" in data:
         x = data["inputs"].astype(np.float32)
         probs = x[:, :, [0, 1, 2, 5]]
-        if probs.min() < -tol or probs.max() > 1 + tol:
-            problems.append(f"{key}/inputs: probabilities outside [0, 1]")
-        if x[:, :, :3].sum(axis=2).max() > 1 + 3 * tol:
-            problems.append(f"{key}/inputs: O_unk + O_stat + O_dyn above 1")
+        bad = (per_sample(probs, np.min) < -tol) | (per_sample(probs, np.max) > 1 + tol)
+        if bad.any():
+            problems.append(f"{key}/inputs: probabilities outside [0, 1] in {_samples(bad)}")
+        bad = per_sample(x[:, :, :3].sum(axis=2), np.max) > 1 + 3 * tol
+        if bad.any():
+            problems.append(f"{key}/inputs: O_unk + O_stat + O_dyn above 1 in {_samples(bad)}")
     if "fut_ogm" in data:
         ogm = data["fut_ogm"].astype(np.float32)
-        if ogm.min() < -tol or ogm.max() > 1 + tol or ogm.sum(axis=2).max() > 1 + 3 * tol:
-            problems.append(f"{key}/fut_ogm: not probabilities (range or sum)")
+        bad = (per_sample(ogm, np.min) < -tol) | (per_sample(ogm, np.max) > 1 + tol) | (per_sample(ogm.sum(axis=2), np.max) > 1 + 3 * tol)
+        if bad.any():
+            problems.append(f"{key}/fut_ogm: not probabilities (range or sum) in {_samples(bad)}")
     for name in ("det", "fut_veh", "fut_ped", "fut_cyc"):
-        if name in data and data[name].max(initial=0) > 1:
-            problems.append(f"{key}/{name}: labels other than 0/1")
+        if name in data:
+            bad = per_sample(data[name], np.max) > 1
+            if bad.any():
+                problems.append(f"{key}/{name}: labels other than 0/1 in {_samples(bad)}")
     if "fut_flow" in data and "fut_veh" in data:
-        off = data["fut_veh"] == 0
-        if np.abs(data["fut_flow"].astype(np.float32)).max(axis=2)[off].max(initial=0) > 0:
-            problems.append(f"{key}/fut_flow: flow off agents")
+        off = np.broadcast_to((data["fut_veh"] == 0)[:, :, None], data["fut_flow"].shape)
+        bad = per_sample(np.where(off, np.abs(data["fut_flow"].astype(np.float32)), 0), np.max) > 0
+        if bad.any():
+            problems.append(f"{key}/fut_flow: flow off agents in {_samples(bad)}")
+    # class balance: cells per class, summed (shares are computed by the caller)
+    for label, array, sl in (("vehicle", "fut_veh", np.s_[:]), ("dynamic vehicle", "det", np.s_[:, 1]),
+                             ("pedestrian", "fut_ped", np.s_[:, :, 0]), ("cyclist", "fut_cyc", np.s_[:, :, 0])):
+        if array in data:
+            part = data[array][sl]
+            balance[label] = balance.get(label, 0) + int(part.sum())
+            balance[label + " cells"] = balance.get(label + " cells", 0) + int(part.size)
     return n

@@ -44,6 +44,7 @@ def store(tmp_path):
 def test_a_valid_store_verifies_and_reads_back(store):
     report = verify_store(store, {"train/scene-0001": 3, "train/scene-0002": 2, "val/scene-0003": 2})
     assert report.ok, report.problems
+    assert report.balance["vehicle"] == pytest.approx(100 / 240**2) and report.bytes_per_split["train"] > 0
     data = ShardDataset(store, "train")
     assert len(data) == 5
     item = data[4]
@@ -89,7 +90,7 @@ def test_bad_values_are_caught(tmp_path):
     bad["inputs"][0, 1, 3, 5, 5] = np.nan
     write_scene(path, "train", "scene-0001", bad)
     problems = " ".join(verify_store(path).problems)
-    assert "flow off agents" in problems and "NaN" in problems
+    assert "flow off agents in samples 1" in problems and "NaN or inf in samples 0" in problems
 
 
 def test_an_interrupted_write_is_invisible_and_reported(store):
