@@ -75,10 +75,10 @@ def run_frames_scene(scene: Scene, frames_dir: str, cfg: DogmConfig, dataset: st
         k = len(keyframes)
         ego_from_global = geometry.invert(frame.global_from_ego)
         gt = rasterise_agents(frame.boxes, ego_from_global, cfg.grid, dynamic_speed_mps, ego_footprints=[ego_footprint(cfg)])
-        np.savez_compressed(os.path.join(tmp, f"kf_{k:03d}.npz"), P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16),
-                            vehicle=gt.vehicle, vehicle_dynamic=gt.vehicle_dynamic, pedestrian=gt.pedestrian,
-                            pedestrian_dynamic=gt.pedestrian_dynamic, cyclist=gt.cyclist, cyclist_dynamic=gt.cyclist_dynamic,
-                            instance=gt.instance)
+        _save_npz(os.path.join(tmp, f"kf_{k:03d}.npz"), P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16),
+                  vehicle=gt.vehicle, vehicle_dynamic=gt.vehicle_dynamic, pedestrian=gt.pedestrian,
+                  pedestrian_dynamic=gt.pedestrian_dynamic, cyclist=gt.cyclist, cyclist_dynamic=gt.cyclist_dynamic,
+                  instance=gt.instance)
         keyframes.append({"index": k, "timestamp_us": frame.timestamp_us, "token": frame.token,
                           "global_from_ego": frame.global_from_ego.tolist(), "reset": bool(dogm.reset),
                           "boxes": [box_to_json(b) for b in frame.boxes]})
@@ -89,6 +89,17 @@ def run_frames_scene(scene: Scene, frames_dir: str, cfg: DogmConfig, dataset: st
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     return final
+
+
+def _save_npz(path: str, **arrays: np.ndarray) -> None:
+    """``np.savez_compressed`` at zlib level 1: a third of the time (it was 15 % of the stage),
+    files about 10 % larger; ``np.load`` reads them as usual."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
 def load_frames_scene(frames_dir: str, scene: str) -> dict:
