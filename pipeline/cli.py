@@ -261,6 +261,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 1 if failures or code else 0
 
 
+def _dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataroot", required=True, help="as nuscenes-devkit takes it")
+    p.add_argument("--version", required=True, help="table folder, e.g. v1.0-mini, v1.0-trainval, v1.01-train")
+    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+
+
+def _dogm_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--particles", type=int, help="persistent particles (default 10^6)")
+    p.add_argument("--births", type=int, help="newborn particles per sweep (default 10^5)")
+    p.add_argument("--extent", type=float, help="grid side, m (default 100)")
+    p.add_argument("--resolution", type=float, help="cell size, m (default 0.1)")
+    p.add_argument("--seed", type=int, help="particle RNG seed (default 0)")
+
+
 def _backend_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="worker processes here, or Ray tasks")
     p.add_argument("--address", help="Ray cluster: 'auto' or HOST:PORT (default: start a local instance)")
@@ -280,40 +294,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("inspect", help="load a dataset through dogmflow's adapters; print a summary and draw overviews")
-    p.add_argument("--dataroot", required=True, help="as nuscenes-devkit takes it")
-    p.add_argument("--version", required=True, help="table folder, e.g. v1.0-mini, v1.0-trainval, v1.01-train")
-    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    _dataset_args(p)
     p.add_argument("--split", help="split to read (default: the adapter's first)")
     p.add_argument("--out", help="folder for overview PNGs")
     p.add_argument("--allow-failures", action="store_true", help="exit 0 even if some scenes were skipped")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("dogm", help="run the DOGM filter over one scene; write frames, PNGs and a GIF")
-    p.add_argument("--dataroot", required=True)
-    p.add_argument("--version", required=True)
-    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    _dataset_args(p)
     p.add_argument("--scene", required=True, help="scene name, e.g. scene-0061")
     p.add_argument("--out", required=True)
-    p.add_argument("--particles", type=int, help="persistent particles (default 10^6)")
-    p.add_argument("--births", type=int, help="newborn particles per sweep (default 10^5)")
-    p.add_argument("--extent", type=float, help="grid side, m (default 100)")
-    p.add_argument("--resolution", type=float, help="cell size, m (default 0.1)")
-    p.add_argument("--seed", type=int, help="particle RNG seed (default 0)")
+    _dogm_args(p)
     p.add_argument("--keyframes-only", action="store_true", help="write .npz frames at keyframes only (pictures: every sweep)")
     p.set_defaults(func=cmd_dogm)
 
     p = sub.add_parser("frames", help="DOGM filter over every scene; keyframe DOGMs, rasters, poses and boxes")
-    p.add_argument("--dataroot", required=True)
-    p.add_argument("--version", required=True)
-    p.add_argument("--dataset", choices=("nuscenes", "lyft"), default="nuscenes")
+    _dataset_args(p)
     p.add_argument("--out", required=True, help="FRAMES folder")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rebuild", action="store_true", help="redo complete scenes too")
     _backend_args(p)
-    for flag in ("--particles", "--births", "--seed"):
-        p.add_argument(flag, type=int)
-    for flag in ("--extent", "--resolution"):
-        p.add_argument(flag, type=float)
+    _dogm_args(p)
     p.set_defaults(func=cmd_frames)
 
     p = sub.add_parser("shards", help="windows of keyframes -> verified Zarr v3 training samples")

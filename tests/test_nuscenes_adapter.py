@@ -315,7 +315,7 @@ def test_walk_keeps_sweeps_and_stops_at_the_next_scene(root_copy: Path) -> None:
     assert sweep.cameras == {} and sweep.boxes == ()
     assert sweep.timestamp_us - scene.frames[0].timestamp_us == 50_000
     assert sweep.global_from_ego[0, 3] - scene.frames[0].global_from_ego[0, 3] == pytest.approx(0.46)
-    assert scene.duration_s == pytest.approx(0.1)
+    assert scene.frames[-1].timestamp_us - scene.frames[0].timestamp_us == 100_000  # the scene spans 0.1 s
 
 
 def test_walk_stops_at_a_missing_hop(root_copy: Path, caplog: pytest.LogCaptureFixture) -> None:
