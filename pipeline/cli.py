@@ -13,12 +13,9 @@ log = logging.getLogger("dogmflow")
 
 
 def _open_adapter(dataset: str, dataroot: str, version: str):
-    from datasets.lyft_adapter import LyftAdapter
-    from datasets.nuscenes_adapter import NuScenesAdapter
+    from pipeline.stages import open_adapter
 
-    if dataset == "lyft":
-        return LyftAdapter(dataroot=dataroot, version=version)
-    return NuScenesAdapter(dataroot=dataroot, version=version)
+    return open_adapter(dataset, dataroot, version)
 
 
 def _scene_summary(scene) -> dict:
@@ -48,11 +45,9 @@ def _inspect(adapter, split: str, out: str | None) -> tuple[list[dict], list]:
     """Load every scene of ``split``, print a summary, and write overview pictures to ``out``."""
     import cv2
 
-    from datasets.adapter import iter_scenes
-    from pipeline.overview import scene_overview
-
-    from datasets.adapter import SceneFailure
+    from datasets.adapter import SceneFailure, iter_scenes
     from datasets.errors import DatasetError
+    from pipeline.overview import scene_overview
 
     rows, failures = [], []
     names = adapter.scene_names(split)

@@ -22,6 +22,7 @@ import numpy as np
 from datasets.records import Box, Scene
 from dogm_filter.config import DogmConfig
 from dogm_filter.filter import DogmFilter
+from dogm_filter.run import save_npz
 
 from .ground_truth import rasterise_agents
 
@@ -75,7 +76,7 @@ def run_frames_scene(scene: Scene, frames_dir: str, cfg: DogmConfig, dataset: st
         k = len(keyframes)
         ego_from_global = geometry.invert(frame.global_from_ego)
         gt = rasterise_agents(frame.boxes, ego_from_global, cfg.grid, dynamic_speed_mps, ego_footprints=[ego_footprint(cfg)])
-        _save_npz(os.path.join(tmp, f"kf_{k:03d}.npz"), P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16),
+        save_npz(os.path.join(tmp, f"kf_{k:03d}.npz"), P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16),
                   vehicle=gt.vehicle, vehicle_dynamic=gt.vehicle_dynamic, pedestrian=gt.pedestrian,
                   pedestrian_dynamic=gt.pedestrian_dynamic, cyclist=gt.cyclist, cyclist_dynamic=gt.cyclist_dynamic,
                   instance=gt.instance)
@@ -91,17 +92,6 @@ def run_frames_scene(scene: Scene, frames_dir: str, cfg: DogmConfig, dataset: st
     return final
 
 
-def _save_npz(path: str, **arrays: np.ndarray) -> None:
-    """``np.savez_compressed`` at zlib level 1: a third of the time (it was 15 % of the stage),
-    files about 10 % larger; ``np.load`` reads them as usual."""
-    import zipfile
-
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for name, array in arrays.items():
-            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
-
-
 def load_frames_scene(frames_dir: str, scene: str) -> dict:
     """``scene.json`` of a complete scene, boxes as :class:`Box` records."""
     if not is_complete(frames_dir, scene):
@@ -114,6 +104,7 @@ def load_frames_scene(frames_dir: str, scene: str) -> dict:
     return doc
 
 
-def load_keyframe_grids(frames_dir: str, scene: str, k: int) -> dict[str, np.ndarray]:
+def load_keyframe_grids(frames_dir: str, scene: str, k: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of keyframe ``k`` (only ``names`` if given: each member is decompressed on read)."""
     with np.load(os.path.join(frames_dir, scene, f"kf_{k:03d}.npz")) as z:
-        return {name: z[name] for name in z.files}
+        return {name: z[name] for name in (names or z.files)}

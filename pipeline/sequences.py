@@ -55,14 +55,18 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
     specs = array_specs(grid)
     picks = windows([kf["timestamp_us"] for kf in keyframes])
     out = {name: np.zeros((len(picks),) + shape, dtype) for name, (shape, dtype) in specs.items()}
-    cache: dict[int, dict] = {}
+    cache: dict[int, dict[str, np.ndarray]] = {}
 
-    def grids(k: int) -> dict:
+    def grids(k: int) -> dict[str, np.ndarray]:
+        """P and V of keyframe k as float32, read and converted once per scene."""
         if k not in cache:
-            cache[k] = load_keyframe_grids(frames_dir, scene, k)
+            raw = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
+            cache[k] = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
         return cache[k]
 
     for n, idx in enumerate(picks):
+        for old in [k for k in cache if k < idx[0]]:  # windows move forward: older ones are done
+            del cache[old]
         t = keyframes[idx[N_PAST - 1]]
         t_from_global = geometry.invert(t["global_from_ego"])
         for slot, k in enumerate(idx):
@@ -70,9 +74,9 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
             t_from_tau = t_from_global @ kf["global_from_ego"]
             ego_here = geometry.transform_points(t_from_tau, ego_body)[:2]
             gt = rasterise_agents(kf["boxes"], t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
-            P = resample_probabilities(grids(k)["P"].astype(np.float32), t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
+            P = resample_probabilities(grids(k)["P"], t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
             if slot < N_PAST:
-                V = resample_vectors(grids(k)["V"].astype(np.float32), t_from_tau, dogm_grid, grid)
+                V = resample_vectors(grids(k)["V"], t_from_tau, dogm_grid, grid)
                 out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], gt.vehicle.astype(np.float32)])
                 if slot == N_PAST - 1:
                     out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic])

@@ -8,12 +8,16 @@ import os
 from dogm_filter.config import DogmConfig
 
 
-@functools.lru_cache(maxsize=4)
-def _adapter(dataset: str, dataroot: str, version: str):
+def open_adapter(dataset: str, dataroot: str, version: str):
+    """The adapter of ``dataset`` (``'nuscenes'`` or ``'lyft'``)."""
     from datasets.lyft_adapter import LyftAdapter
     from datasets.nuscenes_adapter import NuScenesAdapter
 
     return (LyftAdapter if dataset == "lyft" else NuScenesAdapter)(dataroot, version)
+
+
+#: One adapter per worker process and dataset: loading the tables is the slow part.
+_adapter = functools.lru_cache(maxsize=4)(open_adapter)
 
 
 def frames_job(dataset: str, dataroot: str, version: str, scene: str, split: str, frames_dir: str, cfg: dict) -> str:

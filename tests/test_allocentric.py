@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from datasets import geometry
-from datasets.grid import DOGM_GRID, SAMPLE_GRID, GridSpec
+from datasets.grid import DOGM_GRID, SAMPLE_GRID
 from datasets.nuscenes_adapter import NuScenesAdapter
 from datasets.synthetic import SynthConfig, generate_world
 from pipeline.allocentric import resample_labels, resample_probabilities, resample_vectors

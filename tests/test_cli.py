@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import cv2
-import pytest
 
 from pipeline.cli import main
 

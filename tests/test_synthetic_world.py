@@ -18,7 +18,6 @@ from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
 from datasets import geometry
-from datasets.categories import AgentClass
 from datasets.nuscenes_adapter import NuScenesAdapter
 from datasets.projection import project_points_to_camera
 from datasets.synthetic import SynthConfig, generate_world

@@ -76,7 +76,7 @@ class SpeedProfile:
         # (a stop) are knots too, after which a = 0 until the next phase.
         times = [0.0] + [float(t) for t, _ in self.phases]
         accels = [0.0] + [float(a) for _, a in self.phases]
-        knots, t, s, v = [], 0.0, 0.0, float(self.v0)
+        knots, s, v = [], 0.0, float(self.v0)
         for i, (t_i, a_i) in enumerate(zip(times, accels)):
             t_end = times[i + 1] if i + 1 < len(times) else np.inf
             if v <= 0 and a_i <= 0:

@@ -5,6 +5,7 @@ real nuScenes sweeps smear by up to 50 ms of ego motion, which the devkit does n
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,9 +91,15 @@ class Sweep:
     agent_visibility: np.ndarray  # <np.float64: n_agents> share of rays through the agent that see it first
 
 
+@functools.lru_cache(maxsize=4)
+def _beams(elevations_deg: tuple[float, ...], n_azimuth: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sensor's ray directions: the same for every sweep of a config."""
+    return beam_directions(np.asarray(elevations_deg), n_azimuth)
+
+
 def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.random.Generator) -> Sweep:
     """Cast one LIDAR_TOP sweep at scene time ``t`` with range noise and drop-outs."""
-    dirs_lidar, ring = beam_directions(np.asarray(cfg.beam_elevations_deg), cfg.n_azimuth)
+    dirs_lidar, ring = _beams(cfg.beam_elevations_deg, cfg.n_azimuth)
     layout_from_lidar = layout_from_ego_at(layout, t) @ ego_from_lidar(cfg)
     origin = layout_from_lidar[:3, 3]
     dirs_layout = dirs_lidar @ layout_from_lidar[:3, :3].T
