@@ -7,7 +7,7 @@ Layout (``SCHEMA_VERSION`` 1)::
         <scene>/                     one group per scene, written whole by one worker under a
                                      temporary name and renamed when complete (attrs: n_samples)
           inputs   [N, 3, 6, H, W]   float16  X = [O_unk, O_stat, O_dyn, vx, vy, S] at t-1, t-0.5, t
-          det      [N, 2, H, W]      uint8    det_veh, det_dyn at t
+          det      [N, 2, H, W]      uint8    det_veh, det_dyn at t (det_dyn: every dynamic agent, any class)
           fut_veh  [N, 5, H, W]      uint8    vehicle grids at t+0.5 .. t+2.5
           fut_flow [N, 5, 2, H, W]   float16  backward flow (x, y), metres
           fut_ogm  [N, 5, 3, H, W]   float16  annotation-corrected [O_unk, O_stat, O_dyn]

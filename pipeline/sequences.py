@@ -78,8 +78,8 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
             if slot < N_PAST:
                 V = resample_vectors(grids(k)["V"], t_from_tau, dogm_grid, grid)
                 out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], gt.vehicle.astype(np.float32)])
-                if slot == N_PAST - 1:
-                    out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic])
+                if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
+                    out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic])
                 continue
             f = slot - N_PAST
             before = keyframes[idx[slot - 1]]

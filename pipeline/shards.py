@@ -178,7 +178,7 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
         if bad.any():
             problems.append(f"{key}/fut_flow: flow off agents in {_samples(bad)}")
     # class balance: cells per class, summed (shares are computed by the caller)
-    for label, array, sl in (("vehicle", "fut_veh", np.s_[:]), ("dynamic vehicle", "det", np.s_[:, 1]),
+    for label, array, sl in (("vehicle", "fut_veh", np.s_[:]), ("dynamic agent at t", "det", np.s_[:, 1]),
                              ("pedestrian", "fut_ped", np.s_[:, :, 0]), ("cyclist", "fut_cyc", np.s_[:, :, 0])):
         if array in data:
             part = data[array][sl]
