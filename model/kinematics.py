@@ -1,0 +1,104 @@
+"""Kinematic feasibility of a predicted backward-flow field (beyond the paper; its §VI "future work").
+
+The paper notes that its flow "lacks explicit kinematic constraints ... vectors may occasionally
+represent physically unfeasible transitions". This module counts them. For a cell p at future
+step tau with backward flow ``f_tau(p)`` (metres, (x, y), DESIGN.md: the occupancy at p was at
+``p + f_tau(p)`` one step earlier), the implied motion is:
+
+* velocity ``v_tau(p) = -f_tau(p) / dt`` (the occupancy moved *from* the origin *to* p);
+* speed ``|f_tau(p)| / dt``;
+* acceleration ``|v_tau(p) - v_{tau-1}(q)| / dt`` with ``q = p + f_tau(p)`` the origin cell: the
+  same piece of occupancy, followed back along the backward flow (nearest cell, because predicted
+  flow is dense and bilinear mixing with a neighbouring background cell would invent braking);
+* curvature ``|angle(v_{tau-1}(q), v_tau(p))| / |f_tau(p)|``: heading change per metre travelled.
+
+Acceleration and curvature need the previous step's flow, so they are defined for tau >= 2 only
+(tau = 1 would need the vehicle's flow at t, which no architecture predicts); they are undefined
+where the origin falls outside the grid. Curvature is only judged where both speeds exceed
+``curvature_min_speed`` because heading is noise at a crawl (a parking manoeuvre may turn on the spot).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class KinematicLimits:
+    """What a road vehicle can do; a cell beyond any limit is infeasible.
+
+    Defaults: 40 m/s (144 km/h) is beyond any urban vehicle; 8 m/s^2 is about the friction
+    circle of a car on dry asphalt (0.8 g), braking, accelerating and cornering combined;
+    0.3 1/m is a 3.3 m turning radius, tighter than any car's (about 5 m) at the rear axle.
+    """
+
+    max_speed_mps: float = 40.0
+    max_accel_mps2: float = 8.0
+    max_curvature_per_m: float = 0.3
+    curvature_min_speed_mps: float = 2.0  # curvature is judged only above this speed (both steps)
+    dt_s: float = 0.5  # one future step
+    resolution_m: float = 0.25  # cell edge of the grid the flow lives on
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``field`` read at each cell's origin ``p + flow(p)`` (nearest cell), and where that is inside.
+
+    :param field: <torch.float: N, C, H, W> e.g. the previous step's flow.
+    :param flow: <torch.float: N, 2, H, W> backward flow, metres (x, y).
+    :return: (<torch.float: N, C, H, W> field at the origin (0 outside), <torch.bool: N, H, W> inside).
+    """
+    N, _, H, W = flow.shape
+    r = torch.arange(H, device=flow.device, dtype=flow.dtype).view(1, H, 1)
+    c = torch.arange(W, device=flow.device, dtype=flow.dtype).view(1, 1, W)
+    # Cell centre x = (H/2 - r - 0.5) res, so +x metres is -1/res rows; likewise +y is -1/res columns.
+    r_src = torch.round(r - flow[:, 0] / resolution_m)
+    c_src = torch.round(c - flow[:, 1] / resolution_m)
+    inside = (r_src >= 0) & (r_src <= H - 1) & (c_src >= 0) & (c_src <= W - 1)
+    idx = (r_src.clamp(0, H - 1) * W + c_src.clamp(0, W - 1)).long().view(N, 1, H * W)
+    picked = torch.gather(field.reshape(N, field.shape[1], H * W), 2, idx.expand(-1, field.shape[1], -1))
+    return picked.view_as(field) * inside.unsqueeze(1), inside
+
+
+def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits()) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Per-cell infeasibility flags and where each test is defined.
+
+    :param flow: <torch.float: B, T, 2, H, W> predicted backward flow, metres.
+    :return: name -> (<torch.bool: B, T, H, W> violates, <torch.bool: B, T, H, W> defined), for
+        ``speed``, ``accel``, ``curvature`` and ``any`` (any defined test violated; defined wherever
+        speed is, i.e. everywhere).
+    """
+    if flow.dim() != 5 or flow.shape[2] != 2:
+        raise ValueError(f"flow must be <B, T, 2, H, W>, got {tuple(flow.shape)}")
+    B, T, _, H, W = flow.shape
+    dt = limits.dt_s
+    step = flow.norm(dim=2)  # metres travelled in one step
+    speed = step / dt
+    everywhere = torch.ones_like(speed, dtype=torch.bool)
+    speed_bad = speed > limits.max_speed_mps
+
+    accel_bad = torch.zeros_like(speed_bad)
+    accel_def = torch.zeros_like(speed_bad)
+    curv_bad = torch.zeros_like(speed_bad)
+    curv_def = torch.zeros_like(speed_bad)
+    if T >= 2:
+        now = flow[:, 1:].reshape(B * (T - 1), 2, H, W)
+        prev, inside = follow_back(flow[:, :-1].reshape(B * (T - 1), 2, H, W), now, limits.resolution_m)
+        v_now, v_prev = -now / dt, -prev / dt
+        accel = (v_now - v_prev).norm(dim=1) / dt
+        accel_def[:, 1:] = inside.view(B, T - 1, H, W)
+        accel_bad[:, 1:] = (accel > limits.max_accel_mps2).view(B, T - 1, H, W) & accel_def[:, 1:]
+        cross = v_prev[:, 0] * v_now[:, 1] - v_prev[:, 1] * v_now[:, 0]
+        dot = (v_prev * v_now).sum(dim=1)
+        turn = torch.atan2(cross, dot).abs()  # heading change over the step, radians
+        s_now = now.norm(dim=1)
+        fast = (s_now / dt > limits.curvature_min_speed_mps) & (prev.norm(dim=1) / dt > limits.curvature_min_speed_mps)
+        curvature = turn / s_now.clamp_min(1e-9)
+        curv_def[:, 1:] = (inside & fast).view(B, T - 1, H, W)
+        curv_bad[:, 1:] = (curvature > limits.max_curvature_per_m).view(B, T - 1, H, W) & curv_def[:, 1:]
+    any_bad = speed_bad | accel_bad | curv_bad
+    return {"speed": (speed_bad, everywhere), "accel": (accel_bad, accel_def),
+            "curvature": (curv_bad, curv_def), "any": (any_bad, everywhere)}
