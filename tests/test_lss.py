@@ -15,7 +15,7 @@ from lss_seg.config import LssConfig
 from lss_seg.data import block_average
 from lss_seg.geometry.frustum import ImageAug, aug_affine, frustum_lattice, frustum_to_ego, sample_aug, warp_image
 from lss_seg.model import LiftSplatShoot
-from lss_seg.splat import splat, splat_reference
+from lss_seg.splat import bev_flat_index, splat, splat_reference
 
 K = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
 # nuScenes-like CAM_FRONT_LEFT: optical axis 55 deg left of forward, 1.5 m up, a little pitch.
@@ -145,8 +145,8 @@ def test_tiny_fused_model_overfits_one_batch() -> None:
     model = LiftSplatShoot(cfg)
     args, target = tiny_batch(cfg)
     # The frustum must reach the grid, or the camera half of the network is never exercised.
-    with torch.no_grad():
-        assert model.trunk is not None and model(*args).shape == target.shape
+    points = frustum_to_ego(model.lattice, *args[1:5])
+    assert (bev_flat_index(points, cfg.bev_grid, (cfg.z_min_m, cfg.z_max_m)) >= 0).float().mean() > 0.3
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(cfg.pos_weight))
     start = time.perf_counter()
