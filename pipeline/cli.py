@@ -333,6 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--small", action="store_true", help="a light world (6 s scenes, fewer rays), for tests")
     p.set_defaults(func=cmd_demo)
+    __import__("pipeline.lss_stage", fromlist=["add_lss_commands"]).add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
     return parser
 
 
