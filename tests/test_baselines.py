@@ -1,0 +1,160 @@
+"""PredNet and PredRNN baselines: contract shapes and ranges, the sampling schedule, no future
+leakage at evaluation, overfitting one tiny batch, and a real batch from the demo store."""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from model.baselines import (PredNetConfig, PredRNN, PredRNNConfig, build_prednet, build_predrnn,
+                             n_parameters, sampling_probabilities)
+from model.metrics import MetricAccumulator
+
+torch.set_num_threads(1)
+DEMO_STORE = Path(__file__).resolve().parents[1] / "runs" / "demo" / "store.zarr"
+TINY_PREDNET = PredNetConfig(layer_channels=(8, 8))
+TINY_PREDRNN = PredRNNConfig(hidden=8, layers=2, kernel=3, patch=2)
+FUTURE_KEYS = ("fut_veh", "fut_flow", "fut_ogm", "fut_ped", "fut_cyc")
+
+
+def moving_block_batch(B: int = 2, H: int = 16, W: int = 16) -> dict[str, torch.Tensor]:
+    """A 3x3 vehicle moving one cell (0.25 m) up per frame past a static wall; 8 frames in all."""
+    frames = torch.zeros(B, 8, 6, H, W)  # [O_unk, O_stat, O_dyn, vx, vy, S] per frame
+    frames[:, :, 0, -3:, -3:] = 1.0  # an unknown corner
+    frames[:, :, 1, :, 1] = 1.0  # a wall along x
+    for k in range(8):
+        for b in range(B):
+            r, col = 12 - k, 6 + 3 * b
+            frames[b, k, 2, r:r + 3, col:col + 3] = 1.0
+            frames[b, k, 5, r:r + 3, col:col + 3] = 1.0
+            frames[b, k, 3, r:r + 3, col:col + 3] = 0.5  # +x (up) at 0.25 m / 0.5 s
+    batch = {"inputs": frames[:, :3].clone(), "fut_veh": frames[:, 3:, 5].clone(), "fut_ogm": frames[:, 3:, :3].clone(),
+             "fut_flow": torch.zeros(B, 5, 2, H, W), "fut_ped": torch.zeros(B, 5, 2, H, W),
+             "fut_cyc": torch.zeros(B, 5, 2, H, W), "det": frames[:, 2, [5, 2]].clone()}
+    batch["fut_flow"][:, :, 0] = -0.25 * batch["fut_veh"]  # it was one cell further down (-x)
+    return batch
+
+
+MODELS = {
+    "prednet": lambda: build_prednet(TINY_PREDNET),
+    "predrnn4": lambda: build_predrnn(TINY_PREDRNN, channels=4),
+    "predrnn6": lambda: build_predrnn(TINY_PREDRNN, channels=6),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_outputs_keep_the_contract(name):
+    torch.manual_seed(0)
+    model = MODELS[name]()
+    batch = moving_block_batch()
+    out = model(batch, step=0)
+    assert out["veh"].shape == (2, 5, 16, 16) and out["ogm"].shape == (2, 5, 3, 16, 16)
+    for key in ("veh", "ogm"):
+        assert out[key].min() >= 0 and out[key].max() <= 1 and torch.isfinite(out[key]).all()
+    if name == "predrnn6":
+        assert out["flow"].shape == (2, 5, 2, 16, 16) and torch.isfinite(out["flow"]).all()
+    else:
+        assert "flow" not in out
+    assert out["frames"].shape[1] == 7
+    terms = model.loss(out, batch)
+    assert set(terms) >= {"total", "mse"} and terms["total"].dim() == 0 and torch.isfinite(terms["total"])
+    terms["total"].backward()
+    assert all(p.grad is not None for p in model.parameters())
+    if name.startswith("predrnn"):
+        assert 0 <= terms["decouple"].item() <= 1
+        assert terms["total"].item() == pytest.approx(terms["mse"].item() + 0.1 * terms["decouple"].item())
+
+
+def test_reverse_scheduled_sampling_schedule():
+    cfg = PredRNNConfig()  # 25k .. 50k, alpha 5k
+    assert sampling_probabilities(0, cfg) == (0.5, 0.5)
+    assert sampling_probabilities(24999, cfg) == (0.5, 0.5)
+    r, e = sampling_probabilities(30000, cfg)
+    assert r == pytest.approx(1 - 0.5 * math.exp(-1)) and e == pytest.approx(0.4)
+    r, e = sampling_probabilities(37500, cfg)
+    assert r == pytest.approx(1 - 0.5 * math.exp(-2.5)) and e == pytest.approx(0.25)
+    assert sampling_probabilities(50000, cfg) == (1.0, 0.0) == sampling_probabilities(10 ** 6, cfg)
+    short = PredRNNConfig(rss_start=10, rss_end=20, rss_alpha=2.0)
+    assert sampling_probabilities(12, short) == pytest.approx((1 - 0.5 * math.exp(-1), 0.4))
+    # The mixing follows the probability, sample by sample.
+    torch.manual_seed(0)
+    mixed = PredRNN._mix(torch.ones(4000, 1, 1, 1), torch.zeros(4000, 1, 1, 1), 0.25)
+    assert abs(mixed.mean().item() - 0.25) < 0.03
+
+
+def nan_futures(batch: dict) -> dict:
+    return {k: (torch.full_like(v, float("nan")) if k in FUTURE_KEYS else v) for k, v in batch.items()}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_evaluation_never_reads_the_future(name):
+    torch.manual_seed(0)
+    model = MODELS[name]()
+    batch = nan_futures(moving_block_batch())
+    model.eval()
+    with torch.no_grad():
+        for step in (None, 0):
+            out = model(batch, step=step)
+            assert all(torch.isfinite(out[k]).all() for k in ("veh", "ogm", "frames"))
+    if name.startswith("predrnn"):
+        model.train()
+        with torch.no_grad():
+            late = model(batch, step=50000)  # end of the schedule: futures predicted, never read
+            assert torch.isfinite(late["frames"]).all()
+            early = model(batch, step=0)  # eta = 0.5 over 2 samples x 4 future inputs: truth is read
+            assert not torch.isfinite(early["frames"]).all()
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_overfits_one_tiny_batch(name):
+    torch.manual_seed(0)
+    model = MODELS[name]()
+    batch = moving_block_batch(B=1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    start, first, last = time.perf_counter(), None, None
+    for it in range(600):  # about 360 (PredNet) and 230 (PredRNN) iterations are needed
+        terms = model.loss(model(batch, step=10 ** 6), batch)
+        opt.zero_grad()
+        terms["total"].backward()
+        opt.step()
+        first = terms["mse"].item() if first is None else first
+        last = terms["mse"].item()
+        if last < 0.1 * first:
+            break
+    assert last < 0.1 * first, f"{name}: mse {first:.4f} -> {last:.4f} after {it + 1} iterations"
+    assert time.perf_counter() - start < 20
+
+
+@pytest.mark.skipif(not DEMO_STORE.is_dir(), reason="runs/demo/store.zarr absent (make demo writes it)")
+def test_baselines_run_on_a_real_batch_and_feed_the_metrics():
+    from datasets.shards import ShardDataset
+
+    data = ShardDataset(str(DEMO_STORE), "val")
+    batch = {k: v.unsqueeze(0) for k, v in data[0].items() if k != "scene"}
+    models = {"prednet": build_prednet(PredNetConfig(layer_channels=(8, 8, 8))),
+              "predrnn6": build_predrnn(PredRNNConfig(hidden=8, layers=2, kernel=3), channels=6)}
+    for name, model in models.items():
+        model.eval()
+        with torch.no_grad():
+            out = model(batch)
+        assert out["veh"].shape == (1, 5, 240, 240) and out["ogm"].shape == (1, 5, 3, 240, 240), name
+        assert torch.isfinite(model.loss(out, batch)["total"]), name
+        acc = MetricAccumulator()
+        acc.update(out, batch)
+        metrics = acc.result()["metrics"]
+        assert metrics["veh/soft_iou"]["mean"] is not None and metrics["ogm/mse_unk"]["mean"] is not None, name
+        if name == "predrnn6":
+            assert out["flow"].shape == (1, 5, 2, 240, 240) and "flow/epe" in metrics
+
+
+def test_default_sizes_are_the_paper_era_ones():
+    assert 6.5e6 < n_parameters(build_prednet()) < 7.5e6  # Lotter et al.'s KITTI PredNet: 6.9 M
+    assert build_predrnn().config.hidden == 128 and build_predrnn().config.layers == 4
+    assert build_predrnn(channels=6).config.frame_channels == 6
+    with pytest.raises(ValueError, match="frame_channels"):
+        build_predrnn(channels=5)
+    with pytest.raises(ValueError, match="multiple of"):
+        build_predrnn(TINY_PREDRNN)({"inputs": torch.zeros(1, 3, 6, 15, 15)})
