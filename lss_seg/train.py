@@ -183,9 +183,9 @@ def train(cfg: LssConfig, train_ds: KeyframeDataset, val_ds: KeyframeDataset | N
         opt.step()
         step += 1
         losses.append(loss.item())
-        writer.add_scalar("train/loss", float(loss), step)
+        writer.add_scalar("train/loss", losses[-1], step)
         bar.update(1)
-        bar.set_postfix(loss=f"{float(loss):.4f}")
+        bar.set_postfix(loss=f"{losses[-1]:.4f}")
         if step % cfg.bev_image_every == 0 or step == cfg.steps:
             writer.add_image("train/bev_pred_truth_dogm", _bev_image(logits[0, 0].detach(), target[0, 0], batch.get("dogm", [None])[0]), step)
         if step % cfg.val_every == 0 or step == cfg.steps:

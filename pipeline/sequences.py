@@ -6,8 +6,10 @@ keyframes hit them exactly, Woven Planet's 5 Hz ones to 0.1 s). Every grid is br
 ego(t)'s frame and the 60 m crop (:mod:`pipeline.allocentric`); ground truth is rasterised in
 that frame directly (:mod:`pipeline.ground_truth`).
 
-The S channel (vehicle probability) is the ground-truth vehicle raster of each past frame until
-the LSS stage lands (issue 5); ``s_source`` in the store's config says so.
+The S channel (vehicle probability) of each past frame is the LSS output (``dogmflow infer-lss``:
+``lss_<k>.npz`` on its own BEV grid, resampled here into ego(t)'s sample grid) when the frames
+scene has it complete; otherwise, or when asked (``s_source="gt"``), the ground-truth vehicle
+raster. ``s_source`` in the store's config says which (:func:`pipeline.lss_stage.describe_s_source`).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
 from .allocentric import resample_probabilities, resample_vectors
 from .frames import ego_footprint, load_frames_scene, load_keyframe_grids
+from .lss_stage import load_lss_s, lss_scene_status
 from .ground_truth import backward_flow, correct_dogm, rasterise_agents
 
 PAST_S = (-1.0, -0.5, 0.0)
@@ -45,8 +48,20 @@ def windows(timestamps_us: list[int], tolerance_s: float = 0.1) -> list[list[int
     return out
 
 
-def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid", grid: GridSpec = SAMPLE_GRID) -> dict[str, np.ndarray]:
-    """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`."""
+def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid", grid: GridSpec = SAMPLE_GRID,
+                        s_source: str = "auto") -> dict[str, np.ndarray]:
+    """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`.
+
+    :param s_source: where the S channel comes from: ``"auto"`` (the LSS output when the scene
+        has it complete, else the ground-truth vehicle raster), ``"lss"`` (the LSS output; an
+        error without it) or ``"gt"`` (the raster).
+    """
+    if s_source not in ("auto", "lss", "gt"):
+        raise ValueError(f"s_source must be 'auto', 'lss' or 'gt', got {s_source!r}")
+    lss = lss_scene_status(frames_dir, scene) if s_source != "gt" else None
+    if s_source == "lss" and lss is None:
+        raise FileNotFoundError(f"{frames_dir}/{scene} has no complete LSS output (run dogmflow infer-lss)")
+    s_grid = GridSpec.from_dict(lss["grid"]) if lss else None
     doc = load_frames_scene(frames_dir, scene)
     keyframes = doc["keyframes"]
     dogm_cfg = DogmConfig.from_dict(doc["dogm_config"])
@@ -77,7 +92,11 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
             P = resample_probabilities(grids(k)["P"], t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
             if slot < N_PAST:
                 V = resample_vectors(grids(k)["V"], t_from_tau, dogm_grid, grid)
-                out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], gt.vehicle.astype(np.float32)])
+                if s_grid is not None:  # the LSS S of keyframe k, from its own grid into ego(t)'s crop
+                    S = resample_probabilities(load_lss_s(frames_dir, scene, k)[None], t_from_tau, s_grid, grid, fill=(0.0,))[0]
+                else:
+                    S = gt.vehicle.astype(np.float32)
+                out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], S])
                 if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
                     out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic])
                 continue
