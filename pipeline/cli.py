@@ -151,7 +151,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
         return 2
     first = next(iter(scenes.values()))
     create_store(args.out, dataset=first["dataset"], config={
-        "flow_mode": args.flow, "s_source": "ground-truth vehicle raster (ablation until the LSS stage lands)",
+        "flow_mode": args.flow, "s_source": __import__("pipeline.lss_stage", fromlist=["x"]).describe_s_source(args.frames, list(scenes)),
         "dogm_config": first["dogm_config"], "frames": os.path.abspath(args.frames)})
     root = zarr.open_group(args.out, mode="r")
     units, skipped = [], 0
