@@ -14,7 +14,14 @@ step tau with backward flow ``f_tau(p)`` (metres, (x, y), DESIGN.md: the occupan
 
 Acceleration and curvature need the previous step's flow, so they are defined for tau >= 2 only
 (tau = 1 would need the vehicle's flow at t, which no architecture predicts); they are undefined
-where the origin falls outside the grid. Curvature is only judged where both speeds exceed
+where the origin falls outside the grid and, given a ``mask`` of the moving cells, where the origin
+is not a moving cell at tau - 1: the same occupancy must be followed on both steps. Without that
+rule a cell at a footprint's rim whose origin rounds onto the background (flow 0) reads as a stop
+from full speed: on ``runs/demo/store.zarr`` (val) the ground-truth flow itself then showed 4.3 %
+"infeasible" accelerations, 82 % of them such rim cells. With it the ground truth scores 0.9 % (val)
+and 1.7 % (train) in acceleration, 0 % / 0.5 % in curvature: whole synthetic vehicles turning about
+40 degrees in 0.5 s at 7 m/s (about 10 m/s^2 lateral), so evaluate the ground truth's own flow as
+the reference row. Curvature is only judged where both speeds exceed
 ``curvature_min_speed`` because heading is noise at a crawl (a parking manoeuvre may turn on the spot).
 """
 from __future__ import annotations
@@ -63,10 +70,13 @@ def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) ->
     return picked.view_as(field) * inside.unsqueeze(1), inside
 
 
-def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits()) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
+               mask: torch.Tensor | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per-cell infeasibility flags and where each test is defined.
 
     :param flow: <torch.float: B, T, 2, H, W> predicted backward flow, metres.
+    :param mask: <torch.bool: B, T, H, W> the moving cells (optional): acceleration and curvature
+        are then judged only where the origin at tau - 1 is in the mask too.
     :return: name -> (<torch.bool: B, T, H, W> violates, <torch.bool: B, T, H, W> defined), for
         ``speed``, ``accel``, ``curvature`` and ``any`` (any defined test violated; defined wherever
         speed is, i.e. everywhere).
@@ -87,6 +97,11 @@ def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits()) 
     if T >= 2:
         now = flow[:, 1:].reshape(B * (T - 1), 2, H, W)
         prev, inside = follow_back(flow[:, :-1].reshape(B * (T - 1), 2, H, W), now, limits.resolution_m)
+        if mask is not None:
+            if mask.shape != (B, T, H, W):
+                raise ValueError(f"mask must be {(B, T, H, W)}, got {tuple(mask.shape)}")
+            origin_moving, _ = follow_back(mask[:, :-1].reshape(B * (T - 1), 1, H, W).to(flow.dtype), now, limits.resolution_m)
+            inside = inside & (origin_moving[:, 0] > 0.5)
         v_now, v_prev = -now / dt, -prev / dt
         accel = (v_now - v_prev).norm(dim=1) / dt
         accel_def[:, 1:] = inside.view(B, T - 1, H, W)

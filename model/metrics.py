@@ -31,6 +31,13 @@ of the present. On ``runs/demo/store.zarr`` (train) 98.3 % of the cells with non
 (83110 of 84559; 57 % of all vehicle cells); the rest are parked cars with annotation jitter.
 A vehicle first seen at tau has no flow at tau and counts as static there.
 
+**Kinematic feasibility** (:mod:`model.kinematics`) of the predicted flow is judged on two sets of
+cells: ``kinematic_gt``, the ground-truth dynamic vehicles (one denominator for every architecture,
+the cells whose flow the EPE scores), and ``kinematic_pred``, the cells the model itself calls a
+moving vehicle (``P^veh > 0.5`` and ``|flow| > 0.25 m``; needs ``veh``), where an infeasible vector
+is a claim the model makes. Acceleration and curvature follow a cell to its origin at tau - 1, which
+must be in the same set.
+
 **Empty ground truth / union**: where ``den_tau`` is 0 over everything accumulated, the value at
 tau is ``None`` (JSON ``null``), never 0 or 1; ``support`` gives every den and ``n_tau_undefined``
 counts the nulls. The horizon value ``mean`` is the mean of the defined per-tau values (the paper
@@ -121,7 +128,7 @@ class MetricAccumulator:
         self._add(f"{name}/recall_dyn", (b & gt_dyn).sum(dim=(0, 2, 3)), gt_dyn.sum(dim=(0, 2, 3)))
 
     def _kinematic(self, name: str, flow: torch.Tensor, mask: torch.Tensor) -> None:
-        for test, (bad, defined) in violations(flow, self.config.limits).items():
+        for test, (bad, defined) in violations(flow, self.config.limits, mask).items():
             judged = mask & defined
             self._add(f"{name}/{test}", (bad & judged).sum(dim=(0, 2, 3)), judged.sum(dim=(0, 2, 3)))
 

@@ -225,17 +225,24 @@ def test_kinematic_violations_by_hand():
 
 def test_kinematic_shares_over_ground_truth_dynamic_vehicles():
     batch = empty_batch(T=2, H=32, W=32)
-    for tau, r, c in ((0, 2, 2), (1, 4, 8), (1, 4, 20), (1, 0, 0)):
+    # tau=1: the speeder and the origins of the tau=2 cells; tau=2: accelerating, turning, parked.
+    for tau, r, c in ((0, 2, 2), (0, 16, 8), (0, 10, 20), (0, 0, 0), (1, 4, 8), (1, 4, 20), (1, 0, 0)):
         batch["fut_veh"][0, tau, r, c] = 1
         batch["fut_flow"][0, tau, 0, r, c] = -1.0
     acc = MetricAccumulator()
     acc.update({"flow": kinematic_flow()}, batch)
     m = acc.result()["metrics"]
-    assert m["kinematic_gt/speed"]["per_tau"] == pytest.approx([1.0, 0.0])
+    assert m["kinematic_gt/speed"]["per_tau"] == pytest.approx([0.25, 0.0])
     assert m["kinematic_gt/accel"]["per_tau"][0] is None  # tau=1 has no previous flow
     assert m["kinematic_gt/accel"]["per_tau"][1] == pytest.approx(1 / 3)
     assert m["kinematic_gt/curvature"]["per_tau"] == [None, pytest.approx(1.0)]
-    assert m["kinematic_gt/any"]["per_tau"] == pytest.approx([1.0, 2 / 3])
+    assert m["kinematic_gt/any"]["per_tau"] == pytest.approx([0.25, 2 / 3])
+    # Without the accelerating car's origin among the tau=1 vehicles, its step is not judged.
+    batch["fut_veh"][0, 0, 16, 8] = 0
+    acc = MetricAccumulator()
+    acc.update({"flow": kinematic_flow()}, batch)
+    m = acc.result()["metrics"]
+    assert m["kinematic_gt/accel"]["per_tau"][1] == pytest.approx(0.0) and m["kinematic_gt/accel"]["support"] == [0.0, 2.0]
 
 
 def test_diversity_by_hand():

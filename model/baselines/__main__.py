@@ -13,7 +13,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--time", action="store_true", help="time one eval forward at batch 1 on 240 x 240")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     models = {"prednet (4 ch)": build_prednet(), "predrnn (4 ch)": build_predrnn(channels=4),
               "predrnn (6 ch)": build_predrnn(channels=6)}
     batch = {"inputs": torch.rand(1, 3, 6, 240, 240, device=args.device)}
