@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from .data import ImageCache, KeyframeRecord, camera_inputs, load_bev_grids, to_model_args
-from .model import N_DOGM, LiftSplatShoot
+from .model import LiftSplatShoot
 
 
 @torch.no_grad()
@@ -25,5 +25,3 @@ def predict_keyframe(model: LiftSplatShoot, record: KeyframeRecord, cache: Image
         raise FloatingPointError(f"scene {record.scene}, keyframe {record.index}: non-finite S")
     return s
 
-
-__all__ = ["predict_keyframe", "N_DOGM"]
