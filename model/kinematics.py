@@ -51,6 +51,12 @@ class KinematicLimits:
         return asdict(self)
 
 
+def planar_norm(v: torch.Tensor, dim: int) -> torch.Tensor:
+    """Euclidean norm over a size-2 axis (``Tensor.norm`` over a middle axis is 10x slower on CPU)."""
+    a, b = v.unbind(dim)
+    return torch.hypot(a, b)
+
+
 def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) -> tuple[torch.Tensor, torch.Tensor]:
     """``field`` read at each cell's origin ``p + flow(p)`` (nearest cell), and where that is inside.
 
@@ -85,7 +91,7 @@ def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
         raise ValueError(f"flow must be <B, T, 2, H, W>, got {tuple(flow.shape)}")
     B, T, _, H, W = flow.shape
     dt = limits.dt_s
-    step = flow.norm(dim=2)  # metres travelled in one step
+    step = planar_norm(flow, 2)  # metres travelled in one step
     speed = step / dt
     everywhere = torch.ones_like(speed, dtype=torch.bool)
     speed_bad = speed > limits.max_speed_mps
@@ -103,14 +109,14 @@ def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
             origin_moving, _ = follow_back(mask[:, :-1].reshape(B * (T - 1), 1, H, W).to(flow.dtype), now, limits.resolution_m)
             inside = inside & (origin_moving[:, 0] > 0.5)
         v_now, v_prev = -now / dt, -prev / dt
-        accel = (v_now - v_prev).norm(dim=1) / dt
+        accel = planar_norm(v_now - v_prev, 1) / dt
         accel_def[:, 1:] = inside.view(B, T - 1, H, W)
         accel_bad[:, 1:] = (accel > limits.max_accel_mps2).view(B, T - 1, H, W) & accel_def[:, 1:]
         cross = v_prev[:, 0] * v_now[:, 1] - v_prev[:, 1] * v_now[:, 0]
         dot = (v_prev * v_now).sum(dim=1)
         turn = torch.atan2(cross, dot).abs()  # heading change over the step, radians
-        s_now = now.norm(dim=1)
-        fast = (s_now / dt > limits.curvature_min_speed_mps) & (prev.norm(dim=1) / dt > limits.curvature_min_speed_mps)
+        s_now = planar_norm(now, 1)
+        fast = (s_now / dt > limits.curvature_min_speed_mps) & (planar_norm(prev, 1) / dt > limits.curvature_min_speed_mps)
         curvature = turn / s_now.clamp_min(1e-9)
         curv_def[:, 1:] = (inside & fast).view(B, T - 1, H, W)
         curv_bad[:, 1:] = (curvature > limits.max_curvature_per_m).view(B, T - 1, H, W) & curv_def[:, 1:]

@@ -56,7 +56,7 @@ from typing import Mapping
 
 import torch
 
-from .kinematics import KinematicLimits, violations
+from .kinematics import KinematicLimits, planar_norm, violations
 
 PROB_KEYS = ("veh", "ogm", "w_veh", "w_dyn")
 OGM_NAMES = ("unk", "stat", "dyn")
@@ -80,7 +80,7 @@ def dynamic_vehicle_mask(batch: Mapping[str, torch.Tensor], dynamic_flow_m: floa
     :param batch: with ``fut_veh <B, T, H, W>`` and ``fut_flow <B, T, 2, H, W>`` (metres).
     :return: <torch.bool: B, T, H, W>.
     """
-    return (batch["fut_veh"] > 0.5) & (batch["fut_flow"].norm(dim=2) > dynamic_flow_m)
+    return (batch["fut_veh"] > 0.5) & (planar_norm(batch["fut_flow"], 2) > dynamic_flow_m)
 
 
 def _ratio(num: float, den: float) -> float | None:
@@ -150,7 +150,7 @@ class MetricAccumulator:
         self._keys = keys
         cfg = self.config
         gt = batch["fut_veh"] > 0.5
-        gt_dyn = gt & (batch["fut_flow"].norm(dim=2) > cfg.dynamic_flow_m)
+        gt_dyn = gt & (planar_norm(batch["fut_flow"], 2) > cfg.dynamic_flow_m)
         g = gt.to(batch["fut_flow"].dtype)
         red = (0, 2, 3)
 
@@ -166,11 +166,11 @@ class MetricAccumulator:
             if "veh" in keys:
                 self._binary("w_veh_p_veh", out["w_veh"] * out["veh"], gt, gt_dyn)
         if "flow" in keys:
-            epe = (out["flow"] - batch["fut_flow"]).norm(dim=2)
+            epe = planar_norm(out["flow"] - batch["fut_flow"], 2)
             self._add("flow/epe", (epe * gt_dyn).sum(dim=red), gt_dyn.sum(dim=red))
             self._kinematic("kinematic_gt", out["flow"], gt_dyn)
             if "veh" in keys:
-                moving = (out["veh"] > cfg.threshold) & (out["flow"].norm(dim=2) > cfg.dynamic_flow_m)
+                moving = (out["veh"] > cfg.threshold) & (planar_norm(out["flow"], 2) > cfg.dynamic_flow_m)
                 self._kinematic("kinematic_pred", out["flow"], moving)
         if "ogm" in keys:
             sq = (out["ogm"] - batch["fut_ogm"]) ** 2
