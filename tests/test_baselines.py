@@ -99,7 +99,10 @@ def test_evaluation_never_reads_the_future(name):
         for step in (None, 0):
             out = model(batch, step=step)
             assert all(torch.isfinite(out[k]).all() for k in ("veh", "ogm", "frames"))
-    if name.startswith("predrnn"):
+    if name == "prednet":  # no schedule: its futures are its own predictions in training too
+        model.train()
+        assert torch.isfinite(model(batch, step=0)["frames"]).all()
+    else:
         model.train()
         with torch.no_grad():
             late = model(batch, step=50000)  # end of the schedule: futures predicted, never read
