@@ -1,0 +1,136 @@
+"""Defaults of the forecasting network, its loss and its training: one source, a comment per setting.
+
+Every run saves the resolved :class:`ForecastConfig` as ``config.json`` next to its outputs and in
+each checkpoint; ``ForecastConfig.from_dict`` reads it back. The paper's values are the defaults
+(§IV, §V-B); the rows of its Table III ablation are :data:`ABLATIONS`, configs, not code changes.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    in_channels: int = 6  # X = [O_unk, O_stat, O_dyn, vx, vy, S] (paper eq. 2)
+    n_past: int = 3  # input frames t-1.0, t-0.5, t
+    n_future: int = 5  # T: futures t+0.5 .. t+2.5
+    encoder_channels: tuple[int, ...] = (32, 64, 96, 128)  # E_phi per scale 1, 1/2, 1/4, 1/8; the
+    #                          last is the temporal core's input (240 -> 30 x 30 cells of 2 m)
+    lstm_layers: int = 4  # "a block of four ConvLSTM units" (§IV-B.1)
+    hidden: int = 128  # "each containing 128 hidden channels"
+    latent_dim: int = 32  # z: diagonal Gaussians in 32 dimensions (§IV-B.2)
+    gru_layers: int = 3  # "three convolutional GRUs and residual convolutional units" per step
+    head_channels: tuple[int, ...] = (64, 32, 16)  # decoder width at 1/4, 1/2, 1/1 after each
+    #                          transposed convolution (30 -> 60 -> 120 -> 240)
+    future_encoder_channels: tuple[int, ...] = (16, 32, 64, 64)  # Q's encoder of Y_1:T (veh + flow)
+    # Which heads exist. A head that is off is not built, its loss is absent, and what depends on it
+    # (W^veh needs D^veh and P^flow; W^dyn needs D^dyn and P^flow) is not produced.
+    det_veh: bool = True  # D^veh at t
+    det_dyn: bool = True  # D^dyn at t
+    flow: bool = True  # P^flow per tau (the prediction head's 2 flow channels)
+    ogm: bool = True  # Z^ogm: [O_unk, O_stat, O_dyn] per tau, with skips from E_phi
+    velocity_unit_mps: float = 10.0  # inputs vx, vy are divided by this, so they sit near unit scale
+    occupancy_prior: float = 0.01  # initial P^veh and D: the share of occupied cells in a scene
+    flow_scale_m: float = 2.0  # the flow channels' pre-activation unit, metres: a 0.5 s step of a
+    #                          14 m/s car is 7 m, so outputs stay near unit scale
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    # The paper's lambdas (§V-B). lambda_flow is chosen by dataset when None: see resolve().
+    det: float = 0.25  # lambda_det, applied to both D^veh and D^dyn (eq. 3)
+    veh: float = 1.0  # lambda_veh (eq. 4)
+    flow: float | None = None  # lambda_flow: 10 for nuScenes, 50 for Woven Planet (eq. 5)
+    unk: float = 1.0  # lambda_unk (eq. 6)
+    stat: float = 1.0  # lambda_stat
+    dyn: float = 6.0  # lambda_dyn
+    warp_veh: float = 0.1  # lambda_W^veh (eq. 7); 0 switches the warped loss off
+    warp_dyn: float = 0.01  # lambda_W^dyn (eq. 8)
+    kl: float = 0.005  # lambda_kl
+    static_threshold: float = 0.5  # the flow mask's "true O_stat > 0.5" (eq. 5)
+    bce_eps: float = 1e-6  # clamp of the warped products W * P before their BCE (log 0)
+
+
+FLOW_WEIGHT_BY_DATASET = {"nuscenes": 10.0, "lyft": 50.0}  # §V-B: WP's occlusions want a higher weight
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 3e-4  # Adam learning rate (§V-B)
+    weight_decay: float = 3e-7  # Adam weight decay (§V-B)
+    epochs: int = 20  # passes over the training split (§V-B)
+    max_steps: int | None = None  # stop after this many optimizer steps (None: all epochs)
+    batch_size: int = 18  # per step, across all processes (§V-B: 18 on 8 V100s)
+    workers: int = 2  # DataLoader worker processes per training process
+    seed: int = 0  # seeds model init, data order and latent draws: same seed = same run on CPU
+    grad_clip: float = 5.0  # global gradient-norm clip (0: off): ConvLSTMs can spike early
+    bf16: bool = True  # bf16 autocast on CUDA (never on CPU, where it is slower and inexact)
+    log_every: int = 10  # steps between TensorBoard scalars
+    image_every: int = 200  # steps between TensorBoard image panels
+    checkpoint_every: int = 200  # steps between checkpoints (and one at the end of each epoch)
+    keep_checkpoints: int = 3  # newest checkpoints kept on disk
+    val_every_epoch: bool = True  # validation loss and metrics after each epoch
+    val_max_batches: int | None = None  # cap on validation batches (None: the whole split)
+
+
+@dataclass(frozen=True)
+class ForecastConfig:
+    arch: str = "dogmflow"  # dogmflow | prednet | predrnn (issue 7's baselines)
+    dataset: str = "nuscenes"  # chooses lambda_flow; read from the store's attributes by `train`
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    baseline: dict[str, Any] = field(default_factory=dict)  # the baseline's own settings
+
+    def resolve(self) -> "ForecastConfig":
+        """Fill what depends on the dataset (lambda_flow) so that the saved config is explicit."""
+        if self.loss.flow is not None:
+            return self
+        if self.dataset not in FLOW_WEIGHT_BY_DATASET:
+            raise ValueError(f"no default lambda_flow for dataset {self.dataset!r}; set loss.flow "
+                             f"(known: {sorted(FLOW_WEIGHT_BY_DATASET)})")
+        return replace(self, loss=replace(self.loss, flow=FLOW_WEIGHT_BY_DATASET[self.dataset]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ForecastConfig":
+        def build(kind, values):
+            known = {f.name for f in fields(kind)}
+            unknown = set(values) - known
+            if unknown:
+                raise ValueError(f"unknown {kind.__name__} settings {sorted(unknown)}")
+            return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+        top = dict(d)
+        return cls(arch=top.get("arch", "dogmflow"), dataset=top.get("dataset", "nuscenes"),
+                   network=build(NetworkConfig, top.get("network", {})), loss=build(LossConfig, top.get("loss", {})),
+                   train=build(TrainConfig, top.get("train", {})), baseline=dict(top.get("baseline", {})))
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "ForecastConfig":
+        """``{"train.lr": 1e-3, "network.ogm": False}`` -> a new config (the CLI's ``--set``)."""
+        d = self.to_dict()
+        for key, value in overrides.items():
+            section, _, name = key.rpartition(".")
+            target = d[section] if section else d
+            if section and section != "baseline" and name not in target:
+                raise ValueError(f"unknown setting {key!r}")
+            target[name] = value
+        return ForecastConfig.from_dict(d)
+
+
+#: The decoder configurations of the paper's Table III (rows top to bottom), as overrides.
+#: "warped grids loss" on = its lambda at the paper's value; off = 0 (the grids are still produced
+#: and evaluated whenever D and P^flow exist, as the table's row 5 reports W^veh recall).
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "P": {"network.det_veh": False, "network.det_dyn": False, "network.ogm": False,
+          "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
+    "P-ogm": {"network.det_veh": False, "network.det_dyn": False, "network.flow": False,
+              "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
+    "P-flow-ogm": {"network.det_veh": False, "network.det_dyn": False, "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
+    "Dveh-P-Wveh": {"network.det_dyn": False, "network.ogm": False, "loss.warp_dyn": 0.0},
+    "D-P-ogm": {"loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
+    "full": {},
+}

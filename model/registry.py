@@ -1,0 +1,33 @@
+"""One constructor for every architecture that ``dogmflow train --arch`` knows."""
+from __future__ import annotations
+
+import torch
+
+from .config import ForecastConfig
+
+ARCHS = ("dogmflow", "prednet", "predrnn")
+
+
+def build_model(cfg: ForecastConfig) -> torch.nn.Module:
+    """The forecaster of ``cfg.arch`` (the contract in :mod:`model`), freshly initialised."""
+    if cfg.arch == "dogmflow":
+        from .network import DogmFlowNet
+
+        return DogmFlowNet(cfg)
+    if cfg.arch == "prednet":
+        from .baselines.prednet import build_prednet
+
+        return build_prednet(cfg.baseline)
+    if cfg.arch == "predrnn":
+        from .baselines.predrnn import build_predrnn
+
+        return build_predrnn(cfg.baseline)
+    raise ValueError(f"unknown architecture {cfg.arch!r}; known: {', '.join(ARCHS)}")
+
+
+def count_parameters(model: torch.nn.Module) -> dict[str, int]:
+    """Trainable parameters per top-level module, and ``total``."""
+    rows = {name: sum(p.numel() for p in child.parameters() if p.requires_grad) for name, child in model.named_children()}
+    rows = {k: v for k, v in rows.items() if v}
+    rows["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return rows

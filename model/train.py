@@ -1,0 +1,210 @@
+"""Training (``dogmflow train``): Adam over the shards, checkpoints, TensorBoard, validation, DDP.
+
+One process on a CPU or GPU, or several under ``torchrun`` (DDP; the global batch is split over
+the processes). Run folder::
+
+    RUN/config.json        the resolved config      RUN/tb/            TensorBoard events
+    RUN/checkpoints/...    see model.checkpoint     RUN/metrics.jsonl  validation per epoch
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, replace
+
+import torch
+import torch.distributed as dist
+
+from datasets.shards import ShardDataset, open_store
+
+from .checkpoint import TrainerState, load_checkpoint, save_checkpoint, unwrap
+from .config import ForecastConfig
+from .data import EpochOrder, describe_batch, make_loader, to_device
+from .registry import build_model
+
+log = logging.getLogger("dogmflow.train")
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss term became NaN or inf; the message names the step, the terms and the samples."""
+
+
+@dataclass
+class TrainResult:
+    run_dir: str
+    steps: int
+    seconds: float
+    last_terms: dict
+    val_metrics: dict | None
+    checkpoint: str | None
+
+
+def dataset_of_store(store: str) -> str:
+    """'nuscenes' or 'lyft' from the store's attributes (the synthetic world is nuScenes-format)."""
+    name = str(open_store(store).attrs.get("dataset", "nuscenes")).lower()
+    return "lyft" if ("lyft" in name or "woven" in name) else "nuscenes"
+
+
+def _distributed() -> tuple[int, int, torch.device]:
+    """(rank, world, device); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    rank = dist.get_rank() if world > 1 else 0
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        return rank, world, torch.device("cuda", local)
+    return rank, world, torch.device("cpu")
+
+
+def _check_finite(terms: dict, state: TrainerState, batch: dict) -> None:
+    bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
+    if bad:
+        figures = ", ".join(f"{k}={float(v):.4g}" for k, v in terms.items())
+        raise NonFiniteLoss(f"non-finite loss ({', '.join(bad)}) at step {state.step}, epoch {state.epoch}, "
+                            f"batch {state.batch_in_epoch}: samples {describe_batch(batch)}; terms: {figures}. "
+                            "The last checkpoint is intact.")
+
+
+@torch.no_grad()
+def validate(model: torch.nn.Module, loader, device: torch.device, max_batches: int | None = None) -> dict:
+    """Mean loss terms (without KL: no posterior in evaluation) and the paper's metrics."""
+    from .metrics import MetricAccumulator
+
+    net = unwrap(model)
+    was_training = net.training
+    net.eval()
+    sums: dict[str, float] = {}
+    acc, n = MetricAccumulator(), 0
+    for k, batch in enumerate(loader):
+        if max_batches is not None and k >= max_batches:
+            break
+        batch = to_device(batch, device)
+        out = net(batch)
+        for name, value in net.loss(out, batch).items():
+            sums[name] = sums.get(name, 0.0) + float(value)
+        acc.update(out, batch)
+        n += 1
+    net.train(was_training)
+    return {"loss": {k: v / max(n, 1) for k, v in sums.items()}, "metrics": acc.result(), "batches": n}
+
+
+def _log_images(writer, net: torch.nn.Module, batch: dict, step: int) -> None:
+    import numpy as np
+
+    from .panels import prediction_rows
+
+    net.eval()
+    with torch.no_grad():
+        out = net({k: (v[:1] if torch.is_tensor(v) else v[:1]) for k, v in batch.items()})
+    net.train()
+    sample = {k: v[0].float().cpu().numpy() for k, v in batch.items() if torch.is_tensor(v)}
+    pred = {k: v[0].float().cpu().numpy() for k, v in out.items() if v.ndim >= 3}
+    writer.add_image("panel", np.vstack(prediction_rows(sample, pred)), step, dataformats="HWC")
+
+
+def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train ``cfg.arch`` on ``store``'s train split; validate on its val split after each epoch."""
+    from tqdm import tqdm
+
+    rank, world, device = _distributed()
+    if cfg.loss.flow is None:
+        cfg = replace(cfg, dataset=dataset_of_store(store))
+    cfg = cfg.resolve()
+    tc = cfg.train
+    if tc.batch_size % world:
+        raise ValueError(f"batch size {tc.batch_size} does not split over {world} processes")
+    per_rank = tc.batch_size // world
+    os.makedirs(run_dir, exist_ok=True)
+    if rank == 0:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump({**cfg.to_dict(), "store": os.path.abspath(store), "world_size": world}, f, indent=1)
+
+    torch.manual_seed(tc.seed)  # the same initial weights in every process
+    model = build_model(cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    state = TrainerState()
+    ckpt_root = os.path.join(run_dir, "checkpoints")
+    if resume and os.path.isfile(os.path.join(ckpt_root, "latest")):
+        state = load_checkpoint(ckpt_root, model, optimizer)
+        log.info("resumed from step %d (epoch %d, batch %d)", state.step, state.epoch, state.batch_in_epoch)
+    if world > 1:  # each process draws its own latents (exact resume is promised for one process)
+        torch.manual_seed(tc.seed * 1000 + rank + state.step)
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    train_set = ShardDataset(store, "train")
+    val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
+    per_epoch = math.ceil(len(EpochOrder(len(train_set), tc.seed, 0, per_rank, rank, world)) / per_rank)
+    total = min(tc.max_steps or tc.epochs * per_epoch, tc.epochs * per_epoch)
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    use_bf16 = device.type == "cuda" and tc.bf16
+    start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
+    bar = tqdm(total=total, initial=state.step, desc=f"train {cfg.arch}", unit="step", disable=not progress or rank != 0)
+    model.train()
+    while state.step < total and state.epoch < tc.epochs:
+        sampler = EpochOrder(len(train_set), tc.seed, state.epoch, per_rank, rank, world, state.batch_in_epoch)
+        for batch in make_loader(train_set, per_rank, tc.workers, sampler, seed=tc.seed + state.epoch):
+            batch = to_device(batch, device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+                out = model(batch, step=state.step)
+            terms = unwrap(model).loss(out, batch)  # float32, outside autocast
+            _check_finite(terms, state, batch)
+            optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            if tc.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            optimizer.step()
+            state.step += 1
+            state.batch_in_epoch += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(terms['total']):.4f}")
+            if writer is not None and state.step % tc.log_every == 0:
+                for name, value in terms.items():
+                    writer.add_scalar(f"loss/{name}", float(value), state.step)
+            if writer is not None and tc.image_every and state.step % tc.image_every == 0:
+                _log_images(writer, unwrap(model), batch, state.step)
+            if rank == 0 and tc.checkpoint_every and state.step % tc.checkpoint_every == 0 and state.step < total:
+                last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
+            if state.step >= total:
+                break
+        if state.step >= total and state.batch_in_epoch < per_epoch:
+            break  # stopped mid-epoch by max_steps: the checkpoint below resumes inside it
+        state.epoch, state.batch_in_epoch = state.epoch + 1, 0
+        if val_set is not None and rank == 0:
+            val = validate(model, make_loader(val_set, per_rank, tc.workers), device, tc.val_max_batches)
+            state.metrics = val
+            with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
+                f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
+            for name, value in val["loss"].items():
+                writer.add_scalar(f"val_loss/{name}", value, state.step)
+            for name, value in _flat_numbers(val["metrics"]).items():
+                writer.add_scalar(f"val/{name}", value, state.step)
+        if rank == 0:
+            last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
+        if world > 1:
+            dist.barrier()
+    if rank == 0 and (last_ckpt is None or not last_ckpt.endswith(f"{state.step:08d}")):
+        last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
+    bar.close()
+    if writer is not None:
+        writer.close()
+    return TrainResult(run_dir, state.step, time.perf_counter() - start, {k: float(v) for k, v in terms.items()}, val, last_ckpt)
+
+
+def _flat_numbers(tree: dict, prefix: str = "") -> dict[str, float]:
+    """Nested metric dicts -> {"a/b/c": value} for the finite numbers in them."""
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flat_numbers(value, name + "/"))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            flat[name] = float(value)
+    return flat
