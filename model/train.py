@@ -164,7 +164,7 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
             state.step += 1
             state.batch_in_epoch += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{float(terms['total']):.4f}")
+            bar.set_postfix(loss=f"{terms['total'].item():.4f}")
             if writer is not None and state.step % tc.log_every == 0:
                 for name, value in terms.items():
                     writer.add_scalar(f"loss/{name}", float(value), state.step)

@@ -334,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--small", action="store_true", help="a light world (6 s scenes, fewer rays), for tests")
     p.set_defaults(func=cmd_demo)
     __import__("pipeline.lss_stage", fromlist=["add_lss_commands"]).add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
+    from pipeline.model_cli import add_model_commands
+
+    add_model_commands(sub)  # train, predict, model-summary (model_cli.py)
     return parser
 
 

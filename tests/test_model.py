@@ -210,8 +210,8 @@ def test_a_small_batch_is_overfitted():
         opt.zero_grad()
         terms["total"].backward()
         opt.step()
-        losses.append(float(terms["total"]))
-        vehicle.append(float(terms["veh"]))
+        losses.append(terms["total"].item())
+        vehicle.append(terms["veh"].item())
     assert losses[-1] < 0.1 * losses[0], (losses[0], losses[-1])
     assert vehicle[-1] < 0.1 * vehicle[0], (vehicle[0], vehicle[-1])  # P^veh itself learnt the car
 
@@ -277,3 +277,29 @@ def test_a_non_finite_loss_stops_the_run_and_names_the_batch(forecast_store, tmp
     cfg = tiny_config(batch_size=2, epochs=1, val_every_epoch=False)
     with pytest.raises(train_module.NonFiniteLoss, match=r"step 0.*scene-a#\d"):
         train_module.train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
+
+
+def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
+    """The CLI end to end on a tiny network: train 2 steps, a panel and its GIF, the summary."""
+    import cv2
+
+    from pipeline.cli import main
+
+    run = str(tmp_path / "run")
+    tiny = ["--set", "network.encoder_channels=[8,8,8,16]", "--set", "network.hidden=16", "--set", "network.lstm_layers=1",
+            "--set", "network.gru_layers=1", "--set", "network.head_channels=[8,8,8]", "--set", "network.latent_dim=4",
+            "--set", "network.future_encoder_channels=[4,4,8,8]"]
+    assert main(["train", "--store", forecast_store, "--out", run, "--epochs", "1", "--batch-size", "2", "--workers", "0",
+                 "--no-progress"] + tiny) == 0
+    assert "trained dogmflow for 2 steps" in capsys.readouterr().out
+    out = str(tmp_path / "pred")
+    assert main(["predict", run, "--store", forecast_store, "--out", out, "--scene", "scene-b", "--samples", "2"]) == 0
+    with np.load(os.path.join(out, "scene-b_001.npz")) as z:
+        assert z["veh"].shape == (5, 240, 240) and z["flow"].shape == (5, 2, 240, 240) and z["w_dyn"].shape == (5, 240, 240)
+    panel = cv2.imread(os.path.join(out, "scene-b_001.png"))
+    assert panel is not None and panel.shape[0] > 9 * 240 and panel.shape[1] > 8 * 240
+    assert os.path.getsize(os.path.join(out, "scene-b_001.gif")) > 0
+    with np.load(os.path.join(out, "scene-b_001_samples2.npz")) as z:
+        assert z["veh"].shape == (2, 5, 240, 240)
+    assert main(["model-summary", "--checkpoint", run]) == 0
+    assert "total" in capsys.readouterr().out

@@ -1,0 +1,128 @@
+"""Benchmark of the forecasting network: size, forward latency, training throughput, memory.
+
+Figures (the last line is one JSON object):
+
+- ``params``: trainable parameters (paper: 9.4 M);
+- ``forward_ms_b1``: median forward pass at batch 1 on 240 x 240 (eval, mean of P, warps
+  included); the goal is <= 400 ms on this CPU and <= 10 ms on an H100 (paper: 35 ms on a V100);
+- ``train_samples_per_s``: samples per second of full training steps (forward with the
+  posterior, all loss terms, backward, Adam) at batch 2 on CPU, 18 on a GPU (goal >= 60 there);
+- ``peak_rss_mb`` (process), ``peak_gpu_mb`` (GPU only), ``device``;
+- per-stage forward times (encoder + ConvLSTMs, sGRU rollout, heads + warps) to see where it goes.
+
+On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torch.compile`` and
+``--channels-last`` switches the memory format, so that each can be reported against the plain run.
+
+Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch  # noqa: E402
+
+from model.config import ForecastConfig  # noqa: E402
+from model.network import DogmFlowNet  # noqa: E402
+from model.registry import count_parameters  # noqa: E402
+
+
+def random_batch(B: int, device: torch.device) -> dict:
+    g = torch.Generator().manual_seed(0)
+    P = torch.rand(B, 3, 4, 240, 240, generator=g)
+    P = P / P.sum(2, keepdim=True)
+    fut = (torch.rand(B, 5, 240, 240, generator=g) > 0.98).float()
+    ogm = torch.rand(B, 5, 4, 240, 240, generator=g)
+    batch = {"inputs": torch.cat([P[:, :, [3, 1, 2]], torch.randn(B, 3, 2, 240, 240, generator=g), torch.rand(B, 3, 1, 240, 240, generator=g)], 2),
+             "det": (torch.rand(B, 2, 240, 240, generator=g) > 0.98).float(), "fut_veh": fut,
+             "fut_flow": torch.randn(B, 5, 2, 240, 240, generator=g) * fut[:, :, None],
+             "fut_ogm": (ogm / ogm.sum(2, keepdim=True))[:, :, :3]}
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def timed(fn, reps: int, device: torch.device) -> list[float]:
+    out = []
+    for _ in range(reps):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        out.append(time.perf_counter() - start)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (about a minute on 2 CPU cores)")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the model")
+    ap.add_argument("--channels-last", action="store_true", help="channels-last memory format")
+    args = ap.parse_args()
+    device = torch.device(args.device)
+    gpu = device.type == "cuda"
+    reps, warm = (3, 1) if args.quick else (10, 2)
+    torch.manual_seed(0)
+    net = DogmFlowNet(ForecastConfig()).to(device)
+    params = count_parameters(net)["total"]
+    if args.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+    model = torch.compile(net) if args.compile else net
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=gpu)
+
+    figures: dict = {"params": params, "device": torch.cuda.get_device_name(device) if gpu else f"cpu ({torch.get_num_threads()} threads)",
+                     "compile": args.compile, "channels_last": args.channels_last}
+    b1 = random_batch(1, device)
+    net.eval()
+    with torch.inference_mode(), autocast:
+        for _ in range(warm):
+            model(b1)
+        figures["forward_ms_b1"] = round(1e3 * statistics.median(timed(lambda: model(b1), reps, device)), 1)
+        # where the time goes (eager, not compiled)
+        h, skips = net.encode_past(b1["inputs"])
+        z = net.present(h)[0]
+        fut = net.rollout(h, z)
+        stages = {"encode_ms": lambda: net.encode_past(b1["inputs"]), "rollout_ms": lambda: net.rollout(h, z),
+                  "heads_warps_ms": lambda: net.decode(fut, skips)}
+        for name, fn in stages.items():
+            figures[name] = round(1e3 * statistics.median(timed(fn, reps, device)), 1)
+
+    B = 18 if gpu else 2
+    batch = random_batch(B, device)
+    net.train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-4, weight_decay=3e-7)
+
+    def step() -> None:
+        with autocast:
+            out = model(batch)
+        terms = net.loss(out, batch)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        optimizer.step()
+
+    for _ in range(warm):
+        step()
+    if gpu:
+        torch.cuda.reset_peak_memory_stats(device)
+    step_s = statistics.median(timed(step, reps, device))
+    figures["train_batch"] = B
+    figures["train_step_s"] = round(step_s, 3)
+    figures["train_samples_per_s"] = round(B / step_s, 2)
+    if gpu:
+        figures["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
+    figures["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    for key, value in figures.items():
+        print(f"{key:>22}: {value}")
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
