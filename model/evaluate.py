@@ -1,0 +1,288 @@
+"""``dogmflow evaluate``: the paper's Tables I and II (and more) for trained checkpoints.
+
+Every checkpoint, a persistence reference and the ground truth's own flow are scored in one pass
+over a split with :class:`model.metrics.MetricAccumulator`; horizon figures are each metric's
+``mean`` (the mean of its defined per-tau values, as the paper averages over 2.5 s). Output::
+
+    OUT/metrics.json   everything: per network the accumulator's result (per tau, support),
+                       its checkpoint and config; the store, split and tau in seconds
+    OUT/tables.md      Table I, Table II, "beyond the paper" and per-tau tables
+    OUT/table_1.csv    Table I  (MSE columns x 1e-2, as printed)
+    OUT/table_2.csv    Table II
+
+References (``kind: "reference"`` in metrics.json):
+
+* **Persistence**: the present repeated, from the inputs alone: ``veh_tau = S_t``,
+  ``ogm_tau = O_t`` (the input DOGM at t), ``flow_tau = 0``; the score any forecaster must beat.
+* **Ground truth**: the true vehicles and flow scored as a prediction; only its kinematic
+  infeasibility is shown (how often real, annotated motion breaks the limits).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import dataclass, field
+
+import torch
+
+from .checkpoint import load_config, resolve_checkpoint
+from .config import ForecastConfig
+from .metrics import MetricAccumulator, MetricConfig
+
+PERSISTENCE = "Persistence (reference)"
+GROUND_TRUTH = "Ground truth (reference)"
+DASH = "–"
+
+
+# -- tables ---------------------------------------------------------------------------------------
+@dataclass
+class Table:
+    """A table of rows ``(label, cells)``; a cell is a float, ``None`` (printed ``–``) or text."""
+
+    title: str
+    columns: list[str]  # header, the row label's column first
+    rows: list[tuple[str, list]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    digits: int = 3
+
+    def _text(self, v) -> str:
+        if v is None:
+            return DASH
+        return f"{v:.{self.digits}f}" if isinstance(v, float) else str(v)
+
+    def markdown(self) -> str:
+        lines = [f"### {self.title}", "", "| " + " | ".join(self.columns) + " |",
+                 "|" + "|".join(["---"] + [":---:"] * (len(self.columns) - 1)) + "|"]
+        lines += ["| " + " | ".join([label] + [self._text(v) for v in cells]) + " |" for label, cells in self.rows]
+        if self.notes:
+            lines += [""] + [f"*{n}*  " for n in self.notes]
+        return "\n".join(lines) + "\n"
+
+    def write_csv(self, path: str) -> None:
+        """Full-precision numbers; a null is an empty field."""
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(self.columns)
+            for label, cells in self.rows:
+                w.writerow([label] + ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in cells])
+
+
+def metric(result: dict, name: str, scale: float = 1.0, which: str = "mean") -> float | None:
+    """The horizon figure (``mean``) of metric ``name`` in an accumulator result, or None."""
+    entry = result["metrics"].get(name)
+    if entry is None or entry[which] is None:
+        return None
+    return float(entry[which]) * scale
+
+
+def _null_note(table: Table, undefined: list[str]) -> None:
+    text = f"{DASH}: not predicted by that network"
+    if undefined:
+        text += ("; or undefined because the split has no ground-truth cells of that kind (support 0 at every "
+                 f"tau; see metrics.json): {', '.join(sorted(set(undefined)))}")
+    table.notes.append(text + ".")
+
+
+def _cells(result: dict, names: list[tuple[str, float]], undefined: list[str]) -> list:
+    cells = []
+    for name, scale in names:
+        v = metric(result, name, scale)
+        if v is None and name in result["metrics"]:
+            undefined.append(name)
+        cells.append(v)
+    return cells
+
+
+TABLE_1 = [("veh/soft_iou", 1.0), ("veh/soft_recall", 1.0), ("veh/soft_recall_dyn", 1.0), ("flow/epe", 1.0),
+           ("ogm/mse_unk", 100.0), ("ogm/mse_dyn", 100.0), ("ogm/mse_stat", 100.0)]
+BINARY = ["iou", "recall", "recall_dyn"]
+VEHICLE_GRIDS = [("veh", "P^veh"), ("w_veh_p_veh", "W^veh·P^veh"), ("w_veh", "W^veh")]
+BEYOND = [("ped_dyn/recall_o_dyn", 1.0), ("ped_dyn/recall_w_dyn", 1.0), ("cyc_dyn/recall_o_dyn", 1.0),
+          ("cyc_dyn/recall_w_dyn", 1.0), ("kinematic_pred/any", 1.0), ("kinematic_gt/any", 1.0),
+          ("diversity/veh_1_minus_iou", 1.0), ("diversity/veh_std_occupied", 1.0)]
+PER_TAU = ["veh/soft_iou", "veh/soft_recall", "veh/soft_recall_dyn", "veh/recall", "w_veh/recall", "w_veh/recall_dyn",
+           "flow/epe", "ogm/mse_unk", "ogm/mse_dyn", "ogm/mse_stat", "ped_dyn/recall_o_dyn", "ped_dyn/recall_w_dyn"]
+
+
+def table_1(networks: dict) -> Table:
+    """Table I: vehicles (soft), dynamic vehicles, EPE (m) and DOGM MSE x 1e-2, horizon means."""
+    t = Table("Table I: vehicle, flow and DOGM prediction (mean over the horizon)",
+              ["Network", "soft-IoU ↑", "soft-recall ↑", "soft-recall dynamic ↑", "EPE (m) ↓",
+               "MSE unknown ×1e-2 ↓", "MSE dynamic ×1e-2 ↓", "MSE static ×1e-2 ↓"])
+    undefined: list[str] = []
+    for label, net in networks.items():
+        if net["kind"] == "network" or label == PERSISTENCE:
+            t.rows.append((label, _cells(net["result"], TABLE_1, undefined)))
+    _null_note(t, undefined)
+    return t
+
+
+def table_2(networks: dict) -> Table:
+    """Table II: binary IoU / recall / recall-dynamic (p > 0.5); Ours: P^veh, W^veh P^veh, W^veh."""
+    t = Table("Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)",
+              ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"])
+    undefined: list[str] = []
+    for label, net in networks.items():
+        if not (net["kind"] == "network" or label == PERSISTENCE):
+            continue
+        grids = [(k, name) for k, name in VEHICLE_GRIDS if f"{k}/iou" in net["result"]["metrics"]]
+        for key, name in grids:
+            row = f"{label} {name}" if net.get("arch") == "dogmflow" else label
+            t.rows.append((row, _cells(net["result"], [(f"{key}/{m}", 1.0) for m in BINARY], undefined)))
+    _null_note(t, undefined)
+    return t
+
+
+def table_beyond(networks: dict) -> Table:
+    """Agent-agnostic recall, kinematic infeasibility and diversity (not in the paper's tables)."""
+    t = Table("Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity",
+              ["Network", "Ped R-dyn O^dyn ↑", "Ped R-dyn W^dyn ↑", "Cyc R-dyn O^dyn ↑", "Cyc R-dyn W^dyn ↑",
+               "infeasible flow, predicted moving cells ↓", "infeasible flow, true dynamic cells ↓",
+               "diversity 1-IoU (K samples)", "diversity std (occupied)"])
+    undefined: list[str] = []
+    for label, net in networks.items():
+        t.rows.append((label, _cells(net["result"], BEYOND, undefined)))
+    _null_note(t, undefined)
+    t.notes.append("Infeasible: share of cells whose implied speed, acceleration or curvature exceeds the vehicle "
+                   "limits (model.kinematics); the ground-truth row scores the annotated flow itself. Diversity: over "
+                   "K draws of z (evaluate --samples K), pairwise 1 - IoU of P^veh > 0.5 and the per-cell std.")
+    return t
+
+
+def table_per_tau(networks: dict, tau_s: list[float]) -> Table:
+    """The main metrics at each future step (MSE x 1e-2)."""
+    t = Table("Per future step tau (MSE ×1e-2)", ["Network", "metric"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"])
+    for label, net in networks.items():
+        if net["kind"] != "network" and label != PERSISTENCE:
+            continue
+        for name in PER_TAU:
+            entry = net["result"]["metrics"].get(name)
+            if entry is None:
+                continue
+            scale = 100.0 if name.startswith("ogm/") else 1.0
+            values = [None if v is None else v * scale for v in entry["per_tau"]]
+            t.rows.append((label, [name] + values + [metric(net["result"], name, scale)]))
+    t.notes.append(f"{DASH}: no ground-truth cells of that kind at that tau (support 0).")
+    return t
+
+
+def all_tables(report: dict) -> dict[str, Table]:
+    nets = report["networks"]
+    return {"table_1": table_1(nets), "table_2": table_2(nets), "beyond": table_beyond(nets),
+            "per_tau": table_per_tau(nets, report["tau_s"])}
+
+
+# -- networks and references ----------------------------------------------------------------------
+def network_label(cfg: ForecastConfig) -> str:
+    """The paper's name of a configuration: "PredNet (4 ch)", "PredRNN (6 ch)", "Ours"."""
+    if cfg.arch == "dogmflow":
+        return "Ours"
+    names = {"prednet": "PredNet", "predrnn": "PredRNN"}
+    if cfg.arch not in names:
+        raise ValueError(f"unknown architecture {cfg.arch!r}")
+    return f"{names[cfg.arch]} ({int(cfg.baseline.get('frame_channels', 4))} ch)"
+
+
+def _unique_labels(checkpoints: list[str], cfgs: list[ForecastConfig]) -> list[str]:
+    """Paper labels; a label two checkpoints share gets the run folder (then the step) appended."""
+    labels = [network_label(c) for c in cfgs]
+    folders = [resolve_checkpoint(c) for c in checkpoints]
+    runs = [os.path.basename(os.path.dirname(os.path.dirname(f))) or os.path.basename(f) for f in folders]
+    out = [f"{lab} ({run})" if labels.count(lab) > 1 else lab for lab, run in zip(labels, runs)]
+    return [f"{lab} {os.path.basename(f)}" if out.count(lab) > 1 else lab for lab, f in zip(out, folders)]
+
+
+def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
+    """The present repeated: ``veh <B, T, H, W>`` = S at t, ``ogm <B, T, 3, H, W>`` = input O at t,
+    ``flow <B, T, 2, H, W>`` = 0 (metres), from ``inputs <B, 3, 6, H, W>`` alone."""
+    x = batch["inputs"][:, -1]
+    B, _, H, W = x.shape
+    return {"veh": x[:, 5:6].expand(B, n_future, H, W).clamp(0, 1),
+            "ogm": x[:, None, :3].expand(B, n_future, 3, H, W).clamp(0, 1),
+            "flow": torch.zeros(B, n_future, 2, H, W, dtype=x.dtype, device=x.device)}
+
+
+@torch.no_grad()
+def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val", batch_size: int = 2,
+             samples: int = 0, max_batches: int | None = None, persistence: bool = True, progress: bool = True,
+             workers: int = 0, device: str | None = None, seed: int = 0) -> dict:
+    """Score ``checkpoints`` (run or checkpoint folders) on ``store``'s ``split``; write the report.
+
+    :param samples: K >= 2: also draw K futures per batch from the present distribution (Ours only)
+        and score their diversity; 0: none.
+    :param max_batches: stop after this many batches (None: the whole split).
+    :param persistence: add the persistence and ground-truth references.
+    :return: the content of ``metrics.json``, plus ``files`` (the paths written).
+    """
+    from tqdm import tqdm
+
+    from datasets.shards import ShardDataset
+
+    from .data import make_loader, to_device
+    from .predict import load_forecaster
+
+    if not checkpoints and not persistence:
+        raise ValueError("nothing to evaluate: no checkpoints and no persistence reference")
+    if samples == 1 or samples < 0:
+        raise ValueError(f"--samples must be 0 or at least 2 (diversity compares draws), got {samples}")
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    cfgs = [load_config(c) for c in checkpoints]
+    models = [load_forecaster(c, device) for c in checkpoints]
+    labels = _unique_labels(checkpoints, cfgs)
+    data = ShardDataset(store, split)
+    if len(data) == 0:
+        raise ValueError(f"split {split!r} of {store} has no samples")
+    n_future = int(data[0]["fut_veh"].shape[0])
+    accs = {lab: MetricAccumulator(MetricConfig()) for lab in labels}
+    if persistence:
+        accs[PERSISTENCE], accs[GROUND_TRUTH] = MetricAccumulator(MetricConfig()), MetricAccumulator(MetricConfig())
+    torch.manual_seed(seed)  # the latent draws of --samples
+    loader = make_loader(data, batch_size, workers)
+    total = len(loader) if max_batches is None else min(len(loader), max_batches)
+    for k, batch in enumerate(tqdm(loader, total=total, desc=f"evaluate {split}", unit="batch", disable=not progress)):
+        if k >= total:
+            break
+        batch = to_device(batch, device)
+        for lab, model in zip(labels, models):
+            accs[lab].update(model(batch), batch)
+            if samples >= 2 and getattr(model, "arch", "") == "dogmflow":
+                accs[lab].update_diversity([model(batch, sample=True) for _ in range(samples)], "veh")
+        if persistence:
+            accs[PERSISTENCE].update(persistence_forecast(batch, n_future), batch)
+            accs[GROUND_TRUTH].update({"veh": batch["fut_veh"], "flow": batch["fut_flow"]}, batch)
+
+    networks: dict[str, dict] = {}
+    for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
+        networks[lab] = {"kind": "network", "arch": cfg.arch, "checkpoint": os.path.abspath(resolve_checkpoint(ckpt)),
+                         "config": cfg.to_dict(), "result": accs[lab].result()}
+    if persistence:
+        networks[PERSISTENCE] = {"kind": "reference", "arch": "persistence", "result": accs[PERSISTENCE].result(),
+                                 "description": "veh = S at t, ogm = input O at t, flow = 0, for every tau"}
+        networks[GROUND_TRUTH] = {"kind": "reference", "arch": "ground_truth", "result": accs[GROUND_TRUTH].result(),
+                                  "description": "the true vehicles and flow scored as a prediction"}
+    first = next(iter(networks.values()))["result"]
+    report = {"store": os.path.abspath(store), "split": split, "checkpoints": [os.path.abspath(c) for c in checkpoints],
+              "batches": total, "samples": samples, "n_samples": first["n_samples"], "tau_s": first["tau_s"],
+              "metric_config": first["config"], "networks": networks}
+    report["files"] = write_report(report, out_dir)
+    return report
+
+
+def write_report(report: dict, out_dir: str) -> dict[str, str]:
+    """``metrics.json``, ``tables.md``, ``table_1.csv`` and ``table_2.csv`` in ``out_dir``."""
+    os.makedirs(out_dir, exist_ok=True)
+    files = {"metrics": os.path.join(out_dir, "metrics.json"), "tables": os.path.join(out_dir, "tables.md"),
+             "table_1": os.path.join(out_dir, "table_1.csv"), "table_2": os.path.join(out_dir, "table_2.csv")}
+    with open(files["metrics"], "w") as f:
+        json.dump({k: v for k, v in report.items() if k != "files"}, f, indent=1)
+    tables = all_tables(report)
+    head = (f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
+            "Horizon figures are the mean of the per-tau values over t+0.5 .. t+2.5 s.\n\n")
+    with open(files["tables"], "w") as f:
+        f.write(head + "\n".join(t.markdown() for t in tables.values()))
+    tables["table_1"].write_csv(files["table_1"])
+    tables["table_2"].write_csv(files["table_2"])
+    return files
