@@ -134,7 +134,9 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
         log.info("resumed from step %d (epoch %d, batch %d)", state.step, state.epoch, state.batch_in_epoch)
     if world > 1:  # each process draws its own latents (exact resume is promised for one process)
         torch.manual_seed(tc.seed * 1000 + rank + state.step)
-        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        # the baselines leave some parameters unused on some steps (PredRNN's scheduled sampling)
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                                          find_unused_parameters=cfg.arch != "dogmflow")
     train_set = ShardDataset(store, "train")
     val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
     per_epoch = math.ceil(len(EpochOrder(len(train_set), tc.seed, 0, per_rank, rank, world)) / per_rank)
@@ -195,6 +197,9 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
     bar.close()
     if writer is not None:
         writer.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
     return TrainResult(run_dir, state.step, time.perf_counter() - start, {k: float(v) for k, v in terms.items()}, val, last_ckpt)
 
 

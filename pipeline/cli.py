@@ -142,6 +142,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
 
     from pipeline.runner import run_units
     from pipeline.sequences import windows
+    from pipeline.lss_stage import describe_s_source
     from pipeline.shards import create_store, verify_store
     from pipeline.stages import frames_scenes, shards_job
 
@@ -151,7 +152,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
         return 2
     first = next(iter(scenes.values()))
     create_store(args.out, dataset=first["dataset"], config={
-        "flow_mode": args.flow, "s_source": __import__("pipeline.lss_stage", fromlist=["x"]).describe_s_source(args.frames, list(scenes)),
+        "flow_mode": args.flow, "s_source": describe_s_source(args.frames, list(scenes)),
         "dogm_config": first["dogm_config"], "frames": os.path.abspath(args.frames)})
     root = zarr.open_group(args.out, mode="r")
     units, skipped = [], 0
@@ -333,9 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--small", action="store_true", help="a light world (6 s scenes, fewer rays), for tests")
     p.set_defaults(func=cmd_demo)
-    __import__("pipeline.lss_stage", fromlist=["add_lss_commands"]).add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
+    from pipeline.lss_stage import add_lss_commands
     from pipeline.model_cli import add_model_commands
 
+    add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
     add_model_commands(sub)  # train, predict, model-summary (model_cli.py)
     return parser
 

@@ -303,3 +303,24 @@ def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
         assert z["veh"].shape == (2, 5, 240, 240)
     assert main(["model-summary", "--checkpoint", run]) == 0
     assert "total" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
+    """torchrun --nproc_per_node 2 (gloo): the global batch splits over the processes, rank 0 saves."""
+    import json
+    import subprocess
+    import sys
+
+    run = str(tmp_path / "ddp")
+    tiny = ["--set", "network.encoder_channels=[8,8,8,16]", "--set", "network.hidden=16", "--set", "network.lstm_layers=1",
+            "--set", "network.gru_layers=1", "--set", "network.head_channels=[8,8,8]", "--set", "network.latent_dim=4",
+            "--set", "network.future_encoder_channels=[4,4,8,8]"]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517", "-m", "pipeline.cli",
+           "train", "--store", forecast_store, "--out", run, "--epochs", "1", "--batch-size", "2", "--workers", "0", "--no-progress"] + tiny
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.load(open(os.path.join(run, "config.json")))["world_size"] == 2
+    state = json.load(open(os.path.join(run, "checkpoints", open(os.path.join(run, "checkpoints", "latest")).read().strip(), "trainer_state.json")))
+    assert state["step"] == 2  # 4 samples, 1 per process per step
