@@ -339,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
     add_model_commands(sub)  # train, predict, model-summary (model_cli.py)
+    from pipeline.eval_cli import add_eval_commands
+    add_eval_commands(sub)
     return parser
 
 
