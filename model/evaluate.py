@@ -190,7 +190,8 @@ def _unique_labels(checkpoints: list[str], cfgs: list[ForecastConfig]) -> list[s
     folders = [resolve_checkpoint(c) for c in checkpoints]
     runs = [os.path.basename(os.path.dirname(os.path.dirname(f))) or os.path.basename(f) for f in folders]
     out = [f"{lab} ({run})" if labels.count(lab) > 1 else lab for lab, run in zip(labels, runs)]
-    return [f"{lab} {os.path.basename(f)}" if out.count(lab) > 1 else lab for lab, f in zip(out, folders)]
+    out = [f"{lab} {os.path.basename(f)}" if out.count(lab) > 1 else lab for lab, f in zip(out, folders)]
+    return [f"{lab} #{k + 1}" if out.count(lab) > 1 else lab for k, lab in enumerate(out)]  # one checkpoint twice
 
 
 def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
