@@ -121,7 +121,7 @@ def _curve(ax, tau_s: list[float], entry: dict | None, label: str, **style) -> b
     if entry is None or all(v is None for v in entry["per_tau"]):
         return False
     y = [np.nan if v is None else v for v in entry["per_tau"]]
-    ax.plot(tau_s, y, marker="o", label=_tex(label), **style)
+    ax.plot(tau_s, y, label=_tex(label), **{"marker": "o", **style})
     return True
 
 
@@ -141,13 +141,16 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
         for label, net in report["networks"].items():
             m = net["result"]["metrics"]
             drawn |= _curve(ax, tau, m.get(f"{agent}_dyn/recall_o_dyn"), f"{label} O^dyn", **_style(net, label))
-            drawn |= _curve(ax, tau, m.get(f"{agent}_dyn/recall_w_dyn"), f"{label} W^dyn", linewidth=2.5)
+            drawn |= _curve(ax, tau, m.get(f"{agent}_dyn/recall_w_dyn"), f"{label} W^dyn", linewidth=2.5, marker="s")
         if not drawn:
             ax.text(0.5, 0.5, f"no dynamic {name}\nin this split's ground truth", ha="center", va="center",
                     transform=ax.transAxes)
         else:
             ax.legend(fontsize=8)
-        ax.set(title=f"dynamic {name}", xlabel="prediction horizon τ (s)", ylabel="recall", ylim=(-0.02, 1.02),
+        support = [e["support"] for n in report["networks"].values()
+                   for key, e in n["result"]["metrics"].items() if key.startswith(f"{agent}_dyn/")][:1]
+        cells = f" ({int(min(support[0]))}-{int(max(support[0]))} true cells per τ)" if support and max(support[0]) > 0 else ""
+        ax.set(title=f"dynamic {name}{cells}", xlabel="prediction horizon τ (s)", ylabel="recall", ylim=(-0.02, 1.02),
                xticks=tau)
         ax.grid(alpha=0.3)
     fig.suptitle(f"Fig. 7: agent-agnostic recall, {report['split']} ({report['n_samples']} samples)", fontsize=11)
