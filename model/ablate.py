@@ -72,8 +72,8 @@ def table_3(rows: dict[str, dict]) -> Table:
     text = "–: the configuration has no such output"
     if undefined:
         text += f"; or no ground-truth cells of that kind in the split: {', '.join(sorted(set(undefined)))}"
-    t.notes += [text + ".", "Vehicles: binary (p > 0.5) P^veh; warped: binary recall of dynamic vehicles in W^veh, "
-                "of dynamic pedestrians and cyclists in W^dyn."]
+    t.notes += [text + ".", ("Vehicles: binary (p > 0.5) P^veh; warped: binary recall of dynamic vehicles in W^veh, "
+                             "of dynamic pedestrians and cyclists in W^dyn.")]
     return t
 
 

@@ -9,12 +9,17 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from test_model import tiny_config  # the same tiny network as the model tests
 
 from model.config import ForecastConfig
-from model.evaluate import GROUND_TRUTH, PERSISTENCE, _unique_labels, evaluate, network_label
+from model.evaluate import (
+    GROUND_TRUTH,
+    PERSISTENCE,
+    _unique_labels,
+    evaluate,
+    network_label,
+)
 from model.train import train
-
-from test_model import tiny_config  # the same tiny network as the model tests
 
 torch.set_num_threads(1)
 
@@ -107,7 +112,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     assert saved["split"] == "val" and saved["n_samples"] == 2 and saved["tau_s"] == [0.5, 1.0, 1.5, 2.0, 2.5]
     assert saved["networks"]["Ours"]["config"]["arch"] == "dogmflow"
     nets = saved["networks"]
-    mean = lambda label, name: nets[label]["result"]["metrics"][name]["mean"]  # noqa: E731
+    mean = lambda label, name: nets[label]["result"]["metrics"][name]["mean"]
 
     header, rows = _csv(os.path.join(folder, "table_1.csv"))
     assert header == ["Network", "soft-IoU ↑", "soft-recall ↑", "soft-recall dynamic ↑", "EPE (m) ↓",
@@ -128,7 +133,8 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         for cell, m in zip(rows[label], ("iou", "recall", "recall_dyn")):
             assert _num(cell) == pytest.approx(mean("Ours", f"{key}/{m}"), rel=1e-12)
 
-    md = open(report["files"]["tables"]).read()
+    with open(report["files"]["tables"]) as f:
+        md = f.read()
     for title in ("Table I", "Table II", "Beyond the paper", "Per future step"):
         assert title in md
     ours_beyond = next(line for line in md.splitlines() if line.startswith("| Ours |") and "–" in line)
