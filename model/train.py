@@ -200,7 +200,7 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
-    return TrainResult(run_dir, state.step, time.perf_counter() - start, {k: float(v) for k, v in terms.items()}, val, last_ckpt)
+    return TrainResult(run_dir, state.step, time.perf_counter() - start, {k: v.item() for k, v in terms.items()}, val, last_ckpt)
 
 
 def _flat_numbers(tree: dict, prefix: str = "") -> dict[str, float]:

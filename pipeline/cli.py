@@ -6,7 +6,6 @@ import json
 import logging
 import os
 import sys
-import time
 from collections import Counter
 
 log = logging.getLogger("dogmflow")
@@ -200,63 +199,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from nuscenes.nuscenes import NuScenes
-
-    from datasets.synthetic import SynthConfig, generate_world
-
-    start = time.perf_counter()
-    world = os.path.join(args.out, "world")
-    cfg = SynthConfig.small() if args.small else SynthConfig()
-    wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
-    config_path = os.path.join(world, "synth_config.json")
-    reuse = False
-    if os.path.exists(config_path):
-        with open(config_path) as f:
-            reuse = json.load(f) == wanted
-    if reuse:
-        print(f"[1/5] reusing the synthetic world in {world} (same seed and config)")
-    else:
-        print(f"[1/5] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
-        summary = generate_world(world, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
-        print(f"      {summary.seconds:.1f} s, {summary.bytes_on_disk / 1e6:.1f} MB on disk")
-
-    print(f"[2/5] loading it back with the official nuscenes-devkit: NuScenes(version={cfg.version!r}, dataroot=...)")
-    nusc = NuScenes(version=cfg.version, dataroot=world, verbose=False)
-    counts = {t: len(getattr(nusc, t)) for t in ("scene", "sample", "sample_data", "sample_annotation", "instance", "ego_pose")}
-    print("      " + ", ".join(f"{n} {t}" for t, n in counts.items()))
-
-    print("[3/5] reading every scene through dogmflow's nuScenes adapter")
-    adapter = _open_adapter("nuscenes", world, cfg.version)
-    pictures = os.path.join(args.out, "pictures")
-    rows, failures = [], []
-    for split in adapter.splits():
-        r, f = _inspect(adapter, split, pictures)
-        rows += r
-        failures += f
-    for r in rows:
-        print(f"overview picture: {r['overview']}")
-
-    from dogm_filter.run import run_scene
-
-    first = adapter.scene_names(adapter.splits()[0])[0]
-    print(f"[4/5] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
-    run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first), keyframes_only=True)
-    print(f"      {run.n_frames} sweeps in {run.seconds:.1f} s ({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep with I/O and pictures)")
-    print(f"DOGM GIF: {run.gif}  (R = unknown, G = dynamic, B = static, black = free; arrows: 0.5 s of velocity)")
-
-    frames_dir, store = os.path.join(args.out, "frames"), os.path.join(args.out, "store.zarr")
-    print(f"[5/5] frames and shards stages over every scene -> {store}")
-    common = ["--workers", str(args.workers)]
-    if args.small:  # a light filter for the test of the demo; the real demo runs the defaults
-        common += ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
-    code = main(["frames", "--dataroot", world, "--version", cfg.version, "--out", frames_dir] + common)
-    code = code or main(["shards", "--frames", frames_dir, "--out", store, "--workers", str(args.workers)])
-    code = code or main(["verify", store])
-    print(f"demo done in {time.perf_counter() - start:.1f} s")
-    return 1 if failures or code else 0
-
-
 def _dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataroot", required=True, help="as nuscenes-devkit takes it")
     p.add_argument("--version", required=True, help="table folder, e.g. v1.0-mini, v1.0-trainval, v1.01-train")
@@ -327,20 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expected", help='manifest JSON {"split/scene": n_samples} (default: the manifest in the store)')
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser("demo", help="the README's demo on the built-in synthetic world")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--scenes", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--small", action="store_true", help="a light world (6 s scenes, fewer rays), for tests")
-    p.set_defaults(func=cmd_demo)
+    from pipeline.demo import add_demo_command
+    from pipeline.eval_cli import add_eval_commands
     from pipeline.lss_stage import add_lss_commands
     from pipeline.model_cli import add_model_commands
 
+    add_demo_command(sub)  # the whole pipeline on the synthetic world (demo.py)
     add_lss_commands(sub)  # train-lss, infer-lss (lss_stage.py)
     add_model_commands(sub)  # train, predict, model-summary (model_cli.py)
-    from pipeline.eval_cli import add_eval_commands
-    add_eval_commands(sub)
+    add_eval_commands(sub)  # evaluate, ablate (eval_cli.py)
     return parser
 
 
