@@ -141,18 +141,23 @@ def cmd_shards(args: argparse.Namespace) -> int:
 
     from pipeline.runner import run_units
     from pipeline.sequences import windows
-    from pipeline.lss_stage import describe_s_source
-    from pipeline.shards import create_store, verify_store
-    from pipeline.stages import frames_scenes, shards_job
+    from pipeline.shards import create_store, store_config_changes, verify_store
+    from pipeline.stages import frames_scenes, shards_config, shards_job
 
     scenes = frames_scenes(args.frames)
     if not scenes:
         print(f"error: no complete scenes in {args.frames}", file=sys.stderr)
         return 2
     first = next(iter(scenes.values()))
-    create_store(args.out, dataset=first["dataset"], config={
-        "flow_mode": args.flow, "s_source": describe_s_source(args.frames, list(scenes)),
-        "dogm_config": first["dogm_config"], "frames": os.path.abspath(args.frames)})
+    config = shards_config(args.frames, scenes, args.flow)
+    changed = store_config_changes(args.out, config)
+    if changed and not args.rebuild:  # e.g. the LSS output arrived after the store was built
+        print(f"error: {args.out} was built with another {', '.join(sorted(changed))}; "
+              "rerun with --rebuild (rewrites every scene) or give a new --out", file=sys.stderr)
+        return 2
+    create_store(args.out, dataset=first["dataset"], config=config)
+    if changed:
+        zarr.open_group(args.out, mode="r+").attrs["config"] = config
     root = zarr.open_group(args.out, mode="r")
     units, skipped = [], 0
     for scene, head in scenes.items():

@@ -99,7 +99,12 @@ def run_demo(args: argparse.Namespace) -> int:
     mark("lss")
 
     print(f"[7/9] shards (S from the LSS output) -> {store}")
-    code = code or main(["shards", "--frames", frames, "--out", store] + workers)
+    if not code:
+        from pipeline.shards import store_config_changes
+        from pipeline.stages import frames_scenes, shards_config
+
+        stale = store_config_changes(store, shards_config(frames, frames_scenes(frames), "centroid"))
+        code = main(["shards", "--frames", frames, "--out", store] + workers + (["--rebuild"] if stale else []))
     mark("shards")
 
     runs = os.path.join(args.out, "runs")

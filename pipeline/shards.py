@@ -48,6 +48,20 @@ def create_store(path: str, dataset: str, config: dict, grid: GridSpec = SAMPLE_
         root.create_group(split)
 
 
+def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source")) -> set[str]:
+    """Settings among ``keys`` whose value in the existing store at ``path`` differs from ``config``
+    (empty when the store does not exist yet): its scenes were made another way."""
+    import json
+
+    import zarr
+
+    if not os.path.isdir(path):
+        return set()
+    old = zarr.open_group(path, mode="r").attrs.get("config", {})
+    canonical = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731 (attrs come back from JSON)
+    return {k for k in keys if canonical(old.get(k)) != canonical(config.get(k))}
+
+
 def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray]) -> str:
     """Write one scene's samples atomically; returns the final group path.
 

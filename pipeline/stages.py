@@ -49,3 +49,12 @@ def frames_scenes(frames_dir: str) -> dict[str, dict]:
         out[name] = {"split": doc["split"], "dataset": doc["dataset"], "dogm_config": doc["dogm_config"],
                      "timestamps": [kf["timestamp_us"] for kf in doc["keyframes"]]}
     return out
+
+
+def shards_config(frames_dir: str, scenes: dict, flow_mode: str) -> dict:
+    """The config a sample store built from ``frames_dir`` records (root attribute ``config``)."""
+    from pipeline.lss_stage import describe_s_source
+
+    first = next(iter(scenes.values()))
+    return {"flow_mode": flow_mode, "s_source": describe_s_source(frames_dir, list(scenes)),
+            "dogm_config": first["dogm_config"], "frames": os.path.abspath(frames_dir)}

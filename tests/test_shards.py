@@ -150,3 +150,16 @@ def test_the_ray_backend_on_a_local_instance(tmp_path):
     assert main(["shards", "--frames", str(frames), "--out", str(store)] + ray_args) == 0
     report = verify_store(str(store))
     assert report.ok and sum(report.counts.values()) == 12
+
+
+def test_a_store_made_another_way_is_detected(tmp_path):
+    """The shards stage refuses to mix scenes whose S (or flow) came from another source."""
+    from pipeline.shards import store_config_changes
+
+    path = str(tmp_path / "s.zarr")
+    config = {"flow_mode": "centroid", "s_source": {"source": "lss", "checkpoints": ["a/step_1"]}}
+    assert store_config_changes(path, config) == set()  # no store yet
+    create_store(path, dataset="synthetic", config=config)
+    assert store_config_changes(path, config) == set()
+    assert store_config_changes(path, {**config, "s_source": "ground-truth vehicle raster"}) == {"s_source"}
+    assert store_config_changes(path, {**config, "flow_mode": "rigid"}) == {"flow_mode"}
