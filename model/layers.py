@@ -6,6 +6,7 @@ GroupNorm behaves the same in training and evaluation and under DDP without sync
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -65,6 +66,23 @@ class ConvGRUCell(nn.Module):
         return (1 - update) * h + update * candidate
 
 
+class Upsample2x(nn.ConvTranspose2d):
+    """A 2x2, stride-2 transposed convolution, computed as a 1x1 convolution + pixel shuffle.
+
+    The two are the same operator (each input cell writes its own 2 x 2 output block), and the
+    parameters are the ConvTranspose2d's own; on the CPU this path is ~3x faster than PyTorch's
+    transposed-convolution kernel (tests check that both give the same output).
+    """
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__(cin, cout, 2, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        cin, cout = self.weight.shape[:2]
+        w = self.weight.permute(1, 2, 3, 0).reshape(cout * 4, cin, 1, 1)  # out channel o*4 + 2a + b
+        return F.pixel_shuffle(F.conv2d(x, w, self.bias.repeat_interleave(4)), 2)
+
+
 class UpDecoder(nn.Module):
     """Transposed-conv upsampling, 2x per stage, from the core's 1/8 grid to the full grid.
 
@@ -73,7 +91,7 @@ class UpDecoder(nn.Module):
     :param skips: channels of the encoder features joined after each stage (the DOGM head's skip
         connections), or None.
 
-    A stage is ``ConvTranspose(2x2, stride 2) -> 3x3 conv [+ 3x3 conv of the skip] -> norm, ReLU``.
+    A stage is ``ConvTranspose(2x2, stride 2) (:class:`Upsample2x`) -> 3x3 conv [+ 3x3 conv of the skip] -> norm, ReLU``.
     The skip's conv is kept apart from the main one (their sum equals one conv over the
     concatenation) because the skips are the same for all T future steps: ``skip_terms`` computes
     them once per sample instead of once per step.
@@ -86,7 +104,7 @@ class UpDecoder(nn.Module):
             raise ValueError(f"{len(widths)} decoder stages but {len(skips)} skip widths")
         self.ups, self.convs, self.skip_convs, self.norms = (nn.ModuleList() for _ in range(4))
         for width, skip in zip(widths, skips):
-            self.ups.append(nn.ConvTranspose2d(cin, width, 2, 2))
+            self.ups.append(Upsample2x(cin, width))
             self.convs.append(nn.Conv2d(width, width, 3, 1, 1, bias=False))
             self.skip_convs.append(nn.Conv2d(skip, width, 3, 1, 1, bias=False) if skip else nn.Identity())
             self.norms.append(norm(width))

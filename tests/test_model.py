@@ -324,3 +324,13 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
     assert json.load(open(os.path.join(run, "config.json")))["world_size"] == 2
     state = json.load(open(os.path.join(run, "checkpoints", open(os.path.join(run, "checkpoints", "latest")).read().strip(), "trainer_state.json")))
     assert state["step"] == 2  # 4 samples, 1 per process per step
+
+
+def test_the_fast_upsampling_is_the_transposed_convolution():
+    from model.layers import Upsample2x
+
+    torch.manual_seed(0)
+    up = Upsample2x(8, 5)
+    x = torch.randn(2, 8, 7, 9)
+    reference = torch.nn.functional.conv_transpose2d(x, up.weight, up.bias, stride=2)
+    torch.testing.assert_close(up(x), reference, rtol=1e-5, atol=1e-5)
