@@ -250,7 +250,7 @@ def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val
         for lab, model in zip(labels, models):
             accs[lab].update(model(batch), batch)
             if samples >= 2 and getattr(model, "arch", "") == "dogmflow":
-                accs[lab].update_diversity([model(batch, sample=True) for _ in range(samples)], "veh")
+                accs[lab].update_diversity(model.draw_futures(batch, samples), "veh")
         if persistence:
             accs[PERSISTENCE].update(persistence_forecast(batch, n_future), batch)
             accs[GROUND_TRUTH].update({"veh": batch["fut_veh"], "flow": batch["fut_flow"]}, batch)

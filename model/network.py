@@ -190,6 +190,17 @@ class DogmFlowNet(nn.Module):
         out.update(self.decode(self.rollout(h, z), skips))
         return out
 
+    def draw_futures(self, batch: dict, k: int) -> list[dict[str, torch.Tensor]]:
+        """K futures with z ~ P(z | h_t) (evaluation's ``--samples K``): the past is encoded once,
+        only the rollout and the heads run per draw."""
+        h, skips = self.encode_past(batch["inputs"])
+        mu_p, logvar_p = self.present(h)
+        draws = []
+        for _ in range(k):
+            z = mu_p + torch.randn_like(mu_p) * torch.exp(0.5 * logvar_p)
+            draws.append(self.decode(self.rollout(h, z), skips))
+        return draws
+
     def loss(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
         from .losses import forecast_losses
 

@@ -63,7 +63,7 @@ def predict(checkpoint: str, store: str, out_dir: str, split: str = "val", scene
     write_panel(stem + ".png", sample, pred, title=title, gif=stem + ".gif")
     written = [stem + ".npz", stem + ".png", stem + ".gif"]
     if samples and getattr(model, "arch", "") == "dogmflow":  # the baselines are deterministic
-        draws = [model(batch, sample=True) for _ in range(samples)]
+        draws = model.draw_futures(batch, samples)
         np.savez_compressed(stem + f"_samples{samples}.npz",
                             **{key: torch.stack([d[key][0] for d in draws]).numpy() for key in OUTPUT_KEYS if key in draws[0]})
         written.append(stem + f"_samples{samples}.npz")

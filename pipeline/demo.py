@@ -109,7 +109,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     runs = os.path.join(args.out, "runs")
     steps = "2" if args.small else str(args.steps)
-    common = ["--store", store, "--batch-size", "2", "--workers", "1", "--resume", "--set", "train.image_every=10",
+    common = ["--store", store, "--batch-size", "2", "--workers", "1", "--resume", "--set", "train.image_every=20",
               "--set", "train.checkpoint_every=0"]
     trainings = [("dogmflow", ["--max-steps", steps, "--lr", "1e-3"] + (TINY_NETWORK if args.small else []))]
     if args.baselines:
@@ -126,7 +126,7 @@ def run_demo(args: argparse.Namespace) -> int:
     evaluation = os.path.join(args.out, "evaluation")
     print(f"[9/9] evaluation on the validation split, tables and figures -> {evaluation}")
     checkpoints = [os.path.join(runs, name) for name, _ in trainings]
-    code = code or main(["evaluate", *checkpoints, "--store", store, "--out", evaluation, "--samples", "2" if args.small else "4"]
+    code = code or main(["evaluate", *checkpoints, "--store", store, "--out", evaluation, "--samples", "2"]
                         + (["--max-batches", "2"] if args.small else []))
     mark("evaluate")
 
@@ -149,9 +149,9 @@ def add_demo_command(sub) -> None:
     p.add_argument("--scenes", type=int, default=4, help="20 s scenes (the last fifth are validation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--lss-steps", type=int, default=300, help="LSS training steps")
-    p.add_argument("--steps", type=int, default=60, help="predictor training steps (batch 2)")
-    p.add_argument("--baseline-steps", type=int, default=60, help="training steps of each baseline")
+    p.add_argument("--lss-steps", type=int, default=150, help="LSS training steps")
+    p.add_argument("--steps", type=int, default=40, help="predictor training steps (batch 2)")
+    p.add_argument("--baseline-steps", type=int, default=15, help="training steps of each baseline")
     p.add_argument("--no-baselines", dest="baselines", action="store_false", help="train and evaluate the predictor only")
     p.add_argument("--small", action="store_true", help="a light world and tiny networks, for tests")
     p.set_defaults(func=run_demo)

@@ -156,7 +156,15 @@ def test_evaluation_uses_the_mean_of_p_and_sampling_varies():
     with torch.no_grad():
         a, b = net(batch)["veh"], net(batch)["veh"]
         s1, s2 = net(batch, sample=True)["veh"], net(batch, sample=True)["veh"]
-    assert torch.equal(a, b) and not torch.equal(s1, s2)
+        d1, d2 = net.draw_futures(batch, 2)
+    assert torch.equal(a, b) and not torch.equal(s1, s2) and not torch.equal(d1["veh"], d2["veh"])
+    torch.manual_seed(7)
+    with torch.no_grad():
+        one = net(batch, sample=True)["veh"]
+    torch.manual_seed(7)
+    with torch.no_grad():
+        again = net.draw_futures(batch, 1)[0]["veh"]
+    torch.testing.assert_close(one, again)  # the shortcut draws the same futures
 
 
 @pytest.mark.parametrize("row", list(ABLATIONS))
