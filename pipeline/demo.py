@@ -1,7 +1,7 @@
 """``dogmflow demo``: the whole pipeline on the built-in synthetic world, end to end.
 
-synth -> devkit load -> adapter summary + overviews -> DOGM GIF of one scene -> frames (DOGM at
-every keyframe) -> LSS train + infer (the S channel) -> shards -> the predictor and its baselines
+synth -> devkit load -> adapter summary + overviews -> frames (the DOGM filter over every sweep,
+kept at keyframes) + a DOGM GIF of one scene -> LSS train + infer (the S channel) -> shards -> the predictor and its baselines
 -> evaluation tables and figures. Every step reuses what a previous run completed (the world if
 its seed and config match, complete frames/shard scenes, finished trainings), so a second run
 only redoes what is missing. ``--small`` shrinks every step to seconds, for the tests.
@@ -43,10 +43,29 @@ def _world(args: argparse.Namespace, world: str):
     return cfg
 
 
+def keyframe_gif(frames_dir: str, scene: str, path: str) -> str:
+    """A GIF of a frames scene's keyframe DOGMs (2 Hz), drawn as everywhere in dogmflow."""
+    import numpy as np
+
+    from dogm_filter.config import DogmConfig
+    from dogm_filter.render import draw_dogm, write_gif
+    from pipeline.frames import load_frames_scene, load_keyframe_grids
+
+    doc = load_frames_scene(frames_dir, scene)
+    grid = DogmConfig.from_dict(doc["dogm_config"]).grid
+    pictures = []
+    for k, kf in enumerate(doc["keyframes"]):
+        g = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
+        pictures.append(draw_dogm(g["P"].astype(np.float32), g["V"].astype(np.float32), grid,
+                                  title=f"{scene} keyframe {k}  t={(kf['timestamp_us'] - doc['keyframes'][0]['timestamp_us']) / 1e6:.1f} s"))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    write_gif(path, pictures, fps=2.0)
+    return path
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from nuscenes.nuscenes import NuScenes
 
-    from dogm_filter.run import run_scene
     from pipeline.cli import _inspect, _open_adapter, main
 
     start = time.perf_counter()
@@ -72,19 +91,18 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"overview picture: {r['overview']}")
     mark("inspect")
 
-    first = adapter.scene_names(adapter.splits()[0])[0]
-    print(f"[4/9] DOGM filter over every sweep of {first} (1000 x 1000 cells at 0.1 m, 10^6 particles)")
-    run = run_scene(adapter.load_scene(first), os.path.join(args.out, "dogm", first), keyframes_only=True)
-    print(f"      {run.n_frames} sweeps in {run.seconds:.1f} s ({1e3 * run.seconds / max(run.n_frames, 1):.0f} ms/sweep with I/O and pictures)")
-    print(f"DOGM GIF: {run.gif}  (R = unknown, G = dynamic, B = static, black = free; arrows: 0.5 s of velocity)")
-    mark("dogm")
-
     frames, store = os.path.join(args.out, "frames"), os.path.join(args.out, "store.zarr")
     workers = ["--workers", str(args.workers)]
     light = ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"] if args.small else []
-    print(f"[5/9] frames stage over every scene -> {frames}")
+    print(f"[4/9] frames stage: the DOGM filter over every sweep of every scene (1000 x 1000 cells at 0.1 m, "
+          f"10^6 particles), kept at keyframes -> {frames}")
     code = main(["frames", "--dataroot", world, "--version", cfg.version, "--out", frames] + workers + light)
     mark("frames")
+    first = adapter.scene_names(adapter.splits()[0])[0]
+    if not code:
+        gif = keyframe_gif(frames, first, os.path.join(args.out, "dogm", f"{first}.gif"))
+        print(f"[5/9] DOGM GIF of {first}'s keyframes: {gif}  (R = unknown, G = dynamic, B = static, black = free; "
+              "arrows: 0.5 s of velocity; `dogmflow dogm` draws every sweep)")
 
     lss_run = os.path.join(args.out, "lss")
     print(f"[6/9] LSS camera -> BEV vehicle segmentation fused with the DOGM: train, then S for every keyframe -> {lss_run}")
@@ -149,8 +167,8 @@ def add_demo_command(sub) -> None:
     p.add_argument("--scenes", type=int, default=4, help="20 s scenes (the last fifth are validation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--lss-steps", type=int, default=150, help="LSS training steps")
-    p.add_argument("--steps", type=int, default=40, help="predictor training steps (batch 2)")
+    p.add_argument("--lss-steps", type=int, default=250, help="LSS training steps")
+    p.add_argument("--steps", type=int, default=30, help="predictor training steps (batch 2)")
     p.add_argument("--baseline-steps", type=int, default=15, help="training steps of each baseline")
     p.add_argument("--no-baselines", dest="baselines", action="store_false", help="train and evaluate the predictor only")
     p.add_argument("--small", action="store_true", help="a light world and tiny networks, for tests")
