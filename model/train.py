@@ -169,7 +169,7 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
             bar.set_postfix(loss=f"{terms['total'].item():.4f}")
             if writer is not None and state.step % tc.log_every == 0:
                 for name, value in terms.items():
-                    writer.add_scalar(f"loss/{name}", float(value), state.step)
+                    writer.add_scalar(f"loss/{name}", value.item(), state.step)
             if writer is not None and tc.image_every and state.step % tc.image_every == 0:
                 _log_images(writer, unwrap(model), batch, state.step)
             if rank == 0 and tc.checkpoint_every and state.step % tc.checkpoint_every == 0 and state.step < total:
