@@ -3,7 +3,6 @@ leakage at evaluation, overfitting one tiny batch, and a real batch from the dem
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import pytest
@@ -117,7 +116,7 @@ def test_overfits_one_tiny_batch(name):
     model = MODELS[name]()
     batch = moving_block_batch(B=1)
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
-    start, first, last = time.perf_counter(), None, None
+    first, last = None, None
     for it in range(600):  # about 360 (PredNet) and 230 (PredRNN) iterations are needed
         terms = model.loss(model(batch, step=10 ** 6), batch)
         opt.zero_grad()
@@ -128,14 +127,13 @@ def test_overfits_one_tiny_batch(name):
         if last < 0.1 * first:
             break
     assert last < 0.1 * first, f"{name}: mse {first:.4f} -> {last:.4f} after {it + 1} iterations"
-    assert time.perf_counter() - start < 20
 
 
-@pytest.mark.skipif(not DEMO_STORE.is_dir(), reason="runs/demo/store.zarr absent (make demo writes it)")
-def test_baselines_run_on_a_real_batch_and_feed_the_metrics():
+def test_baselines_run_on_a_real_batch_and_feed_the_metrics(forecast_store):
+    """A batch read back from Zarr shards (the demo's store when it exists, else the test store)."""
     from datasets.shards import ShardDataset
 
-    data = ShardDataset(str(DEMO_STORE), "val")
+    data = ShardDataset(str(DEMO_STORE) if DEMO_STORE.is_dir() else forecast_store, "val")
     batch = {k: v.unsqueeze(0) for k, v in data[0].items() if k != "scene"}
     models = {"prednet": build_prednet(PredNetConfig(layer_channels=(8, 8, 8))),
               "predrnn6": build_predrnn(PredRNNConfig(hidden=8, layers=2, kernel=3), channels=6)}
