@@ -8,7 +8,6 @@ keyframe's grids file (``kf_<k>.npz``: ``P <float16: 4, H, W>`` = [free, stat, d
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import cv2
