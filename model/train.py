@@ -64,7 +64,7 @@ def _distributed() -> tuple[int, int, torch.device]:
 def _check_finite(terms: dict, state: TrainerState, batch: dict) -> None:
     bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
     if bad:
-        figures = ", ".join(f"{k}={float(v):.4g}" for k, v in terms.items())
+        figures = ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items())
         raise NonFiniteLoss(f"non-finite loss ({', '.join(bad)}) at step {state.step}, epoch {state.epoch}, "
                             f"batch {state.batch_in_epoch}: samples {describe_batch(batch)}; terms: {figures}. "
                             "The last checkpoint is intact.")
