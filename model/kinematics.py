@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from datasets.grid import GridSpec
+
 
 @dataclass(frozen=True)
 class KinematicLimits:
@@ -67,9 +69,10 @@ def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) ->
     N, _, H, W = flow.shape
     r = torch.arange(H, device=flow.device, dtype=flow.dtype).view(1, H, 1)
     c = torch.arange(W, device=flow.device, dtype=flow.dtype).view(1, 1, W)
-    # Cell centre x = (H/2 - r - 0.5) res, so +x metres is -1/res rows; likewise +y is -1/res columns.
-    r_src = torch.round(r - flow[:, 0] / resolution_m)
-    c_src = torch.round(c - flow[:, 1] / resolution_m)
+    # metres -> (columns u, rows v) through the grid spec's own map, never restated by hand
+    (du_dx, du_dy), (dv_dx, dv_dy) = GridSpec(H, W, resolution_m).pixel_from_ego()[:2, :2].tolist()
+    r_src = torch.round(r + dv_dx * flow[:, 0] + dv_dy * flow[:, 1])
+    c_src = torch.round(c + du_dx * flow[:, 0] + du_dy * flow[:, 1])
     inside = (r_src >= 0) & (r_src <= H - 1) & (c_src >= 0) & (c_src <= W - 1)
     idx = (r_src.clamp(0, H - 1) * W + c_src.clamp(0, W - 1)).long().view(N, 1, H * W)
     picked = torch.gather(field.reshape(N, field.shape[1], H * W), 2, idx.expand(-1, field.shape[1], -1))
