@@ -14,6 +14,7 @@ Prints medians (these machines are shared and noisy) and, as its last line, one 
 
 Usage: ``python bench/datasets.py [--quick]`` (``--quick``: shorter scene, fewer repeats).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,11 +31,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from nuscenes.utils.data_classes import LidarPointCloud  # noqa: E402
 
-from datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from datasets.synthetic.layout import build_scene  # noqa: E402
-from datasets.synthetic.render import render_camera  # noqa: E402
-from datasets.synthetic.sensors import CAMERAS, boxes_at, image_size, layout_from_ego_at, simulate_sweep  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
+from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
+from dogmflow.datasets.synthetic.layout import build_scene  # noqa: E402
+from dogmflow.datasets.synthetic.render import render_camera  # noqa: E402
+from dogmflow.datasets.synthetic.sensors import (
+    CAMERAS,
+    boxes_at,
+    image_size,
+    layout_from_ego_at,
+    simulate_sweep,
+)  # noqa: E402
 
 
 def timed(fn, repeats: int) -> list[float]:
@@ -62,7 +69,17 @@ def main() -> None:
     cam = CAMERAS[0]
     colors = [a.color_bgr for a in layout.agents] + [s.color_bgr for s in layout.solids]
     pose = layout_from_ego_at(layout, 5.0) @ cam.ego_from_camera()
-    render_s = timed(lambda: render_camera(layout, boxes_at(layout, 5.0), colors, pose, cam.intrinsics(cfg.image_scale), image_size(cfg.image_scale)), repeats)
+    render_s = timed(
+        lambda: render_camera(
+            layout,
+            boxes_at(layout, 5.0),
+            colors,
+            pose,
+            cam.intrinsics(cfg.image_scale),
+            image_size(cfg.image_scale),
+        ),
+        repeats,
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()

@@ -20,6 +20,7 @@ Prints the per-step breakdown and, as its last line, one JSON object:
 
 Usage: ``python bench/dogm_filter.py [--quick]`` (``--quick``: fewer sweeps, < 2 min).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,18 +37,28 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogm_filter.config import DogmConfig  # noqa: E402
-from dogm_filter.filter import DogmFilter  # noqa: E402
-from dogm_filter.measurement import measurement_grid  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
+from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
+from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
+from dogmflow.dogm_filter.filter import DogmFilter  # noqa: E402
+from dogmflow.dogm_filter.measurement import measurement_grid  # noqa: E402
 
 # Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
 # int64 indices), counted from the kernels in dogm_filter/particles.py and states.py.
-BYTES_PER_PARTICLE = {"predict": 16 + 8 + 1 + 16 + 8 + 1 + 8, "sort": 8 + 8 + 8 + 8,
-                      "update": 8 + 8 + 8 + 8 + 8 + 1 + 8, "resample": 8 + 8 + 8 + 25 + 25}
-BYTES_PER_CELL = {"sort": 16, "warp_free": 4 + 4, "update": 4 + 4 + 4 + 8 + 8 * 10, "states": 8 * 9 + 4 * 9,
-                  "births": 8, "measurement": 4 * 4}
+BYTES_PER_PARTICLE = {
+    "predict": 16 + 8 + 1 + 16 + 8 + 1 + 8,
+    "sort": 8 + 8 + 8 + 8,
+    "update": 8 + 8 + 8 + 8 + 8 + 1 + 8,
+    "resample": 8 + 8 + 8 + 25 + 25,
+}
+BYTES_PER_CELL = {
+    "sort": 16,
+    "warp_free": 4 + 4,
+    "update": 4 + 4 + 4 + 8 + 8 * 10,
+    "states": 8 * 9 + 4 * 9,
+    "births": 8,
+    "measurement": 4 * 4,
+}
 
 
 def memory_bandwidth_gbs() -> float:
@@ -64,14 +75,16 @@ def memory_bandwidth_gbs() -> float:
 
 COMPILE_PROBE = """
 import time, numpy as np
-from dogm_filter.config import DogmConfig
-from dogm_filter.filter import DogmFilter
-from datasets.records import LidarSweep
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.datasets.records import LidarSweep
 cfg = DogmConfig(rows=64, cols=64, n_particles=2000, n_births=200)
 rs = np.random.default_rng(0)
-sweep = LidarSweep(points=rs.uniform(-20, 20, (3, 500)).astype(np.float32), intensity=np.zeros(500, np.float32),
+sweep = LidarSweep(
+    points=rs.uniform(-20, 20, (3, 500)).astype(np.float32),
+    intensity=np.zeros(500, np.float32),
                    origin=np.array([0.9, 0.0, 1.8]))
-from dogm_filter.measurement import measurement_grid
+from dogmflow.dogm_filter.measurement import measurement_grid
 start = time.perf_counter()
 flt = DogmFilter(cfg)
 for k in range(2):
@@ -86,7 +99,9 @@ def compile_seconds() -> float:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=root)
-        out = subprocess.run([sys.executable, "-c", COMPILE_PROBE], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", COMPILE_PROBE], env=env, capture_output=True, text=True, check=True
+        )
     return float(out.stdout.strip().splitlines()[-1])
 
 
@@ -133,10 +148,14 @@ def main() -> None:
     bandwidth = memory_bandwidth_gbs()
     print(f"{'step':>12} {'numba ms':>9} {'numpy ms':>9}   (mean per sweep after the first)")
     for step in numba_steps:
-        print(f"{step:>12} {1e3 * numba_steps[step] / len(steady):9.1f} {1e3 * numpy_steps.get(step, 0) / (len(numpy_times) - 1):9.1f}")
+        print(
+            f"{step:>12} {1e3 * numba_steps[step] / len(steady):9.1f} "
+            f"{1e3 * numpy_steps.get(step, 0) / (len(numpy_times) - 1):9.1f}"
+        )
     particle_steps = ("predict", "sort", "warp_free", "update", "births", "resample")
     particle_ratio = (sum(numpy_steps[k] for k in particle_steps) / (len(numpy_times) - 1)) / (
-        sum(numba_steps[k] for k in particle_steps) / len(steady))
+        sum(numba_steps[k] for k in particle_steps) / len(steady)
+    )
     figures = {
         "ms_per_sweep": round(ms, 1),
         "numpy_ms_per_sweep": round(numpy_ms, 1),

@@ -11,6 +11,7 @@ Figures (the last line is one JSON object):
 Usage: ``python bench/lss.py [--quick] [--threads N] [--device cpu|cuda]`` (``--quick``: 3 timed
 runs instead of 10; random inputs with a real nuScenes-like calibration, no weights needed).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,10 +26,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from datasets import geometry  # noqa: E402
-from lss_seg.config import LssConfig  # noqa: E402
-from lss_seg.geometry.frustum import ImageAug, aug_affine  # noqa: E402
-from lss_seg.model import LiftSplatShoot, count_parameters  # noqa: E402
+from dogmflow.datasets import geometry  # noqa: E402
+from dogmflow.lss_seg.config import LssConfig  # noqa: E402
+from dogmflow.lss_seg.geometry.frustum import ImageAug, aug_affine  # noqa: E402
+from dogmflow.lss_seg.model import LiftSplatShoot, count_parameters  # noqa: E402
 
 K = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
 CAM_FROM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # optical axis = ego +x
@@ -36,9 +37,15 @@ CAM_FROM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) 
 
 def inputs(cfg: LssConfig, device: str) -> tuple:
     yaws = np.deg2rad([55.0, 0.0, -55.0, 110.0, 180.0, -110.0])[: len(cfg.cameras)]
-    e_from_c = [geometry.transform_from_yaw(y, [1.0, 0.0, 1.5]) @ geometry.transform_from_quaternion(
-        geometry.quaternion_from_rotation(CAM_FROM_AXES), [0, 0, 0]) for y in yaws]
-    rot, trans = aug_affine(ImageAug(resize=cfg.test_resize, crop_xy=(0.0, 900 * cfg.test_resize - cfg.image_h)), (cfg.image_h, cfg.image_w))
+    e_from_c = [
+        geometry.transform_from_yaw(y, [1.0, 0.0, 1.5])
+        @ geometry.transform_from_quaternion(geometry.quaternion_from_rotation(CAM_FROM_AXES), [0, 0, 0])
+        for y in yaws
+    ]
+    rot, trans = aug_affine(
+        ImageAug(resize=cfg.test_resize, crop_xy=(0.0, 900 * cfg.test_resize - cfg.image_h)),
+        (cfg.image_h, cfg.image_w),
+    )
     n = len(yaws)
     f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)[None]  # noqa: E731
     images = torch.rand(1, n, 3, cfg.image_h, cfg.image_w, device=device)
@@ -50,7 +57,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 timed runs (default 10)")
     parser.add_argument("--repeats", type=int)
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the machine is shared)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: the machine is shared)"
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -75,13 +84,22 @@ def main() -> None:
             lift.append((time.perf_counter() - t0) * 1e3)
     assert out.shape == (1, 1) + cfg.bev_grid.shape and torch.isfinite(out).all()
     result = {
-        "ms_per_frame": round(float(np.median(times)), 1), "ms_p90": round(float(np.percentile(times, 90)), 1),
-        "lift_ms": round(float(np.median(lift)), 1), "params": count_parameters(model),
+        "ms_per_frame": round(float(np.median(times)), 1),
+        "ms_p90": round(float(np.percentile(times, 90)), 1),
+        "lift_ms": round(float(np.median(lift)), 1),
+        "params": count_parameters(model),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(), "threads": args.threads,
-        "cameras": len(cfg.cameras), "image_hw": [cfg.image_h, cfg.image_w], "bev": list(cfg.bev_grid.shape), "repeats": repeats,
+        "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(),
+        "threads": args.threads,
+        "cameras": len(cfg.cameras),
+        "image_hw": [cfg.image_h, cfg.image_w],
+        "bev": list(cfg.bev_grid.shape),
+        "repeats": repeats,
     }
-    print(f"LSS inference: {result['ms_per_frame']} ms per frame (median of {repeats}), {result['params']:,} parameters")
+    print(
+        f"LSS inference: {result['ms_per_frame']} ms per frame (median "
+        f"of {repeats}), {result['params']:,} parameters"
+    )
     print(json.dumps(result))
 
 

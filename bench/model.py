@@ -15,6 +15,7 @@ On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torc
 
 Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,9 +30,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
-from model.config import ForecastConfig  # noqa: E402
-from model.network import DogmFlowNet  # noqa: E402
-from model.registry import count_parameters  # noqa: E402
+from dogmflow.model.config import ForecastConfig  # noqa: E402
+from dogmflow.model.network import DogmFlowNet  # noqa: E402
+from dogmflow.model.registry import count_parameters  # noqa: E402
 
 
 def random_batch(B: int, device: torch.device) -> dict:
@@ -40,10 +41,20 @@ def random_batch(B: int, device: torch.device) -> dict:
     P = P / P.sum(2, keepdim=True)
     fut = (torch.rand(B, 5, 240, 240, generator=g) > 0.98).float()
     ogm = torch.rand(B, 5, 4, 240, 240, generator=g)
-    batch = {"inputs": torch.cat([P[:, :, [3, 1, 2]], torch.randn(B, 3, 2, 240, 240, generator=g), torch.rand(B, 3, 1, 240, 240, generator=g)], 2),
-             "det": (torch.rand(B, 2, 240, 240, generator=g) > 0.98).float(), "fut_veh": fut,
-             "fut_flow": torch.randn(B, 5, 2, 240, 240, generator=g) * fut[:, :, None],
-             "fut_ogm": (ogm / ogm.sum(2, keepdim=True))[:, :, :3]}
+    batch = {
+        "inputs": torch.cat(
+            [
+                P[:, :, [3, 1, 2]],
+                torch.randn(B, 3, 2, 240, 240, generator=g),
+                torch.rand(B, 3, 1, 240, 240, generator=g),
+            ],
+            2,
+        ),
+        "det": (torch.rand(B, 2, 240, 240, generator=g) > 0.98).float(),
+        "fut_veh": fut,
+        "fut_flow": torch.randn(B, 5, 2, 240, 240, generator=g) * fut[:, :, None],
+        "fut_ogm": (ogm / ogm.sum(2, keepdim=True))[:, :, :3],
+    }
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -78,8 +89,12 @@ def main() -> None:
     model = torch.compile(net) if args.compile else net
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=gpu)
 
-    figures: dict = {"params": params, "device": torch.cuda.get_device_name(device) if gpu else f"cpu ({torch.get_num_threads()} threads)",
-                     "compile": args.compile, "channels_last": args.channels_last}
+    figures: dict = {
+        "params": params,
+        "device": torch.cuda.get_device_name(device) if gpu else f"cpu ({torch.get_num_threads()} threads)",
+        "compile": args.compile,
+        "channels_last": args.channels_last,
+    }
     b1 = random_batch(1, device)
     net.eval()
     with torch.inference_mode(), autocast:
@@ -90,8 +105,11 @@ def main() -> None:
         h, skips = net.encode_past(b1["inputs"])
         z = net.present(h)[0]
         fut = net.rollout(h, z)
-        stages = {"encode_ms": lambda: net.encode_past(b1["inputs"]), "rollout_ms": lambda: net.rollout(h, z),
-                  "heads_warps_ms": lambda: net.decode(fut, skips)}
+        stages = {
+            "encode_ms": lambda: net.encode_past(b1["inputs"]),
+            "rollout_ms": lambda: net.rollout(h, z),
+            "heads_warps_ms": lambda: net.decode(fut, skips),
+        }
         for name, fn in stages.items():
             figures[name] = round(1e3 * statistics.median(timed(fn, reps, device)), 1)
 

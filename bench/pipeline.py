@@ -13,6 +13,7 @@ Figures (the last line is one JSON object):
 Usage: ``python bench/pipeline.py [--quick]`` (``--quick``: 2 scenes of 6 s, under 3 minutes;
 default: 4 scenes of 20 s).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,12 +26,12 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogm_filter.config import DogmConfig  # noqa: E402
-from pipeline.runner import run_units  # noqa: E402
-from pipeline.shards import create_store  # noqa: E402
-from pipeline.stages import frames_job, frames_scenes, shards_job  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
+from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
+from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
+from dogmflow.pipeline.runner import run_units  # noqa: E402
+from dogmflow.pipeline.shards import create_store  # noqa: E402
+from dogmflow.pipeline.stages import frames_job, frames_scenes, shards_job  # noqa: E402
 
 
 def timed_frames(*args) -> tuple[float, float]:
@@ -50,12 +51,20 @@ def run(world: str, version: str, out: str, workers: int, cfg: DogmConfig) -> di
     scenes = [(s, split) for split in adapter.splits() for s in adapter.scene_names(split)]
     frames_dir, store = os.path.join(out, "frames"), os.path.join(out, "store.zarr")
     start = time.perf_counter()
-    fr = run_units(timed_frames, [(s, ("nuscenes", world, version, s, split, frames_dir, cfg.to_dict())) for s, split in scenes],
-                   workers=workers, desc=f"frames x{workers}")
+    fr = run_units(
+        timed_frames,
+        [(s, ("nuscenes", world, version, s, split, frames_dir, cfg.to_dict())) for s, split in scenes],
+        workers=workers,
+        desc=f"frames x{workers}",
+    )
     create_store(store, dataset="synthetic", config={"bench": True})
     heads = frames_scenes(frames_dir)
-    sh = run_units(timed_shards, [(s, (frames_dir, store, s, heads[s]["split"], "centroid")) for s in heads],
-                   workers=workers, desc=f"shards x{workers}")
+    sh = run_units(
+        timed_shards,
+        [(s, (frames_dir, store, s, heads[s]["split"], "centroid")) for s in heads],
+        workers=workers,
+        desc=f"shards x{workers}",
+    )
     wall = time.perf_counter() - start
     if not all(r.ok for r in fr + sh):
         raise RuntimeError([r.detail for r in fr + sh if not r.ok])
@@ -65,8 +74,12 @@ def run(world: str, version: str, out: str, workers: int, cfg: DogmConfig) -> di
     n_sweeps = sum(len(adapter.load_scene(s).at_rate(10.0).frames) for s, _ in scenes)
     size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(store) for f in fs)
     return {
-        "wall_s": wall, "samples": n_samples, "sweeps": n_sweeps, "bytes": size,
-        "frames_s": sum(t for t, _ in frames_res), "shards_s": sum(t for t, _, _ in shards_res),
+        "wall_s": wall,
+        "samples": n_samples,
+        "sweeps": n_sweeps,
+        "bytes": size,
+        "frames_s": sum(t for t, _ in frames_res),
+        "shards_s": sum(t for t, _, _ in shards_res),
         "rss_mb": max([m for _, m in frames_res] + [m for _, m, _ in shards_res]),
     }
 

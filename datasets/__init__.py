@@ -3,6 +3,7 @@
 Adapters share one small interface, :class:`datasets.adapter.DatasetAdapter`:
 ``scene_names(split)`` and ``load_scene(name)``. This package imports nothing else of dogmflow.
 """
+
 from .categories import AgentClass
 from .errors import DatasetError
 from .grid import DOGM_GRID, SAMPLE_GRID, GridSpec

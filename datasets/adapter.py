@@ -10,13 +10,15 @@ An adapter turns one dataset on disk into :class:`~datasets.records.Scene` recor
 
 Scenes are independent: one broken scene is reported and skipped, it never takes the others down.
 """
+
 from __future__ import annotations
 
 import abc
 import hashlib
 import logging
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Iterator, Literal
+from typing import Any, Literal
 
 from .errors import DatasetError
 from .records import Scene
@@ -106,7 +108,9 @@ def iter_scenes(
         yield scene
 
 
-def hash_split(names: Iterable[str], val_fraction: float = 0.2, seed: str = "dogmflow") -> dict[str, list[str]]:
+def hash_split(
+    names: Iterable[str], val_fraction: float = 0.2, seed: str = "dogmflow"
+) -> dict[str, list[str]]:
     """Deterministic train/val split for datasets without an official one.
 
     Each name goes to ``val`` iff ``sha1(f"{seed}:{name}")``, read as a number in [0, 1) from its
@@ -124,7 +128,7 @@ def hash_split(names: Iterable[str], val_fraction: float = 0.2, seed: str = "dog
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
     split: dict[str, list[str]] = {"train": [], "val": []}
     for name in sorted(set(names)):
-        digest = hashlib.sha1(f"{seed}:{name}".encode("utf-8")).digest()
+        digest = hashlib.sha1(f"{seed}:{name}".encode()).digest()
         bucket = int.from_bytes(digest[:8], "big")  # uniform in [0, 2**64); int < float compares exactly
         split["val" if bucket < val_fraction * 2.0**64 else "train"].append(name)
     return split

@@ -4,6 +4,7 @@ DESIGN.md: vehicles = nuScenes ``vehicle.{car,truck,bus.*,trailer,construction,e
 cyclists = ``vehicle.{bicycle,motorcycle}``; pedestrians = ``human.pedestrian.*``.
 Woven Planet / Lyft uses flat names (``car``, ``other_vehicle``, ``bicycle`` ...), mapped the same way.
 """
+
 from __future__ import annotations
 
 from enum import Enum

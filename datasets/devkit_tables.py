@@ -16,6 +16,7 @@ relative to ``<dataroot>``. Two optional files extend the schema:
 - ``<dataroot>/<version>/splits.json``: ``{"train": [...], "val": [...]}`` scene names, for
   versions without an official split (the devkit's custom-split file, same place and format).
 """
+
 from __future__ import annotations
 
 import abc
@@ -24,8 +25,9 @@ import json
 import logging
 import math
 import os
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import ClassVar, Iterator, Mapping, Sequence
+from typing import ClassVar
 
 import numpy as np
 
@@ -48,8 +50,19 @@ SURROUND_CAMERAS: tuple[str, ...] = (
 )
 #: Tables the devkit loads unconditionally.
 TABLES: tuple[str, ...] = (
-    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
-    "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map",
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
 )
 VELOCITY_SIDECAR = "boxes_velocity.json"
 CUSTOM_SPLITS_FILE = "splits.json"
@@ -97,8 +110,9 @@ class DevkitTablesAdapter(DatasetAdapter):
         try:
             self.nusc = NuScenes(version=version, dataroot=self.dataroot, verbose=verbose)
         except Exception as exc:  # the devkit asserts and raises bare Exceptions on bad tables
-            raise DatasetError(f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}",
-                               path=self.table_root) from exc
+            raise DatasetError(
+                f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
+            ) from exc
         self._scenes: dict[str, list[dict]] = {}
         for rec in self.nusc.scene:
             self._scenes.setdefault(rec["name"], []).append(rec)
@@ -131,7 +145,9 @@ class DevkitTablesAdapter(DatasetAdapter):
         table = self._splits()
         key = self.split_aliases().get(split, split)
         if key not in table:
-            raise DatasetError(f"unknown split {split!r}; {self.version} has {sorted(table)}", path=self.table_root)
+            raise DatasetError(
+                f"unknown split {split!r}; {self.version} has {sorted(table)}", path=self.table_root
+            )
         return list(table[key])
 
     def _splits(self) -> dict[str, list[str]]:
@@ -146,8 +162,13 @@ class DevkitTablesAdapter(DatasetAdapter):
             elif os.path.isfile(path):
                 table = self._read_splits_file(path, present)
             else:
-                log.info("%s %s: no official split and no %s: hash_split over %d scenes",
-                         self.name, self.version, CUSTOM_SPLITS_FILE, len(present))
+                log.info(
+                    "%s %s: no official split and no %s: hash_split over %d scenes",
+                    self.name,
+                    self.version,
+                    CUSTOM_SPLITS_FILE,
+                    len(present),
+                )
                 table = hash_split(present)
             self._split_table = table
         return self._split_table
@@ -165,7 +186,9 @@ class DevkitTablesAdapter(DatasetAdapter):
         listed = [n for names in raw.values() for n in names]
         unknown = sorted(set(listed) - set(present))
         if unknown:
-            raise DatasetError(f"{len(unknown)} scenes not in the scene table, e.g. {unknown[:_MAX_LISTED]}", path=path)
+            raise DatasetError(
+                f"{len(unknown)} scenes not in the scene table, e.g. {unknown[:_MAX_LISTED]}", path=path
+            )
         if len(listed) != len(set(listed)):
             raise DatasetError("a scene is listed more than once (splits must not overlap)", path=path)
         unlisted = sorted(set(present) - set(listed))
@@ -190,19 +213,26 @@ class DevkitTablesAdapter(DatasetAdapter):
         records = self._scenes.get(name)
         if not records:
             some = sorted(self._scenes)[:_MAX_LISTED]
-            raise DatasetError(f"no such scene in {self.version} ({len(self._scenes)} scenes, e.g. {some})",
-                               path=self.table_root, scene=name)
+            raise DatasetError(
+                f"no such scene in {self.version} ({len(self._scenes)} scenes, e.g. {some})",
+                path=self.table_root,
+                scene=name,
+            )
         if len(records) > 1:
-            raise DatasetError(f"{len(records)} scene records share this name", path=self._table_path("scene"), scene=name)
+            raise DatasetError(
+                f"{len(records)} scene records share this name", path=self._table_path("scene"), scene=name
+            )
         scene = records[0]
         sample = self._first_sample(scene, name)
         frames = [self._frame(sd, smp, name) for sd, smp in self._walk_lidar(sample, scene["token"], name)]
         for before, after in zip(frames, frames[1:]):
             if after.timestamp_us <= before.timestamp_us:
                 raise DatasetError(
-                    f"LiDAR sweeps not strictly increasing in time: {before.token} at {before.timestamp_us} us "
+                    "LiDAR sweeps not strictly increasing in time: "
+                    f"{before.token} at {before.timestamp_us} us "
                     f"is followed by {after.token} at {after.timestamp_us} us",
-                    path=self._table_path("sample_data"), scene=name,
+                    path=self._table_path("sample_data"),
+                    scene=name,
                 )
         if check_files:
             self._check_files(frames, name)
@@ -210,8 +240,14 @@ class DevkitTablesAdapter(DatasetAdapter):
         log_rec = self._find("log", scene.get("log_token", ""))
         if log_rec is not None:
             location = str(log_rec.get("location", ""))
-        return Scene(name=name, token=scene["token"], dataset=self.name, frames=tuple(frames),
-                     location=location, description=str(scene.get("description", "")))
+        return Scene(
+            name=name,
+            token=scene["token"],
+            dataset=self.name,
+            frames=tuple(frames),
+            location=location,
+            description=str(scene.get("description", "")),
+        )
 
     def _first_sample(self, scene: dict, name: str) -> dict:
         sample = self._find("sample", scene.get("first_sample_token", ""))
@@ -220,28 +256,47 @@ class DevkitTablesAdapter(DatasetAdapter):
         # Cut-out tables (the Lyft test slice): the first sample is gone but later ones are here.
         present = [s for s in self.nusc.sample if s["scene_token"] == scene["token"]]
         if not present:
-            raise DatasetError("no sample of this scene is in the tables", path=self._table_path("sample"), scene=name)
-        log.warning("scene %r: first sample %s is not in the tables (cut-out); starting at the earliest of the %d present",
-                    name, scene.get("first_sample_token"), len(present))
+            raise DatasetError(
+                "no sample of this scene is in the tables", path=self._table_path("sample"), scene=name
+            )
+        log.warning(
+            "scene %r: first sample %s is not in the tables (cut-out); "
+            "starting at the earliest of the %d present",
+            name,
+            scene.get("first_sample_token"),
+            len(present),
+        )
         return min(present, key=lambda s: float(s["timestamp"]))
 
     def _walk_lidar(self, sample: dict, scene_token: str, name: str) -> Iterator[tuple[dict, dict]]:
         """(sample_data, its sample) of every sweep of ``lidar_channel``, in chain order."""
         token = sample["data"].get(self.lidar_channel, "")
         if not token:
-            raise DatasetError(f"sample {sample['token']} has no {self.lidar_channel} data",
-                               path=self._table_path("sample_data"), scene=name)
+            raise DatasetError(
+                f"sample {sample['token']} has no {self.lidar_channel} data",
+                path=self._table_path("sample_data"),
+                scene=name,
+            )
         seen: set[str] = set()
         while token:
             if token in seen:
-                raise DatasetError(f"sample_data chain loops back to {token}", path=self._table_path("sample_data"), scene=name)
+                raise DatasetError(
+                    f"sample_data chain loops back to {token}",
+                    path=self._table_path("sample_data"),
+                    scene=name,
+                )
             seen.add(token)
             sd = self._find("sample_data", token)
             sd_sample = None if sd is None else self._find("sample", sd["sample_token"])
             if sd is None or sd_sample is None:
                 missing = ("sample_data", token) if sd is None else ("sample", sd["sample_token"])
-                log.warning("scene %r: %s record %s is not in the tables (cut-out?): stopping after %d sweeps",
-                            name, missing[0], missing[1], len(seen) - 1)
+                log.warning(
+                    "scene %r: %s record %s is not in the tables (cut-out?): stopping after %d sweeps",
+                    name,
+                    missing[0],
+                    missing[1],
+                    len(seen) - 1,
+                )
                 return
             if sd_sample["scene_token"] != scene_token:
                 return  # the chain runs on into the next scene of the log
@@ -287,7 +342,12 @@ class DevkitTablesAdapter(DatasetAdapter):
         token = sample["data"].get(channel)
         sd = None if token is None else self._find("sample_data", token)
         if sd is None:
-            log.warning("scene %r: keyframe %s has no %s image in the tables: camera left out", name, sample["token"], channel)
+            log.warning(
+                "scene %r: keyframe %s has no %s image in the tables: camera left out",
+                name,
+                sample["token"],
+                channel,
+            )
             return None
         with self._record("sample_data", token, name):
             # The camera's own ego pose: cameras fire up to ~50 ms off the LiDAR, while driving.
@@ -333,7 +393,9 @@ class DevkitTablesAdapter(DatasetAdapter):
                 return np.full(2, np.nan)
             v = np.asarray(value, dtype=np.float64).reshape(-1)
             if v.shape[0] < 2:
-                raise DatasetError(f"velocity override of {token} must be [vx, vy] or null, got {value!r}", scene=name)
+                raise DatasetError(
+                    f"velocity override of {token} must be [vx, vy] or null, got {value!r}", scene=name
+                )
             return v[:2].copy()
         try:
             return np.asarray(self.nusc.box_velocity(token), dtype=np.float64)[:2]
@@ -346,28 +408,41 @@ class DevkitTablesAdapter(DatasetAdapter):
             raise DatasetError("dataroot does not exist or is not a folder", path=self.dataroot)
         if not os.path.isdir(self.table_root):
             # a version folder is one holding tables; lidar/, samples/, maps/ ... are not
-            present = sorted(d for d in os.listdir(self.dataroot)
-                             if os.path.isfile(os.path.join(self.dataroot, d, "scene.json")))
-            raise DatasetError(f"table folder of version {self.version!r} not found; version folders present: "
-                               f"{present or 'none'}", path=self.table_root)
+            present = sorted(
+                d
+                for d in os.listdir(self.dataroot)
+                if os.path.isfile(os.path.join(self.dataroot, d, "scene.json"))
+            )
+            raise DatasetError(
+                f"table folder of version {self.version!r} not found; version folders present: "
+                f"{present or 'none'}",
+                path=self.table_root,
+            )
         missing = [t for t in TABLES if not os.path.isfile(self._table_path(t))]
         if missing:
-            raise DatasetError(f"tables missing: {', '.join(t + '.json' for t in missing)}", path=self.table_root)
+            raise DatasetError(
+                f"tables missing: {', '.join(t + '.json' for t in missing)}", path=self.table_root
+            )
 
     def _check_cameras(self) -> None:
         available = sorted(s["channel"] for s in self.nusc.sensor if s["modality"] == "camera")
         unknown = [c for c in self.cameras if c not in available]
         if unknown:
-            raise DatasetError(f"unknown camera channels {unknown}; this dataset has {available}",
-                               path=self._table_path("sensor"))
+            raise DatasetError(
+                f"unknown camera channels {unknown}; this dataset has {available}",
+                path=self._table_path("sensor"),
+            )
 
     def _check_files(self, frames: list[Frame], name: str) -> None:
         paths = [f.lidar_path for f in frames] + [c.image_path for f in frames for c in f.cameras.values()]
         missing = [p for p in paths if not os.path.isfile(p)]
         if missing:
-            raise DatasetError(f"{len(missing)} of {len(paths)} sensor files are missing: "
-                               f"{', '.join(missing[:_MAX_LISTED])}{' ...' if len(missing) > _MAX_LISTED else ''}",
-                               path=self.dataroot, scene=name)
+            raise DatasetError(
+                f"{len(missing)} of {len(paths)} sensor files are missing: "
+                f"{', '.join(missing[:_MAX_LISTED])}{' ...' if len(missing) > _MAX_LISTED else ''}",
+                path=self.dataroot,
+                scene=name,
+            )
 
     def _load_velocity_sidecar(self) -> dict[str, Sequence[float] | None]:
         path = os.path.join(self.dataroot, VELOCITY_SIDECAR)
@@ -396,7 +471,9 @@ class DevkitTablesAdapter(DatasetAdapter):
     def _require(self, table: str, token: str, name: str) -> dict:
         rec = self._find(table, token)
         if rec is None:
-            raise DatasetError(f"{table} record {token!r} is missing", path=self._table_path(table), scene=name)
+            raise DatasetError(
+                f"{table} record {token!r} is missing", path=self._table_path(table), scene=name
+            )
         return rec
 
     @contextmanager
@@ -405,8 +482,11 @@ class DevkitTablesAdapter(DatasetAdapter):
         try:
             yield
         except (KeyError, ValueError, TypeError, ZeroDivisionError) as exc:
-            raise DatasetError(f"malformed {table} record {token}: {type(exc).__name__}: {exc}",
-                               path=self._table_path(table), scene=name) from exc
+            raise DatasetError(
+                f"malformed {table} record {token}: {type(exc).__name__}: {exc}",
+                path=self._table_path(table),
+                scene=name,
+            ) from exc
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.dataroot!r}, {self.version!r}, {len(self._scenes)} scenes)"
@@ -427,5 +507,7 @@ def _rigid(rotation_wxyz: Sequence[float], translation: Sequence[float]) -> np.n
     geometry module would turn it into a degenerate all-zero rotation without a word)."""
     a_from_b = geometry.transform_from_quaternion(rotation_wxyz, translation)
     if not np.isfinite(a_from_b).all() or abs(np.linalg.det(a_from_b[:3, :3]) - 1.0) > 1e-6:
-        raise ValueError(f"not a rigid transform: rotation {list(rotation_wxyz)}, translation {list(translation)}")
+        raise ValueError(
+            f"not a rigid transform: rotation {list(rotation_wxyz)}, translation {list(translation)}"
+        )
     return a_from_b

@@ -1,4 +1,5 @@
 """The one error type of the datasets layer: it always says which file or record, and which scene."""
+
 from __future__ import annotations
 
 

@@ -8,9 +8,10 @@ Conventions (../shared/DESIGN.md):
 - Ego frame: x forward, y left, z up, metres. Yaw is about +z, counter-clockwise, radians.
 - Point arrays are column-major like nuscenes-devkit: ``<np.float: 3, n>``.
 """
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from pyquaternion import Quaternion
@@ -31,7 +32,9 @@ def transform_from_quaternion(rotation_wxyz: Sequence[float], translation: Seque
     :return: <np.float64: 4, 4>.
     """
     if len(rotation_wxyz) != 4 or len(translation) != 3:
-        raise ValueError(f"expected a 4-quaternion and a 3-translation, got {len(rotation_wxyz)} and {len(translation)}")
+        raise ValueError(
+            f"expected a 4-quaternion and a 3-translation, got {len(rotation_wxyz)} and {len(translation)}"
+        )
     q = np.asarray(rotation_wxyz, dtype=np.float64)
     norm = float(np.linalg.norm(q))
     if not np.isfinite(norm) or norm < 1e-9:

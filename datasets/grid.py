@@ -9,6 +9,7 @@ So +x runs toward row 0 and +y toward column 0. Image pixel coordinates (u = col
 as OpenCV draws them, follow from the same two lines. Nothing else in dogmflow converts between
 metres and cells by hand: call these methods.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -72,7 +73,9 @@ class GridSpec:
         c = self.cols / 2.0 - 0.5 - y / self.resolution
         return r, c
 
-    def cell_index(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cell_index(
+        self, x: np.ndarray | float, y: np.ndarray | float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Integer (r, c) of the cell containing (x, y), and a mask of points inside the grid.
 
         :return: (r <np.int64: n>, c <np.int64: n>, inside <np.bool_: n>); r, c are only valid
@@ -121,7 +124,7 @@ class GridSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GridSpec":
+    def from_dict(cls, d: dict[str, Any]) -> GridSpec:
         return cls(rows=int(d["rows"]), cols=int(d["cols"]), resolution=float(d["resolution"]))
 
 

@@ -31,6 +31,7 @@ Quirks, and what this adapter does about them:
   ``KeyError`` gives NaN velocities.
 - ``num_lidar_pts`` is ``-1`` (not annotated) in the releases seen so far: kept as is.
 """
+
 from __future__ import annotations
 
 from .categories import AgentClass, lyft_agent_class

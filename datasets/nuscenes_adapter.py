@@ -14,6 +14,7 @@ Splits:
   table: ``<dataroot>/<version>/splits.json`` if present, else
   :func:`~datasets.adapter.hash_split` of the scene names (deterministic).
 """
+
 from __future__ import annotations
 
 from .categories import AgentClass, nuscenes_agent_class

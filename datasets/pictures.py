@@ -3,6 +3,7 @@
 DOGM as RGB (the paper's Fig. 2 and the project's convention): R = unknown, G = dynamic,
 B = static, black = free. Arrays are RGB; convert to BGR only when handing them to cv2.imwrite.
 """
+
 from __future__ import annotations
 
 import cv2

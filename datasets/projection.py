@@ -4,6 +4,7 @@ Points of a LiDAR frame live in the ego frame at the LiDAR's time; the camera fi
 time, from another ego pose (tens of ms apart at up to ~15 m/s: decimetres). So the chain is
 ego(t_lidar) -> global -> ego(t_cam) -> camera, never ego -> camera directly.
 """
+
 from __future__ import annotations
 
 import numpy as np

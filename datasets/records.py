@@ -7,6 +7,7 @@ holds ~280 MB of sweeps), through loaders that name the file and scene when some
 Units: metres, seconds, radians; timestamps are integer microseconds. Transforms are
 ``a_from_b`` 4x4 float64 (see :mod:`datasets.geometry`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -132,7 +133,9 @@ class Frame:
         """Read the sweep and bring it into the ego frame (see :func:`~datasets.sensor_io.read_lidar_bin`)."""
         raw, n_dropped = read_lidar_bin(self.lidar_path, scene=self.scene, nonfinite=nonfinite)
         points = geometry.transform_points(self.ego_from_lidar, raw[:3])
-        return LidarSweep(points=points, intensity=raw[3].copy(), origin=self.sensor_origin, n_dropped=n_dropped)
+        return LidarSweep(
+            points=points, intensity=raw[3].copy(), origin=self.sensor_origin, n_dropped=n_dropped
+        )
 
 
 @dataclass(frozen=True)
@@ -151,7 +154,7 @@ class Scene:
     def keyframes(self) -> tuple[Frame, ...]:
         return tuple(f for f in self.frames if f.is_keyframe)
 
-    def at_rate(self, hz: float) -> "Scene":
+    def at_rate(self, hz: float) -> Scene:
         """The same scene with sweeps thinned to about ``hz`` (the paper's filter runs at 10 Hz).
 
         Keyframes are always kept; a sweep is kept when at least 3/4 of a period has passed since

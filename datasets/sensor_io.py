@@ -3,6 +3,7 @@
 The nuScenes and Woven Planet LiDAR format is the same: a headerless ``.pcd.bin`` / ``.bin`` of
 float32 records ``(x, y, z, intensity, ring)`` in the LiDAR frame, metres.
 """
+
 from __future__ import annotations
 
 import logging
@@ -38,7 +39,8 @@ def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop")
     record = 4 * POINT_DIMS
     if size % record:
         raise DatasetError(
-            f"LiDAR file is truncated or not float32x{POINT_DIMS}: {size} bytes is not a multiple of {record}",
+            f"LiDAR file is truncated or not float32x{POINT_DIMS}: "
+            f"{size} bytes is not a multiple of {record}",
             path=path,
             scene=scene,
         )
@@ -47,8 +49,16 @@ def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop")
     n_bad = int(points.shape[1] - finite.sum())
     if n_bad:
         if nonfinite == "raise":
-            raise DatasetError(f"{n_bad} of {points.shape[1]} LiDAR points hold NaN or inf", path=path, scene=scene)
-        log.warning("scene %r: %s: dropped %d of %d LiDAR points holding NaN or inf", scene, path, n_bad, points.shape[1])
+            raise DatasetError(
+                f"{n_bad} of {points.shape[1]} LiDAR points hold NaN or inf", path=path, scene=scene
+            )
+        log.warning(
+            "scene %r: %s: dropped %d of %d LiDAR points holding NaN or inf",
+            scene,
+            path,
+            n_bad,
+            points.shape[1],
+        )
         points = points[:, finite]
     return points, n_bad
 

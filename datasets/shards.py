@@ -20,6 +20,7 @@ the same shard file (partial concurrent writes into one Zarr shard lose data). G
 in ego(t)'s frame on :data:`~datasets.grid.SAMPLE_GRID`. float16 keeps probabilities to 1e-3 and
 metres/velocities to 1 cm/s at these magnitudes, at half the bytes.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,7 +35,12 @@ SCHEMA_VERSION = 1
 N_PAST, N_FUTURE = 3, 5
 INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
 OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
-UNITS = {"O_*": "probability", "vx, vy": "m/s (ego(t) frame)", "S": "probability", "fut_flow": "m (ego(t) frame)"}
+UNITS = {
+    "O_*": "probability",
+    "vx, vy": "m/s (ego(t) frame)",
+    "S": "probability",
+    "fut_flow": "m (ego(t) frame)",
+}
 
 
 def array_specs(grid: GridSpec = SAMPLE_GRID) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -61,7 +67,9 @@ def open_store(path: str):
     root = zarr.open_group(path, mode="r")
     version = root.attrs.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise DatasetError(f"unknown schema version {version!r}; this reader knows {SCHEMA_VERSION}", path=path)
+        raise DatasetError(
+            f"unknown schema version {version!r}; this reader knows {SCHEMA_VERSION}", path=path
+        )
     return root
 
 
@@ -88,8 +96,11 @@ class ShardDataset:
         self.store, self.split = store, split
         root = open_store(store)
         self.attrs = dict(root.attrs)
-        self._index = [_Index(scene, i) for scene in complete_scenes(root, split)
-                       for i in range(int(root[split][scene].attrs["n_samples"]))]
+        self._index = [
+            _Index(scene, i)
+            for scene in complete_scenes(root, split)
+            for i in range(int(root[split][scene].attrs["n_samples"]))
+        ]
         self._root = None  # opened lazily in each DataLoader worker
 
     def __len__(self) -> int:
@@ -103,7 +114,11 @@ class ShardDataset:
             self._root = zarr.open_group(self.store, mode="r")
         entry = self._index[k]
         group = self._root[self.split][entry.scene]
-        out = {name: torch.from_numpy(np.asarray(group[name][entry.i]).astype(np.float32 if name != "meta" else np.int64))
-               for name in array_specs()}
+        out = {
+            name: torch.from_numpy(
+                np.asarray(group[name][entry.i]).astype(np.float32 if name != "meta" else np.int64)
+            )
+            for name in array_specs()
+        }
         out["scene"] = entry.scene
         return out

@@ -3,11 +3,12 @@
 Units: metres, seconds, m/s. Particle state is (x, y, vx, vy) in the ego frame of the current
 sweep, in metres and m/s (never cells: see ../shared/dogm-notes.md on cells/s reported as m/s).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from datasets.grid import GridSpec
+from dogmflow.datasets.grid import GridSpec
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,7 @@ class DogmConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DogmConfig":
+    def from_dict(cls, d: dict) -> DogmConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:

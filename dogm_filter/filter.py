@@ -8,6 +8,7 @@ transform. Nothing is shifted by whole cells, so a turning ego keeps walls in pl
 Backends: ``'numba'`` (:mod:`dogm_filter.particles`) and ``'numpy'`` (:mod:`dogm_filter.reference`),
 the same steps and the same random draws.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -19,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets import geometry
-from datasets.records import Frame, LidarSweep
+from dogmflow.datasets import geometry
+from dogmflow.datasets.records import Frame, LidarSweep
 
 from . import particles, reference, rng, states
 from .config import DogmConfig
@@ -120,11 +121,19 @@ class DogmFilter:
             return 0.0, np.eye(3), True
         limit = self.cfg.max_speed_mps * dt + self.cfg.max_pose_jump_m
         if jump > limit:
-            log.warning("DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)", jump, dt, timestamp_us, limit)
+            log.warning(
+                "DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)",
+                jump,
+                dt,
+                timestamp_us,
+                limit,
+            )
             return 0.0, np.eye(3), True
         return dt, new_from_old, False
 
-    def update(self, z_occ: np.ndarray, z_free: np.ndarray, global_from_ego: np.ndarray, timestamp_us: int) -> Dogm:
+    def update(
+        self, z_occ: np.ndarray, z_free: np.ndarray, global_from_ego: np.ndarray, timestamp_us: int
+    ) -> Dogm:
         """One filter cycle on a measurement grid.
 
         :param z_occ: <np.float32: H, W> occupied measurement mass, ``z_free`` the free mass;
@@ -141,40 +150,104 @@ class DogmFilter:
             self.reset()
         x0, y0, res = self._grid_args
         step = self._step
-        keys = lambda *streams: np.array([rng.stream_key(cfg.seed, step, s) for s in streams], dtype=np.uint64)  # noqa: E731
+
+        def keys(*streams):
+            return np.array([rng.stream_key(cfg.seed, step, s) for s in streams], dtype=np.uint64)
 
         timer = _StepTimer(self.timings)
         with timer("predict"):
-            cell = k.predict(self.px, self.py, self.vx, self.vy, self.w, self.age, new_from_old, dt, cfg.sigma_pos_m * math.sqrt(dt),
-                             cfg.sigma_accel_mps2 * dt, cfg.p_survival, cfg.max_speed_mps, keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1),
-                             x0, y0, res, H, W)
+            cell = k.predict(
+                self.px,
+                self.py,
+                self.vx,
+                self.vy,
+                self.w,
+                self.age,
+                new_from_old,
+                dt,
+                cfg.sigma_pos_m * math.sqrt(dt),
+                cfg.sigma_accel_mps2 * dt,
+                cfg.p_survival,
+                cfg.max_speed_mps,
+                keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1),
+                x0,
+                y0,
+                res,
+                H,
+                W,
+            )
         with timer("sort"):
             starts, order = k.counting_sort(cell, H * W)
         with timer("warp_free"):
             free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), x0, y0, res, H, W).reshape(-1)
         with timer("update"):
             m_occ, m_free, rho_b, rho_p, moments = k.update_cells(
-                starts, order, self.w, self.vx, self.vy, self.age, free_prev, np.ascontiguousarray(z_occ, np.float32).reshape(-1),
-                np.ascontiguousarray(z_free, np.float32).reshape(-1), cfg.free_decay_per_s ** dt, cfg.unobserved_decay_per_s ** dt,
-                cfg.unobserved_mass, cfg.p_birth, cfg.max_cell_mass, cfg.dynamic_min_speed_mps, cfg.velocity_min_age)
-        offsets = [float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0]) for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)]
+                starts,
+                order,
+                self.w,
+                self.vx,
+                self.vy,
+                self.age,
+                free_prev,
+                np.ascontiguousarray(z_occ, np.float32).reshape(-1),
+                np.ascontiguousarray(z_free, np.float32).reshape(-1),
+                cfg.free_decay_per_s**dt,
+                cfg.unobserved_decay_per_s**dt,
+                cfg.unobserved_mass,
+                cfg.p_birth,
+                cfg.max_cell_mass,
+                cfg.dynamic_min_speed_mps,
+                cfg.velocity_min_age,
+            )
+        offsets = [
+            float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0])
+            for s in (rng.BIRTH_OFFSET, rng.RESAMPLE_OFFSET)
+        ]
         with timer("births"):
             # On a fresh start every occupied cell is newborn: seed the whole population from
             # births, so that the velocity space is sampled 10x more densely than by V_b alone.
-            born = k.births(rho_b, cfg.n_particles if reset else cfg.n_births, keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1), offsets[0],
-                            cfg.sigma_birth_vel_mps, cfg.max_speed_mps, x0, y0, res, W)
+            born = k.births(
+                rho_b,
+                cfg.n_particles if reset else cfg.n_births,
+                keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1),
+                offsets[0],
+                cfg.sigma_birth_vel_mps,
+                cfg.max_speed_mps,
+                x0,
+                y0,
+                res,
+                W,
+            )
         with timer("states"):
             P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
-                self.px, self.py, self.vx, self.vy, self.w, self.age, order, *born, cfg.n_particles, offsets[1])
+                self.px,
+                self.py,
+                self.vx,
+                self.vy,
+                self.w,
+                self.age,
+                order,
+                *born,
+                cfg.n_particles,
+                offsets[1],
+            )
 
         self.m_free = m_free.astype(np.float32).reshape(H, W)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1
-        return Dogm(int(timestamp_us), self.global_from_ego, P, V, cov,
-                    m_occ.astype(np.float32).reshape(H, W), self.m_free, reset)
+        return Dogm(
+            int(timestamp_us),
+            self.global_from_ego,
+            P,
+            V,
+            cov,
+            m_occ.astype(np.float32).reshape(H, W),
+            self.m_free,
+            reset,
+        )
 
     def process(self, frame: Frame, sweep: LidarSweep | None = None) -> Dogm:
         """Load (unless given) the frame's sweep, build its measurement grid, and update."""

@@ -31,6 +31,7 @@ reference for what lies beyond such a gap.
 
 Everything per point or per bin runs in Numba kernels: a 35k-point sweep takes 2-4 ms on 2 cores.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from datasets.records import LidarSweep
+from dogmflow.datasets.records import LidarSweep
 
 from .config import DogmConfig
 
@@ -329,7 +330,9 @@ def ego_box_mask(points: np.ndarray, cfg: DogmConfig) -> np.ndarray:
     :return: <np.bool_: n>.
     """
     x, y = points[0], points[1]
-    return (x >= cfg.ego_box_x[0]) & (x <= cfg.ego_box_x[1]) & (y >= cfg.ego_box_y[0]) & (y <= cfg.ego_box_y[1])
+    return (
+        (x >= cfg.ego_box_x[0]) & (x <= cfg.ego_box_x[1]) & (y >= cfg.ego_box_y[0]) & (y <= cfg.ego_box_y[1])
+    )
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -363,7 +366,13 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     seed = float(cfg.ground_seed_z_m)
     banned = np.zeros(cand_r.shape, dtype=bool)
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
-    args = (seed, float(cfg.ground_max_slope), float(cfg.ground_tol_m), float(cfg.ground_search_m), float(cfg.ground_search_frac))
+    args = (
+        seed,
+        float(cfg.ground_max_slope),
+        float(cfg.ground_tol_m),
+        float(cfg.ground_search_m),
+        float(cfg.ground_search_frac),
+    )
     accepted = _grow(cand_r, cand_z, banned, *args)
     prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
     for _ in range(2):  # prune outliers against the neighbouring sectors, regrow without them
@@ -373,7 +382,11 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
         banned |= out
         accepted = _grow(cand_r, cand_z, banned, *args)
         prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
-    return GroundModel(profile=prof, accepted=accepted, bin_r=cand_r, bin_z=cand_z, origin=o, step=step), fsec, rng
+    return (
+        GroundModel(profile=prof, accepted=accepted, bin_r=cand_r, bin_z=cand_z, origin=o, step=step),
+        fsec,
+        rng,
+    )
 
 
 def height_above_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = None) -> np.ndarray:

@@ -29,6 +29,7 @@ Pipeline (../shared/dogm-notes.md, "Measurement grid from 3-D LiDAR"):
 
 Unknown is ``1 - m_occ - m_free`` (both at ``mass_eps``: "nothing measured").
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -36,8 +37,8 @@ from functools import lru_cache
 import numba as nb
 import numpy as np
 
-from datasets.grid import GridSpec
-from datasets.records import LidarSweep
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.records import LidarSweep
 
 from .config import DogmConfig
 from .ground import classify_returns
@@ -58,8 +59,9 @@ def _beam_of(x, y, ox, oy, n_beams, dtheta):  # pragma: no cover - compiled
 
 
 @nb.njit(parallel=True, cache=True)
-def _fill_scan(scan, points, obstacle, ground, ox, oy, dr, max_range,
-               sigma, depth, p_occ, p_free, spread):  # pragma: no cover - compiled
+def _fill_scan(
+    scan, points, obstacle, ground, ox, oy, dr, max_range, sigma, depth, p_occ, p_free, spread
+):  # pragma: no cover - compiled
     """Write the polar measurement image into ``scan`` (zeros on entry, see :func:`polar_scan`).
 
     :param scan: <np.float32: n_beams + 2, n_range + 2, 2> (occupied, free); row 1 + j is beam j,
@@ -189,8 +191,16 @@ def _to_grid(scan, last, row, col, w_col, w_row, eps):  # pragma: no cover - com
 # polar -> Cartesian lookup tables (cached: the grid, config and LiDAR mounting rarely change)
 # ---------------------------------------------------------------------------------------------
 @lru_cache(maxsize=8)
-def _lookup_tables(grid: GridSpec, n_beams: int, n_range: int, dr: float, ox: float, oy: float,
-                   ego_x: tuple[float, float], ego_y: tuple[float, float]):
+def _lookup_tables(
+    grid: GridSpec,
+    n_beams: int,
+    n_range: int,
+    dr: float,
+    ox: float,
+    oy: float,
+    ego_x: tuple[float, float],
+    ego_y: tuple[float, float],
+):
     """Per cell the scan tap and bilinear weights of its centre's polar coordinates about the
     sensor (see :func:`_to_grid`); cells in the ego box or past the scan get row -1."""
     x, y = grid.cell_centres()
@@ -239,9 +249,19 @@ def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarr
     origin = np.asarray(sweep.origin, dtype=np.float64)
     spread = int(np.floor(cfg.return_spread_deg / cfg.beam_angle_deg + 1e-9))
     last = _fill_scan(
-        scan, points, obstacle, ground, float(origin[0]), float(origin[1]),
-        float(cfg.range_bin_m), float(cfg.max_range_m), float(cfg.range_sigma_m),
-        float(cfg.obstacle_depth_m), float(cfg.p_occupied), float(cfg.p_free), spread,
+        scan,
+        points,
+        obstacle,
+        ground,
+        float(origin[0]),
+        float(origin[1]),
+        float(cfg.range_bin_m),
+        float(cfg.max_range_m),
+        float(cfg.range_sigma_m),
+        float(cfg.obstacle_depth_m),
+        float(cfg.p_occupied),
+        float(cfg.p_free),
+        spread,
     )
     return scan, last
 
@@ -260,8 +280,14 @@ def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np
     if origin.shape != (3,) or not np.isfinite(origin).all():
         raise ValueError(f"sweep origin must be a finite <3>, got {origin}")
     tables = _lookup_tables(
-        cfg.grid, n_beams, n_range, float(cfg.range_bin_m), round(float(origin[0]), 4),
-        round(float(origin[1]), 4), tuple(cfg.ego_box_x), tuple(cfg.ego_box_y),
+        cfg.grid,
+        n_beams,
+        n_range,
+        float(cfg.range_bin_m),
+        round(float(origin[0]), 4),
+        round(float(origin[1]), 4),
+        tuple(cfg.ego_box_x),
+        tuple(cfg.ego_box_y),
     )
     scan, last = polar_scan(sweep, cfg)
     return _to_grid(scan, last, *tables, float(cfg.mass_eps))

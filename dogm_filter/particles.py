@@ -10,11 +10,11 @@ Every kernel is deterministic whatever the thread count: parallel loops write di
 outputs, reductions run in a fixed order, and draws come from :mod:`dogm_filter.rng`.
 :mod:`dogm_filter.reference` is the same algorithm in plain NumPy.
 """
+
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
-
 
 
 # -- counter-based draws: the compiled twins of dogm_filter/rng.py (same bits) -----------------
@@ -50,7 +50,26 @@ def near_normal_nb(key, index):  # pragma: no cover - compiled
 
 
 @nb.njit(parallel=True, cache=True)
-def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):  # pragma: no cover
+def predict(
+    px,
+    py,
+    vx,
+    vy,
+    w,
+    age,
+    new_from_old,
+    dt,
+    sigma_pos,
+    sigma_vel,
+    p_survival,
+    max_speed,
+    keys,
+    x0,
+    y0,
+    res,
+    H,
+    W,
+):  # pragma: no cover
     """Constant-velocity prediction with noise, then the SE(2) ego motion; returns each particle's cell.
 
     :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
@@ -130,14 +149,31 @@ def counting_sort(cell, n_cells):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth,
-                 max_cell_mass, min_speed, min_age):  # pragma: no cover
+def update_cells(
+    starts,
+    order,
+    w,
+    vx,
+    vy,
+    age,
+    free_prev,
+    z_occ,
+    z_free,
+    free_decay,
+    unobserved_decay,
+    unobserved_mass,
+    p_birth,
+    max_cell_mass,
+    min_speed,
+    min_age,
+):  # pragma: no cover
     """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
     persistent reweighting ``w <- w rho_p / sum(w)``, and the velocity moments.
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
     :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
-        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded or unseen space
+        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded or unseen
+        space
         fade instead of being kept there uncontradicted.
     :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
         a few sweeps of landing on occupied cells have yet to confirm, and counting it biases

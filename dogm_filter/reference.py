@@ -5,6 +5,7 @@ same arguments, so that the filter can run on either (``DogmFilter(backend='nump
 reference for the speed ratio in ``bench/dogm_filter.py`` and the cross-check in the tests: with
 the same draws (:mod:`dogm_filter.rng`) both give the same DOGM to float tolerance.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +13,26 @@ import numpy as np
 from .rng import near_normal_np, normal_pair_np, uniform_np
 
 
-def predict(px, py, vx, vy, w, age, new_from_old, dt, sigma_pos, sigma_vel, p_survival, max_speed, keys, x0, y0, res, H, W):
+def predict(
+    px,
+    py,
+    vx,
+    vy,
+    w,
+    age,
+    new_from_old,
+    dt,
+    sigma_pos,
+    sigma_vel,
+    p_survival,
+    max_speed,
+    keys,
+    x0,
+    y0,
+    res,
+    H,
+    W,
+):
     alive = w > 0.0
     idx = np.arange(px.shape[0])
     # float64 arithmetic on float32 storage, as the kernel does (NumPy would stay in float32).
@@ -49,16 +69,55 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth,
-                 max_cell_mass, min_speed, min_age):
+def update_cells(
+    starts,
+    order,
+    w,
+    vx,
+    vy,
+    age,
+    free_prev,
+    z_occ,
+    z_free,
+    free_decay,
+    unobserved_decay,
+    unobserved_mass,
+    p_birth,
+    max_cell_mass,
+    min_speed,
+    min_age,
+):
     """Masses, split, reweighting and moments: the two vectorised halves of the fused kernel."""
-    m_occ, m_free, rho_b, rho_p, w_sum = _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay,
-                                                 unobserved_mass, p_birth, max_cell_mass)
+    m_occ, m_free, rho_b, rho_p, w_sum = _masses(
+        starts,
+        order,
+        w,
+        free_prev,
+        z_occ,
+        z_free,
+        free_decay,
+        unobserved_decay,
+        unobserved_mass,
+        p_birth,
+        max_cell_mass,
+    )
     moments = _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age)
     return m_occ, m_free, rho_b, rho_p, moments
 
 
-def _masses(starts, order, w, free_prev, z_occ, z_free, free_decay, unobserved_decay, unobserved_mass, p_birth, max_cell_mass):
+def _masses(
+    starts,
+    order,
+    w,
+    free_prev,
+    z_occ,
+    z_free,
+    free_decay,
+    unobserved_decay,
+    unobserved_mass,
+    p_birth,
+    max_cell_mass,
+):
     n_cells = z_occ.shape[0]
     w_sum = np.bincount(_cell_of_sorted(starts), weights=w[order], minlength=n_cells)
     zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
@@ -83,8 +142,12 @@ def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed
     s_all = np.bincount(cell, weights=wi, minlength=n_cells)
     wi = wi * (age[order] >= min_age)
     ax, ay = vx[order].astype(np.float64), vy[order].astype(np.float64)
-    sums = [np.bincount(cell, weights=wi * q, minlength=n_cells) for q in (1.0, ax, ay, ax * ax, ax * ay, ay * ay)]
-    sums.append(np.bincount(cell, weights=wi * (ax * ax + ay * ay > min_speed * min_speed), minlength=n_cells))
+    sums = [
+        np.bincount(cell, weights=wi * q, minlength=n_cells) for q in (1.0, ax, ay, ax * ax, ax * ay, ay * ay)
+    ]
+    sums.append(
+        np.bincount(cell, weights=wi * (ax * ax + ay * ay > min_speed * min_speed), minlength=n_cells)
+    )
     s = sums[0]
     ok = s > 0
     inv = np.divide(1.0, s, out=np.zeros(n_cells), where=ok)
@@ -118,7 +181,13 @@ def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W
     speed = np.sqrt(ax * ax + ay * ay)
     scale = np.where(speed > max_speed, max_speed / np.maximum(speed, 1e-12), 1.0)
     f32 = np.float32
-    return bx.astype(f32), by.astype(f32), (ax * scale).astype(f32), (ay * scale).astype(f32), rho_b[cells] / per_cell[cells]
+    return (
+        bx.astype(f32),
+        by.astype(f32),
+        (ax * scale).astype(f32),
+        (ay * scale).astype(f32),
+        rho_b[cells] / per_cell[cells],
+    )
 
 
 def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset):
@@ -128,7 +197,10 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
         z = np.zeros(n_out, dtype=np.float32)
         return z, z.copy(), z.copy(), z.copy(), np.zeros(n_out), np.zeros(n_out, dtype=np.uint8)
     newborn_age = np.zeros(bw.shape[0], dtype=np.uint8)
-    cat = [np.concatenate((a[order], b))[picks] for a, b in ((px, bx), (py, by), (vx, bvx), (vy, bvy), (age, newborn_age))]
+    cat = [
+        np.concatenate((a[order], b))[picks]
+        for a, b in ((px, bx), (py, by), (vx, bvx), (vy, bvy), (age, newborn_age))
+    ]
     return cat[0], cat[1], cat[2], cat[3], np.full(n_out, total / n_out), cat[4]
 
 

@@ -9,6 +9,7 @@ many particles (the pitfall of per-particle RNG states).
 The compiled twins live in :mod:`dogm_filter.particles`, beside the kernels that inline them:
 Numba's on-disk cache only notices edits to a kernel's own file.
 """
+
 from __future__ import annotations
 
 import numpy as np

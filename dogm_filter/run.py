@@ -8,6 +8,7 @@ Output folder::
     OUT/png/<i>_<timestamp>.png       RGB: R = unknown, G = dynamic, B = static, black = free; arrows
     OUT/<scene>.gif                   the PNGs as an animation
 """
+
 from __future__ import annotations
 
 import json
@@ -20,7 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from datasets.records import Scene
+from dogmflow.datasets.records import Scene
 
 from .config import DogmConfig
 from .filter import Dogm, DogmFilter
@@ -52,12 +53,24 @@ def save_npz(path: str, **arrays: np.ndarray) -> None:
 def save_dogm(path: str, dogm: Dogm) -> None:
     """One DOGM as a compressed .npz (float16 grids: 3 significant digits are plenty for pictures
     and inspection)."""
-    save_npz(path, P=dogm.P.astype(np.float16), V=dogm.V.astype(np.float16), V_cov=dogm.V_cov.astype(np.float16),
-             global_from_ego=dogm.global_from_ego, timestamp_us=np.int64(dogm.timestamp_us))
+    save_npz(
+        path,
+        P=dogm.P.astype(np.float16),
+        V=dogm.V.astype(np.float16),
+        V_cov=dogm.V_cov.astype(np.float16),
+        global_from_ego=dogm.global_from_ego,
+        timestamp_us=np.int64(dogm.timestamp_us),
+    )
 
 
-def run_scene(scene: Scene, out: str, cfg: DogmConfig | None = None, keyframes_only: bool = False, rate_hz: float = 10.0,
-              backend: str = "numba") -> SceneRun:
+def run_scene(
+    scene: Scene,
+    out: str,
+    cfg: DogmConfig | None = None,
+    keyframes_only: bool = False,
+    rate_hz: float = 10.0,
+    backend: str = "numba",
+) -> SceneRun:
     """Filter every sweep of ``scene`` (thinned to ``rate_hz``), write frames and pictures to ``out``.
 
     :param keyframes_only: write .npz frames at keyframes only (1.4 MB each at the default grid);
@@ -89,8 +102,20 @@ def run_scene(scene: Scene, out: str, cfg: DogmConfig | None = None, keyframes_o
         real_hz = (len(scene.frames) - 1) / scene.duration_s if scene.duration_s else rate_hz
         write_gif(gif, pictures, fps=min(rate_hz, real_hz))  # a 5 Hz log plays in real time too
     with open(os.path.join(out, "dogm_config.json"), "w") as f:
-        json.dump({"scene": scene.name, "dataset": scene.dataset, "backend": backend, "rate_hz": rate_hz,
-                   "frames": len(scene.frames), "written": written, "nonfinite_points_dropped": dropped,
-                   "seconds": round(seconds, 2), "step_seconds": {k: round(v, 3) for k, v in flt.timings.items()},
-                   "config": cfg.to_dict()}, f, indent=1)
+        json.dump(
+            {
+                "scene": scene.name,
+                "dataset": scene.dataset,
+                "backend": backend,
+                "rate_hz": rate_hz,
+                "frames": len(scene.frames),
+                "written": written,
+                "nonfinite_points_dropped": dropped,
+                "seconds": round(seconds, 2),
+                "step_seconds": {k: round(v, 3) for k, v in flt.timings.items()},
+                "config": cfg.to_dict(),
+            },
+            f,
+            indent=1,
+        )
     return SceneRun(out, gif, len(scene.frames), written, seconds)

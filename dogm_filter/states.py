@@ -36,6 +36,7 @@ How, and why that way:
 elsewhere (0 without persistent mass), in m/s in the ego frame; ``V_cov`` the cell's particle
 covariance ``(var_x, cov_xy, var_y)``.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -60,10 +61,22 @@ def _structure_tensor(m_occ, rows, cols, half):  # pragma: no cover - compiled
     for k in nb.prange(n):
         for i in range(max(rows[k] - half, 1), min(rows[k] + half + 1, H - 1)):
             for j in range(max(cols[k] - half, 1), min(cols[k] + half + 1, W - 1)):
-                gr = (m_occ[i + 1, j - 1] + 2 * m_occ[i + 1, j] + m_occ[i + 1, j + 1]
-                      - m_occ[i - 1, j - 1] - 2 * m_occ[i - 1, j] - m_occ[i - 1, j + 1])
-                gc = (m_occ[i - 1, j + 1] + 2 * m_occ[i, j + 1] + m_occ[i + 1, j + 1]
-                      - m_occ[i - 1, j - 1] - 2 * m_occ[i, j - 1] - m_occ[i + 1, j - 1])
+                gr = (
+                    m_occ[i + 1, j - 1]
+                    + 2 * m_occ[i + 1, j]
+                    + m_occ[i + 1, j + 1]
+                    - m_occ[i - 1, j - 1]
+                    - 2 * m_occ[i - 1, j]
+                    - m_occ[i - 1, j + 1]
+                )
+                gc = (
+                    m_occ[i - 1, j + 1]
+                    + 2 * m_occ[i, j + 1]
+                    + m_occ[i + 1, j + 1]
+                    - m_occ[i - 1, j - 1]
+                    - 2 * m_occ[i, j - 1]
+                    - m_occ[i + 1, j - 1]
+                )
                 jrr[k] += gr * gr
                 jrc[k] += gr * gc
                 jcc[k] += gc * gc
@@ -88,17 +101,22 @@ def _assemble(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy):  # pragma: no cove
     return P, V, cov
 
 
-def _edge_tangents(m_occ: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _edge_tangents(
+    m_occ: np.ndarray, rows: np.ndarray, cols: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit edge tangent (tx, ty) in metric axes and coherence in [0, 1] at the given cells."""
-    jxx, jxy, jyy = _structure_tensor(m_occ, rows, cols, _TENSOR_WINDOW // 2)  # rows ~ -x, cols ~ -y: signs cancel
+    jxx, jxy, jyy = _structure_tensor(
+        m_occ, rows, cols, _TENSOR_WINDOW // 2
+    )  # rows ~ -x, cols ~ -y: signs cancel
     spread = np.sqrt((jxx - jyy) ** 2 + 4 * jxy**2)
     coherence = spread / np.maximum(jxx + jyy, 1e-12)
     normal_angle = 0.5 * np.arctan2(2 * jxy, jxx - jyy)  # gradient direction in metric x/y
     return -np.sin(normal_angle), np.cos(normal_angle), coherence
 
 
-def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple,
-                cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def four_states(
+    m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple, cfg: DogmConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """States from the filter's per-cell outputs (all flat <np.float64: C>), with the thresholds of ``cfg``.
 
     :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share, aged_share), see
@@ -134,7 +152,10 @@ def four_states(m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moment
     i01 = w * (m00 * qxy + m01 * qyy)
     i11 = w * (m10 * qxy + m11 * qyy)
     ux, uy = mvx[idx], mvy[idx]
-    sums = [np.bincount(lab, weights=x, minlength=n_seg) for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)]
+    sums = [
+        np.bincount(lab, weights=x, minlength=n_seg)
+        for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)
+    ]
     s00, s01, s11, bx, by, sw = sums
     det_s = s00 * s11 - s01 * s01
     ok = det_s > 1e-12

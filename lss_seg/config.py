@@ -4,12 +4,13 @@ Defaults follow Philion & Fidler (2020) where the paper (Asghar et al., §IV-A.2
 128 x 352 input images, depth bins 4-45 m at 1 m, a 200 x 200 BEV grid at 0.5 m (100 m: the 60 m
 sample crop plus a second of ego motion fits with room to spare).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from datasets.grid import GridSpec
+from dogmflow.datasets.grid import GridSpec
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 
@@ -22,7 +23,10 @@ class LssConfig:
     image_w: int = 352  # network input width, pixels
     cache_scale: float = 0.25  # images are decoded once and kept at this fraction of the original size
     # -- augmentation (training only; the frustum follows every one of these) --------------------
-    aug_resize: tuple[float, float] = (0.193, 0.225)  # resize factor range w.r.t. the original image (352/1600 = 0.22)
+    aug_resize: tuple[float, float] = (
+        0.193,
+        0.225,
+    )  # resize factor range w.r.t. the original image (352/1600 = 0.22)
     aug_rotate_deg: float = 5.4  # rotation range +- degrees, about the crop's centre
     aug_flip: bool = True  # random horizontal flip
     aug_crop_h_frac: tuple[float, float] = (0.0, 0.22)  # share of the resized height cut from the top (sky)
@@ -43,7 +47,9 @@ class LssConfig:
     z_min_m: float = -10.0  # points below this height (ego frame) are dropped
     z_max_m: float = 10.0  # and above this one: one vertical bin, as LSS
     # -- fusion ---------------------------------------------------------------------------------
-    use_dogm: bool = True  # concatenate DOGM [unk, stat, dyn] to the pooled camera features (False: --no-dogm)
+    use_dogm: bool = (
+        True  # concatenate DOGM [unk, stat, dyn] to the pooled camera features (False: --no-dogm)
+    )
     bev_channels: int = 64  # width of the BEV encoder's first stage (doubles per stage)
     # -- training -------------------------------------------------------------------------------
     pos_weight: float = 2.13  # BCE weight of vehicle cells (LSS's value)
@@ -59,7 +65,9 @@ class LssConfig:
 
     def __post_init__(self) -> None:
         if self.image_h % self.downsample or self.image_w % self.downsample:
-            raise ValueError(f"image {self.image_h}x{self.image_w} must divide by the trunk stride {self.downsample}")
+            raise ValueError(
+                f"image {self.image_h}x{self.image_w} must divide by the trunk stride {self.downsample}"
+            )
         if not self.depth_max_m > self.depth_min_m > 0 or not self.depth_step_m > 0:
             raise ValueError(f"need 0 < depth_min_m < depth_max_m and depth_step_m > 0, got {self}")
         if self.encoder not in ("efficientnet-b0", "tiny"):
@@ -93,7 +101,7 @@ class LssConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LssConfig":
+    def from_dict(cls, d: dict[str, Any]) -> LssConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names - {"bev_grid"}
         if unknown:
@@ -101,6 +109,6 @@ class LssConfig:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
         return cls(**kw)
 
-    def updated(self, **changes: Any) -> "LssConfig":
+    def updated(self, **changes: Any) -> LssConfig:
         """A copy with ``changes`` (None values are ignored: unset CLI options)."""
         return replace(self, **{k: v for k, v in changes.items() if v is not None})

@@ -6,6 +6,7 @@ The stage that owns the frames store (``pipeline.lss_stage``) lists the keyframe
 keyframe's grids file (``kf_<k>.npz``: ``P <float16: 4, H, W>`` = [free, stat, dyn, unk] and
 ``vehicle <uint8: H, W>`` on the DOGM grid, ego frame of the keyframe).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -14,10 +15,10 @@ import cv2
 import numpy as np
 import torch
 
-from datasets import geometry
-from datasets.errors import DatasetError
-from datasets.grid import GridSpec
-from datasets.records import Camera
+from dogmflow.datasets import geometry
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.records import Camera
 
 from .config import LssConfig
 from .geometry.frustum import aug_affine, sample_aug, warp_image
@@ -49,7 +50,9 @@ def keyframe_ego_from_camera(camera: Camera, global_from_ego_kf: np.ndarray) -> 
     return geometry.invert(global_from_ego_kf) @ camera.global_from_ego @ camera.ego_from_camera
 
 
-def block_average(grids: np.ndarray, source: GridSpec, target: GridSpec, fill: tuple[float, ...]) -> np.ndarray:
+def block_average(
+    grids: np.ndarray, source: GridSpec, target: GridSpec, fill: tuple[float, ...]
+) -> np.ndarray:
     """Area-average <C, H, W> grids of one ego frame onto a coarser, concentric grid of the same frame.
 
     Exact when the target cell is a whole number of source cells and the grids' corners line up
@@ -60,7 +63,9 @@ def block_average(grids: np.ndarray, source: GridSpec, target: GridSpec, fill: t
     f = target.resolution / source.resolution
     k = int(round(f))
     if abs(f - k) > 1e-6 or k < 1:
-        raise ValueError(f"target resolution {target.resolution} m must be a whole multiple of {source.resolution} m")
+        raise ValueError(
+            f"target resolution {target.resolution} m must be a whole multiple of {source.resolution} m"
+        )
     x0, y0 = target.metres_from_cell(-0.5, -0.5)  # the target's top-left corner
     r0, c0 = source.cell_from_metres(x0, y0)
     r0, c0 = float(r0) + 0.5, float(c0) + 0.5  # corner, in source cells
@@ -73,7 +78,7 @@ def block_average(grids: np.ndarray, source: GridSpec, target: GridSpec, fill: t
     sr0, sc0 = max(r0, 0), max(c0, 0)
     sr1, sc1 = min(r0 + rows, source.rows), min(c0 + cols, source.cols)
     if sr1 > sr0 and sc1 > sc0:
-        out[:, sr0 - r0:sr1 - r0, sc0 - c0:sc1 - c0] = grids[:, sr0:sr1, sc0:sc1]
+        out[:, sr0 - r0 : sr1 - r0, sc0 - c0 : sc1 - c0] = grids[:, sr0:sr1, sc0:sc1]
     return out.reshape(grids.shape[0], target.rows, k, target.cols, k).mean(axis=(2, 4))
 
 
@@ -90,10 +95,14 @@ def load_bev_grids(record: KeyframeRecord, cfg: LssConfig) -> tuple[np.ndarray, 
             P = z["P"].astype(np.float32)
             vehicle = z["vehicle"].astype(np.float32)
     except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(f"scene {record.scene}: cannot read keyframe grids {record.grids_path}: {exc}") from exc
+        raise DatasetError(
+            f"scene {record.scene}: cannot read keyframe grids {record.grids_path}: {exc}"
+        ) from exc
     if P.shape != (4,) + record.dogm_grid.shape or vehicle.shape != record.dogm_grid.shape:
-        raise DatasetError(f"scene {record.scene}: {record.grids_path} has P {P.shape}, vehicle {vehicle.shape}; "
-                           f"the DOGM grid is {record.dogm_grid.shape}")
+        raise DatasetError(
+            f"scene {record.scene}: {record.grids_path} has P {P.shape}, vehicle {vehicle.shape}; "
+            f"the DOGM grid is {record.dogm_grid.shape}"
+        )
     grid = cfg.bev_grid
     dogm = block_average(P, record.dogm_grid, grid, DOGM_FILL)[[3, 1, 2]]
     veh = block_average(vehicle[None], record.dogm_grid, grid, (0.0,))[0]
@@ -114,15 +123,19 @@ class ImageCache:
         if img is None:
             full = camera.load_image()
             if full.shape[:2] != (camera.height, camera.width):
-                raise DatasetError(f"scene {camera.scene}: {camera.image_path} is {full.shape[1]}x{full.shape[0]}, "
-                                   f"the calibration says {camera.width}x{camera.height}")
+                raise DatasetError(
+                    f"scene {camera.scene}: {camera.image_path} is {full.shape[1]}x{full.shape[0]}, "
+                    f"the calibration says {camera.width}x{camera.height}"
+                )
             size = (int(round(camera.width * self.scale)), int(round(camera.height * self.scale)))
             img = cv2.resize(full, size, interpolation=cv2.INTER_AREA) if self.scale != 1.0 else full
             self._images[camera.image_path] = img
         return img
 
 
-def camera_inputs(record: KeyframeRecord, cfg: LssConfig, cache: ImageCache, rng: np.random.Generator | None) -> dict[str, np.ndarray]:
+def camera_inputs(
+    record: KeyframeRecord, cfg: LssConfig, cache: ImageCache, rng: np.random.Generator | None
+) -> dict[str, np.ndarray]:
     """The network's camera inputs of one keyframe (``rng``: random augmentation; None: test-time).
 
     :return: images <np.float32: N, 3, H, W> in [0, 1], intrinsics <np.float32: N, 3, 3>,
@@ -131,8 +144,12 @@ def camera_inputs(record: KeyframeRecord, cfg: LssConfig, cache: ImageCache, rng
     """
     missing = [c for c in cfg.cameras if c not in record.cameras]
     if missing:
-        raise DatasetError(f"scene {record.scene}, keyframe {record.index} ({record.token}): no camera {missing}")
-    out: dict[str, list] = {k: [] for k in ("images", "intrinsics", "ego_from_camera", "post_rot", "post_trans")}
+        raise DatasetError(
+            f"scene {record.scene}, keyframe {record.index} ({record.token}): no camera {missing}"
+        )
+    out: dict[str, list] = {
+        k: [] for k in ("images", "intrinsics", "ego_from_camera", "post_rot", "post_trans")
+    }
     out_hw = (cfg.image_h, cfg.image_w)
     for name in cfg.cameras:
         cam = record.cameras[name]
@@ -153,7 +170,14 @@ class KeyframeDataset(torch.utils.data.Dataset):
     BEV grids are read once and kept (3 x 200 x 200 float32 each); images through an :class:`ImageCache`.
     """
 
-    def __init__(self, records: list[KeyframeRecord], cfg: LssConfig, train: bool, seed: int = 0, with_truth: bool = True) -> None:
+    def __init__(
+        self,
+        records: list[KeyframeRecord],
+        cfg: LssConfig,
+        train: bool,
+        seed: int = 0,
+        with_truth: bool = True,
+    ) -> None:
         self.records, self.cfg, self.train, self.with_truth = records, cfg, train, with_truth
         self.cache = ImageCache(cfg.cache_scale)
         self._bev: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -164,7 +188,10 @@ class KeyframeDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         rec = self.records[i]
-        item = {k: torch.from_numpy(v) for k, v in camera_inputs(rec, self.cfg, self.cache, self.rng if self.train else None).items()}
+        item = {
+            k: torch.from_numpy(v)
+            for k, v in camera_inputs(rec, self.cfg, self.cache, self.rng if self.train else None).items()
+        }
         if self.with_truth or self.cfg.use_dogm:
             if i not in self._bev:
                 self._bev[i] = load_bev_grids(rec, self.cfg)

@@ -1,4 +1,5 @@
 """Inference: S, the vehicle probability of every keyframe on the model's BEV grid."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,4 +25,3 @@ def predict_keyframe(model: LiftSplatShoot, record: KeyframeRecord, cache: Image
     if not np.isfinite(s).all():
         raise FloatingPointError(f"scene {record.scene}, keyframe {record.index}: non-finite S")
     return s
-

@@ -5,6 +5,7 @@ Philion & Fidler (2020), with the fusion of Asghar et al. §IV-A.2: the pooled c
 the DOGM states, both on :attr:`LssConfig.bev_grid`, are concatenated channel-wise before the BEV
 encoder. ``use_dogm=False`` is the cameras-only ablation (the original LSS).
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,7 +28,11 @@ N_DOGM = 3  # [unk, stat, dyn]
 
 def conv_block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
     """3x3 conv, GroupNorm (steady at batch sizes of 1-2, unlike BatchNorm), ReLU."""
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(min(8, c_out), c_out), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False),
+        nn.GroupNorm(min(8, c_out), c_out),
+        nn.ReLU(inplace=True),
+    )
 
 
 def load_weights_file(path: str) -> dict[str, torch.Tensor]:
@@ -59,12 +64,21 @@ class ImageTrunk(nn.Module):
             self.net = EfficientNet.from_name("efficientnet-b0")
             del self.net._conv_head, self.net._bn1, self.net._fc  # the classifier head is not used
             if cfg.encoder_weights:
-                missing, unexpected = self.net.load_state_dict(load_weights_file(cfg.encoder_weights), strict=False)
-                log.info("encoder weights %s: %d missing, %d unexpected keys", cfg.encoder_weights, len(missing), len(unexpected))
+                missing, unexpected = self.net.load_state_dict(
+                    load_weights_file(cfg.encoder_weights), strict=False
+                )
+                log.info(
+                    "encoder weights %s: %d missing, %d unexpected keys",
+                    cfg.encoder_weights,
+                    len(missing),
+                    len(unexpected),
+                )
             self.up = nn.Sequential(conv_block(320 + 112, 256), conv_block(256, 256))
             self.head = nn.Conv2d(256, out, 1)
         else:
-            self.net = nn.Sequential(conv_block(3, 16, 2), conv_block(16, 32, 2), conv_block(32, 32, 2), conv_block(32, 64, 2))
+            self.net = nn.Sequential(
+                conv_block(3, 16, 2), conv_block(16, 32, 2), conv_block(32, 32, 2), conv_block(32, 64, 2)
+            )
             self.head = nn.Conv2d(64, out, 1)
 
     def _effnet(self, x: torch.Tensor) -> torch.Tensor:
@@ -103,8 +117,12 @@ class BevEncoder(nn.Module):
         x0 = self.stem(x)
         x1 = self.down1(x0)
         x2 = self.down2(x1)
-        y = self.up1(torch.cat([F.interpolate(x2, size=x1.shape[2:], mode="bilinear", align_corners=False), x1], 1))
-        y = self.up0(torch.cat([F.interpolate(y, size=x0.shape[2:], mode="bilinear", align_corners=False), x0], 1))
+        y = self.up1(
+            torch.cat([F.interpolate(x2, size=x1.shape[2:], mode="bilinear", align_corners=False), x1], 1)
+        )
+        y = self.up0(
+            torch.cat([F.interpolate(y, size=x0.shape[2:], mode="bilinear", align_corners=False), x0], 1)
+        )
         return self.out(y)
 
 
@@ -132,8 +150,15 @@ class LiftSplatShoot(nn.Module):
         feats = depth[:, :, None] * context[:, None]  # BN, D, C, h, w
         return feats.view(b, n, d, self.cfg.context_channels, *feats.shape[3:]).permute(0, 1, 2, 4, 5, 3)
 
-    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, ego_from_camera: torch.Tensor,
-                post_rot: torch.Tensor, post_trans: torch.Tensor, dogm: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        ego_from_camera: torch.Tensor,
+        post_rot: torch.Tensor,
+        post_trans: torch.Tensor,
+        dogm: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Vehicle logits.
 
         :param images: <torch.float32: B, N, 3, H, W> RGB in [0, 1] (augmented network input).
@@ -145,15 +170,19 @@ class LiftSplatShoot(nn.Module):
         """
         cfg = self.cfg
         if images.dim() != 5 or images.shape[2] != 3 or tuple(images.shape[3:]) != (cfg.image_h, cfg.image_w):
-            raise ValueError(f"images must be <B, N, 3, {cfg.image_h}, {cfg.image_w}>, got {tuple(images.shape)}")
+            raise ValueError(
+                f"images must be <B, N, 3, {cfg.image_h}, {cfg.image_w}>, got {tuple(images.shape)}"
+            )
         feats = self.lift(images)
         points = frustum_to_ego(self.lattice, intrinsics, ego_from_camera, post_rot, post_trans)
         bev = splat(feats, points, self.grid, (cfg.z_min_m, cfg.z_max_m))
         if cfg.use_dogm:
             want = (images.shape[0], N_DOGM) + self.grid.shape
             if dogm is None or tuple(dogm.shape) != want:
-                raise ValueError(f"the fused model needs dogm <{', '.join(map(str, want))}>, got "
-                                 f"{None if dogm is None else tuple(dogm.shape)}")
+                raise ValueError(
+                    f"the fused model needs dogm <{', '.join(map(str, want))}>, got "
+                    f"{None if dogm is None else tuple(dogm.shape)}"
+                )
             bev = torch.cat([bev, dogm.to(bev.dtype)], dim=1)
         return self.bev(bev)
 

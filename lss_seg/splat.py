@@ -5,12 +5,13 @@ the points' float64 coordinates; the features are summed with ``index_add_`` (th
 LSS's cumulative-sum trick, and differentiable w.r.t. the features). :func:`splat_reference` is
 the naive per-point loop the fast path is tested against.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from datasets.grid import GridSpec
+from dogmflow.datasets.grid import GridSpec
 
 
 def bev_flat_index(points: torch.Tensor, grid: GridSpec, z_range: tuple[float, float]) -> torch.Tensor:
@@ -32,7 +33,9 @@ def bev_flat_index(points: torch.Tensor, grid: GridSpec, z_range: tuple[float, f
     return torch.from_numpy(flat.reshape(-1)).to(points.device)
 
 
-def splat(features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range: tuple[float, float]) -> torch.Tensor:
+def splat(
+    features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range: tuple[float, float]
+) -> torch.Tensor:
     """Sum of the features of the points in every BEV cell.
 
     :param features: <torch.float32: B, N, D, h, w, C> lifted features.
@@ -40,7 +43,10 @@ def splat(features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range:
     :return: <torch.float32: B, C, H, W> on ``grid``.
     """
     if features.shape[:-1] != points.shape[:-1]:
-        raise ValueError(f"features {tuple(features.shape)} and points {tuple(points.shape)} must agree but for the last axis")
+        raise ValueError(
+            f"features {tuple(features.shape)} and points "
+            f"{tuple(points.shape)} must agree but for the last axis"
+        )
     b, c = features.shape[0], features.shape[-1]
     h, w = grid.shape
     flat = bev_flat_index(points, grid, z_range)
@@ -50,7 +56,9 @@ def splat(features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range:
     return out.reshape(b, h, w, c).permute(0, 3, 1, 2).contiguous()
 
 
-def splat_reference(features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range: tuple[float, float]) -> torch.Tensor:
+def splat_reference(
+    features: torch.Tensor, points: torch.Tensor, grid: GridSpec, z_range: tuple[float, float]
+) -> torch.Tensor:
     """The naive loop: every point, one by one, added to the cell containing it. Tests only (slow).
 
     Shapes as :func:`splat`. Deliberately shares nothing with it but :class:`GridSpec`.

@@ -8,6 +8,7 @@ RNG), ``state.json`` (step, seed, validation history) and ``config.json`` (the r
 names the newest. Batches and augmentations are functions of (seed, step), so a resumed run
 draws the same ones as an uninterrupted run.
 """
+
 from __future__ import annotations
 
 import json
@@ -68,7 +69,9 @@ def evaluate(model: LiftSplatShoot, ds: KeyframeDataset, cfg: LssConfig) -> dict
     return {"iou": counts.iou, "loss": total / max(1, len(ds))}
 
 
-def save_checkpoint(run_dir: str, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: LssConfig, extra: dict) -> str:
+def save_checkpoint(
+    run_dir: str, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: LssConfig, extra: dict
+) -> str:
     """Write ``RUN/checkpoints/step_<step>/`` atomically; returns its path."""
     from safetensors.torch import save_file
 
@@ -77,10 +80,13 @@ def save_checkpoint(run_dir: str, step: int, model: torch.nn.Module, opt: torch.
     tmp = os.path.join(root, f".step_{step:07d}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, os.path.join(tmp, "model.safetensors"))
+    save_file(
+        {k: v.contiguous() for k, v in model.state_dict().items()}, os.path.join(tmp, "model.safetensors")
+    )
     torch.save(opt.state_dict(), os.path.join(tmp, "optimizer.pt"))
     torch.save({"torch": torch.get_rng_state()}, os.path.join(tmp, "rng.pt"))
-    # torch's RNG (EfficientNet's drop-connect) is in rng.pt; batches and augmentations derive from (seed, step).
+    # torch's RNG (EfficientNet's drop-connect) is in rng.pt; batches and augmentations derive from
+    # (seed, step).
     state = {"step": step, "seed": cfg.seed, **extra}
     with open(os.path.join(tmp, "state.json"), "w") as f:
         json.dump(state, f, indent=1)
@@ -103,7 +109,9 @@ def resolve_checkpoint(path: str) -> str:
                 return os.path.join(root, f.read().strip())
     if os.path.isfile(os.path.join(path, "model.safetensors")):
         return path
-    raise FileNotFoundError(f"no LSS checkpoint at {path} (want a step_* folder holding model.safetensors, or a run folder)")
+    raise FileNotFoundError(
+        f"no LSS checkpoint at {path} (want a step_* folder holding model.safetensors, or a run folder)"
+    )
 
 
 def load_checkpoint(path: str, map_location: str = "cpu") -> tuple[LiftSplatShoot, LssConfig, dict]:
@@ -127,8 +135,14 @@ def _bev_image(logits: torch.Tensor, target: torch.Tensor, dogm: torch.Tensor | 
     return torch.stack([logits.sigmoid(), target, blue * 0.5])
 
 
-def train(cfg: LssConfig, train_ds: KeyframeDataset, val_ds: KeyframeDataset | None, run_dir: str,
-          resume: bool = False, progress: bool = True) -> dict:
+def train(
+    cfg: LssConfig,
+    train_ds: KeyframeDataset,
+    val_ds: KeyframeDataset | None,
+    run_dir: str,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict:
     """Train for ``cfg.steps`` optimiser steps (from the latest checkpoint with ``resume``).
 
     :return: summary: steps, seconds, train loss (first/last), validation IoU history, checkpoint.
@@ -171,7 +185,7 @@ def train(cfg: LssConfig, train_ds: KeyframeDataset, val_ds: KeyframeDataset | N
     while step < cfg.steps:
         epoch, j = divmod(step, per_epoch)
         perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
-        idx = perm[j * cfg.batch_size:(j + 1) * cfg.batch_size]
+        idx = perm[j * cfg.batch_size : (j + 1) * cfg.batch_size]
         train_ds.rng = np.random.default_rng([cfg.seed, 1, step])  # augmentation: a function of the step
         batch = collate([train_ds[int(i)] for i in idx])
         logits = model(*to_model_args(batch))
@@ -187,7 +201,11 @@ def train(cfg: LssConfig, train_ds: KeyframeDataset, val_ds: KeyframeDataset | N
         bar.update(1)
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
         if step % cfg.bev_image_every == 0 or step == cfg.steps:
-            writer.add_image("train/bev_pred_truth_dogm", _bev_image(logits[0, 0].detach(), target[0, 0], batch.get("dogm", [None])[0]), step)
+            writer.add_image(
+                "train/bev_pred_truth_dogm",
+                _bev_image(logits[0, 0].detach(), target[0, 0], batch.get("dogm", [None])[0]),
+                step,
+            )
         if step % cfg.val_every == 0 or step == cfg.steps:
             extra: dict = {}
             if val_ds is not None and len(val_ds):
@@ -201,15 +219,26 @@ def train(cfg: LssConfig, train_ds: KeyframeDataset, val_ds: KeyframeDataset | N
                     model.eval()
                     vlog = model(*to_model_args(sample))
                     model.train()
-                writer.add_image("val/bev_pred_truth_dogm", _bev_image(vlog[0, 0], sample["vehicle"][0], sample.get("dogm", [None])[0]), step)
+                writer.add_image(
+                    "val/bev_pred_truth_dogm",
+                    _bev_image(vlog[0, 0], sample["vehicle"][0], sample.get("dogm", [None])[0]),
+                    step,
+                )
                 bar.write(f"step {step}: val IoU {val['iou']:.4f}, val loss {val['loss']:.4f}")
             extra = {"val_history": history, "best_iou": best}
             ckpt_path = save_checkpoint(run_dir, step, model, opt, cfg, extra)
     bar.close()
     writer.close()
-    summary = {"steps": step, "seconds": time.perf_counter() - start, "first_loss": losses[0] if losses else None,
-               "last_loss": float(np.mean(losses[-10:])) if losses else None, "val_history": history,
-               "final_iou": history[-1]["iou"] if history else None, "best_iou": best, "checkpoint": ckpt_path}
+    summary = {
+        "steps": step,
+        "seconds": time.perf_counter() - start,
+        "first_loss": losses[0] if losses else None,
+        "last_loss": float(np.mean(losses[-10:])) if losses else None,
+        "val_history": history,
+        "final_iou": history[-1]["iou"] if history else None,
+        "best_iou": best,
+        "checkpoint": ckpt_path,
+    }
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary

@@ -11,6 +11,7 @@ Resumable: a row whose ``eval/metrics.json`` names a checkpoint that still exist
 retrained nor re-evaluated; an interrupted row resumes training from its latest checkpoint. A row
 folder trained with other settings is an error (mixing them would make the table a lie).
 """
+
 from __future__ import annotations
 
 import json
@@ -21,20 +22,33 @@ from .evaluate import Table, metric
 
 CHECK = "✓"
 #: Table III's metric columns: (header, metric name, scale).
-COLUMNS = [("EPE (m) ↓", "flow/epe", 1.0), ("MSE O^unk ×1e-2 ↓", "ogm/mse_unk", 100.0),
-           ("MSE O^dyn ×1e-2 ↓", "ogm/mse_dyn", 100.0), ("MSE O^stat ×1e-2 ↓", "ogm/mse_stat", 100.0),
-           ("Veh IoU ↑", "veh/iou", 1.0), ("Veh Recall ↑", "veh/recall", 1.0), ("Veh R-dyn ↑", "veh/recall_dyn", 1.0),
-           ("Warped R-dyn Veh (W^veh) ↑", "w_veh/recall_dyn", 1.0),
-           ("Warped R-dyn Ped (W^dyn) ↑", "ped_dyn/recall_w_dyn", 1.0),
-           ("Warped R-dyn Cyc (W^dyn) ↑", "cyc_dyn/recall_w_dyn", 1.0)]
+COLUMNS = [
+    ("EPE (m) ↓", "flow/epe", 1.0),
+    ("MSE O^unk ×1e-2 ↓", "ogm/mse_unk", 100.0),
+    ("MSE O^dyn ×1e-2 ↓", "ogm/mse_dyn", 100.0),
+    ("MSE O^stat ×1e-2 ↓", "ogm/mse_stat", 100.0),
+    ("Veh IoU ↑", "veh/iou", 1.0),
+    ("Veh Recall ↑", "veh/recall", 1.0),
+    ("Veh R-dyn ↑", "veh/recall_dyn", 1.0),
+    ("Warped R-dyn Veh (W^veh) ↑", "w_veh/recall_dyn", 1.0),
+    ("Warped R-dyn Ped (W^dyn) ↑", "ped_dyn/recall_w_dyn", 1.0),
+    ("Warped R-dyn Cyc (W^dyn) ↑", "cyc_dyn/recall_w_dyn", 1.0),
+]
 DECODER = ["D^veh", "D^dyn", "P^veh", "P^flow", "Z^ogm", "W^veh loss", "W^dyn loss"]
 
 
 def decoder_marks(cfg: ForecastConfig) -> list[str]:
     """Table III's checkmarks: which heads exist and which warped-grid losses are on."""
     n, loss = cfg.network, cfg.loss
-    on = [n.det_veh, n.det_dyn, True, n.flow, n.ogm,
-          n.det_veh and n.flow and loss.warp_veh > 0, n.det_dyn and n.flow and loss.warp_dyn > 0]
+    on = [
+        n.det_veh,
+        n.det_dyn,
+        True,
+        n.flow,
+        n.ogm,
+        n.det_veh and n.flow and loss.warp_veh > 0,
+        n.det_dyn and n.flow and loss.warp_dyn > 0,
+    ]
     return [CHECK if x else "" for x in on]
 
 
@@ -57,8 +71,10 @@ def _row_done(run_dir: str) -> dict | None:
 
 def table_3(rows: dict[str, dict]) -> Table:
     """Table III from ``{row: {"config": ForecastConfig dict, "result": accumulator result}}``."""
-    t = Table("Table III: ablation of the decoder configuration (mean over the horizon)",
-              ["Row"] + DECODER + [c[0] for c in COLUMNS])
+    t = Table(
+        "Table III: ablation of the decoder configuration (mean over the horizon)",
+        ["Row"] + DECODER + [c[0] for c in COLUMNS],
+    )
     undefined = []
     for name, row in rows.items():
         cfg = ForecastConfig.from_dict(_comparable(row["config"]))
@@ -72,13 +88,26 @@ def table_3(rows: dict[str, dict]) -> Table:
     text = "–: the configuration has no such output"
     if undefined:
         text += f"; or no ground-truth cells of that kind in the split: {', '.join(sorted(set(undefined)))}"
-    t.notes += [text + ".", ("Vehicles: binary (p > 0.5) P^veh; warped: binary recall of dynamic vehicles in W^veh, "
-                             "of dynamic pedestrians and cyclists in W^dyn.")]
+    t.notes += [
+        text + ".",
+        (
+            "Vehicles: binary (p > 0.5) P^veh; warped: binary recall of dynamic vehicles in W^veh, "
+            "of dynamic pedestrians and cyclists in W^dyn."
+        ),
+    ]
     return t
 
 
-def ablate(store: str, out_dir: str, base_cfg: ForecastConfig, rows: list[str] | None = None, split: str = "val",
-           batch_size: int = 2, max_batches: int | None = None, progress: bool = True) -> dict:
+def ablate(
+    store: str,
+    out_dir: str,
+    base_cfg: ForecastConfig,
+    rows: list[str] | None = None,
+    split: str = "val",
+    batch_size: int = 2,
+    max_batches: int | None = None,
+    progress: bool = True,
+) -> dict:
     """Train and evaluate each Table III row; write and return the table.
 
     :param rows: keys of :data:`ABLATIONS` (default all six, in the paper's order).
@@ -111,20 +140,47 @@ def ablate(store: str, out_dir: str, base_cfg: ForecastConfig, rows: list[str] |
         trained = report is None
         if trained:
             train(cfg, store, run_dir, resume=True, progress=progress)
-            report = evaluate([run_dir], store, os.path.join(run_dir, "eval"), split=split, batch_size=batch_size,
-                              max_batches=max_batches, persistence=False, progress=progress)
+            report = evaluate(
+                [run_dir],
+                store,
+                os.path.join(run_dir, "eval"),
+                split=split,
+                batch_size=batch_size,
+                max_batches=max_batches,
+                persistence=False,
+                progress=progress,
+            )
         net = next(iter(report["networks"].values()))
-        done[name] = {"config": net["config"], "checkpoint": net["checkpoint"], "result": net["result"],
-                      "trained": trained}
+        done[name] = {
+            "config": net["config"],
+            "checkpoint": net["checkpoint"],
+            "result": net["result"],
+            "trained": trained,
+        }
     table = table_3(done)
-    files = {"table": os.path.join(out_dir, "table_3.md"), "csv": os.path.join(out_dir, "table_3.csv"),
-             "json": os.path.join(out_dir, "ablation.json")}
+    files = {
+        "table": os.path.join(out_dir, "table_3.md"),
+        "csv": os.path.join(out_dir, "table_3.csv"),
+        "json": os.path.join(out_dir, "ablation.json"),
+    }
     with open(files["table"], "w") as f:
         f.write(table.markdown())
     table.write_csv(files["csv"])
     with open(files["json"], "w") as f:
-        json.dump({"store": os.path.abspath(store), "split": split,
-                   "rows": {k: {"config": v["config"], "checkpoint": v["checkpoint"],
-                                "figures": {key: metric(v["result"], key) for _, key, _ in COLUMNS}}
-                            for k, v in done.items()}}, f, indent=1)
+        json.dump(
+            {
+                "store": os.path.abspath(store),
+                "split": split,
+                "rows": {
+                    k: {
+                        "config": v["config"],
+                        "checkpoint": v["checkpoint"],
+                        "figures": {key: metric(v["result"], key) for _, key, _ in COLUMNS},
+                    }
+                    for k, v in done.items()
+                },
+            },
+            f,
+            indent=1,
+        )
     return {"rows": done, "table": table, "files": files}

@@ -11,6 +11,7 @@
 A folder is built under a temporary name and renamed when complete, then ``latest`` is
 replaced atomically: a run killed mid-write leaves the previous checkpoint intact.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,14 @@ def _replace_text(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: TrainerState,
-                    cfg: ForecastConfig, keep: int = 3) -> str:
+def save_checkpoint(
+    run_dir: str,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: TrainerState,
+    cfg: ForecastConfig,
+    keep: int = 3,
+) -> str:
     """Write a checkpoint of ``state.step``; keep the newest ``keep``; return its folder."""
     root = os.path.join(run_dir, "checkpoints")
     os.makedirs(root, exist_ok=True)
@@ -77,7 +84,9 @@ def resolve_checkpoint(path: str) -> str:
                 return os.path.join(candidate, f.read().strip())
     if os.path.isfile(os.path.join(path, "model.safetensors")):
         return path
-    raise FileNotFoundError(f"no checkpoint at {path} (expected a run folder, its checkpoints/ or a step_* folder)")
+    raise FileNotFoundError(
+        f"no checkpoint at {path} (expected a run folder, its checkpoints/ or a step_* folder)"
+    )
 
 
 def load_config(checkpoint: str) -> ForecastConfig:
@@ -87,14 +96,20 @@ def load_config(checkpoint: str) -> ForecastConfig:
 
 def load_weights(model: torch.nn.Module, checkpoint: str) -> None:
     """Weights only (inference): strict, so a config/weights mismatch fails loudly."""
-    unwrap(model).load_state_dict(load_file(os.path.join(resolve_checkpoint(checkpoint), "model.safetensors")), strict=True)
+    unwrap(model).load_state_dict(
+        load_file(os.path.join(resolve_checkpoint(checkpoint), "model.safetensors")), strict=True
+    )
 
 
-def load_checkpoint(checkpoint: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> TrainerState:
+def load_checkpoint(
+    checkpoint: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer
+) -> TrainerState:
     """Everything needed to continue exactly: weights, optimizer, RNG and the trainer's position."""
     folder = resolve_checkpoint(checkpoint)
     load_weights(model, folder)
-    optimizer.load_state_dict(torch.load(os.path.join(folder, "optimizer.pt"), weights_only=True, map_location="cpu"))
+    optimizer.load_state_dict(
+        torch.load(os.path.join(folder, "optimizer.pt"), weights_only=True, map_location="cpu")
+    )
     rng = torch.load(os.path.join(folder, "rng.pt"), weights_only=True)
     torch.set_rng_state(rng["torch"])
     if "cuda" in rng and torch.cuda.is_available():
@@ -106,5 +121,5 @@ def load_checkpoint(checkpoint: str, model: torch.nn.Module, optimizer: torch.op
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:
     """The module inside DDP / torch.compile wrappers."""
     while hasattr(model, "module") or hasattr(model, "_orig_mod"):
-        model = getattr(model, "module", None) or getattr(model, "_orig_mod")
+        model = getattr(model, "module", None) or model._orig_mod
     return model

@@ -4,6 +4,7 @@ Every run saves the resolved :class:`ForecastConfig` as ``config.json`` next to 
 each checkpoint; ``ForecastConfig.from_dict`` reads it back. The paper's values are the defaults
 (§IV, §V-B); the rows of its Table III ablation are :data:`ABLATIONS`, configs, not code changes.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -83,20 +84,22 @@ class ForecastConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     baseline: dict[str, Any] = field(default_factory=dict)  # the baseline's own settings
 
-    def resolve(self) -> "ForecastConfig":
+    def resolve(self) -> ForecastConfig:
         """Fill what depends on the dataset (lambda_flow) so that the saved config is explicit."""
         if self.loss.flow is not None:
             return self
         if self.dataset not in FLOW_WEIGHT_BY_DATASET:
-            raise ValueError(f"no default lambda_flow for dataset {self.dataset!r}; set loss.flow "
-                             f"(known: {sorted(FLOW_WEIGHT_BY_DATASET)})")
+            raise ValueError(
+                f"no default lambda_flow for dataset {self.dataset!r}; set loss.flow "
+                f"(known: {sorted(FLOW_WEIGHT_BY_DATASET)})"
+            )
         return replace(self, loss=replace(self.loss, flow=FLOW_WEIGHT_BY_DATASET[self.dataset]))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ForecastConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ForecastConfig:
         def build(kind, values):
             known = {f.name for f in fields(kind)}
             unknown = set(values) - known
@@ -105,11 +108,16 @@ class ForecastConfig:
             return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
         top = dict(d)
-        return cls(arch=top.get("arch", "dogmflow"), dataset=top.get("dataset", "nuscenes"),
-                   network=build(NetworkConfig, top.get("network", {})), loss=build(LossConfig, top.get("loss", {})),
-                   train=build(TrainConfig, top.get("train", {})), baseline=dict(top.get("baseline", {})))
+        return cls(
+            arch=top.get("arch", "dogmflow"),
+            dataset=top.get("dataset", "nuscenes"),
+            network=build(NetworkConfig, top.get("network", {})),
+            loss=build(LossConfig, top.get("loss", {})),
+            train=build(TrainConfig, top.get("train", {})),
+            baseline=dict(top.get("baseline", {})),
+        )
 
-    def with_overrides(self, overrides: dict[str, Any]) -> "ForecastConfig":
+    def with_overrides(self, overrides: dict[str, Any]) -> ForecastConfig:
         """``{"train.lr": 1e-3, "network.ogm": False}`` -> a new config (the CLI's ``--set``)."""
         d = self.to_dict()
         for key, value in overrides.items():
@@ -125,11 +133,26 @@ class ForecastConfig:
 #: "warped grids loss" on = its lambda at the paper's value; off = 0 (the grids are still produced
 #: and evaluated whenever D and P^flow exist, as the table's row 5 reports W^veh recall).
 ABLATIONS: dict[str, dict[str, Any]] = {
-    "P": {"network.det_veh": False, "network.det_dyn": False, "network.ogm": False,
-          "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
-    "P-ogm": {"network.det_veh": False, "network.det_dyn": False, "network.flow": False,
-              "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
-    "P-flow-ogm": {"network.det_veh": False, "network.det_dyn": False, "loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
+    "P": {
+        "network.det_veh": False,
+        "network.det_dyn": False,
+        "network.ogm": False,
+        "loss.warp_veh": 0.0,
+        "loss.warp_dyn": 0.0,
+    },
+    "P-ogm": {
+        "network.det_veh": False,
+        "network.det_dyn": False,
+        "network.flow": False,
+        "loss.warp_veh": 0.0,
+        "loss.warp_dyn": 0.0,
+    },
+    "P-flow-ogm": {
+        "network.det_veh": False,
+        "network.det_dyn": False,
+        "loss.warp_veh": 0.0,
+        "loss.warp_dyn": 0.0,
+    },
     "Dveh-P-Wveh": {"network.det_dyn": False, "network.ogm": False, "loss.warp_dyn": 0.0},
     "D-P-ogm": {"loss.warp_veh": 0.0, "loss.warp_dyn": 0.0},
     "full": {},

@@ -17,6 +17,7 @@ References (``kind: "reference"`` in metrics.json):
 * **Ground truth**: the true vehicles and flow scored as a prediction; only its kinematic
   infeasibility is shown (how often real, annotated motion breaks the limits).
 """
+
 from __future__ import annotations
 
 import csv
@@ -52,9 +53,15 @@ class Table:
         return f"{v:.{self.digits}f}" if isinstance(v, float) else str(v)
 
     def markdown(self) -> str:
-        lines = [f"### {self.title}", "", "| " + " | ".join(self.columns) + " |",
-                 "|" + "|".join(["---"] + [":---:"] * (len(self.columns) - 1)) + "|"]
-        lines += ["| " + " | ".join([label] + [self._text(v) for v in cells]) + " |" for label, cells in self.rows]
+        lines = [
+            f"### {self.title}",
+            "",
+            "| " + " | ".join(self.columns) + " |",
+            "|" + "|".join(["---"] + [":---:"] * (len(self.columns) - 1)) + "|",
+        ]
+        lines += [
+            "| " + " | ".join([label] + [self._text(v) for v in cells]) + " |" for label, cells in self.rows
+        ]
         if self.notes:
             lines += [""] + [f"*{n}*  " for n in self.notes]
         return "\n".join(lines) + "\n"
@@ -65,7 +72,9 @@ class Table:
             w = csv.writer(f)
             w.writerow(self.columns)
             for label, cells in self.rows:
-                w.writerow([label] + ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in cells])
+                w.writerow(
+                    [label] + ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in cells]
+                )
 
 
 def metric(result: dict, name: str, scale: float = 1.0, which: str = "mean") -> float | None:
@@ -79,8 +88,10 @@ def metric(result: dict, name: str, scale: float = 1.0, which: str = "mean") -> 
 def _null_note(table: Table, undefined: list[str]) -> None:
     text = f"{DASH}: not predicted by that network"
     if undefined:
-        text += ("; or undefined because the split has no ground-truth cells of that kind (support 0 at every "
-                 f"tau; see metrics.json): {', '.join(sorted(set(undefined)))}")
+        text += (
+            "; or undefined because the split has no ground-truth cells of that kind (support 0 at every "
+            f"tau; see metrics.json): {', '.join(sorted(set(undefined)))}"
+        )
     table.notes.append(text + ".")
 
 
@@ -94,22 +105,58 @@ def _cells(result: dict, names: list[tuple[str, float]], undefined: list[str]) -
     return cells
 
 
-TABLE_1 = [("veh/soft_iou", 1.0), ("veh/soft_recall", 1.0), ("veh/soft_recall_dyn", 1.0), ("flow/epe", 1.0),
-           ("ogm/mse_unk", 100.0), ("ogm/mse_dyn", 100.0), ("ogm/mse_stat", 100.0)]
+TABLE_1 = [
+    ("veh/soft_iou", 1.0),
+    ("veh/soft_recall", 1.0),
+    ("veh/soft_recall_dyn", 1.0),
+    ("flow/epe", 1.0),
+    ("ogm/mse_unk", 100.0),
+    ("ogm/mse_dyn", 100.0),
+    ("ogm/mse_stat", 100.0),
+]
 BINARY = ["iou", "recall", "recall_dyn"]
 VEHICLE_GRIDS = [("veh", "P^veh"), ("w_veh_p_veh", "W^veh·P^veh"), ("w_veh", "W^veh")]
-BEYOND = [("ped_dyn/recall_o_dyn", 1.0), ("ped_dyn/recall_w_dyn", 1.0), ("cyc_dyn/recall_o_dyn", 1.0),
-          ("cyc_dyn/recall_w_dyn", 1.0), ("kinematic_pred/any", 1.0), ("kinematic_gt/any", 1.0),
-          ("diversity/veh_1_minus_iou", 1.0), ("diversity/veh_std_occupied", 1.0)]
-PER_TAU = ["veh/soft_iou", "veh/soft_recall", "veh/soft_recall_dyn", "veh/recall", "w_veh/recall", "w_veh/recall_dyn",
-           "flow/epe", "ogm/mse_unk", "ogm/mse_dyn", "ogm/mse_stat", "ped_dyn/recall_o_dyn", "ped_dyn/recall_w_dyn"]
+BEYOND = [
+    ("ped_dyn/recall_o_dyn", 1.0),
+    ("ped_dyn/recall_w_dyn", 1.0),
+    ("cyc_dyn/recall_o_dyn", 1.0),
+    ("cyc_dyn/recall_w_dyn", 1.0),
+    ("kinematic_pred/any", 1.0),
+    ("kinematic_gt/any", 1.0),
+    ("diversity/veh_1_minus_iou", 1.0),
+    ("diversity/veh_std_occupied", 1.0),
+]
+PER_TAU = [
+    "veh/soft_iou",
+    "veh/soft_recall",
+    "veh/soft_recall_dyn",
+    "veh/recall",
+    "w_veh/recall",
+    "w_veh/recall_dyn",
+    "flow/epe",
+    "ogm/mse_unk",
+    "ogm/mse_dyn",
+    "ogm/mse_stat",
+    "ped_dyn/recall_o_dyn",
+    "ped_dyn/recall_w_dyn",
+]
 
 
 def table_1(networks: dict) -> Table:
     """Table I: vehicles (soft), dynamic vehicles, EPE (m) and DOGM MSE x 1e-2, horizon means."""
-    t = Table("Table I: vehicle, flow and DOGM prediction (mean over the horizon)",
-              ["Network", "soft-IoU ↑", "soft-recall ↑", "soft-recall dynamic ↑", "EPE (m) ↓",
-               "MSE unknown ×1e-2 ↓", "MSE dynamic ×1e-2 ↓", "MSE static ×1e-2 ↓"])
+    t = Table(
+        "Table I: vehicle, flow and DOGM prediction (mean over the horizon)",
+        [
+            "Network",
+            "soft-IoU ↑",
+            "soft-recall ↑",
+            "soft-recall dynamic ↑",
+            "EPE (m) ↓",
+            "MSE unknown ×1e-2 ↓",
+            "MSE dynamic ×1e-2 ↓",
+            "MSE static ×1e-2 ↓",
+        ],
+    )
     undefined: list[str] = []
     for label, net in networks.items():
         if net["kind"] == "network" or label == PERSISTENCE:
@@ -120,8 +167,10 @@ def table_1(networks: dict) -> Table:
 
 def table_2(networks: dict) -> Table:
     """Table II: binary IoU / recall / recall-dynamic (p > 0.5); Ours: P^veh, W^veh P^veh, W^veh."""
-    t = Table("Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)",
-              ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"])
+    t = Table(
+        "Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)",
+        ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"],
+    )
     undefined: list[str] = []
     for label, net in networks.items():
         if not (net["kind"] == "network" or label == PERSISTENCE):
@@ -136,23 +185,37 @@ def table_2(networks: dict) -> Table:
 
 def table_beyond(networks: dict) -> Table:
     """Agent-agnostic recall, kinematic infeasibility and diversity (not in the paper's tables)."""
-    t = Table("Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity",
-              ["Network", "Ped R-dyn O^dyn ↑", "Ped R-dyn W^dyn ↑", "Cyc R-dyn O^dyn ↑", "Cyc R-dyn W^dyn ↑",
-               "infeasible flow, predicted moving cells ↓", "infeasible flow, true dynamic cells ↓",
-               "diversity 1-IoU (K samples)", "diversity std (occupied)"])
+    t = Table(
+        "Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity",
+        [
+            "Network",
+            "Ped R-dyn O^dyn ↑",
+            "Ped R-dyn W^dyn ↑",
+            "Cyc R-dyn O^dyn ↑",
+            "Cyc R-dyn W^dyn ↑",
+            "infeasible flow, predicted moving cells ↓",
+            "infeasible flow, true dynamic cells ↓",
+            "diversity 1-IoU (K samples)",
+            "diversity std (occupied)",
+        ],
+    )
     undefined: list[str] = []
     for label, net in networks.items():
         t.rows.append((label, _cells(net["result"], BEYOND, undefined)))
     _null_note(t, undefined)
-    t.notes.append("Infeasible: share of cells whose implied speed, acceleration or curvature exceeds the vehicle "
-                   "limits (model.kinematics); the ground-truth row scores the annotated flow itself. Diversity: over "
-                   "K draws of z (evaluate --samples K), pairwise 1 - IoU of P^veh > 0.5 and the per-cell std.")
+    t.notes.append(
+        "Infeasible: share of cells whose implied speed, acceleration or curvature exceeds the vehicle "
+        "limits (model.kinematics); the ground-truth row scores the annotated flow itself. Diversity: over "
+        "K draws of z (evaluate --samples K), pairwise 1 - IoU of P^veh > 0.5 and the per-cell std."
+    )
     return t
 
 
 def table_per_tau(networks: dict, tau_s: list[float]) -> Table:
     """The main metrics at each future step (MSE x 1e-2)."""
-    t = Table("Per future step tau (MSE ×1e-2)", ["Network", "metric"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"])
+    t = Table(
+        "Per future step tau (MSE ×1e-2)", ["Network", "metric"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"]
+    )
     for label, net in networks.items():
         if net["kind"] != "network" and label != PERSISTENCE:
             continue
@@ -169,8 +232,12 @@ def table_per_tau(networks: dict, tau_s: list[float]) -> Table:
 
 def all_tables(report: dict) -> dict[str, Table]:
     nets = report["networks"]
-    return {"table_1": table_1(nets), "table_2": table_2(nets), "beyond": table_beyond(nets),
-            "per_tau": table_per_tau(nets, report["tau_s"])}
+    return {
+        "table_1": table_1(nets),
+        "table_2": table_2(nets),
+        "beyond": table_beyond(nets),
+        "per_tau": table_per_tau(nets, report["tau_s"]),
+    }
 
 
 # -- networks and references ----------------------------------------------------------------------
@@ -191,7 +258,9 @@ def _unique_labels(checkpoints: list[str], cfgs: list[ForecastConfig]) -> list[s
     runs = [os.path.basename(os.path.dirname(os.path.dirname(f))) or os.path.basename(f) for f in folders]
     out = [f"{lab} ({run})" if labels.count(lab) > 1 else lab for lab, run in zip(labels, runs)]
     out = [f"{lab} {os.path.basename(f)}" if out.count(lab) > 1 else lab for lab, f in zip(out, folders)]
-    return [f"{lab} #{k + 1}" if out.count(lab) > 1 else lab for k, lab in enumerate(out)]  # one checkpoint twice
+    return [
+        f"{lab} #{k + 1}" if out.count(lab) > 1 else lab for k, lab in enumerate(out)
+    ]  # one checkpoint twice
 
 
 def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
@@ -199,15 +268,28 @@ def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
     ``flow <B, T, 2, H, W>`` = 0 (metres), from ``inputs <B, 3, 6, H, W>`` alone."""
     x = batch["inputs"][:, -1]
     B, _, H, W = x.shape
-    return {"veh": x[:, 5:6].expand(B, n_future, H, W).clamp(0, 1),
-            "ogm": x[:, None, :3].expand(B, n_future, 3, H, W).clamp(0, 1),
-            "flow": torch.zeros(B, n_future, 2, H, W, dtype=x.dtype, device=x.device)}
+    return {
+        "veh": x[:, 5:6].expand(B, n_future, H, W).clamp(0, 1),
+        "ogm": x[:, None, :3].expand(B, n_future, 3, H, W).clamp(0, 1),
+        "flow": torch.zeros(B, n_future, 2, H, W, dtype=x.dtype, device=x.device),
+    }
 
 
 @torch.no_grad()
-def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val", batch_size: int = 2,
-             samples: int = 0, max_batches: int | None = None, persistence: bool = True, progress: bool = True,
-             workers: int = 0, device: str | None = None, seed: int = 0) -> dict:
+def evaluate(
+    checkpoints: list[str],
+    store: str,
+    out_dir: str,
+    split: str = "val",
+    batch_size: int = 2,
+    samples: int = 0,
+    max_batches: int | None = None,
+    persistence: bool = True,
+    progress: bool = True,
+    workers: int = 0,
+    device: str | None = None,
+    seed: int = 0,
+) -> dict:
     """Score ``checkpoints`` (run or checkpoint folders) on ``store``'s ``split``; write the report.
 
     :param samples: K >= 2: also draw K futures per batch from the present distribution (Ours only)
@@ -218,7 +300,7 @@ def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val
     """
     from tqdm import tqdm
 
-    from datasets.shards import ShardDataset
+    from dogmflow.datasets.shards import ShardDataset
 
     from .data import make_loader, to_device
     from .predict import load_forecaster
@@ -239,11 +321,16 @@ def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val
     n_future = int(data[0]["fut_veh"].shape[0])
     accs = {lab: MetricAccumulator(MetricConfig()) for lab in labels}
     if persistence:
-        accs[PERSISTENCE], accs[GROUND_TRUTH] = MetricAccumulator(MetricConfig()), MetricAccumulator(MetricConfig())
+        accs[PERSISTENCE], accs[GROUND_TRUTH] = (
+            MetricAccumulator(MetricConfig()),
+            MetricAccumulator(MetricConfig()),
+        )
     torch.manual_seed(seed)  # the latent draws of --samples
     loader = make_loader(data, batch_size, workers)
     total = len(loader) if max_batches is None else min(len(loader), max_batches)
-    for k, batch in enumerate(tqdm(loader, total=total, desc=f"evaluate {split}", unit="batch", disable=not progress)):
+    for k, batch in enumerate(
+        tqdm(loader, total=total, desc=f"evaluate {split}", unit="batch", disable=not progress)
+    ):
         if k >= total:
             break
         batch = to_device(batch, device)
@@ -257,17 +344,38 @@ def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val
 
     networks: dict[str, dict] = {}
     for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
-        networks[lab] = {"kind": "network", "arch": cfg.arch, "checkpoint": os.path.abspath(resolve_checkpoint(ckpt)),
-                         "config": cfg.to_dict(), "result": accs[lab].result()}
+        networks[lab] = {
+            "kind": "network",
+            "arch": cfg.arch,
+            "checkpoint": os.path.abspath(resolve_checkpoint(ckpt)),
+            "config": cfg.to_dict(),
+            "result": accs[lab].result(),
+        }
     if persistence:
-        networks[PERSISTENCE] = {"kind": "reference", "arch": "persistence", "result": accs[PERSISTENCE].result(),
-                                 "description": "veh = S at t, ogm = input O at t, flow = 0, for every tau"}
-        networks[GROUND_TRUTH] = {"kind": "reference", "arch": "ground_truth", "result": accs[GROUND_TRUTH].result(),
-                                  "description": "the true vehicles and flow scored as a prediction"}
+        networks[PERSISTENCE] = {
+            "kind": "reference",
+            "arch": "persistence",
+            "result": accs[PERSISTENCE].result(),
+            "description": "veh = S at t, ogm = input O at t, flow = 0, for every tau",
+        }
+        networks[GROUND_TRUTH] = {
+            "kind": "reference",
+            "arch": "ground_truth",
+            "result": accs[GROUND_TRUTH].result(),
+            "description": "the true vehicles and flow scored as a prediction",
+        }
     first = next(iter(networks.values()))["result"]
-    report = {"store": os.path.abspath(store), "split": split, "checkpoints": [os.path.abspath(c) for c in checkpoints],
-              "batches": total, "samples": samples, "n_samples": first["n_samples"], "tau_s": first["tau_s"],
-              "metric_config": first["config"], "networks": networks}
+    report = {
+        "store": os.path.abspath(store),
+        "split": split,
+        "checkpoints": [os.path.abspath(c) for c in checkpoints],
+        "batches": total,
+        "samples": samples,
+        "n_samples": first["n_samples"],
+        "tau_s": first["tau_s"],
+        "metric_config": first["config"],
+        "networks": networks,
+    }
     report["files"] = write_report(report, out_dir)
     return report
 
@@ -275,13 +383,19 @@ def evaluate(checkpoints: list[str], store: str, out_dir: str, split: str = "val
 def write_report(report: dict, out_dir: str) -> dict[str, str]:
     """``metrics.json``, ``tables.md``, ``table_1.csv`` and ``table_2.csv`` in ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
-    files = {"metrics": os.path.join(out_dir, "metrics.json"), "tables": os.path.join(out_dir, "tables.md"),
-             "table_1": os.path.join(out_dir, "table_1.csv"), "table_2": os.path.join(out_dir, "table_2.csv")}
+    files = {
+        "metrics": os.path.join(out_dir, "metrics.json"),
+        "tables": os.path.join(out_dir, "tables.md"),
+        "table_1": os.path.join(out_dir, "table_1.csv"),
+        "table_2": os.path.join(out_dir, "table_2.csv"),
+    }
     with open(files["metrics"], "w") as f:
         json.dump({k: v for k, v in report.items() if k != "files"}, f, indent=1)
     tables = all_tables(report)
-    head = (f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
-            "Horizon figures are the mean of the per-tau values over t+0.5 .. t+2.5 s.\n\n")
+    head = (
+        f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
+        "Horizon figures are the mean of the per-tau values over t+0.5 .. t+2.5 s.\n\n"
+    )
     with open(files["tables"], "w") as f:
         f.write(head + "\n".join(t.markdown() for t in tables.values()))
     tables["table_1"].write_csv(files["table_1"])

@@ -15,6 +15,7 @@ Written into ``OUT/figures/``:
 Line plots read ``metrics.json`` (the report of :func:`model.evaluate.evaluate`); the two grid
 figures run the network on one sample.
 """
+
 from __future__ import annotations
 
 import os
@@ -38,7 +39,7 @@ def _pyplot():
 def pick_samples(store: str, split: str) -> dict[str, int]:
     """Split-wide indices: ``dynamic``, the most dynamic-vehicle cells summed over tau (Fig. 5);
     ``unknown``, the largest mean |O^unk(t + T) - O^unk(t)| of the ground truth (Fig. 6)."""
-    from datasets.shards import ShardDataset
+    from dogmflow.datasets.shards import ShardDataset
 
     data = ShardDataset(store, split)
     if len(data) == 0:
@@ -48,13 +49,17 @@ def pick_samples(store: str, split: str) -> dict[str, int]:
         item = data[k]
         dyn.append(int(dynamic_vehicle_mask({key: item[key][None] for key in ("fut_veh", "fut_flow")}).sum()))
         unk.append(float((item["fut_ogm"][-1, 0] - item["inputs"][-1, 0]).abs().mean()))
-    return {"dynamic": int(np.argmax(dyn)), "unknown": int(np.argmax(unk)),
-            "dynamic_cells": int(max(dyn)), "unknown_change": float(max(unk))}
+    return {
+        "dynamic": int(np.argmax(dyn)),
+        "unknown": int(np.argmax(unk)),
+        "dynamic_cells": int(max(dyn)),
+        "unknown_change": float(max(unk)),
+    }
 
 
 def _one(store: str, split: str, index: int) -> tuple[dict, dict]:
     """(numpy sample without batch axis, batch of one) of a split-wide index."""
-    from datasets.shards import ShardDataset
+    from dogmflow.datasets.shards import ShardDataset
 
     item = ShardDataset(store, split)[index]
     batch = {k: (v[None] if torch.is_tensor(v) else [v]) for k, v in item.items()}
@@ -71,8 +76,13 @@ def fig5_panel(checkpoint: str, store: str, split: str, index: int, out_dir: str
     out = load_forecaster(checkpoint)(batch)
     pred = {k: out[k][0].float().numpy() for k in OUTPUT_KEYS if k in out}
     png, gif = os.path.join(out_dir, "fig5_panel.png"), os.path.join(out_dir, "fig5_panel.gif")
-    write_panel(png, sample, pred, title=f"Fig. 5: {label} on {split}/{batch['scene'][0]} sample "
-                f"{int(sample['meta'][2])} (mean of P)", gif=gif)
+    write_panel(
+        png,
+        sample,
+        pred,
+        title=f"Fig. 5: {label} on {split}/{batch['scene'][0]} sample {int(sample['meta'][2])} (mean of P)",
+        gif=gif,
+    )
     return [png, gif]
 
 
@@ -100,8 +110,10 @@ def fig6_unknown(checkpoint: str, store: str, split: str, index: int, path: str,
         ax.set_xticks([])
         ax.set_yticks([])
     fig.colorbar(im, ax=axes, shrink=0.8, label="O^unk")
-    fig.suptitle(f"Fig. 6: unknown state O^unk, {label}, {split}/{batch['scene'][0]} sample {int(sample['meta'][2])}",
-                 fontsize=10)
+    fig.suptitle(
+        f"Fig. 6: unknown state O^unk, {label}, {split}/{batch['scene'][0]} sample {int(sample['meta'][2])}",
+        fontsize=10,
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -111,8 +123,10 @@ def _tex(label: str) -> str:
     """'Ours W^veh·P^veh' -> matplotlib mathtext for the grid names."""
     for grid in ("W^veh·P^veh", "P^veh", "W^veh", "W^dyn", "O^dyn"):
         if grid in label:
-            return label.replace(grid, "$" + grid.replace("·", r"\cdot ").replace("^veh", "^{veh}")
-                                 .replace("^dyn", "^{dyn}") + "$")
+            return label.replace(
+                grid,
+                "$" + grid.replace("·", r"\cdot ").replace("^veh", "^{veh}").replace("^dyn", "^{dyn}") + "$",
+            )
     return label
 
 
@@ -140,20 +154,45 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
         drawn = False
         for label, net in report["networks"].items():
             m = net["result"]["metrics"]
-            drawn |= _curve(ax, tau, m.get(f"{agent}_dyn/recall_o_dyn"), f"{label} O^dyn", **_style(net, label))
-            drawn |= _curve(ax, tau, m.get(f"{agent}_dyn/recall_w_dyn"), f"{label} W^dyn", linewidth=2.5, marker="s")
+            drawn |= _curve(
+                ax, tau, m.get(f"{agent}_dyn/recall_o_dyn"), f"{label} O^dyn", **_style(net, label)
+            )
+            drawn |= _curve(
+                ax, tau, m.get(f"{agent}_dyn/recall_w_dyn"), f"{label} W^dyn", linewidth=2.5, marker="s"
+            )
         if not drawn:
-            ax.text(0.5, 0.5, f"no dynamic {name}\nin this split's ground truth", ha="center", va="center",
-                    transform=ax.transAxes)
+            ax.text(
+                0.5,
+                0.5,
+                f"no dynamic {name}\nin this split's ground truth",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+            )
         else:
             ax.legend(fontsize=8)
-        support = [e["support"] for n in report["networks"].values()
-                   for key, e in n["result"]["metrics"].items() if key.startswith(f"{agent}_dyn/")][:1]
-        cells = f" ({int(min(support[0]))}-{int(max(support[0]))} true cells per τ)" if support and max(support[0]) > 0 else ""
-        ax.set(title=f"dynamic {name}{cells}", xlabel="prediction horizon τ (s)", ylabel="recall", ylim=(-0.02, 1.02),
-               xticks=tau)
+        support = [
+            e["support"]
+            for n in report["networks"].values()
+            for key, e in n["result"]["metrics"].items()
+            if key.startswith(f"{agent}_dyn/")
+        ][:1]
+        cells = (
+            f" ({int(min(support[0]))}-{int(max(support[0]))} true cells per τ)"
+            if support and max(support[0]) > 0
+            else ""
+        )
+        ax.set(
+            title=f"dynamic {name}{cells}",
+            xlabel="prediction horizon τ (s)",
+            ylabel="recall",
+            ylim=(-0.02, 1.02),
+            xticks=tau,
+        )
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Fig. 7: agent-agnostic recall, {report['split']} ({report['n_samples']} samples)", fontsize=11)
+    fig.suptitle(
+        f"Fig. 7: agent-agnostic recall, {report['split']} ({report['n_samples']} samples)", fontsize=11
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -171,12 +210,21 @@ def vehicle_recall_curve(report: dict, path: str) -> str:
             m = net["result"]["metrics"]
             style = _style(net, label)
             if net.get("arch") == "dogmflow":
-                for key, grid, width in (("veh", "P^veh", 1.5), ("w_veh_p_veh", "W^veh·P^veh", 1.5), ("w_veh", "W^veh", 2.5)):
+                for key, grid, width in (
+                    ("veh", "P^veh", 1.5),
+                    ("w_veh_p_veh", "W^veh·P^veh", 1.5),
+                    ("w_veh", "W^veh", 2.5),
+                ):
                     _curve(ax, tau, m.get(f"{key}/{which}"), f"{label} {grid}", linewidth=width)
             else:
                 _curve(ax, tau, m.get(f"veh/{which}"), f"{label} P^veh", **style)
-        ax.set(title=f"{title}: recall (p > 0.5)", xlabel="prediction horizon τ (s)", ylabel="recall",
-               ylim=(-0.02, 1.02), xticks=tau)
+        ax.set(
+            title=f"{title}: recall (p > 0.5)",
+            xlabel="prediction horizon τ (s)",
+            ylabel="recall",
+            ylim=(-0.02, 1.02),
+            xticks=tau,
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"Vehicle recall per τ, {report['split']} ({report['n_samples']} samples)", fontsize=11)
@@ -188,18 +236,30 @@ def vehicle_recall_curve(report: dict, path: str) -> str:
 def draw_figures(report: dict, out_dir: str) -> list[str]:
     """All figures of an evaluation report into ``out_dir`` (created); returns the paths."""
     os.makedirs(out_dir, exist_ok=True)
-    written = [fig7_dynamic_recall(report, os.path.join(out_dir, "fig7_dynamic_recall.png")),
-               vehicle_recall_curve(report, os.path.join(out_dir, "vehicle_recall.png"))]
+    written = [
+        fig7_dynamic_recall(report, os.path.join(out_dir, "fig7_dynamic_recall.png")),
+        vehicle_recall_curve(report, os.path.join(out_dir, "vehicle_recall.png")),
+    ]
     nets = [(label, n) for label, n in report["networks"].items() if n["kind"] == "network"]
     if not nets:
         return written
     ours = [x for x in nets if x[1]["arch"] == "dogmflow"]
     label, net = (ours or nets)[0]
     picks = pick_samples(report["store"], report["split"])
-    written += fig5_panel(net["checkpoint"], report["store"], report["split"], picks["dynamic"], out_dir, label)
+    written += fig5_panel(
+        net["checkpoint"], report["store"], report["split"], picks["dynamic"], out_dir, label
+    )
     with_ogm = [x for x in (ours or []) + nets if x[1]["config"]["network"].get("ogm", True)]
     if with_ogm:
         label, net = with_ogm[0]
-        written.append(fig6_unknown(net["checkpoint"], report["store"], report["split"], picks["unknown"],
-                                    os.path.join(out_dir, "fig6_unknown.png"), label))
+        written.append(
+            fig6_unknown(
+                net["checkpoint"],
+                report["store"],
+                report["split"],
+                picks["unknown"],
+                os.path.join(out_dir, "fig6_unknown.png"),
+                label,
+            )
+        )
     return written

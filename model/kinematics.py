@@ -24,13 +24,14 @@ and 1.7 % (train) in acceleration, 0 % / 0.5 % in curvature: whole synthetic veh
 the reference row. Curvature is only judged where both speeds exceed
 ``curvature_min_speed`` because heading is noise at a crawl (a parking manoeuvre may turn on the spot).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
 import torch
 
-from datasets.grid import GridSpec
+from dogmflow.datasets.grid import GridSpec
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,9 @@ def planar_norm(v: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.hypot(a, b)
 
 
-def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+def follow_back(
+    field: torch.Tensor, flow: torch.Tensor, resolution_m: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``field`` read at each cell's origin ``p + flow(p)`` (nearest cell), and where that is inside.
 
     :param field: <torch.float: N, C, H, W> e.g. the previous step's flow.
@@ -79,8 +82,9 @@ def follow_back(field: torch.Tensor, flow: torch.Tensor, resolution_m: float) ->
     return picked.view_as(field) * inside.unsqueeze(1), inside
 
 
-def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
-               mask: torch.Tensor | None = None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def violations(
+    flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(), mask: torch.Tensor | None = None
+) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per-cell infeasibility flags and where each test is defined.
 
     :param flow: <torch.float: B, T, 2, H, W> predicted backward flow, metres.
@@ -109,7 +113,9 @@ def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
         if mask is not None:
             if mask.shape != (B, T, H, W):
                 raise ValueError(f"mask must be {(B, T, H, W)}, got {tuple(mask.shape)}")
-            origin_moving, _ = follow_back(mask[:, :-1].reshape(B * (T - 1), 1, H, W).to(flow.dtype), now, limits.resolution_m)
+            origin_moving, _ = follow_back(
+                mask[:, :-1].reshape(B * (T - 1), 1, H, W).to(flow.dtype), now, limits.resolution_m
+            )
             inside = inside & (origin_moving[:, 0] > 0.5)
         v_now, v_prev = -now / dt, -prev / dt
         accel = planar_norm(v_now - v_prev, 1) / dt
@@ -119,10 +125,16 @@ def violations(flow: torch.Tensor, limits: KinematicLimits = KinematicLimits(),
         dot = (v_prev * v_now).sum(dim=1)
         turn = torch.atan2(cross, dot).abs()  # heading change over the step, radians
         s_now = planar_norm(now, 1)
-        fast = (s_now / dt > limits.curvature_min_speed_mps) & (planar_norm(prev, 1) / dt > limits.curvature_min_speed_mps)
+        fast = (s_now / dt > limits.curvature_min_speed_mps) & (
+            planar_norm(prev, 1) / dt > limits.curvature_min_speed_mps
+        )
         curvature = turn / s_now.clamp_min(1e-9)
         curv_def[:, 1:] = (inside & fast).view(B, T - 1, H, W)
         curv_bad[:, 1:] = (curvature > limits.max_curvature_per_m).view(B, T - 1, H, W) & curv_def[:, 1:]
     any_bad = speed_bad | accel_bad | curv_bad
-    return {"speed": (speed_bad, everywhere), "accel": (accel_bad, accel_def),
-            "curvature": (curv_bad, curv_def), "any": (any_bad, everywhere)}
+    return {
+        "speed": (speed_bad, everywhere),
+        "accel": (accel_bad, accel_def),
+        "curvature": (curv_bad, curv_def),
+        "any": (any_bad, everywhere),
+    }

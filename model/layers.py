@@ -3,6 +3,7 @@
 GroupNorm, not BatchNorm: batches are small (1-2 per CPU step, 18 over several GPUs) and
 GroupNorm behaves the same in training and evaluation and under DDP without sync.
 """
+
 from __future__ import annotations
 
 import torch
@@ -40,7 +41,9 @@ class ConvLSTMCell(nn.Module):
         self.hidden = hidden
         self.gates = nn.Conv2d(cin + hidden, 4 * hidden, 3, 1, 1)
 
-    def forward(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """:param x: <B, cin, h, w>; :param state: (h, c) <B, hidden, h, w> each, or None (zeros)."""
         if state is None:
             zeros = x.new_zeros(x.shape[0], self.hidden, *x.shape[-2:])
@@ -91,13 +94,16 @@ class UpDecoder(nn.Module):
     :param skips: channels of the encoder features joined after each stage (the DOGM head's skip
         connections), or None.
 
-    A stage is ``ConvTranspose(2x2, stride 2) (:class:`Upsample2x`) -> 3x3 conv [+ 3x3 conv of the skip] -> norm, ReLU``.
+    A stage is ``ConvTranspose(2x2, stride 2) (:class:`Upsample2x`) -> 3x3 conv [+ 3x3 conv of the skip]
+    -> norm, ReLU``.
     The skip's conv is kept apart from the main one (their sum equals one conv over the
     concatenation) because the skips are the same for all T future steps: ``skip_terms`` computes
     them once per sample instead of once per step.
     """
 
-    def __init__(self, cin: int, widths: tuple[int, ...], cout: int, skips: tuple[int, ...] | None = None) -> None:
+    def __init__(
+        self, cin: int, widths: tuple[int, ...], cout: int, skips: tuple[int, ...] | None = None
+    ) -> None:
         super().__init__()
         skips = skips or (0,) * len(widths)
         if len(skips) != len(widths):
@@ -116,11 +122,17 @@ class UpDecoder(nn.Module):
         """The skips' contributions, coarse to fine: <B, width_k, h_k, w_k> per stage."""
         return [conv(s) for conv, s in zip(self.skip_convs, skips)]
 
-    def forward(self, x: torch.Tensor, skip_terms: list[torch.Tensor] | None = None, repeat: int = 1) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, skip_terms: list[torch.Tensor] | None = None, repeat: int = 1
+    ) -> torch.Tensor:
         """:param x: <B * repeat, cin, h, w>; :param skip_terms: from :meth:`skip_terms` on B samples,
         shared by the ``repeat`` consecutive items of each sample (the T steps)."""
         if self.has_skips != (skip_terms is not None):
-            raise ValueError("this decoder was built with skips: pass skip_terms" if self.has_skips else "this decoder has no skips")
+            raise ValueError(
+                "this decoder was built with skips: pass skip_terms"
+                if self.has_skips
+                else "this decoder has no skips"
+            )
         for k, (up, conv, norm_k) in enumerate(zip(self.ups, self.convs, self.norms)):
             x = conv(up(x))
             if skip_terms is not None:

@@ -5,6 +5,7 @@ batch: the ``1 / (hwT)`` of the equations. The flow term keeps that normaliser a
 masked (eq. 5 divides by hwT, not by the number of masked cells). Terms are returned unweighted
 under their own names, the weighted sum under ``total``; a head that is off has no term.
 """
+
 from __future__ import annotations
 
 import torch
@@ -25,7 +26,9 @@ def bce_probs(prob: torch.Tensor, target: torch.Tensor, eps: float) -> torch.Ten
     return -(t * torch.log(p) + (1 - t) * torch.log(1 - p)).mean()
 
 
-def masked_flow_l1(flow: torch.Tensor, true_flow: torch.Tensor, true_stat: torch.Tensor, threshold: float) -> torch.Tensor:
+def masked_flow_l1(
+    flow: torch.Tensor, true_flow: torch.Tensor, true_stat: torch.Tensor, threshold: float
+) -> torch.Tensor:
     """Eq. 5: ``1/(hwT) sum |P^flow - P~^flow|_1 * I(P~^flow != 0 or O~^stat > 0.5)``.
 
     :param flow, true_flow: <B, T, 2, H, W> metres; :param true_stat: <B, T, H, W>.
@@ -35,7 +38,9 @@ def masked_flow_l1(flow: torch.Tensor, true_flow: torch.Tensor, true_stat: torch
     return (l1 * mask).mean()
 
 
-def kl_diagonal(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor) -> torch.Tensor:
+def kl_diagonal(
+    mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor
+) -> torch.Tensor:
     """KL(Q || P) of diagonal Gaussians, summed over the latent dimensions, mean over the batch."""
     mu_q, logvar_q, mu_p, logvar_p = (t.float() for t in (mu_q, logvar_q, mu_p, logvar_p))
     kl = 0.5 * (logvar_p - logvar_q + (torch.exp(logvar_q) + (mu_q - mu_p) ** 2) / torch.exp(logvar_p) - 1)

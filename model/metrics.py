@@ -47,12 +47,13 @@ over all tau (cell-weighted rather than step-weighted).
 Thresholds are strict (``p > 0.5`` is positive), as in torchmetrics; ground-truth masks are
 ``{0, 1}`` and read as ``> 0.5``.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from itertools import combinations
-from typing import Mapping
 
 import torch
 
@@ -111,7 +112,9 @@ class MetricAccumulator:
         num, den = num.detach().to("cpu", torch.float64), den.detach().to("cpu", torch.float64)
         if name in self._num:
             if self._num[name].shape != num.shape:
-                raise ValueError(f"{name}: {num.shape[0]} future steps, earlier batches had {self._num[name].shape[0]}")
+                raise ValueError(
+                    f"{name}: {num.shape[0]} future steps, earlier batches had {self._num[name].shape[0]}"
+                )
             self._num[name] += num
             self._den[name] += den
         else:
@@ -180,8 +183,10 @@ class MetricAccumulator:
                 self._add(f"ogm/mse_{name}", sq[:, :, c].sum(dim=red), cells)
         for agent in ("ped", "cyc"):
             dyn = batch[f"fut_{agent}"][:, :, 1] > 0.5 if ("ogm" in keys or "w_dyn" in keys) else None
-            for key, grid in (("o_dyn", out["ogm"][:, :, 2] if "ogm" in keys else None),
-                              ("w_dyn", out.get("w_dyn"))):
+            for key, grid in (
+                ("o_dyn", out["ogm"][:, :, 2] if "ogm" in keys else None),
+                ("w_dyn", out.get("w_dyn")),
+            ):
                 if grid is not None:
                     hit = (grid > cfg.threshold) & dyn
                     self._add(f"{agent}_dyn/recall_{key}", hit.sum(dim=red), dyn.sum(dim=red))
@@ -207,8 +212,12 @@ class MetricAccumulator:
             grids.append(s[key])
         shape = grids[0].shape
         if any(g.shape != shape for g in grids) or len(shape) != 4:
-            raise ValueError(f"samples' {key!r} must all be <B, T, H, W>, got {[tuple(g.shape) for g in grids]}")
-        stack = torch.stack([g.detach() for g in grids]).to(torch.float32 if grids[0].device.type == "mps" else torch.float64)
+            raise ValueError(
+                f"samples' {key!r} must all be <B, T, H, W>, got {[tuple(g.shape) for g in grids]}"
+            )
+        stack = torch.stack([g.detach() for g in grids]).to(
+            torch.float32 if grids[0].device.type == "mps" else torch.float64
+        )
         if not torch.isfinite(stack).all():
             raise ValueError(f"samples' {key!r} contain NaN or inf")
         red = (0, 2, 3)
@@ -223,7 +232,7 @@ class MetricAccumulator:
         self._add(f"diversity/{key}_std_occupied", (std * occupied).sum(dim=red), occupied.sum(dim=red))
         self.n_diversity_batches += 1
 
-    def merge(self, other: "MetricAccumulator") -> None:
+    def merge(self, other: MetricAccumulator) -> None:
         """Add another accumulator's sums (e.g. one per worker)."""
         for name in other._num:
             self._add(name, other._num[name], other._den[name])
@@ -232,7 +241,8 @@ class MetricAccumulator:
 
     # -- results --------------------------------------------------------------------------------
     def result(self) -> dict:
-        """JSON-serialisable results: ``metrics[name] = {mean, pooled, per_tau, support, n_tau_undefined}``."""
+        """JSON-serialisable results:
+        ``metrics[name] = {mean, pooled, per_tau, support, n_tau_undefined}``."""
         metrics = {}
         for name in sorted(self._num):
             num, den = self._num[name].tolist(), self._den[name].tolist()
@@ -255,7 +265,9 @@ class MetricAccumulator:
         }
 
 
-def diversity(samples: list[Mapping[str, torch.Tensor]], key: str = "veh", config: MetricConfig = MetricConfig()) -> dict:
+def diversity(
+    samples: list[Mapping[str, torch.Tensor]], key: str = "veh", config: MetricConfig = MetricConfig()
+) -> dict:
     """Diversity scores of K sampled futures of one batch (:meth:`MetricAccumulator.update_diversity`).
 
     :return: ``{name: {mean, pooled, per_tau, support, n_tau_undefined}}``.
@@ -265,8 +277,9 @@ def diversity(samples: list[Mapping[str, torch.Tensor]], key: str = "veh", confi
     return acc.result()["metrics"]
 
 
-def _checked(out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor],
-             keys: frozenset[str]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+def _checked(
+    out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor], keys: frozenset[str]
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Shapes, ranges and finiteness at the boundary; returns float tensors on one device."""
     if "fut_veh" not in batch or "fut_flow" not in batch:
         raise ValueError("batch needs fut_veh and fut_flow (the vehicle and dynamic-vehicle ground truth)")
@@ -285,17 +298,26 @@ def _checked(out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor],
         if tuple(batch[name].shape) != shape:
             raise ValueError(f"batch[{name!r}] must be {shape}, got {tuple(batch[name].shape)}")
         gt[name] = batch[name].to(device=device, dtype=dtype)
-    shapes = {"veh": (B, T, H, W), "w_veh": (B, T, H, W), "w_dyn": (B, T, H, W),
-              "flow": (B, T, 2, H, W), "ogm": (B, T, 3, H, W)}
+    shapes = {
+        "veh": (B, T, H, W),
+        "w_veh": (B, T, H, W),
+        "w_dyn": (B, T, H, W),
+        "flow": (B, T, 2, H, W),
+        "ogm": (B, T, 3, H, W),
+    }
     pred = {}
     for name in keys:
         x = out[name].detach()
         if tuple(x.shape) != shapes[name]:
-            raise ValueError(f"out[{name!r}] must be {shapes[name]} (from batch fut_veh), got {tuple(x.shape)}")
+            raise ValueError(
+                f"out[{name!r}] must be {shapes[name]} (from batch fut_veh), got {tuple(x.shape)}"
+            )
         x = x.to(device=device, dtype=dtype)
         if not torch.isfinite(x).all():
             raise ValueError(f"out[{name!r}] contains NaN or inf")
         if name in PROB_KEYS and (x.min() < -1e-4 or x.max() > 1 + 1e-4):
-            raise ValueError(f"out[{name!r}] must hold probabilities in [0, 1], got [{x.min():.4g}, {x.max():.4g}]")
+            raise ValueError(
+                f"out[{name!r}] must hold probabilities in [0, 1], got [{x.min():.4g}, {x.max():.4g}]"
+            )
         pred[name] = x
     return pred, gt

@@ -6,6 +6,7 @@
 
 Shapes (batch B, T = 5, the 240 x 240 sample grid, core at 1/8 = 30 x 30): see ``forward``.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,7 +14,7 @@ import math
 import torch
 from torch import nn
 
-from datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 
 from .config import ForecastConfig, NetworkConfig
 from .layers import ConvBlock, ConvGRUCell, ConvLSTMCell, ResUnit, UpDecoder
@@ -29,7 +30,9 @@ class Encoder(nn.Module):
         super().__init__()
         self.stages = nn.ModuleList()
         for k, width in enumerate(widths):
-            self.stages.append(nn.Sequential(ConvBlock(cin, width, stride=1 if k == 0 else 2), ResUnit(width)))
+            self.stages.append(
+                nn.Sequential(ConvBlock(cin, width, stride=1 if k == 0 else 2), ResUnit(width))
+            )
             cin = width
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -59,10 +62,14 @@ class SpatialGRU(nn.Module):
 
     def __init__(self, hidden: int, latent: int, layers: int) -> None:
         super().__init__()
-        self.cells = nn.ModuleList(ConvGRUCell(hidden + (latent if k == 0 else 0), hidden) for k in range(layers))
+        self.cells = nn.ModuleList(
+            ConvGRUCell(hidden + (latent if k == 0 else 0), hidden) for k in range(layers)
+        )
         self.res = nn.ModuleList(ResUnit(hidden) for _ in range(layers))
 
-    def forward(self, x: torch.Tensor, z_map: torch.Tensor, states: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def forward(
+        self, x: torch.Tensor, z_map: torch.Tensor, states: list[torch.Tensor]
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = torch.cat([x, z_map], dim=1)
         new_states = []
         for cell, res, h in zip(self.cells, self.res, states):
@@ -84,9 +91,13 @@ class DogmFlowNet(nn.Module):
         self.n = n
         enc, hid = n.encoder_channels, n.hidden
         if grid.rows % 2 ** (len(enc) - 1) or grid.cols % 2 ** (len(enc) - 1):
-            raise ValueError(f"grid {grid.shape} is not divisible by the encoder's {2 ** (len(enc) - 1)}x downsampling")
+            raise ValueError(
+                f"grid {grid.shape} is not divisible by the encoder's {2 ** (len(enc) - 1)}x downsampling"
+            )
         self.encoder = Encoder(n.in_channels, enc)
-        self.lstms = nn.ModuleList(ConvLSTMCell(enc[-1] if k == 0 else hid, hid) for k in range(n.lstm_layers))
+        self.lstms = nn.ModuleList(
+            ConvLSTMCell(enc[-1] if k == 0 else hid, hid) for k in range(n.lstm_layers)
+        )
         self.present = GaussianHead(hid, hid, n.latent_dim)
         fut_in = n.n_future * 3  # Y_1:T = future vehicle grids and backward flows
         self.future_encoder = Encoder(fut_in, n.future_encoder_channels)
@@ -175,7 +186,9 @@ class DogmFlowNet(nn.Module):
         """
         inputs = batch["inputs"]
         if inputs.ndim != 5 or inputs.shape[1:3] != (self.n.n_past, self.n.in_channels):
-            raise ValueError(f"inputs must be [B, {self.n.n_past}, {self.n.in_channels}, H, W], got {tuple(inputs.shape)}")
+            raise ValueError(
+                f"inputs must be [B, {self.n.n_past}, {self.n.in_channels}, H, W], got {tuple(inputs.shape)}"
+            )
         h, skips = self.encode_past(inputs)
         mu_p, logvar_p = self.present(h)
         out: dict[str, torch.Tensor] = {"mu_p": mu_p, "logvar_p": logvar_p}

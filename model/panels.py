@@ -5,12 +5,13 @@ Rows: the three input frames (S, DOGM RGB, velocity), the present t (D^veh, D^dy
 input DOGM at t), then tau = 1..T. Flow and velocity are drawn in the optical-flow colour code
 (hue = direction, brightness = length, saturating at ``flow_max_m``); the ego drives up the picture.
 """
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from datasets.pictures import ogm_rgb, write_gif
+from dogmflow.datasets.pictures import ogm_rgb, write_gif
 
 PRED_COLUMNS = ("P^veh", "P^flow", "W^veh", "O pred", "W^dyn")
 TRUE_COLUMNS = ("veh true", "flow true", "O true")
@@ -65,24 +66,47 @@ def prediction_rows(sample: dict, pred: dict, flow_max_m: float = 5.0) -> list[n
         tiles = [gray(x[5]), vector_rgb(x[3:5] * 0.5, flow_max_m), None, ogm_rgb(x[:3])] + [None] * (ncol - 4)
         rows.append(_row(tiles, [f"{when} S", "V (0.5 s)", "", "O input"] + [""] * (ncol - 4), (H, W)))
     det = pred.get("det")
-    tiles = [gray(det[0]) if det is not None else None, None, None, ogm_rgb(sample["inputs"][-1, :3]),
-             gray(det[1]) if det is not None else None, gray(sample["det"][0]), None, None]
+    tiles = [
+        gray(det[0]) if det is not None else None,
+        None,
+        None,
+        ogm_rgb(sample["inputs"][-1, :3]),
+        gray(det[1]) if det is not None else None,
+        gray(sample["det"][0]),
+        None,
+        None,
+    ]
     rows.append(_row(tiles, ["t D^veh", "", "", "O at t", "D^dyn", "veh true", "", ""], (H, W)))
     T = sample["fut_veh"].shape[0]
     for tau in range(T):
-        get = lambda key: pred[key][tau] if key in pred else None  # noqa: E731
-        tiles = [gray(get("veh")) if "veh" in pred else None,
-                 vector_rgb(get("flow"), flow_max_m) if "flow" in pred else None,
-                 gray(get("w_veh")) if "w_veh" in pred else None,
-                 ogm_rgb(get("ogm")) if "ogm" in pred else None,
-                 gray(get("w_dyn")) if "w_dyn" in pred else None,
-                 gray(sample["fut_veh"][tau]), vector_rgb(sample["fut_flow"][tau], flow_max_m), ogm_rgb(sample["fut_ogm"][tau])]
+
+        def get(key, tau=tau):
+            return pred[key][tau] if key in pred else None
+
+        tiles = [
+            gray(get("veh")) if "veh" in pred else None,
+            vector_rgb(get("flow"), flow_max_m) if "flow" in pred else None,
+            gray(get("w_veh")) if "w_veh" in pred else None,
+            ogm_rgb(get("ogm")) if "ogm" in pred else None,
+            gray(get("w_dyn")) if "w_dyn" in pred else None,
+            gray(sample["fut_veh"][tau]),
+            vector_rgb(sample["fut_flow"][tau], flow_max_m),
+            ogm_rgb(sample["fut_ogm"][tau]),
+        ]
         when = f"t+{0.5 * (tau + 1):.1f} s"
-        rows.append(_row(tiles, [f"{when} {c}" if i == 0 else c for i, c in enumerate(PRED_COLUMNS + TRUE_COLUMNS)], (H, W)))
+        rows.append(
+            _row(
+                tiles,
+                [f"{when} {c}" if i == 0 else c for i, c in enumerate(PRED_COLUMNS + TRUE_COLUMNS)],
+                (H, W),
+            )
+        )
     return rows
 
 
-def write_panel(path_png: str, sample: dict, pred: dict, title: str = "", gif: str | None = None) -> np.ndarray:
+def write_panel(
+    path_png: str, sample: dict, pred: dict, title: str = "", gif: str | None = None
+) -> np.ndarray:
     """Write the Fig. 5-like panel (PNG) and, if ``gif``, an animation over the rows from t on."""
     rows = prediction_rows(sample, pred)
     sep = np.full((2, rows[0].shape[1], 3), 255, np.uint8)

@@ -1,4 +1,5 @@
 """Inference on stored samples (``dogmflow predict``): grids as .npz, the Fig. 5 panel and a GIF."""
+
 from __future__ import annotations
 
 import json
@@ -7,7 +8,7 @@ import os
 import numpy as np
 import torch
 
-from datasets.shards import ShardDataset
+from dogmflow.datasets.shards import ShardDataset
 
 from .checkpoint import load_config, load_weights, resolve_checkpoint
 from .panels import write_panel
@@ -41,8 +42,15 @@ def pick_index(data: ShardDataset, scene: str | None, index: int | None) -> int:
 
 
 @torch.no_grad()
-def predict(checkpoint: str, store: str, out_dir: str, split: str = "val", scene: str | None = None,
-            index: int | None = None, samples: int = 0) -> list[str]:
+def predict(
+    checkpoint: str,
+    store: str,
+    out_dir: str,
+    split: str = "val",
+    scene: str | None = None,
+    index: int | None = None,
+    samples: int = 0,
+) -> list[str]:
     """Predict one sample; write ``<scene>_<i>.npz`` (+ ``.png``, ``.gif``) and K sampled futures.
 
     :return: the paths written.
@@ -64,14 +72,34 @@ def predict(checkpoint: str, store: str, out_dir: str, split: str = "val", scene
     written = [stem + ".npz", stem + ".png", stem + ".gif"]
     if samples and getattr(model, "arch", "") == "dogmflow":  # the baselines are deterministic
         draws = model.draw_futures(batch, samples)
-        np.savez_compressed(stem + f"_samples{samples}.npz",
-                            **{key: torch.stack([d[key][0] for d in draws]).numpy() for key in OUTPUT_KEYS if key in draws[0]})
+        np.savez_compressed(
+            stem + f"_samples{samples}.npz",
+            **{
+                key: torch.stack([d[key][0] for d in draws]).numpy() for key in OUTPUT_KEYS if key in draws[0]
+            },
+        )
         written.append(stem + f"_samples{samples}.npz")
         for s, d in enumerate(draws[:3]):  # pictures of the first few draws
             path = stem + f"_sample{s}.png"
-            write_panel(path, sample, {key: d[key][0].numpy() for key in OUTPUT_KEYS if key in d}, title=f"{title[:-11]}(z ~ P, draw {s})")
+            write_panel(
+                path,
+                sample,
+                {key: d[key][0].numpy() for key in OUTPUT_KEYS if key in d},
+                title=f"{title[:-11]}(z ~ P, draw {s})",
+            )
             written.append(path)
     with open(os.path.join(out_dir, "predict_config.json"), "w") as f:
-        json.dump({"checkpoint": resolve_checkpoint(checkpoint), "store": os.path.abspath(store), "split": split,
-                   "sample": k, "scene": item["scene"], "samples": samples, "model": load_config(checkpoint).to_dict()}, f, indent=1)
+        json.dump(
+            {
+                "checkpoint": resolve_checkpoint(checkpoint),
+                "store": os.path.abspath(store),
+                "split": split,
+                "sample": k,
+                "scene": item["scene"],
+                "samples": samples,
+                "model": load_config(checkpoint).to_dict(),
+            },
+            f,
+            indent=1,
+        )
     return written

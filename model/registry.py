@@ -1,4 +1,5 @@
 """One constructor for every architecture that ``dogmflow train --arch`` knows."""
+
 from __future__ import annotations
 
 from dataclasses import fields
@@ -38,7 +39,10 @@ def _baseline_config(kind, settings: dict):
 
 def count_parameters(model: torch.nn.Module) -> dict[str, int]:
     """Trainable parameters per top-level module, and ``total``."""
-    rows = {name: sum(p.numel() for p in child.parameters() if p.requires_grad) for name, child in model.named_children()}
+    rows = {
+        name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+        for name, child in model.named_children()
+    }
     rows = {k: v for k, v in rows.items() if v}
     rows["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
     return rows

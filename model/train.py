@@ -6,6 +6,7 @@ the processes). Run folder::
     RUN/config.json        the resolved config      RUN/tb/            TensorBoard events
     RUN/checkpoints/...    see model.checkpoint     RUN/metrics.jsonl  validation per epoch
 """
+
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ from dataclasses import dataclass, replace
 import torch
 import torch.distributed as dist
 
-from datasets.shards import ShardDataset, open_store
+from dogmflow.datasets.shards import ShardDataset, open_store
 
 from .checkpoint import TrainerState, load_checkpoint, save_checkpoint, unwrap
 from .config import ForecastConfig
@@ -65,9 +66,11 @@ def _check_finite(terms: dict, state: TrainerState, batch: dict) -> None:
     bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
     if bad:
         figures = ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items())
-        raise NonFiniteLoss(f"non-finite loss ({', '.join(bad)}) at step {state.step}, epoch {state.epoch}, "
-                            f"batch {state.batch_in_epoch}: samples {describe_batch(batch)}; terms: {figures}. "
-                            "The last checkpoint is intact.")
+        raise NonFiniteLoss(
+            f"non-finite loss ({', '.join(bad)}) at step {state.step}, epoch {state.epoch}, "
+            f"batch {state.batch_in_epoch}: samples {describe_batch(batch)}; terms: {figures}. "
+            "The last checkpoint is intact."
+        )
 
 
 @torch.no_grad()
@@ -107,7 +110,9 @@ def _log_images(writer, net: torch.nn.Module, batch: dict, step: int) -> None:
     writer.add_image("panel", np.vstack(prediction_rows(sample, pred)), step, dataformats="HWC")
 
 
-def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, progress: bool = True) -> TrainResult:
+def train(
+    cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, progress: bool = True
+) -> TrainResult:
     """Train ``cfg.arch`` on ``store``'s train split; validate on its val split after each epoch."""
     from tqdm import tqdm
 
@@ -135,8 +140,11 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
     if world > 1:  # each process draws its own latents (exact resume is promised for one process)
         torch.manual_seed(tc.seed * 1000 + rank + state.step)
         # the baselines leave some parameters unused on some steps (PredRNN's scheduled sampling)
-        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                                          find_unused_parameters=cfg.arch != "dogmflow")
+        model = torch.nn.parallel.DistributedDataParallel(
+            model,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=cfg.arch != "dogmflow",
+        )
     train_set = ShardDataset(store, "train")
     val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
     per_epoch = math.ceil(len(EpochOrder(len(train_set), tc.seed, 0, per_rank, rank, world)) / per_rank)
@@ -148,10 +156,18 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
         writer = SummaryWriter(os.path.join(run_dir, "tb"))
     use_bf16 = device.type == "cuda" and tc.bf16
     start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
-    bar = tqdm(total=total, initial=state.step, desc=f"train {cfg.arch}", unit="step", disable=not progress or rank != 0)
+    bar = tqdm(
+        total=total,
+        initial=state.step,
+        desc=f"train {cfg.arch}",
+        unit="step",
+        disable=not progress or rank != 0,
+    )
     model.train()
     while state.step < total and state.epoch < tc.epochs:
-        sampler = EpochOrder(len(train_set), tc.seed, state.epoch, per_rank, rank, world, state.batch_in_epoch)
+        sampler = EpochOrder(
+            len(train_set), tc.seed, state.epoch, per_rank, rank, world, state.batch_in_epoch
+        )
         for batch in make_loader(train_set, per_rank, tc.workers, sampler, seed=tc.seed + state.epoch):
             batch = to_device(batch, device)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
@@ -172,7 +188,12 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
                     writer.add_scalar(f"loss/{name}", value.item(), state.step)
             if writer is not None and tc.image_every and state.step % tc.image_every == 0:
                 _log_images(writer, unwrap(model), batch, state.step)
-            if rank == 0 and tc.checkpoint_every and state.step % tc.checkpoint_every == 0 and state.step < total:
+            if (
+                rank == 0
+                and tc.checkpoint_every
+                and state.step % tc.checkpoint_every == 0
+                and state.step < total
+            ):
                 last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
             if state.step >= total:
                 break
@@ -200,7 +221,14 @@ def train(cfg: ForecastConfig, store: str, run_dir: str, resume: bool = False, p
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
-    return TrainResult(run_dir, state.step, time.perf_counter() - start, {k: v.item() for k, v in terms.items()}, val, last_ckpt)
+    return TrainResult(
+        run_dir,
+        state.step,
+        time.perf_counter() - start,
+        {k: v.item() for k, v in terms.items()},
+        val,
+        last_ckpt,
+    )
 
 
 def _flat_numbers(tree: dict, prefix: str = "") -> dict[str, float]:

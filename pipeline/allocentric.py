@@ -11,23 +11,33 @@ two :class:`~datasets.grid.GridSpec` s and ``target_from_source`` (= ego_t_from_
 - labels: nearest source cell of each target cell centre, 0 outside;
 - vectors (velocities, flows): resampled like probabilities, then rotated into the target frame.
 """
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from datasets import geometry
-from datasets.grid import GridSpec
+from dogmflow.datasets import geometry
+from dogmflow.datasets.grid import GridSpec
 
 
 def _pixel_affine(target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
     """<np.float64: 2, 3> map of source pixels (u, v) to target pixels, for ``cv2.warpAffine``."""
-    m = target.pixel_from_ego() @ geometry.se2_from_transform(target_from_source) @ np.linalg.inv(source.pixel_from_ego())
+    m = (
+        target.pixel_from_ego()
+        @ geometry.se2_from_transform(target_from_source)
+        @ np.linalg.inv(source.pixel_from_ego())
+    )
     return m[:2]
 
 
-def resample_probabilities(grids: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec,
-                           fill: tuple[float, ...] | None = None) -> np.ndarray:
+def resample_probabilities(
+    grids: np.ndarray,
+    target_from_source: np.ndarray,
+    source: GridSpec,
+    target: GridSpec,
+    fill: tuple[float, ...] | None = None,
+) -> np.ndarray:
     """Area-averaged resampling of <np.float32: C, H, W> probability grids.
 
     When the target cells are coarser and the source grid divides into them (0.1 m -> 0.25 m:
@@ -44,20 +54,40 @@ def resample_probabilities(grids: np.ndarray, target_from_source: np.ndarray, so
     scale = source.resolution / target.resolution
     coarse_rows, coarse_cols = source.rows * scale, source.cols * scale
     out = np.empty((grids.shape[0],) + target.shape, np.float32)
-    if scale < 1 and abs(coarse_rows - round(coarse_rows)) < 1e-6 and abs(coarse_cols - round(coarse_cols)) < 1e-6:
+    if (
+        scale < 1
+        and abs(coarse_rows - round(coarse_rows)) < 1e-6
+        and abs(coarse_cols - round(coarse_cols)) < 1e-6
+    ):
         coarse = GridSpec(int(round(coarse_rows)), int(round(coarse_cols)), target.resolution)
         m = _pixel_affine(target_from_source, coarse, target)
         for i, channel in enumerate(grids):
-            small = cv2.resize(np.ascontiguousarray(channel, np.float32), (coarse.cols, coarse.rows), interpolation=cv2.INTER_AREA)
-            out[i] = cv2.warpAffine(small, m, (target.cols, target.rows), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill[i]))
+            small = cv2.resize(
+                np.ascontiguousarray(channel, np.float32),
+                (coarse.cols, coarse.rows),
+                interpolation=cv2.INTER_AREA,
+            )
+            out[i] = cv2.warpAffine(
+                small,
+                m,
+                (target.cols, target.rows),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=float(fill[i]),
+            )
         return out
     factor = _fine_factor(source.resolution, target.resolution)
     fine = GridSpec(target.rows * factor, target.cols * factor, target.resolution / factor)
     m = _pixel_affine(target_from_source, source, fine)
     for i, channel in enumerate(grids):
-        warped = cv2.warpAffine(np.ascontiguousarray(channel, np.float32), m, (fine.cols, fine.rows), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill[i]))
+        warped = cv2.warpAffine(
+            np.ascontiguousarray(channel, np.float32),
+            m,
+            (fine.cols, fine.rows),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float(fill[i]),
+        )
         out[i] = warped.reshape(target.rows, factor, target.cols, factor).mean(axis=(1, 3))
     return out
 
@@ -71,17 +101,32 @@ def _fine_factor(source_res: float, target_res: float) -> int:
     return max(1, int(np.ceil(target_res / source_res)))
 
 
-def resample_labels(labels: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
+def resample_labels(
+    labels: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec
+) -> np.ndarray:
     """Nearest-cell resampling of integer label grids <C, H, W> or <H, W> (0 outside the source)."""
     m = _pixel_affine(target_from_source, source, target)
     single = labels.ndim == 2
     stack = labels[None] if single else labels
-    out = np.stack([cv2.warpAffine(np.ascontiguousarray(ch), m, (target.cols, target.rows), flags=cv2.INTER_NEAREST,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0) for ch in stack])
+    out = np.stack(
+        [
+            cv2.warpAffine(
+                np.ascontiguousarray(ch),
+                m,
+                (target.cols, target.rows),
+                flags=cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
+            for ch in stack
+        ]
+    )
     return out[0] if single else out
 
 
-def resample_vectors(vectors: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec) -> np.ndarray:
+def resample_vectors(
+    vectors: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec
+) -> np.ndarray:
     """<np.float32: 2, H, W> (x, y) vector field (m/s or m): resampled, then rotated into the target frame."""
     moved = resample_probabilities(vectors, target_from_source, source, target)
     rotated = geometry.rotate_vectors(target_from_source, moved.reshape(2, -1))

@@ -1,4 +1,5 @@
 """``dogmflow evaluate`` and ``dogmflow ablate``: the paper's tables and figures."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,19 +9,28 @@ import os
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from model.evaluate import all_tables, evaluate
+    from dogmflow.model.evaluate import all_tables, evaluate
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    report = evaluate(args.checkpoint, args.store, args.out, split=args.split, batch_size=args.batch_size,
-                      samples=args.samples, max_batches=args.max_batches, persistence=not args.no_persistence,
-                      progress=not args.no_progress, workers=args.workers)
+    report = evaluate(
+        args.checkpoint,
+        args.store,
+        args.out,
+        split=args.split,
+        batch_size=args.batch_size,
+        samples=args.samples,
+        max_batches=args.max_batches,
+        persistence=not args.no_persistence,
+        progress=not args.no_progress,
+        workers=args.workers,
+    )
     for table in all_tables(report).values():
         print(table.markdown())
     for name, path in report["files"].items():
         print(f"{name}: {path}")
     if not args.no_figures:
-        from model.figures import draw_figures
+        from dogmflow.model.figures import draw_figures
 
         for path in draw_figures(report, os.path.join(args.out, "figures")):
             print(f"figure: {path}")
@@ -30,13 +40,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_ablate(args: argparse.Namespace) -> int:
     import torch
 
-    from model.ablate import ablate
-    from pipeline.model_cli import forecast_config
+    from dogmflow.model.ablate import ablate
+    from dogmflow.pipeline.model_cli import forecast_config
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = ablate(args.store, args.out, forecast_config(args), rows=args.rows, split=args.split,
-                    batch_size=args.eval_batch_size, max_batches=args.max_batches, progress=not args.no_progress)
+    result = ablate(
+        args.store,
+        args.out,
+        forecast_config(args),
+        rows=args.rows,
+        split=args.split,
+        batch_size=args.eval_batch_size,
+        max_batches=args.max_batches,
+        progress=not args.no_progress,
+    )
     print(result["table"].markdown())
     skipped = [k for k, v in result["rows"].items() if not v["trained"]]
     if skipped:
@@ -47,19 +65,27 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
 
 def add_eval_commands(sub) -> None:
-    from model.config import ABLATIONS
+    from dogmflow.model.config import ABLATIONS
 
-    p = sub.add_parser("evaluate", help="the paper's Tables I and II (+ per tau, beyond the paper) and its figures")
-    p.add_argument("checkpoint", nargs="+", help="run folders or checkpoint folders (any of dogmflow, prednet, predrnn)")
+    p = sub.add_parser(
+        "evaluate", help="the paper's Tables I and II (+ per tau, beyond the paper) and its figures"
+    )
+    p.add_argument(
+        "checkpoint", nargs="+", help="run folders or checkpoint folders (any of dogmflow, prednet, predrnn)"
+    )
     p.add_argument("--store", required=True, help="STORE.zarr")
     p.add_argument("--out", required=True, help="folder for metrics.json, tables.md, table_*.csv, figures/")
     p.add_argument("--split", default="val")
-    p.add_argument("--samples", type=int, default=0, help="K >= 2: score the diversity of K sampled futures (Ours)")
+    p.add_argument(
+        "--samples", type=int, default=0, help="K >= 2: score the diversity of K sampled futures (Ours)"
+    )
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--max-batches", type=int, help="stop after this many batches")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--no-persistence", action="store_true", help="leave out the persistence and ground-truth rows")
+    p.add_argument(
+        "--no-persistence", action="store_true", help="leave out the persistence and ground-truth rows"
+    )
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_evaluate)

@@ -5,16 +5,17 @@ all 8 frames of a sample): box polygons are transformed, then filled, never a ra
 Cells follow :class:`~datasets.grid.GridSpec`; flow is in metres, DESIGN.md's backward flow:
 ``flow(p) = (where the occupancy at p was at tau - 1) - p``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from datasets import geometry
-from datasets.categories import AgentClass
-from datasets.grid import GridSpec
-from datasets.records import Box
+from dogmflow.datasets import geometry
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.records import Box
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,9 @@ def target_from_box(box: Box, target_from_global: np.ndarray) -> np.ndarray:
     return geometry.se2_from_transform(target_from_global @ box.global_from_box())
 
 
-def footprint_cells(target_from_box_se2: np.ndarray, size_wlh, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+def footprint_cells(
+    target_from_box_se2: np.ndarray, size_wlh, grid: GridSpec
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) <np.int64: k> of the cells whose centre lies inside a box footprint.
 
     Exact: half-plane tests of the cell centres of the footprint's bounding window against its
@@ -67,19 +70,37 @@ def polygon_cells(corners: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.n
     return rows[inside], cols[inside]
 
 
-def rasterise_agents(boxes: list[Box] | tuple[Box, ...], target_from_global: np.ndarray, grid: GridSpec,
-                     dynamic_speed_mps: float = 0.5, ego_footprints: list[np.ndarray] = ()) -> AgentRasters:
+def rasterise_agents(
+    boxes: list[Box] | tuple[Box, ...],
+    target_from_global: np.ndarray,
+    grid: GridSpec,
+    dynamic_speed_mps: float = 0.5,
+    ego_footprints: list[np.ndarray] = (),
+) -> AgentRasters:
     """Fill every box footprint in the target frame.
 
     :param dynamic_speed_mps: an agent faster than this by its annotation is dynamic (DESIGN.md).
     :param ego_footprints: convex counter-clockwise <np.float64: 2, k> polygons (target frame,
         metres) cleared from every mask: the ego is never an agent cell.
     """
-    masks = {name: np.zeros(grid.shape, np.uint8) for name in
-             ("vehicle", "vehicle_dynamic", "pedestrian", "pedestrian_dynamic", "cyclist", "cyclist_dynamic")}
+    masks = {
+        name: np.zeros(grid.shape, np.uint8)
+        for name in (
+            "vehicle",
+            "vehicle_dynamic",
+            "pedestrian",
+            "pedestrian_dynamic",
+            "cyclist",
+            "cyclist_dynamic",
+        )
+    }
     instance = np.zeros(grid.shape, np.int32)
     tokens: list[str] = []
-    kinds = {AgentClass.VEHICLE: "vehicle", AgentClass.PEDESTRIAN: "pedestrian", AgentClass.CYCLIST: "cyclist"}
+    kinds = {
+        AgentClass.VEHICLE: "vehicle",
+        AgentClass.PEDESTRIAN: "pedestrian",
+        AgentClass.CYCLIST: "cyclist",
+    }
     for box in boxes:
         kind = kinds.get(box.agent_class)
         if kind is None:
@@ -97,8 +118,14 @@ def rasterise_agents(boxes: list[Box] | tuple[Box, ...], target_from_global: np.
     return AgentRasters(instance=instance, instance_tokens=tuple(tokens), **masks)
 
 
-def backward_flow(boxes_now: list[Box] | tuple[Box, ...], boxes_before: list[Box] | tuple[Box, ...], target_from_global: np.ndarray,
-                  grid: GridSpec, mode: str = "centroid", classes: tuple[AgentClass, ...] = (AgentClass.VEHICLE,)) -> np.ndarray:
+def backward_flow(
+    boxes_now: list[Box] | tuple[Box, ...],
+    boxes_before: list[Box] | tuple[Box, ...],
+    target_from_global: np.ndarray,
+    grid: GridSpec,
+    mode: str = "centroid",
+    classes: tuple[AgentClass, ...] = (AgentClass.VEHICLE,),
+) -> np.ndarray:
     """Backward flow at tau on the cells of each agent seen at both tau - 1 and tau.
 
     :param mode: ``"centroid"``: every cell of an agent gets the displacement of its centre
@@ -119,7 +146,10 @@ def backward_flow(boxes_now: list[Box] | tuple[Box, ...], boxes_before: list[Box
         pose_prev = target_from_box(prev, target_from_global)
         cells = footprint_cells(pose_now, box.size_wlh, grid)
         if mode == "centroid":
-            flow[0][cells], flow[1][cells] = pose_prev[0, 2] - pose_now[0, 2], pose_prev[1, 2] - pose_now[1, 2]
+            flow[0][cells], flow[1][cells] = (
+                pose_prev[0, 2] - pose_now[0, 2],
+                pose_prev[1, 2] - pose_now[1, 2],
+            )
         else:
             prev_from_now = pose_prev @ np.linalg.inv(pose_now)
             px, py = x[cells], y[cells]

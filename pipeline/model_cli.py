@@ -1,4 +1,5 @@
 """``dogmflow train``, ``predict`` and ``model-summary``: the forecasting network's commands."""
+
 from __future__ import annotations
 
 import argparse
@@ -9,19 +10,27 @@ import sys
 
 def forecast_config(args: argparse.Namespace):
     """The config from ``--config`` (a saved config.json), then the flags, then ``--set k=v``."""
-    from model.config import ForecastConfig
+    from dogmflow.model.config import ForecastConfig
 
     cfg = ForecastConfig()
     if getattr(args, "config", None):
         with open(args.config) as f:
-            cfg = ForecastConfig.from_dict({k: v for k, v in json.load(f).items() if k not in ("store", "world_size")})
+            cfg = ForecastConfig.from_dict(
+                {k: v for k, v in json.load(f).items() if k not in ("store", "world_size")}
+            )
     overrides = {}
     if getattr(args, "arch", None):
         overrides["arch"] = args.arch
     if getattr(args, "channels", None):
         overrides["baseline.frame_channels"] = args.channels
-    for flag, key in (("epochs", "train.epochs"), ("batch_size", "train.batch_size"), ("lr", "train.lr"),
-                      ("max_steps", "train.max_steps"), ("workers", "train.workers"), ("seed", "train.seed")):
+    for flag, key in (
+        ("epochs", "train.epochs"),
+        ("batch_size", "train.batch_size"),
+        ("lr", "train.lr"),
+        ("max_steps", "train.max_steps"),
+        ("workers", "train.workers"),
+        ("seed", "train.seed"),
+    ):
         if getattr(args, flag, None) is not None:
             overrides[key] = getattr(args, flag)
     for item in getattr(args, "set", None) or []:
@@ -36,7 +45,7 @@ def forecast_config(args: argparse.Namespace):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from model.train import NonFiniteLoss, train
+    from dogmflow.model.train import NonFiniteLoss, train
 
     cfg = forecast_config(args)
     try:
@@ -47,26 +56,38 @@ def cmd_train(args: argparse.Namespace) -> int:
     if result.val_metrics:
         m = result.val_metrics["metrics"].get("metrics", {})
         figures = {k: m[k]["mean"] for k in ("veh/soft_iou", "veh/soft_recall", "flow/epe") if k in m}
-        print("validation: " + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} n/a" for k, v in figures.items()))
-    print(f"trained {cfg.arch} for {result.steps} steps in {result.seconds:.1f} s; last loss "
-          f"{result.last_terms.get('total', float('nan')):.4f}; checkpoint {result.checkpoint}; "
-          f"TensorBoard: tensorboard --logdir {os.path.join(args.out, 'tb')}")
+        print(
+            "validation: "
+            + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} n/a" for k, v in figures.items())
+        )
+    print(
+        f"trained {cfg.arch} for {result.steps} steps in {result.seconds:.1f} s; last loss "
+        f"{result.last_terms.get('total', float('nan')):.4f}; checkpoint {result.checkpoint}; "
+        f"TensorBoard: tensorboard --logdir {os.path.join(args.out, 'tb')}"
+    )
     return 0
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from model.predict import predict
+    from dogmflow.model.predict import predict
 
-    written = predict(args.checkpoint, args.store, args.out, split=args.split, scene=args.scene, index=args.index,
-                      samples=args.samples)
+    written = predict(
+        args.checkpoint,
+        args.store,
+        args.out,
+        split=args.split,
+        scene=args.scene,
+        index=args.index,
+        samples=args.samples,
+    )
     for path in written:
         print(path)
     return 0
 
 
 def cmd_model_summary(args: argparse.Namespace) -> int:
-    from model.checkpoint import load_config
-    from model.registry import build_model, count_parameters
+    from dogmflow.model.checkpoint import load_config
+    from dogmflow.model.registry import build_model, count_parameters
 
     cfg = load_config(args.checkpoint) if args.checkpoint else forecast_config(args)
     rows = count_parameters(build_model(cfg.resolve()))
@@ -81,14 +102,22 @@ def cmd_model_summary(args: argparse.Namespace) -> int:
 
 def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arch", choices=("dogmflow", "prednet", "predrnn"), help="network (default dogmflow)")
-    p.add_argument("--channels", type=int, choices=(4, 6), help="PredRNN frame channels: 4, or 6 (velocity in, flow out)")
+    p.add_argument(
+        "--channels", type=int, choices=(4, 6), help="PredRNN frame channels: 4, or 6 (velocity in, flow out)"
+    )
     p.add_argument("--config", help="a saved config.json to start from")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override any setting, e.g. --set network.ogm=false --set loss.flow=50 (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override any setting, e.g. --set network.ogm=false --set loss.flow=50 (repeatable)",
+    )
 
 
 def add_model_commands(sub) -> None:
-    p = sub.add_parser("train", help="train the forecaster (or a baseline) on a sample store; DDP under torchrun")
+    p = sub.add_parser(
+        "train", help="train the forecaster (or a baseline) on a sample store; DDP under torchrun"
+    )
     p.add_argument("--store", required=True, help="STORE.zarr (train and val splits)")
     p.add_argument("--out", required=True, help="run folder: config, checkpoints, TensorBoard, metrics")
     _model_args(p)
@@ -107,7 +136,9 @@ def add_model_commands(sub) -> None:
     p.add_argument("--store", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--split", default="val")
-    p.add_argument("--scene", help="a scene of the split (--index then counts within it; default its middle sample)")
+    p.add_argument(
+        "--scene", help="a scene of the split (--index then counts within it; default its middle sample)"
+    )
     p.add_argument("--index", type=int, help="sample index in the split (or in --scene)")
     p.add_argument("--samples", type=int, default=0, help="also draw K futures from the present distribution")
     p.set_defaults(func=cmd_predict)

@@ -4,15 +4,16 @@ The BEV is drawn on a :class:`~datasets.grid.GridSpec`, so it follows the projec
 convention (x forward = up, y left = left): LiDAR points coloured by height, annotated boxes
 coloured by agent class with their velocity arrows (1 s of motion), and the ego's path.
 """
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from datasets import geometry
-from datasets.categories import AgentClass
-from datasets.grid import GridSpec
-from datasets.records import Frame, Scene
+from dogmflow.datasets import geometry
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.records import Frame, Scene
 
 #: BGR colour of each agent class in the pictures.
 CLASS_BGR = {
@@ -21,10 +22,16 @@ CLASS_BGR = {
     AgentClass.CYCLIST: (80, 220, 80),
     AgentClass.OTHER: (200, 200, 200),
 }
-CAMERA_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+CAMERA_LAYOUT = (
+    ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
+    ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"),
+)
 
 
-def draw_bev(scene: Scene, frame: Frame, grid: GridSpec = GridSpec(800, 800, 0.1)) -> np.ndarray:
+OVERVIEW_GRID = GridSpec(800, 800, 0.1)  # 80 x 80 m at 0.1 m
+
+
+def draw_bev(scene: Scene, frame: Frame, grid: GridSpec = OVERVIEW_GRID) -> np.ndarray:
     """<np.uint8: H, W, 3> BGR bird's-eye view of ``frame`` in its ego frame."""
     image = np.full(grid.shape + (3,), 25, dtype=np.uint8)
     sweep = frame.load_lidar()
@@ -40,11 +47,20 @@ def draw_bev(scene: Scene, frame: Frame, grid: GridSpec = GridSpec(800, 800, 0.1
     ego_from_global = geometry.invert(frame.global_from_ego)
     path = np.array([f.global_from_ego[:3, 3] for f in scene.frames]).T
     path_ego = geometry.transform_points(ego_from_global, path)[:2]
-    cv2.polylines(image, [np.round(grid.pixel_from_metres(path_ego)).astype(np.int32)], False, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.polylines(
+        image,
+        [np.round(grid.pixel_from_metres(path_ego)).astype(np.int32)],
+        False,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
 
     for box in frame.boxes:
         ego_from_box = ego_from_global @ box.global_from_box()
-        corners = geometry.box_corners(ego_from_box[:3, 3], box.size_wlh, geometry.yaw_from_transform(ego_from_box))
+        corners = geometry.box_corners(
+            ego_from_box[:3, 3], box.size_wlh, geometry.yaw_from_transform(ego_from_box)
+        )
         poly = np.round(grid.pixel_from_metres(corners)).astype(np.int32)
         colour = CLASS_BGR[box.agent_class]
         cv2.polylines(image, [poly], True, colour, 2, cv2.LINE_AA)
@@ -52,11 +68,23 @@ def draw_bev(scene: Scene, frame: Frame, grid: GridSpec = GridSpec(800, 800, 0.1
             v_ego = geometry.rotate_vectors(ego_from_global, box.velocity.reshape(2, 1))[:, 0]
             tip = ego_from_box[:2, 3] + v_ego  # one second ahead
             a, b = np.round(grid.pixel_from_metres(np.stack([ego_from_box[:2, 3], tip], axis=1))).astype(int)
-            cv2.arrowedLine(image, tuple(map(int, a)), tuple(map(int, b)), colour, 2, cv2.LINE_AA, tipLength=0.2)
-    ego_poly = np.round(grid.pixel_from_metres(geometry.box_corners((1.0, 0.0), (1.9, 4.6, 1.6), 0.0))).astype(np.int32)
+            cv2.arrowedLine(
+                image, tuple(map(int, a)), tuple(map(int, b)), colour, 2, cv2.LINE_AA, tipLength=0.2
+            )
+    ego_poly = np.round(
+        grid.pixel_from_metres(geometry.box_corners((1.0, 0.0), (1.9, 4.6, 1.6), 0.0))
+    ).astype(np.int32)
     cv2.fillConvexPoly(image, ego_poly, (255, 255, 255))
-    cv2.putText(image, f"{scene.name}  t={frame.timestamp_s - scene.frames[0].timestamp_s:.1f}s  {grid.extent_m[0]:.0f} m",
-                (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        image,
+        f"{scene.name}  t={frame.timestamp_s - scene.frames[0].timestamp_s:.1f}s  {grid.extent_m[0]:.0f} m",
+        (8, 22),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.6,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     return image
 
 
@@ -69,10 +97,16 @@ def draw_cameras(frame: Frame, tile_width: int = 400) -> np.ndarray:
             if channel in frame.cameras:
                 rgb = frame.cameras[channel].load_image()
                 tile = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-                tile = cv2.resize(tile, (tile_width, int(round(tile.shape[0] * tile_width / tile.shape[1]))), interpolation=cv2.INTER_AREA)
+                tile = cv2.resize(
+                    tile,
+                    (tile_width, int(round(tile.shape[0] * tile_width / tile.shape[1]))),
+                    interpolation=cv2.INTER_AREA,
+                )
             else:
                 tile = np.zeros((int(tile_width * 9 / 16), tile_width, 3), dtype=np.uint8)
-            cv2.putText(tile, channel, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                tile, channel, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+            )
             tiles.append(tile)
         height = min(t.shape[0] for t in tiles)
         rows.append(np.hstack([t[:height] for t in tiles]))
@@ -87,5 +121,9 @@ def scene_overview(scene: Scene, keyframe_index: int | None = None) -> np.ndarra
     frame = keyframes[len(keyframes) // 2 if keyframe_index is None else keyframe_index]
     bev = draw_bev(scene, frame)
     cams = draw_cameras(frame)
-    cams = cv2.resize(cams, (int(round(cams.shape[1] * bev.shape[0] / cams.shape[0])), bev.shape[0]), interpolation=cv2.INTER_AREA)
+    cams = cv2.resize(
+        cams,
+        (int(round(cams.shape[1] * bev.shape[0] / cams.shape[0])), bev.shape[0]),
+        interpolation=cv2.INTER_AREA,
+    )
     return np.hstack([bev, cams])

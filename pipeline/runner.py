@@ -8,14 +8,16 @@ Backends:
 - ``ray``: one Ray task per scene, one CPU each, on the cluster at ``address`` (``"auto"``: the
   running one; ``None``: a local instance started here). Outputs go to a path every node sees.
 """
+
 from __future__ import annotations
 
 import logging
 import multiprocessing
 import traceback
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from tqdm import tqdm
 
@@ -53,8 +55,14 @@ def _ray_unit(func: Callable, name: str, args: tuple) -> UnitResult:
     return _guarded(func, name, args)
 
 
-def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int = 1, desc: str = "scenes",
-              backend: str = "local", address: str | None = None) -> list[UnitResult]:
+def run_units(
+    func: Callable,
+    units: Sequence[tuple[str, tuple]],
+    workers: int = 1,
+    desc: str = "scenes",
+    backend: str = "local",
+    address: str | None = None,
+) -> list[UnitResult]:
     """Run ``func(*args)`` for every ``(name, args)``; returns one result per unit, in input order."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
@@ -65,7 +73,12 @@ def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int =
 
             started = not ray.is_initialized()
             if started:
-                ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, log_to_driver=False)
+                ray.init(
+                    address=address,
+                    num_cpus=None if address else workers,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                )
             try:
                 remote = ray.remote(num_cpus=1, max_retries=0)(_ray_unit)
                 pending = {remote.remote(func, name, args): name for name, args in units}
@@ -85,8 +98,11 @@ def run_units(func: Callable, units: Sequence[tuple[str, tuple]], workers: int =
                 results[name] = _guarded(func, name, args)
                 bar.update()
         else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_one_thread_per_worker) as pool:
+            with ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_one_thread_per_worker,
+            ) as pool:
                 futures = {pool.submit(_guarded, func, name, args): name for name, args in units}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()

@@ -11,21 +11,22 @@ The S channel (vehicle probability) of each past frame is the LSS output (``dogm
 scene has it complete; otherwise, or when asked (``s_source="gt"``), the ground-truth vehicle
 raster. ``s_source`` in the store's config says which (:func:`pipeline.lss_stage.describe_s_source`).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-from datasets import geometry
-from datasets.grid import SAMPLE_GRID, GridSpec
-from datasets.shards import N_FUTURE, N_PAST, array_specs
-from dogm_filter.config import DogmConfig
-
-assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
+from dogmflow.datasets import geometry
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
+from dogmflow.dogm_filter.config import DogmConfig
 
 from .allocentric import resample_probabilities, resample_vectors
 from .frames import ego_footprint, load_frames_scene, load_keyframe_grids
-from .lss_stage import load_lss_s, lss_scene_status
 from .ground_truth import backward_flow, correct_dogm, rasterise_agents
+from .lss_stage import load_lss_s, lss_scene_status
+
+assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
 PAST_S = (-1.0, -0.5, 0.0)
 FUTURE_S = (0.5, 1.0, 1.5, 2.0, 2.5)
@@ -36,7 +37,7 @@ def windows(timestamps_us: list[int], tolerance_s: float = 0.1) -> list[list[int
     """Keyframe indices [t-1.0, t-0.5, t, t+0.5, ..., t+2.5] of every complete window."""
     ts = np.asarray(timestamps_us, dtype=np.int64)
     out = []
-    for k, t in enumerate(ts):
+    for t in ts:
         picks = []
         for offset in PAST_S + FUTURE_S:
             j = int(np.argmin(np.abs(ts - (t + offset * 1e6))))
@@ -48,8 +49,13 @@ def windows(timestamps_us: list[int], tolerance_s: float = 0.1) -> list[list[int
     return out
 
 
-def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid", grid: GridSpec = SAMPLE_GRID,
-                        s_source: str = "auto") -> dict[str, np.ndarray]:
+def build_scene_samples(
+    frames_dir: str,
+    scene: str,
+    flow_mode: str = "centroid",
+    grid: GridSpec = SAMPLE_GRID,
+    s_source: str = "auto",
+) -> dict[str, np.ndarray]:
     """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`.
 
     :param s_source: where the S channel comes from: ``"auto"`` (the LSS output when the scene
@@ -93,17 +99,23 @@ def build_scene_samples(frames_dir: str, scene: str, flow_mode: str = "centroid"
             if slot < N_PAST:
                 V = resample_vectors(grids(k)["V"], t_from_tau, dogm_grid, grid)
                 if s_grid is not None:  # the LSS S of keyframe k, from its own grid into ego(t)'s crop
-                    S = resample_probabilities(load_lss_s(frames_dir, scene, k)[None], t_from_tau, s_grid, grid, fill=(0.0,))[0]
+                    S = resample_probabilities(
+                        load_lss_s(frames_dir, scene, k)[None], t_from_tau, s_grid, grid, fill=(0.0,)
+                    )[0]
                 else:
                     S = gt.vehicle.astype(np.float32)
                 out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], S])
                 if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
-                    out["det"][n] = np.stack([gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic])
+                    out["det"][n] = np.stack(
+                        [gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic]
+                    )
                 continue
             f = slot - N_PAST
             before = keyframes[idx[slot - 1]]
             out["fut_veh"][n, f] = gt.vehicle
-            out["fut_flow"][n, f] = backward_flow(kf["boxes"], before["boxes"], t_from_global, grid, mode=flow_mode)
+            out["fut_flow"][n, f] = backward_flow(
+                kf["boxes"], before["boxes"], t_from_global, grid, mode=flow_mode
+            )
             moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
             still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
             corrected = correct_dogm(P, moving, still)

@@ -4,6 +4,7 @@ A scene's samples are written by one worker into ``<split>/.<scene>.partial-<pid
 to ``<split>/<scene>`` only when every array is complete, so a killed run leaves nothing that a
 reader would take for data, and a rerun simply writes the scene again.
 """
+
 from __future__ import annotations
 
 import os
@@ -13,9 +14,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datasets.errors import DatasetError
-from datasets.grid import SAMPLE_GRID, GridSpec
-from datasets.shards import INPUT_CHANNELS, OGM_CHANNELS, SCHEMA_VERSION, UNITS, array_specs, open_store
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.shards import (
+    INPUT_CHANNELS,
+    OGM_CHANNELS,
+    SCHEMA_VERSION,
+    UNITS,
+    array_specs,
+    open_store,
+)
 
 PARTIAL = ".partial-"
 
@@ -24,15 +32,23 @@ def code_version() -> str:
     """``git describe`` of the checkout if there is one, else the package version."""
     try:
         here = os.path.dirname(os.path.abspath(__file__))
-        return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True, text=True,
-                              check=True, timeout=5).stdout.strip()
+        return subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=5,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         from importlib.metadata import version
 
         return version("dogmflow")
 
 
-def create_store(path: str, dataset: str, config: dict, grid: GridSpec = SAMPLE_GRID, splits=("train", "val")) -> None:
+def create_store(
+    path: str, dataset: str, config: dict, grid: GridSpec = SAMPLE_GRID, splits=("train", "val")
+) -> None:
     """Create the root group with its attributes and the split groups (no-op if it exists)."""
     import zarr
 
@@ -40,10 +56,18 @@ def create_store(path: str, dataset: str, config: dict, grid: GridSpec = SAMPLE_
         open_store(path)  # refuses a store of another schema
         return
     root = zarr.open_group(path, mode="w", zarr_format=3)
-    root.attrs.update({
-        "schema_version": SCHEMA_VERSION, "grid": grid.to_dict(), "input_channels": list(INPUT_CHANNELS),
-        "ogm_channels": list(OGM_CHANNELS), "units": UNITS, "dataset": dataset, "config": config, "code_version": code_version(),
-    })
+    root.attrs.update(
+        {
+            "schema_version": SCHEMA_VERSION,
+            "grid": grid.to_dict(),
+            "input_channels": list(INPUT_CHANNELS),
+            "ogm_channels": list(OGM_CHANNELS),
+            "units": UNITS,
+            "dataset": dataset,
+            "config": config,
+            "code_version": code_version(),
+        }
+    )
     for split in splits:
         root.create_group(split)
 
@@ -83,10 +107,18 @@ def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray
     for name, (shape, dtype) in specs.items():
         data = np.asarray(samples[name])
         if data.shape[1:] != shape:
-            raise ValueError(f"scene {scene}: {name} has per-sample shape {data.shape[1:]}, schema says {shape}")
+            raise ValueError(
+                f"scene {scene}: {name} has per-sample shape {data.shape[1:]}, schema says {shape}"
+            )
         if count:
-            array = group.create_array(name, shape=(count,) + shape, chunks=(1,) + shape, shards=(count,) + shape,
-                                       dtype=dtype, compressors=ZstdCodec(level=3))
+            array = group.create_array(
+                name,
+                shape=(count,) + shape,
+                chunks=(1,) + shape,
+                shards=(count,) + shape,
+                dtype=dtype,
+                compressors=ZstdCodec(level=3),
+            )
             array[:] = data.astype(dtype)
     group.attrs.update({"scene": scene, "n_samples": int(count)})
     final = os.path.join(split_dir, scene)
@@ -124,21 +156,29 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
     cells: dict[str, int] = {}
     for split in sorted(root.group_keys()):
         split_dir = os.path.join(path, split)
-        report.bytes_per_split[split] = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(split_dir) for f in fs)
+        report.bytes_per_split[split] = sum(
+            os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(split_dir) for f in fs
+        )
         for name in sorted(os.listdir(os.path.join(path, split))):
             if PARTIAL in name:
                 report.problems.append(f"{split}/{name}: an incomplete scene left by an interrupted run")
         for scene in sorted(k for k in root[split].group_keys() if not k.startswith(".")):
             key = f"{split}/{scene}"
             try:
-                report.counts[key] = _verify_scene(root[split][scene], key, specs, tol, report.problems, cells)
+                report.counts[key] = _verify_scene(
+                    root[split][scene], key, specs, tol, report.problems, cells
+                )
             except Exception as exc:  # a corrupt shard: name it, go on with the others
                 report.problems.append(f"{key}: cannot be read ({type(exc).__name__}: {exc})")
-    report.balance = {k: cells[k] / cells[k + " cells"] for k in cells if not k.endswith(" cells") and cells[k + " cells"]}
+    report.balance = {
+        k: cells[k] / cells[k + " cells"] for k in cells if not k.endswith(" cells") and cells[k + " cells"]
+    }
     if expected is not None:
         for key in sorted(set(expected) | set(report.counts)):
             if expected.get(key) != report.counts.get(key):
-                report.problems.append(f"{key}: {report.counts.get(key)} samples in the store, manifest says {expected.get(key)}")
+                report.problems.append(
+                    f"{key}: {report.counts.get(key)} samples in the store, manifest says {expected.get(key)}"
+                )
     return report
 
 
@@ -159,7 +199,9 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
             continue
         array = group[name]
         if tuple(array.shape) != (n,) + shape or str(array.dtype) != dtype:
-            problems.append(f"{key}/{name}: shape {array.shape} {array.dtype}, schema says {(n,) + shape} {dtype}")
+            problems.append(
+                f"{key}/{name}: shape {array.shape} {array.dtype}, schema says {(n,) + shape} {dtype}"
+            )
         data[name] = np.asarray(array[:])
     per_sample = lambda x, reduce: reduce(x.reshape(n, -1), axis=1)  # noqa: E731
     for name in ("inputs", "fut_flow", "fut_ogm"):
@@ -178,7 +220,11 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
             problems.append(f"{key}/inputs: O_unk + O_stat + O_dyn above 1 in {_samples(bad)}")
     if "fut_ogm" in data:
         ogm = data["fut_ogm"].astype(np.float32)
-        bad = (per_sample(ogm, np.min) < -tol) | (per_sample(ogm, np.max) > 1 + tol) | (per_sample(ogm.sum(axis=2), np.max) > 1 + 3 * tol)
+        bad = (
+            (per_sample(ogm, np.min) < -tol)
+            | (per_sample(ogm, np.max) > 1 + tol)
+            | (per_sample(ogm.sum(axis=2), np.max) > 1 + 3 * tol)
+        )
         if bad.any():
             problems.append(f"{key}/fut_ogm: not probabilities (range or sum) in {_samples(bad)}")
     for name in ("det", "fut_veh", "fut_ped", "fut_cyc"):
@@ -192,8 +238,12 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
         if bad.any():
             problems.append(f"{key}/fut_flow: flow off agents in {_samples(bad)}")
     # class balance: cells per class, summed (shares are computed by the caller)
-    for label, array, sl in (("vehicle", "fut_veh", np.s_[:]), ("dynamic agent at t", "det", np.s_[:, 1]),
-                             ("pedestrian", "fut_ped", np.s_[:, :, 0]), ("cyclist", "fut_cyc", np.s_[:, :, 0])):
+    for label, array, sl in (
+        ("vehicle", "fut_veh", np.s_[:]),
+        ("dynamic agent at t", "det", np.s_[:, 1]),
+        ("pedestrian", "fut_ped", np.s_[:, :, 0]),
+        ("cyclist", "fut_cyc", np.s_[:, :, 0]),
+    ):
         if array in data:
             part = data[array][sl]
             balance[label] = balance.get(label, 0) + int(part.sum())

@@ -1,17 +1,18 @@
 """The per-scene jobs of the frames and shards stages (top-level functions: they go to workers)."""
+
 from __future__ import annotations
 
 import functools
 import json
 import os
 
-from dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.config import DogmConfig
 
 
 def open_adapter(dataset: str, dataroot: str, version: str):
     """The adapter of ``dataset`` (``'nuscenes'`` or ``'lyft'``)."""
-    from datasets.lyft_adapter import LyftAdapter
-    from datasets.nuscenes_adapter import NuScenesAdapter
+    from dogmflow.datasets.lyft_adapter import LyftAdapter
+    from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 
     return (LyftAdapter if dataset == "lyft" else NuScenesAdapter)(dataroot, version)
 
@@ -20,11 +21,15 @@ def open_adapter(dataset: str, dataroot: str, version: str):
 _adapter = functools.lru_cache(maxsize=4)(open_adapter)
 
 
-def frames_job(dataset: str, dataroot: str, version: str, scene: str, split: str, frames_dir: str, cfg: dict) -> str:
+def frames_job(
+    dataset: str, dataroot: str, version: str, scene: str, split: str, frames_dir: str, cfg: dict
+) -> str:
     from .frames import run_frames_scene
 
     adapter = _adapter(dataset, dataroot, version)
-    return run_frames_scene(adapter.load_scene(scene, check_files=True), frames_dir, DogmConfig.from_dict(cfg), dataset, split)
+    return run_frames_scene(
+        adapter.load_scene(scene, check_files=True), frames_dir, DogmConfig.from_dict(cfg), dataset, split
+    )
 
 
 def shards_job(frames_dir: str, store: str, scene: str, split: str, flow_mode: str) -> int:
@@ -46,15 +51,23 @@ def frames_scenes(frames_dir: str) -> dict[str, dict]:
             continue
         with open(os.path.join(frames_dir, name, "scene.json")) as f:
             doc = json.load(f)
-        out[name] = {"split": doc["split"], "dataset": doc["dataset"], "dogm_config": doc["dogm_config"],
-                     "timestamps": [kf["timestamp_us"] for kf in doc["keyframes"]]}
+        out[name] = {
+            "split": doc["split"],
+            "dataset": doc["dataset"],
+            "dogm_config": doc["dogm_config"],
+            "timestamps": [kf["timestamp_us"] for kf in doc["keyframes"]],
+        }
     return out
 
 
 def shards_config(frames_dir: str, scenes: dict, flow_mode: str) -> dict:
     """The config a sample store built from ``frames_dir`` records (root attribute ``config``)."""
-    from pipeline.lss_stage import describe_s_source
+    from dogmflow.pipeline.lss_stage import describe_s_source
 
     first = next(iter(scenes.values()))
-    return {"flow_mode": flow_mode, "s_source": describe_s_source(frames_dir, list(scenes)),
-            "dogm_config": first["dogm_config"], "frames": os.path.abspath(frames_dir)}
+    return {
+        "flow_mode": flow_mode,
+        "s_source": describe_s_source(frames_dir, list(scenes)),
+        "dogm_config": first["dogm_config"],
+        "frames": os.path.abspath(frames_dir),
+    }

@@ -4,6 +4,7 @@
 CI (a fresh clone in some folder, shared/ next to it) as on a workstation. The environment
 variable ``DOGMFLOW_SHARED`` is the fallback when it is not there.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,7 +32,7 @@ def moving_car_samples(n: int, seed: int = 0):
     step = 4 cells up the grid), a static wall, and a DOGM that agrees with both."""
     import numpy as np
 
-    from datasets.shards import array_specs
+    from dogmflow.datasets.shards import array_specs
 
     rng = np.random.default_rng(seed)
     out = {name: np.zeros((n,) + shape, dtype) for name, (shape, dtype) in array_specs().items()}
@@ -43,17 +44,21 @@ def moving_car_samples(n: int, seed: int = 0):
             stat = np.zeros((240, 240), np.float32)
             stat[20:24, :] = 0.9  # the wall across the road ahead
             dyn = np.zeros((240, 240), np.float32)
-            dyn[r:r + 16, c0:c0 + 8] = 0.9
+            dyn[r : r + 16, c0 : c0 + 8] = 0.9
             if slot < 3:
-                out["inputs"][i, slot, 0], out["inputs"][i, slot, 1], out["inputs"][i, slot, 2] = unk, stat, dyn
-                out["inputs"][i, slot, 3, r:r + 16, c0:c0 + 8] = 2.0  # vx, m/s
-                out["inputs"][i, slot, 5, r:r + 16, c0:c0 + 8] = 1.0  # S
+                out["inputs"][i, slot, 0], out["inputs"][i, slot, 1], out["inputs"][i, slot, 2] = (
+                    unk,
+                    stat,
+                    dyn,
+                )
+                out["inputs"][i, slot, 3, r : r + 16, c0 : c0 + 8] = 2.0  # vx, m/s
+                out["inputs"][i, slot, 5, r : r + 16, c0 : c0 + 8] = 1.0  # S
                 if slot == 2:
-                    out["det"][i, :, r:r + 16, c0:c0 + 8] = 1
+                    out["det"][i, :, r : r + 16, c0 : c0 + 8] = 1
                 continue
             f = slot - 3
-            out["fut_veh"][i, f, r:r + 16, c0:c0 + 8] = 1
-            out["fut_flow"][i, f, 0, r:r + 16, c0:c0 + 8] = -1.0  # origin 1 m behind (-x)
+            out["fut_veh"][i, f, r : r + 16, c0 : c0 + 8] = 1
+            out["fut_flow"][i, f, 0, r : r + 16, c0 : c0 + 8] = -1.0  # origin 1 m behind (-x)
             out["fut_ogm"][i, f] = np.stack([unk, stat, dyn])
         out["meta"][i] = (i, 1_000_000 * i, i)
     return out
@@ -62,7 +67,7 @@ def moving_car_samples(n: int, seed: int = 0):
 @pytest.fixture(scope="session")
 def forecast_store(tmp_path_factory) -> str:
     """A small sample store of moving-car scenes: 4 training and 2 validation samples."""
-    from pipeline.shards import create_store, write_scene
+    from dogmflow.pipeline.shards import create_store, write_scene
 
     path = str(tmp_path_factory.mktemp("forecast") / "store.zarr")
     create_store(path, dataset="synthetic", config={"test": "moving car"})

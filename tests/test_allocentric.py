@@ -1,15 +1,16 @@
 """Allo-centric resampling onto the 60 m sample crop: walls stay put, the ego moves, x is up."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from datasets import geometry
-from datasets.grid import DOGM_GRID, SAMPLE_GRID
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.synthetic import SynthConfig, generate_world
-from pipeline.allocentric import resample_labels, resample_probabilities, resample_vectors
-from pipeline.ground_truth import polygon_cells
+from dogmflow.datasets import geometry
+from dogmflow.datasets.grid import DOGM_GRID, SAMPLE_GRID
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.pipeline.allocentric import resample_labels, resample_probabilities, resample_vectors
+from dogmflow.pipeline.ground_truth import polygon_cells
 
 
 def iou(a, b):
@@ -42,7 +43,18 @@ def test_a_static_wall_occupies_the_same_cells_in_all_8_frames(world):
     keyframes = scene.keyframes[2:10]  # t-1.0 .. t+2.5 around keyframe 4 (t)
     t = keyframes[2]
     t_from_global = geometry.invert(t.global_from_ego)
-    near = [s for s in truth["solids"] if np.hypot(*(geometry.transform_points(t_from_global, np.array([[s["center"][0]], [s["center"][1]], [0.0]]))[:2, 0])) < 28]
+    near = [
+        s
+        for s in truth["solids"]
+        if np.hypot(
+            *(
+                geometry.transform_points(
+                    t_from_global, np.array([[s["center"][0]], [s["center"][1]], [0.0]])
+                )[:2, 0]
+            )
+        )
+        < 28
+    ]
     assert near
     expected = sum(solid_raster(s, t_from_global, SAMPLE_GRID) for s in near) > 0
     frames = []
@@ -90,7 +102,9 @@ def test_probabilities_sum_to_one_and_outside_is_unknown_and_vectors_rotate():
     rng = np.random.default_rng(0)
     raw = rng.random((4,) + DOGM_GRID.shape).astype(np.float32)
     P = raw / raw.sum(axis=0)
-    t_from_tau = geometry.transform_from_yaw(0.6, (-40.0, 25.0, 0.0))  # far: part of the crop is off the source grid
+    t_from_tau = geometry.transform_from_yaw(
+        0.6, (-40.0, 25.0, 0.0)
+    )  # far: part of the crop is off the source grid
     out = resample_probabilities(P, t_from_tau, DOGM_GRID, SAMPLE_GRID, fill=(0.0, 0.0, 0.0, 1.0))
     np.testing.assert_allclose(out.sum(axis=0), 1.0, atol=1e-5)
     assert (out[3] > 0.999).sum() > 1000  # outside what the sensor grid covered: unknown

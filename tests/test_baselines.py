@@ -1,5 +1,6 @@
 """PredNet and PredRNN baselines: contract shapes and ranges, the sampling schedule, no future
 leakage at evaluation, overfitting one tiny batch, and a real batch from the demo store."""
+
 from __future__ import annotations
 
 import math
@@ -8,9 +9,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from model.baselines import (PredNetConfig, PredRNN, PredRNNConfig, build_prednet, build_predrnn,
-                             n_parameters, sampling_probabilities)
-from model.metrics import MetricAccumulator
+from dogmflow.model.baselines import (
+    PredNetConfig,
+    PredRNN,
+    PredRNNConfig,
+    build_prednet,
+    build_predrnn,
+    n_parameters,
+    sampling_probabilities,
+)
+from dogmflow.model.metrics import MetricAccumulator
 
 torch.set_num_threads(1)
 DEMO_STORE = Path(__file__).resolve().parents[1] / "runs" / "demo" / "store.zarr"
@@ -27,12 +35,18 @@ def moving_block_batch(B: int = 2, H: int = 16, W: int = 16) -> dict[str, torch.
     for k in range(8):
         for b in range(B):
             r, col = 12 - k, 6 + 3 * b
-            frames[b, k, 2, r:r + 3, col:col + 3] = 1.0
-            frames[b, k, 5, r:r + 3, col:col + 3] = 1.0
-            frames[b, k, 3, r:r + 3, col:col + 3] = 0.5  # +x (up) at 0.25 m / 0.5 s
-    batch = {"inputs": frames[:, :3].clone(), "fut_veh": frames[:, 3:, 5].clone(), "fut_ogm": frames[:, 3:, :3].clone(),
-             "fut_flow": torch.zeros(B, 5, 2, H, W), "fut_ped": torch.zeros(B, 5, 2, H, W),
-             "fut_cyc": torch.zeros(B, 5, 2, H, W), "det": frames[:, 2, [5, 2]].clone()}
+            frames[b, k, 2, r : r + 3, col : col + 3] = 1.0
+            frames[b, k, 5, r : r + 3, col : col + 3] = 1.0
+            frames[b, k, 3, r : r + 3, col : col + 3] = 0.5  # +x (up) at 0.25 m / 0.5 s
+    batch = {
+        "inputs": frames[:, :3].clone(),
+        "fut_veh": frames[:, 3:, 5].clone(),
+        "fut_ogm": frames[:, 3:, :3].clone(),
+        "fut_flow": torch.zeros(B, 5, 2, H, W),
+        "fut_ped": torch.zeros(B, 5, 2, H, W),
+        "fut_cyc": torch.zeros(B, 5, 2, H, W),
+        "det": frames[:, 2, [5, 2]].clone(),
+    }
     batch["fut_flow"][:, :, 0] = -0.25 * batch["fut_veh"]  # it was one cell further down (-x)
     return batch
 
@@ -75,7 +89,7 @@ def test_reverse_scheduled_sampling_schedule():
     assert r == pytest.approx(1 - 0.5 * math.exp(-1)) and e == pytest.approx(0.4)
     r, e = sampling_probabilities(37500, cfg)
     assert r == pytest.approx(1 - 0.5 * math.exp(-2.5)) and e == pytest.approx(0.25)
-    assert sampling_probabilities(50000, cfg) == (1.0, 0.0) == sampling_probabilities(10 ** 6, cfg)
+    assert sampling_probabilities(50000, cfg) == (1.0, 0.0) == sampling_probabilities(10**6, cfg)
     short = PredRNNConfig(rss_start=10, rss_end=20, rss_alpha=2.0)
     assert sampling_probabilities(12, short) == pytest.approx((1 - 0.5 * math.exp(-1), 0.4))
     # The mixing follows the probability, sample by sample.
@@ -117,8 +131,8 @@ def test_overfits_one_tiny_batch(name):
     batch = moving_block_batch(B=1)
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     first, last = None, None
-    for it in range(600):  # about 360 (PredNet) and 230 (PredRNN) iterations are needed
-        terms = model.loss(model(batch, step=10 ** 6), batch)
+    for it in range(600):  # noqa: B007 (read after the loop)  about 360 (PredNet) and 230 (PredRNN) iterations are needed
+        terms = model.loss(model(batch, step=10**6), batch)
         opt.zero_grad()
         terms["total"].backward()
         opt.step()
@@ -131,12 +145,14 @@ def test_overfits_one_tiny_batch(name):
 
 def test_baselines_run_on_a_real_batch_and_feed_the_metrics(forecast_store):
     """A batch read back from Zarr shards (the demo's store when it exists, else the test store)."""
-    from datasets.shards import ShardDataset
+    from dogmflow.datasets.shards import ShardDataset
 
     data = ShardDataset(str(DEMO_STORE) if DEMO_STORE.is_dir() else forecast_store, "val")
     batch = {k: v.unsqueeze(0) for k, v in data[0].items() if k != "scene"}
-    models = {"prednet": build_prednet(PredNetConfig(layer_channels=(8, 8, 8))),
-              "predrnn6": build_predrnn(PredRNNConfig(hidden=8, layers=2, kernel=3), channels=6)}
+    models = {
+        "prednet": build_prednet(PredNetConfig(layer_channels=(8, 8, 8))),
+        "predrnn6": build_predrnn(PredRNNConfig(hidden=8, layers=2, kernel=3), channels=6),
+    }
     for name, model in models.items():
         model.eval()
         with torch.no_grad():
@@ -146,7 +162,9 @@ def test_baselines_run_on_a_real_batch_and_feed_the_metrics(forecast_store):
         acc = MetricAccumulator()
         acc.update(out, batch)
         metrics = acc.result()["metrics"]
-        assert metrics["veh/soft_iou"]["mean"] is not None and metrics["ogm/mse_unk"]["mean"] is not None, name
+        assert metrics["veh/soft_iou"]["mean"] is not None and metrics["ogm/mse_unk"]["mean"] is not None, (
+            name
+        )
         if name == "predrnn6":
             assert out["flow"].shape == (1, 5, 2, 240, 240) and "flow/epe" in metrics
 

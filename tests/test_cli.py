@@ -1,15 +1,18 @@
 """The dogmflow command line: help, synth, inspect and the demo, run in-process."""
+
 import os
 import subprocess
 import sys
 
 import cv2
 
-from pipeline.cli import main
+from dogmflow.pipeline.cli import main
 
 
 def test_help_lists_the_subcommands():
-    out = subprocess.run([sys.executable, "-m", "pipeline.cli", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "dogmflow.pipeline.cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
     for command in ("synth", "inspect", "dogm", "demo"):
         assert command in out
 
@@ -26,7 +29,9 @@ def test_demo_generates_loads_summarises_and_draws(tmp_path, capsys):
     # ... and runs the whole pipeline: S from the LSS run, trained networks, tables and figures.
     import zarr
 
-    assert "lss" in str(zarr.open_group(str(out / "store.zarr"), mode="r").attrs["config"]["s_source"]).lower()
+    assert (
+        "lss" in str(zarr.open_group(str(out / "store.zarr"), mode="r").attrs["config"]["s_source"]).lower()
+    )
     tables = (out / "evaluation" / "tables.md").read_text()
     for row in ("Ours", "PredNet (4 ch)", "PredRNN (4 ch)", "PredRNN (6 ch)", "Persistence"):
         assert row in tables, row
@@ -47,7 +52,9 @@ def test_inspect_reports_a_missing_dataroot_cleanly(tmp_path, capsys):
 
 def test_inspect_reads_the_real_nuscenes_keyframe(shared_dir, tmp_path, capsys):
     root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
-    assert main(["inspect", "--dataroot", str(root), "--version", "v1.0-derived", "--out", str(tmp_path)]) == 0
+    assert (
+        main(["inspect", "--dataroot", str(root), "--version", "v1.0-derived", "--out", str(tmp_path)]) == 0
+    )
     printed = capsys.readouterr().out
     assert "scene-0061" in printed and "34688" in printed
     assert cv2.imread(str(tmp_path / "overview_scene-0061.png")) is not None
@@ -59,10 +66,34 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
     import numpy as np
 
     world = tmp_path / "world"
-    assert main(["synth", "--out", str(world), "--scenes", "1", "--small", "--workers", "1", "--seed", "4"]) == 0
+    assert (
+        main(["synth", "--out", str(world), "--scenes", "1", "--small", "--workers", "1", "--seed", "4"]) == 0
+    )
     out = tmp_path / "dogm"
-    assert main(["dogm", "--dataroot", str(world), "--version", "v1.0-synthetic", "--scene", "scene-0001", "--out", str(out),
-                 "--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]) == 0
+    assert (
+        main(
+            [
+                "dogm",
+                "--dataroot",
+                str(world),
+                "--version",
+                "v1.0-synthetic",
+                "--scene",
+                "scene-0001",
+                "--out",
+                str(out),
+                "--extent",
+                "40",
+                "--resolution",
+                "0.2",
+                "--particles",
+                "60000",
+                "--births",
+                "6000",
+            ]
+        )
+        == 0
+    )
     assert "GIF" in capsys.readouterr().out
     frames = sorted((out / "frames").glob("*.npz"))
     pngs = sorted((out / "png").glob("*.png"))
@@ -74,7 +105,9 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
     assert picture.shape == (200, 200, 3) and picture[..., 2].mean() > 10  # red = unknown is there
     assert (out / "scene-0001.gif").stat().st_size > 10_000
     saved = json.load(open(out / "dogm_config.json"))
-    assert saved["config"]["rows"] == 200 and saved["config"]["n_particles"] == 60000 and saved["frames"] == 61
+    assert (
+        saved["config"]["rows"] == 200 and saved["config"]["n_particles"] == 60000 and saved["frames"] == 61
+    )
 
 
 def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):

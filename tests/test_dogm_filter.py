@@ -4,6 +4,7 @@ The world (2 scenes of 6 s, full 34,688-ray LiDAR) is made once: scene-0001 driv
 scene-0002 turns left at the crossing (seed 35). The filter runs with its defaults (1000 x 1000
 cells at 0.1 m, 10^6 particles), as a user would.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,13 +15,13 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets import geometry
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.records import LidarSweep
-from datasets.synthetic import SynthConfig, generate_world
-from dogm_filter.config import DogmConfig
-from dogm_filter.filter import DogmFilter
-from dogm_filter.measurement import measurement_grid
+from dogmflow.datasets import geometry
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.records import LidarSweep
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.dogm_filter.measurement import measurement_grid
 
 SYNTH = SynthConfig(scene_duration_s=6.0)
 SEED = 35  # scene-0001 straight, scene-0002 left turn
@@ -50,7 +51,7 @@ def footprint_mask(grid, frame, center_xy, size_wl, yaw_global, margin=0.0):
 
 def run(scene, start, n, cfg=CFG, backend="numba"):
     flt = DogmFilter(cfg, backend=backend)
-    out = [(frame, flt.process(frame)) for frame in scene.frames[start:start + n]]
+    out = [(frame, flt.process(frame)) for frame in scene.frames[start : start + n]]
     return flt, out
 
 
@@ -64,8 +65,12 @@ def agent_cells(truth, frame, dogm, grid, keep):
         if not keep(meta, state):
             continue
         w, l, _ = meta["size_wlh"]
-        cells = footprint_mask(grid, frame, (state["x"], state["y"]), (w, l), state["yaw"], margin=0.1) & occupied
-        v = geometry.rotate_vectors(geometry.invert(frame.global_from_ego), np.array([[state["vx"]], [state["vy"]]]))[:, 0]
+        cells = (
+            footprint_mask(grid, frame, (state["x"], state["y"]), (w, l), state["yaw"], margin=0.1) & occupied
+        )
+        v = geometry.rotate_vectors(
+            geometry.invert(frame.global_from_ego), np.array([[state["vx"]], [state["vy"]]])
+        )[:, 0]
         if cells.sum() >= 3:
             out[meta["key"]] = (cells, v)
     return out
@@ -92,7 +97,9 @@ def test_moving_cars_are_dynamic_with_the_true_velocity(straight_after_1s):
     frame, dogm = out[-1]
     moving = lambda m, s: m["agent_class"] == "vehicle" and s["speed"] > 3  # noqa: E731
     seen_from_start = agent_cells(truth, out[0][0], out[0][1], CFG.grid, moving)  # filtered for the whole 1 s
-    cars = {k: v for k, v in agent_cells(truth, frame, dogm, CFG.grid, moving).items() if k in seen_from_start}
+    cars = {
+        k: v for k, v in agent_cells(truth, frame, dogm, CFG.grid, moving).items() if k in seen_from_start
+    }
     assert len(cars) >= 2, cars.keys()
     report = {}
     for key, (cells, v) in cars.items():
@@ -115,7 +122,9 @@ def test_walls_and_parked_cars_are_static(world, straight_after_1s):
         assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95, key
     walls = np.zeros(CFG.grid.shape, bool)
     for solid in truth["solids"]:
-        walls |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1)
+        walls |= footprint_mask(
+            CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1
+        )
     cells = walls & occupied
     assert cells.sum() > 500
     assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95
@@ -127,7 +136,9 @@ def test_cells_behind_a_wall_are_unknown(straight_after_1s):
     inside = np.zeros(CFG.grid.shape, bool)
     for solid in truth["solids"]:
         if min(solid["length"], solid["width"]) > 4:  # buildings: 1 m inside the face is hidden
-            inside |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"] - 2, solid["length"] - 2), solid["yaw"])
+            inside |= footprint_mask(
+                CFG.grid, frame, solid["center"], (solid["width"] - 2, solid["length"] - 2), solid["yaw"]
+            )
     assert inside.sum() > 10_000
     assert (dogm.P[3][inside] > 0.9).mean() >= 0.95
 
@@ -138,8 +149,13 @@ def test_pedestrians_and_cyclists_show_up_dynamic(world):
     for name in ("scene-0001", "scene-0002"):
         _, out = run(scenes[name], 20, 11)
         frame, dogm = out[-1]
-        vulnerable = agent_cells(truth[name], frame, dogm, CFG.grid,
-                                 lambda m, s: m["agent_class"] in ("pedestrian", "cyclist") and s["speed"] > 0.9)
+        vulnerable = agent_cells(
+            truth[name],
+            frame,
+            dogm,
+            CFG.grid,
+            lambda m, s: m["agent_class"] in ("pedestrian", "cyclist") and s["speed"] > 0.9,
+        )
         for key, (cells, _) in vulnerable.items():
             shares[f"{name}/{key}"] = round(float((dogm.P[2][cells] > dogm.P[1][cells]).mean()), 2)
     print("dynamic share of moving pedestrians and cyclists:", shares)
@@ -160,7 +176,9 @@ def test_a_turning_ego_leaves_walls_static(world):
     for frame, dogm in out[10::5]:
         walls = np.zeros(CFG.grid.shape, bool)
         for solid in t["solids"]:
-            walls |= footprint_mask(CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1)
+            walls |= footprint_mask(
+                CFG.grid, frame, solid["center"], (solid["width"], solid["length"]), solid["yaw"], margin=0.1
+            )
         cells = walls & (dogm.m_occ > 0.5)
         assert cells.sum() > 300
         assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95
@@ -198,7 +216,9 @@ def test_empty_sweep_keeps_the_prediction_and_drifts_to_unknown(world):
     frames = scenes["scene-0001"].frames
     flt, out = run(scenes["scene-0001"], 0, 5, SMALL)
     before = out[-1][1]
-    empty = LidarSweep(points=np.zeros((3, 0), np.float32), intensity=np.zeros(0, np.float32), origin=frames[5].sensor_origin)
+    empty = LidarSweep(
+        points=np.zeros((3, 0), np.float32), intensity=np.zeros(0, np.float32), origin=frames[5].sensor_origin
+    )
     after = flt.process(frames[5], empty)
     assert not after.reset
     assert after.m_occ.sum() > 0.5 * before.m_occ.sum()  # occupancy is carried by the prediction

@@ -5,6 +5,7 @@ free), the synthetic world (exact solids: shadows, max range), and LiDAR-like po
 tilted plane and an uneven road (ground that a fixed z threshold gets wrong). Pictures of the
 measurement grids land in runs/test-artifacts/ (R = unknown, G = occupied, B = free).
 """
+
 from __future__ import annotations
 
 import json
@@ -14,14 +15,14 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets import geometry
-from datasets.categories import AgentClass
-from datasets.grid import GridSpec
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.records import LidarSweep
-from dogm_filter.config import DogmConfig
-from dogm_filter.ground import classify_returns, ego_box_mask, fit_ground, height_above_ground
-from dogm_filter.measurement import measurement_grid
+from dogmflow.datasets import geometry
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.records import LidarSweep
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.ground import classify_returns, ego_box_mask, fit_ground, height_above_ground
+from dogmflow.dogm_filter.measurement import measurement_grid
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
 SENSOR = np.array([0.943713, 0.0, 1.84023])  # nuScenes LIDAR_TOP in the ego frame
@@ -60,7 +61,9 @@ def sample_segment(grid: GridSpec, a, b, step: float = 0.1) -> tuple[np.ndarray,
 
 def in_ego_box(cfg: DogmConfig, x, y) -> np.ndarray:
     x, y = np.asarray(x), np.asarray(y)
-    return (x >= cfg.ego_box_x[0]) & (x <= cfg.ego_box_x[1]) & (y >= cfg.ego_box_y[0]) & (y <= cfg.ego_box_y[1])
+    return (
+        (x >= cfg.ego_box_x[0]) & (x <= cfg.ego_box_x[1]) & (y >= cfg.ego_box_y[0]) & (y <= cfg.ego_box_y[1])
+    )
 
 
 def check_masses(m_occ: np.ndarray, m_free: np.ndarray, cfg: DogmConfig) -> None:
@@ -182,7 +185,11 @@ def test_real_masses_and_picture(real):
     ring = (r > 4.0) & (r < 8.0)
     assert (m_free[ring] > 0.5).mean() > 0.7
     beyond = r > cfg.max_range_m + 0.2
-    assert beyond.any() and np.all(m_occ[beyond] <= 2 * cfg.mass_eps) and np.all(m_free[beyond] <= 2 * cfg.mass_eps)
+    assert (
+        beyond.any()
+        and np.all(m_occ[beyond] <= 2 * cfg.mass_eps)
+        and np.all(m_free[beyond] <= 2 * cfg.mass_eps)
+    )
     assert save_picture("dogm_measurement_real.png", m_occ, m_free).stat().st_size > 1000
 
 
@@ -216,7 +223,7 @@ def test_empty_sweep_is_unknown():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from datasets.synthetic import SynthConfig, generate_world
+    from dogmflow.datasets.synthetic import SynthConfig, generate_world
 
     out = tmp_path_factory.mktemp("synth-measurement")
     generate_world(str(out), n_scenes=1, seed=3, cfg=SynthConfig.small(), workers=1)
@@ -284,7 +291,9 @@ def test_synth_wall_face_occupied_shadow_unknown_front_free(synth):
         rr, cc = sample_segment(grid, o + d * (t_hit - 0.3), o + d * (t_hit + 0.3), 0.05)
         assert m_occ[rr, cc].max() > 0.5, f"wall face at {p_hit.round(1)} not occupied"
         rr, cc = sample_segment(grid, o + d * (t_hit + 3.0), o + d * (t_hit + 10.0))
-        assert m_occ[rr, cc].max() < 0.05 and m_free[rr, cc].max() < 0.05, f"behind {p_hit.round(1)} not unknown"
+        assert m_occ[rr, cc].max() < 0.05 and m_free[rr, cc].max() < 0.05, (
+            f"behind {p_hit.round(1)} not unknown"
+        )
         rr, cc = sample_segment(grid, o + d * 3.5, o + d * (t_hit - 1.0))
         assert (m_free[rr, cc] > 0.5).mean() >= 0.9, f"front of {p_hit.round(1)} not free"
     assert checked >= 10
@@ -300,7 +309,7 @@ def test_synth_ground_free_and_beyond_range_unknown(synth):
     assert road.sum() > 3000 and ground[road].mean() > 0.99 and not obstacle[road].any()
     # cells 4-15 m away with a clear line of sight (no solid or agent footprint on it) are free
     blocked = np.zeros(grid.shape, bool)
-    for kind, c, wl, yaw, _ in _synth_footprints(frame, truth, sweep_truth):
+    for _kind, c, wl, yaw, _ in _synth_footprints(frame, truth, sweep_truth):
         blocked |= footprint_mask(grid, c, wl, yaw, grow_m=0.5)
     o = sweep.origin[:2]
     rng = np.random.default_rng(0)
@@ -397,7 +406,9 @@ def test_tilted_plane_is_ground_box_is_obstacle():
     obstacle, ground, height = classify_returns(sweep, cfg)
     on_plane = label == -1
     # a fixed z band would call the uphill road an obstacle: the test means something
-    assert (on_plane & (pts[2] > cfg.obstacle_min_height_m) & (pts[2] < cfg.obstacle_max_height_m)).sum() > 1000
+    assert (
+        on_plane & (pts[2] > cfg.obstacle_min_height_m) & (pts[2] < cfg.obstacle_max_height_m)
+    ).sum() > 1000
     far_up = on_plane & (pts[0] > 30.0)
     assert far_up.sum() > 200 and pts[2][far_up].max() > 3.0
     assert ground[on_plane].mean() > 0.99 and obstacle[on_plane].mean() < 0.005

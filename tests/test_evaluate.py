@@ -1,4 +1,5 @@
 """Evaluation, figures and ablation on the moving-car store (tests/conftest.py), tiny networks."""
+
 from __future__ import annotations
 
 import csv
@@ -11,15 +12,15 @@ import pytest
 import torch
 from test_model import tiny_config  # the same tiny network as the model tests
 
-from model.config import ForecastConfig
-from model.evaluate import (
+from dogmflow.model.config import ForecastConfig
+from dogmflow.model.evaluate import (
     GROUND_TRUTH,
     PERSISTENCE,
     _unique_labels,
     evaluate,
     network_label,
 )
-from model.train import train
+from dogmflow.model.train import train
 
 torch.set_num_threads(1)
 
@@ -43,7 +44,12 @@ def runs(forecast_store, tmp_path_factory) -> dict[str, str]:
     root = tmp_path_factory.mktemp("runs")
     ours, rnn = str(root / "ours"), str(root / "rnn4")
     train(STEPS, forecast_store, ours, progress=False)
-    train(STEPS.with_overrides({"arch": "predrnn", "baseline": TINY_PREDRNN}), forecast_store, rnn, progress=False)
+    train(
+        STEPS.with_overrides({"arch": "predrnn", "baseline": TINY_PREDRNN}),
+        forecast_store,
+        rnn,
+        progress=False,
+    )
     return {"ours": ours, "rnn": rnn}
 
 
@@ -65,7 +71,9 @@ def test_persistence_matches_the_hand_computed_moving_car(forecast_store, tmp_pa
     assert m["veh/iou"]["per_tau"][0] == pytest.approx(12 / 20)
     np.testing.assert_allclose(m["veh/soft_iou"]["per_tau"], overlap / union, atol=1e-12)  # S is {0, 1}
     np.testing.assert_allclose(m["veh/recall"]["per_tau"], overlap / 16, atol=1e-12)
-    np.testing.assert_allclose(m["veh/recall_dyn"]["per_tau"], overlap / 16, atol=1e-12)  # every car cell moves
+    np.testing.assert_allclose(
+        m["veh/recall_dyn"]["per_tau"], overlap / 16, atol=1e-12
+    )  # every car cell moves
     assert m["veh/iou"]["mean"] == pytest.approx(np.mean(overlap / union))
     np.testing.assert_allclose(m["flow/epe"]["per_tau"], 1.0, atol=1e-12)  # zero flow vs 1 m backward
     # O_dyn = 0.9 (float16 in the store) on the car; cells it left or entered: 2 x 4k rows x 8 columns
@@ -95,8 +103,10 @@ def test_two_checkpoints_with_one_label_get_their_run_folder(runs, tmp_path):
     other = str(tmp_path / "ours-b")
     train(STEPS, runs_store(runs), other, progress=False)
     assert _unique_labels([runs["ours"], other], [ForecastConfig()] * 2) == ["Ours (ours)", "Ours (ours-b)"]
-    assert _unique_labels([runs["ours"]] * 2, [ForecastConfig()] * 2) == ["Ours (ours) step_00000001 #1",
-                                                                          "Ours (ours) step_00000001 #2"]
+    assert _unique_labels([runs["ours"]] * 2, [ForecastConfig()] * 2) == [
+        "Ours (ours) step_00000001 #1",
+        "Ours (ours) step_00000001 #2",
+    ]
 
 
 def runs_store(runs: dict) -> str:
@@ -112,14 +122,31 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     assert saved["split"] == "val" and saved["n_samples"] == 2 and saved["tau_s"] == [0.5, 1.0, 1.5, 2.0, 2.5]
     assert saved["networks"]["Ours"]["config"]["arch"] == "dogmflow"
     nets = saved["networks"]
-    mean = lambda label, name: nets[label]["result"]["metrics"][name]["mean"]
+
+    def mean(label, name):
+        return nets[label]["result"]["metrics"][name]["mean"]
 
     header, rows = _csv(os.path.join(folder, "table_1.csv"))
-    assert header == ["Network", "soft-IoU ↑", "soft-recall ↑", "soft-recall dynamic ↑", "EPE (m) ↓",
-                      "MSE unknown ×1e-2 ↓", "MSE dynamic ×1e-2 ↓", "MSE static ×1e-2 ↓"]
+    assert header == [
+        "Network",
+        "soft-IoU ↑",
+        "soft-recall ↑",
+        "soft-recall dynamic ↑",
+        "EPE (m) ↓",
+        "MSE unknown ×1e-2 ↓",
+        "MSE dynamic ×1e-2 ↓",
+        "MSE static ×1e-2 ↓",
+    ]
     assert list(rows) == ["Ours", "PredRNN (4 ch)", PERSISTENCE]
-    names = [("veh/soft_iou", 1), ("veh/soft_recall", 1), ("veh/soft_recall_dyn", 1), ("flow/epe", 1),
-             ("ogm/mse_unk", 100), ("ogm/mse_dyn", 100), ("ogm/mse_stat", 100)]
+    names = [
+        ("veh/soft_iou", 1),
+        ("veh/soft_recall", 1),
+        ("veh/soft_recall_dyn", 1),
+        ("flow/epe", 1),
+        ("ogm/mse_unk", 100),
+        ("ogm/mse_dyn", 100),
+        ("ogm/mse_stat", 100),
+    ]
     for label in ("Ours", PERSISTENCE):
         for cell, (name, scale) in zip(rows[label], names):
             assert _num(cell) == pytest.approx(scale * mean(label, name), rel=1e-12)
@@ -152,17 +179,26 @@ def test_diversity_is_scored_over_the_k_draws_for_ours_only(report):
 
 # -- ablation -------------------------------------------------------------------------------------
 def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_path, monkeypatch):
-    import model.train as train_module
-    from model.ablate import ablate
+    import dogmflow.model.train as train_module
+    from dogmflow.model.ablate import ablate
 
     out = str(tmp_path / "abl")
     result = ablate(forecast_store, out, STEPS, rows=["P", "full"], progress=False)
     assert {k: v["trained"] for k, v in result["rows"].items()} == {"P": True, "full": True}
     header, rows = _csv(os.path.join(out, "table_3.csv"))
     assert header[:8] == ["Row", "D^veh", "D^dyn", "P^veh", "P^flow", "Z^ogm", "W^veh loss", "W^dyn loss"]
-    assert header[8:] == ["EPE (m) ↓", "MSE O^unk ×1e-2 ↓", "MSE O^dyn ×1e-2 ↓", "MSE O^stat ×1e-2 ↓", "Veh IoU ↑",
-                          "Veh Recall ↑", "Veh R-dyn ↑", "Warped R-dyn Veh (W^veh) ↑", "Warped R-dyn Ped (W^dyn) ↑",
-                          "Warped R-dyn Cyc (W^dyn) ↑"]
+    assert header[8:] == [
+        "EPE (m) ↓",
+        "MSE O^unk ×1e-2 ↓",
+        "MSE O^dyn ×1e-2 ↓",
+        "MSE O^stat ×1e-2 ↓",
+        "Veh IoU ↑",
+        "Veh Recall ↑",
+        "Veh R-dyn ↑",
+        "Warped R-dyn Veh (W^veh) ↑",
+        "Warped R-dyn Ped (W^dyn) ↑",
+        "Warped R-dyn Cyc (W^dyn) ↑",
+    ]
     assert rows["P"][:7] == ["", "", "✓", "✓", "", "", ""]
     assert rows["full"][:7] == ["✓"] * 7
     assert rows["P"][8:11] == ["", "", ""] and rows["P"][14] == ""  # no Z^ogm, no W^veh
@@ -186,17 +222,26 @@ def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_pa
 
 # -- command line ---------------------------------------------------------------------------------
 def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store, tmp_path, capsys):
-    from pipeline.cli import main
+    from dogmflow.pipeline.cli import main
 
     out = str(tmp_path / "eval")
-    assert main(["evaluate", runs["ours"], runs["rnn"], "--store", forecast_store, "--out", out, "--no-progress"]) == 0
+    assert (
+        main(
+            ["evaluate", runs["ours"], runs["rnn"], "--store", forecast_store, "--out", out, "--no-progress"]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "Table I" in printed and "Table II" in printed and os.path.join(out, "tables.md") in printed
     for name in ("metrics.json", "tables.md", "table_1.csv", "table_2.csv"):
         assert os.path.getsize(os.path.join(out, name)) > 0
     figures = os.path.join(out, "figures")
-    for name, min_shape in (("fig5_panel.png", (2000, 1800)), ("fig6_unknown.png", (400, 1200)),
-                            ("fig7_dynamic_recall.png", (400, 1000)), ("vehicle_recall.png", (400, 1000))):
+    for name, min_shape in (
+        ("fig5_panel.png", (2000, 1800)),
+        ("fig6_unknown.png", (400, 1200)),
+        ("fig7_dynamic_recall.png", (400, 1000)),
+        ("vehicle_recall.png", (400, 1000)),
+    ):
         image = cv2.imread(os.path.join(figures, name))
         assert image is not None and image.shape[0] >= min_shape[0] and image.shape[1] >= min_shape[1], name
         assert image.std() > 5, f"{name} is blank"

@@ -1,10 +1,11 @@
 """Transforms and the grid spec: round trips both ways and known answers."""
+
 import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from datasets import geometry
-from datasets.grid import DOGM_GRID, SAMPLE_GRID, GridSpec
+from dogmflow.datasets import geometry
+from dogmflow.datasets.grid import DOGM_GRID, SAMPLE_GRID, GridSpec
 
 
 def random_transform(rng):
@@ -31,16 +32,22 @@ def test_yaw_quaternion_known_answers():
     q = geometry.quaternion_from_yaw(np.pi / 2)
     t = geometry.transform_from_quaternion(q, (1.0, 2.0, 3.0))
     # +x of the box points to +y of the parent after a 90 degree yaw.
-    np.testing.assert_allclose(geometry.transform_points(t, np.array([[1.0], [0], [0]]))[:, 0], [1, 3, 3], atol=1e-12)
+    np.testing.assert_allclose(
+        geometry.transform_points(t, np.array([[1.0], [0], [0]]))[:, 0], [1, 3, 3], atol=1e-12
+    )
     assert geometry.yaw_from_quaternion(q) == pytest.approx(np.pi / 2)
     assert geometry.yaw_from_transform(geometry.transform_from_yaw(-2.5, (0, 0))) == pytest.approx(-2.5)
     rot = geometry.transform_from_yaw(0.7, (0, 0, 0))
-    np.testing.assert_allclose(geometry.quaternion_from_rotation(rot), geometry.quaternion_from_yaw(0.7), atol=1e-12)
+    np.testing.assert_allclose(
+        geometry.quaternion_from_rotation(rot), geometry.quaternion_from_yaw(0.7), atol=1e-12
+    )
 
 
 def test_rotate_vectors_ignores_translation():
     t = geometry.transform_from_yaw(np.pi, (100.0, -5.0, 2.0))
-    np.testing.assert_allclose(geometry.rotate_vectors(t, np.array([[8.0], [0.0]]))[:, 0], [-8.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        geometry.rotate_vectors(t, np.array([[8.0], [0.0]]))[:, 0], [-8.0, 0.0], atol=1e-12
+    )
 
 
 def test_box_corners_counter_clockwise_from_front_left():

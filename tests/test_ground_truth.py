@@ -1,4 +1,5 @@
 """Ground truth from boxes: rasters in a target frame, backward flow, the DOGM correction."""
+
 from __future__ import annotations
 
 import os
@@ -10,13 +11,13 @@ import pytest
 import shapely
 from shapely.geometry import Polygon
 
-from datasets import geometry
-from datasets.categories import AgentClass
-from datasets.flow import backward_warp
-from datasets.grid import SAMPLE_GRID, GridSpec
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.synthetic import SynthConfig, generate_world
-from pipeline.ground_truth import backward_flow, correct_dogm, rasterise_agents
+from dogmflow.datasets import geometry
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.flow import backward_warp
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.pipeline.ground_truth import backward_flow, correct_dogm, rasterise_agents
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
 
@@ -30,7 +31,9 @@ def test_zero_flow_is_identity_and_a_cell_shift_moves_exactly():
     grid = GridSpec(20, 30, 0.25)
     rng = np.random.default_rng(0)
     previous = rng.random(grid.shape).astype(np.float32)
-    np.testing.assert_array_equal(backward_warp(previous, np.zeros((2,) + grid.shape, np.float32), grid), previous)
+    np.testing.assert_array_equal(
+        backward_warp(previous, np.zeros((2,) + grid.shape, np.float32), grid), previous
+    )
     one_hot = np.zeros(grid.shape, np.float32)
     one_hot[10, 12] = 1.0
     flow = np.zeros((2,) + grid.shape, np.float32)
@@ -43,7 +46,9 @@ def test_zero_flow_is_identity_and_a_cell_shift_moves_exactly():
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("gt") / "world")
-    generate_world(out, n_scenes=1, seed=35, cfg=SynthConfig.small(scene_duration_s=12.0), workers=1)  # long enough to turn
+    generate_world(
+        out, n_scenes=1, seed=35, cfg=SynthConfig.small(scene_duration_s=12.0), workers=1
+    )  # long enough to turn
     return NuScenesAdapter(out, "v1.0-synthetic").load_scene("scene-0001")
 
 
@@ -83,7 +88,14 @@ def test_warping_the_vehicle_grid_with_backward_flow_reproduces_the_next(synth):
                     turning[mode].append(score)
     report = {m: (round(float(np.mean(v)), 3), round(float(np.min(v)), 3)) for m, v in scores.items()}
     report_turning = {m: round(float(np.mean(v)), 3) for m, v in turning.items() if v}
-    print("warp IoU (mean, min) over", len(scores["rigid"]), "car steps:", report, "turning cars:", report_turning)
+    print(
+        "warp IoU (mean, min) over",
+        len(scores["rigid"]),
+        "car steps:",
+        report,
+        "turning cars:",
+        report_turning,
+    )
     assert len(scores["rigid"]) >= 10 and len(turning["rigid"]) >= 1
     assert np.mean(scores["rigid"]) >= 0.9 and np.min(scores["rigid"]) >= 0.85
     assert np.mean(turning["centroid"]) < np.mean(turning["rigid"])  # the centroid flow misses the rotation
@@ -145,7 +157,9 @@ def test_real_nuscenes_vehicle_raster_matches_the_box_footprints(shared_dir):
     for box in frame.boxes:
         pose = geometry.se2_from_transform(target @ box.global_from_box())
         corners = geometry.box_corners(pose[:2, 2], box.size_wlh, float(np.arctan2(pose[1, 0], pose[0, 0])))
-        cv2.polylines(picture, [np.round(grid.pixel_from_metres(corners)).astype(np.int32)], True, (0, 160, 255), 1)
+        cv2.polylines(
+            picture, [np.round(grid.pixel_from_metres(corners)).astype(np.int32)], True, (0, 160, 255), 1
+        )
     cv2.polylines(picture, [np.round(grid.pixel_from_metres(ego)).astype(np.int32)], True, (255, 255, 0), 1)
     os.makedirs(ARTIFACTS, exist_ok=True)
     cv2.imwrite(str(ARTIFACTS / "gt_vehicle_raster_real.png"), picture)

@@ -1,5 +1,6 @@
 """lss_seg: frustum geometry round trips (with augmentation), fast splat == naive splat, a tiny
 fused model overfits one batch, and block-averaging onto the BEV grid."""
+
 from __future__ import annotations
 
 import cv2
@@ -7,21 +8,30 @@ import numpy as np
 import pytest
 import torch
 
-from datasets import geometry
-from datasets.grid import GridSpec
-from lss_seg.config import LssConfig
-from lss_seg.data import block_average
-from lss_seg.geometry.frustum import ImageAug, aug_affine, frustum_lattice, frustum_to_ego, sample_aug, warp_image
-from lss_seg.model import LiftSplatShoot
-from lss_seg.splat import bev_flat_index, splat, splat_reference
+from dogmflow.datasets import geometry
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.lss_seg.config import LssConfig
+from dogmflow.lss_seg.data import block_average
+from dogmflow.lss_seg.geometry.frustum import (
+    ImageAug,
+    aug_affine,
+    frustum_lattice,
+    frustum_to_ego,
+    sample_aug,
+    warp_image,
+)
+from dogmflow.lss_seg.model import LiftSplatShoot
+from dogmflow.lss_seg.splat import bev_flat_index, splat, splat_reference
 
 K = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
 # nuScenes-like CAM_FRONT_LEFT: optical axis 55 deg left of forward, 1.5 m up, a little pitch.
 EGO_FROM_CAM = geometry.transform_from_quaternion(
     geometry.quaternion_from_rotation(
         np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-        @ cv2.Rodrigues(np.array([0.02, 0.0, 0.0]))[0]),
-    [1.5, 0.5, 1.5]) @ geometry.transform_from_yaw(0.0, [0, 0, 0])
+        @ cv2.Rodrigues(np.array([0.02, 0.0, 0.0]))[0]
+    ),
+    [1.5, 0.5, 1.5],
+) @ geometry.transform_from_yaw(0.0, [0, 0, 0])
 EGO_FROM_CAM = geometry.transform_from_yaw(np.deg2rad(55.0), [0.0, 0.0, 0.0]) @ EGO_FROM_CAM
 
 AUGS = [
@@ -98,7 +108,9 @@ def test_splat_known_answer_and_fast_equals_naive() -> None:
     grid = GridSpec(4, 6, 0.5)
     feats = torch.tensor([1.0, 2.0, 4.0, 8.0]).view(1, 1, 1, 1, 4, 1)
     # (0.25, 0.25) is cell (1, 2); (0.3, 0.4) too; (-0.9, -1.4) is (3, 5); one point beyond the grid.
-    pts = torch.tensor([[0.25, 0.25, 0.0], [0.3, 0.4, 0.0], [-0.9, -1.4, 1.0], [1.1, 0.0, 0.0]]).view(1, 1, 1, 1, 4, 3)
+    pts = torch.tensor([[0.25, 0.25, 0.0], [0.3, 0.4, 0.0], [-0.9, -1.4, 1.0], [1.1, 0.0, 0.0]]).view(
+        1, 1, 1, 1, 4, 3
+    )
     out = splat(feats, pts, grid, (-2.0, 2.0))
     want = torch.zeros(1, 1, 4, 6)
     want[0, 0, 1, 2], want[0, 0, 3, 5] = 3.0, 4.0
@@ -108,8 +120,14 @@ def test_splat_known_answer_and_fast_equals_naive() -> None:
     gen = torch.Generator().manual_seed(0)
     grid = GridSpec(10, 8, 1.0)
     shape = (2, 3, 4, 2, 5)
-    pts = torch.stack([torch.rand(shape, generator=gen) * 14 - 7, torch.rand(shape, generator=gen) * 12 - 6,
-                       torch.rand(shape, generator=gen) * 4 - 2], dim=-1)  # some beyond the grid / z range
+    pts = torch.stack(
+        [
+            torch.rand(shape, generator=gen) * 14 - 7,
+            torch.rand(shape, generator=gen) * 12 - 6,
+            torch.rand(shape, generator=gen) * 4 - 2,
+        ],
+        dim=-1,
+    )  # some beyond the grid / z range
     feats = torch.randn(shape + (3,), generator=gen, requires_grad=True)
     fast = splat(feats, pts, grid, (-1.5, 1.5))
     torch.testing.assert_close(fast, splat_reference(feats, pts, grid, (-1.5, 1.5)), atol=1e-5, rtol=1e-5)
@@ -120,8 +138,19 @@ def test_splat_known_answer_and_fast_equals_naive() -> None:
 
 
 def tiny_config(**kw) -> LssConfig:
-    base = dict(encoder="tiny", image_h=32, image_w=64, depth_min_m=2.0, depth_max_m=18.0, depth_step_m=4.0,
-                context_channels=8, bev_rows=24, bev_cols=24, bev_resolution_m=1.0, bev_channels=8)
+    base = dict(
+        encoder="tiny",
+        image_h=32,
+        image_w=64,
+        depth_min_m=2.0,
+        depth_max_m=18.0,
+        depth_step_m=4.0,
+        context_channels=8,
+        bev_rows=24,
+        bev_cols=24,
+        bev_resolution_m=1.0,
+        bev_channels=8,
+    )
     return LssConfig(**{**base, **kw})
 
 
@@ -129,12 +158,29 @@ def tiny_batch(cfg: LssConfig, b: int = 2, n: int = 2, seed: int = 0) -> tuple:
     gen = torch.Generator().manual_seed(seed)
     rot = torch.eye(2).expand(b, n, 2, 2) * 0.04
     trans = torch.zeros(b, n, 2)
-    e_from_c = torch.tensor(np.stack([geometry.transform_from_yaw(np.pi * i, [0, 0, 1.5]) @ np.linalg.inv(geometry.invert(
-        EGO_FROM_CAM) @ geometry.transform_from_yaw(np.deg2rad(55.0), [0, 0, 0])) for i in range(n)]), dtype=torch.float32)
+    e_from_c = torch.tensor(
+        np.stack(
+            [
+                geometry.transform_from_yaw(np.pi * i, [0, 0, 1.5])
+                @ np.linalg.inv(
+                    geometry.invert(EGO_FROM_CAM) @ geometry.transform_from_yaw(np.deg2rad(55.0), [0, 0, 0])
+                )
+                for i in range(n)
+            ]
+        ),
+        dtype=torch.float32,
+    )
     images = torch.rand(b, n, 3, cfg.image_h, cfg.image_w, generator=gen)
     dogm = torch.rand(b, 3, cfg.bev_rows, cfg.bev_cols, generator=gen)
     target = (torch.rand(b, 1, cfg.bev_rows, cfg.bev_cols, generator=gen) < 0.15).float()
-    return (images, torch.tensor(K, dtype=torch.float32).expand(b, n, 3, 3), e_from_c.expand(b, n, 4, 4), rot, trans, dogm), target
+    return (
+        images,
+        torch.tensor(K, dtype=torch.float32).expand(b, n, 3, 3),
+        e_from_c.expand(b, n, 4, 4),
+        rot,
+        trans,
+        dogm,
+    ), target
 
 
 def test_tiny_fused_model_overfits_one_batch() -> None:
@@ -177,7 +223,9 @@ def test_cameras_only_model_takes_no_dogm_and_fused_refuses_without() -> None:
 def test_block_average_known_answer_and_unknown_fill() -> None:
     src = GridSpec(4, 4, 0.1)
     g = np.arange(16, dtype=np.float32).reshape(1, 4, 4)
-    np.testing.assert_allclose(block_average(g, src, GridSpec(2, 2, 0.2), (0.0,))[0], [[2.5, 4.5], [10.5, 12.5]])
+    np.testing.assert_allclose(
+        block_average(g, src, GridSpec(2, 2, 0.2), (0.0,))[0], [[2.5, 4.5], [10.5, 12.5]]
+    )
     big = block_average(g, src, GridSpec(4, 4, 0.2), (-1.0,))[0]  # 0.8 m target around a 0.4 m source
     np.testing.assert_allclose(big[1:3, 1:3], [[2.5, 4.5], [10.5, 12.5]])
     assert (big[0] == -1).all() and (big[:, 3] == -1).all()

@@ -4,6 +4,7 @@ The slice is a cut-out: the scene claims 126 samples, 1 is present, and every pr
 scene's first_sample_token and the instances' annotation links point at missing records. No
 sensor file of the sample exists. Also the split helper, which Lyft relies on.
 """
+
 from __future__ import annotations
 
 import json
@@ -13,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.adapter import hash_split
-from datasets.categories import AgentClass
-from datasets.devkit_tables import SURROUND_CAMERAS
-from datasets.errors import DatasetError
-from datasets.lyft_adapter import LYFT_CAMERAS, LyftAdapter
-from datasets.records import Scene
+from dogmflow.datasets.adapter import hash_split
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.devkit_tables import SURROUND_CAMERAS
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.lyft_adapter import LYFT_CAMERAS, LyftAdapter
+from dogmflow.datasets.records import Scene
 
 VERSION = "v1.01-train"
 SCENE = "host-a101-lidar0-1240710366399037786-1240710391298976894"
@@ -69,7 +70,9 @@ def test_timestamps_are_integer_microseconds(scene: Scene, tables: dict[str, dic
     assert isinstance(frame.timestamp_us, int) and frame.timestamp_us == 1556675185903083  # ... we round
     for cam in frame.cameras.values():
         assert isinstance(cam.timestamp_us, int)
-        assert cam.timestamp_us == round(tables["sample_data"][_token_of(cam.image_path, tables)]["timestamp"])
+        assert cam.timestamp_us == round(
+            tables["sample_data"][_token_of(cam.image_path, tables)]["timestamp"]
+        )
 
 
 def _token_of(image_path: str, tables: dict[str, dict[str, dict]]) -> str:
@@ -77,7 +80,9 @@ def _token_of(image_path: str, tables: dict[str, dict[str, dict]]) -> str:
 
 
 def test_only_lidar_top_makes_frames(scene: Scene, root: Path, tables: dict[str, dict[str, dict]]) -> None:
-    lidars = {_channel_of(sd, tables): sd for sd in tables["sample_data"].values() if sd["fileformat"] == "bin"}
+    lidars = {
+        _channel_of(sd, tables): sd for sd in tables["sample_data"].values() if sd["fileformat"] == "bin"
+    }
     assert set(lidars) == {"LIDAR_TOP", "LIDAR_FRONT_LEFT", "LIDAR_FRONT_RIGHT"}
     frame = scene.frames[0]
     top = lidars["LIDAR_TOP"]
@@ -89,14 +94,18 @@ def test_only_lidar_top_makes_frames(scene: Scene, root: Path, tables: dict[str,
     np.testing.assert_allclose(frame.global_from_ego[:3, 3], pose["translation"])
 
 
-def test_cameras_default_six_zoomed_on_request(root: Path, scene: Scene, tables: dict[str, dict[str, dict]]) -> None:
+def test_cameras_default_six_zoomed_on_request(
+    root: Path, scene: Scene, tables: dict[str, dict[str, dict]]
+) -> None:
     cams = scene.frames[0].cameras
     assert tuple(cams) == SURROUND_CAMERAS and "CAM_FRONT_ZOOMED" not in cams
     assert all(c.width == 1920 and c.height == 1080 for c in cams.values())
     front = cams["CAM_FRONT"]
     sd = tables["sample_data"][_token_of(front.image_path, tables)]
     # the camera's own ego pose (Lyft gives each camera one), not the LiDAR's
-    np.testing.assert_allclose(front.global_from_ego[:3, 3], tables["ego_pose"][sd["ego_pose_token"]]["translation"])
+    np.testing.assert_allclose(
+        front.global_from_ego[:3, 3], tables["ego_pose"][sd["ego_pose_token"]]["translation"]
+    )
     assert not np.allclose(front.global_from_ego, scene.frames[0].global_from_ego)
     seven = LyftAdapter(root, VERSION, cameras=LYFT_CAMERAS).load_scene(SCENE).frames[0].cameras
     assert len(seven) == 7 and "CAM_FRONT_ZOOMED" in seven
@@ -108,7 +117,9 @@ def test_boxes_are_vehicles_without_velocity(scene: Scene) -> None:
     boxes = scene.frames[0].boxes
     assert len(boxes) == 4
     assert all(b.category == "car" and b.agent_class is AgentClass.VEHICLE for b in boxes)
-    assert all(np.isnan(b.velocity).all() and b.velocity.shape == (2,) for b in boxes)  # box_velocity KeyError
+    assert all(
+        np.isnan(b.velocity).all() and b.velocity.shape == (2,) for b in boxes
+    )  # box_velocity KeyError
     assert all(b.num_lidar_pts == -1 for b in boxes)
     assert all(len(b.token) == 64 for b in boxes)
     assert all(b.attributes for b in boxes)
@@ -144,6 +155,9 @@ def test_hash_split_properties() -> None:
     more = hash_split(names + [f"extra-{i}" for i in range(50)])
     assert set(split["val"]) <= set(more["val"]) and set(split["train"]) <= set(more["train"])  # stable
     assert hash_split(names, seed="other") != split
-    assert hash_split(names, val_fraction=0.0)["val"] == [] and hash_split(names, val_fraction=1.0)["train"] == []
+    assert (
+        hash_split(names, val_fraction=0.0)["val"] == []
+        and hash_split(names, val_fraction=1.0)["train"] == []
+    )
     with pytest.raises(ValueError):
         hash_split(names, val_fraction=1.5)

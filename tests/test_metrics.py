@@ -1,4 +1,5 @@
 """The paper's metrics, kinematic feasibility and diversity on tiny hand-made grids (answers by hand)."""
+
 from __future__ import annotations
 
 import json
@@ -8,16 +9,20 @@ import pytest
 import torch
 from torchmetrics.functional.classification import binary_jaccard_index, binary_recall
 
-from model.kinematics import KinematicLimits, violations
-from model.metrics import MetricAccumulator, diversity, dynamic_vehicle_mask
+from dogmflow.model.kinematics import KinematicLimits, violations
+from dogmflow.model.metrics import MetricAccumulator, diversity, dynamic_vehicle_mask
 
 torch.set_num_threads(1)
 
 
 def empty_batch(B: int = 1, T: int = 2, H: int = 4, W: int = 4) -> dict[str, torch.Tensor]:
-    return {"fut_veh": torch.zeros(B, T, H, W), "fut_flow": torch.zeros(B, T, 2, H, W),
-            "fut_ogm": torch.zeros(B, T, 3, H, W), "fut_ped": torch.zeros(B, T, 2, H, W),
-            "fut_cyc": torch.zeros(B, T, 2, H, W)}
+    return {
+        "fut_veh": torch.zeros(B, T, H, W),
+        "fut_flow": torch.zeros(B, T, 2, H, W),
+        "fut_ogm": torch.zeros(B, T, 3, H, W),
+        "fut_ped": torch.zeros(B, T, 2, H, W),
+        "fut_cyc": torch.zeros(B, T, 2, H, W),
+    }
 
 
 def vehicle_case() -> tuple[dict, dict]:
@@ -55,8 +60,13 @@ def test_vehicle_soft_and_binary_metrics_by_hand():
     assert m["veh/soft_iou"]["per_tau"] == pytest.approx([1.9 / 4.8, 0.0])
     assert m["veh/soft_iou"]["mean"] == pytest.approx((1.9 / 4.8) / 2)
     assert m["veh/soft_iou"]["pooled"] == pytest.approx(1.9 / 8.0)
-    assert m["veh/soft_recall"]["per_tau"][0] == pytest.approx(0.475) and m["veh/soft_recall"]["per_tau"][1] is None
-    assert m["veh/soft_recall"]["mean"] == pytest.approx(0.475) and m["veh/soft_recall"]["n_tau_undefined"] == 1
+    assert (
+        m["veh/soft_recall"]["per_tau"][0] == pytest.approx(0.475)
+        and m["veh/soft_recall"]["per_tau"][1] is None
+    )
+    assert (
+        m["veh/soft_recall"]["mean"] == pytest.approx(0.475) and m["veh/soft_recall"]["n_tau_undefined"] == 1
+    )
     assert m["veh/soft_recall_dyn"]["per_tau"][0] == pytest.approx((0.9 + 0.4) / 2)
     # binary P^veh > 0.5: (0,0), (1,0), (3,3) -> TP 2, FP 1, FN 2.
     assert m["veh/iou"]["per_tau"][0] == pytest.approx(2 / 5)
@@ -108,13 +118,19 @@ def test_dogm_mse_and_agent_agnostic_recall_by_hand():
 
 def test_empty_ground_truth_over_the_whole_set_is_null_with_its_count_and_valid_json():
     acc = MetricAccumulator()
-    zeros = {"veh": torch.zeros(2, 2, 4, 4), "w_veh": torch.zeros(2, 2, 4, 4), "flow": torch.zeros(2, 2, 2, 4, 4)}
+    zeros = {
+        "veh": torch.zeros(2, 2, 4, 4),
+        "w_veh": torch.zeros(2, 2, 4, 4),
+        "flow": torch.zeros(2, 2, 2, 4, 4),
+    }
     acc.update(zeros, empty_batch(B=2))
     res = acc.result()
     text = json.dumps(res, allow_nan=False)  # raises on any NaN
     m = json.loads(text)["metrics"]
     for name in ("veh/iou", "veh/recall", "veh/recall_dyn", "veh/soft_iou", "flow/epe", "w_veh/iou"):
-        assert m[name]["per_tau"] == [None, None] and m[name]["mean"] is None and m[name]["pooled"] is None, name
+        assert m[name]["per_tau"] == [None, None] and m[name]["mean"] is None and m[name]["pooled"] is None, (
+            name
+        )
         assert m[name]["n_tau_undefined"] == 2 and m[name]["support"] == [0.0, 0.0], name
     assert res["n_samples"] == 2
     # Another batch with ground truth makes them defined; the empty samples change nothing.
@@ -128,14 +144,20 @@ def test_empty_ground_truth_over_the_whole_set_is_null_with_its_count_and_valid_
 
 def random_case(B: int, seed: int, T: int = 5, H: int = 16, W: int = 16) -> tuple[dict, dict]:
     g = torch.Generator().manual_seed(seed)
-    batch = {"fut_veh": (torch.rand(B, T, H, W, generator=g) > 0.7).float(),
-             "fut_ogm": torch.rand(B, T, 3, H, W, generator=g),
-             "fut_ped": (torch.rand(B, T, 2, H, W, generator=g) > 0.9).float(),
-             "fut_cyc": (torch.rand(B, T, 2, H, W, generator=g) > 0.9).float()}
+    batch = {
+        "fut_veh": (torch.rand(B, T, H, W, generator=g) > 0.7).float(),
+        "fut_ogm": torch.rand(B, T, 3, H, W, generator=g),
+        "fut_ped": (torch.rand(B, T, 2, H, W, generator=g) > 0.9).float(),
+        "fut_cyc": (torch.rand(B, T, 2, H, W, generator=g) > 0.9).float(),
+    }
     batch["fut_flow"] = torch.randn(B, T, 2, H, W, generator=g) * batch["fut_veh"].unsqueeze(2)
-    out = {"veh": torch.rand(B, T, H, W, generator=g), "w_veh": torch.rand(B, T, H, W, generator=g),
-           "w_dyn": torch.rand(B, T, H, W, generator=g), "ogm": torch.rand(B, T, 3, H, W, generator=g),
-           "flow": torch.randn(B, T, 2, H, W, generator=g)}
+    out = {
+        "veh": torch.rand(B, T, H, W, generator=g),
+        "w_veh": torch.rand(B, T, H, W, generator=g),
+        "w_dyn": torch.rand(B, T, H, W, generator=g),
+        "ogm": torch.rand(B, T, 3, H, W, generator=g),
+        "flow": torch.randn(B, T, 2, H, W, generator=g),
+    }
     return out, batch
 
 
@@ -149,7 +171,10 @@ def test_accumulating_batches_equals_one_big_batch():
     a, b = whole.result(), parts.result()
     assert a["n_samples"] == b["n_samples"] == 5 and a["metrics"].keys() == b["metrics"].keys()
     for name, ma in a["metrics"].items():
-        for x, y in zip(ma["per_tau"] + [ma["mean"], ma["pooled"]], b["metrics"][name]["per_tau"] + [b["metrics"][name]["mean"], b["metrics"][name]["pooled"]]):
+        for x, y in zip(
+            ma["per_tau"] + [ma["mean"], ma["pooled"]],
+            b["metrics"][name]["per_tau"] + [b["metrics"][name]["mean"], b["metrics"][name]["pooled"]],
+        ):
             assert (x is None and y is None) or x == pytest.approx(y, rel=1e-12, abs=1e-12), name
     merged = MetricAccumulator()
     merged.merge(parts)
@@ -162,7 +187,11 @@ def test_binary_iou_and_recall_agree_with_torchmetrics():
     acc.update(out, batch)
     m = acc.result()["metrics"]
     gt = batch["fut_veh"].long()
-    for name, pred in (("veh", out["veh"]), ("w_veh", out["w_veh"]), ("w_veh_p_veh", out["w_veh"] * out["veh"])):
+    for name, pred in (
+        ("veh", out["veh"]),
+        ("w_veh", out["w_veh"]),
+        ("w_veh_p_veh", out["w_veh"] * out["veh"]),
+    ):
         for tau in range(5):
             iou = binary_jaccard_index(pred[:, tau], gt[:, tau], threshold=0.5).item()
             rec = binary_recall(pred[:, tau], gt[:, tau], threshold=0.5).item()
@@ -191,7 +220,8 @@ def test_inputs_are_checked_at_the_boundary():
 
 
 def kinematic_flow() -> torch.Tensor:
-    """<1, 2, 2, 32, 32>: one speeding cell (tau=1), one hard-accelerating and one sharp-turning cell (tau=2)."""
+    """<1, 2, 2, 32, 32>: one speeding cell (tau=1), one hard-accelerating and one sharp-turning cell
+    (tau=2)."""
     flow = torch.zeros(1, 2, 2, 32, 32)
     flow[0, 0, :, 2, 2] = torch.tensor([-25.0, 0.0])  # 50 m/s
     # Accelerating: tau=2 at (4,8) moved 3 m along +x (6 m/s) from (4 + 3/0.25, 8) = (16, 8),
@@ -242,7 +272,9 @@ def test_kinematic_shares_over_ground_truth_dynamic_vehicles():
     acc = MetricAccumulator()
     acc.update({"flow": kinematic_flow()}, batch)
     m = acc.result()["metrics"]
-    assert m["kinematic_gt/accel"]["per_tau"][1] == pytest.approx(0.0) and m["kinematic_gt/accel"]["support"] == [0.0, 2.0]
+    assert m["kinematic_gt/accel"]["per_tau"][1] == pytest.approx(0.0) and m["kinematic_gt/accel"][
+        "support"
+    ] == [0.0, 2.0]
 
 
 def test_diversity_by_hand():
@@ -253,7 +285,9 @@ def test_diversity_by_hand():
     assert d["diversity/veh_std"]["per_tau"] == pytest.approx([0.9 / 4])  # two cells of std 0.45
     assert d["diversity/veh_std_occupied"]["per_tau"] == pytest.approx([0.9 / 3])
     same = diversity([a, a, a])
-    assert same["diversity/veh_1_minus_iou"]["per_tau"] == [0.0] and same["diversity/veh_std"]["per_tau"] == [0.0]
+    assert same["diversity/veh_1_minus_iou"]["per_tau"] == [0.0] and same["diversity/veh_std"]["per_tau"] == [
+        0.0
+    ]
     nothing = diversity([{"veh": torch.zeros(1, 1, 2, 2)}] * 2)
     assert nothing["diversity/veh_1_minus_iou"]["per_tau"] == [None]
     with pytest.raises(ValueError, match="at least 2"):

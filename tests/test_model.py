@@ -1,4 +1,5 @@
 """The forecasting network: warping, the loss terms by hand, gradients, size, overfitting, checkpoints."""
+
 from __future__ import annotations
 
 import math
@@ -8,21 +9,30 @@ import numpy as np
 import pytest
 import torch
 
-from datasets.flow import backward_warp
-from datasets.grid import SAMPLE_GRID, GridSpec
-from model.config import ABLATIONS, ForecastConfig, LossConfig, NetworkConfig, TrainConfig
-from model.losses import forecast_losses
-from model.network import DogmFlowNet
-from model.registry import count_parameters
-from model.warp import FlowWarp
+from dogmflow.datasets.flow import backward_warp
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.model.config import ABLATIONS, ForecastConfig, LossConfig, NetworkConfig, TrainConfig
+from dogmflow.model.losses import forecast_losses
+from dogmflow.model.network import DogmFlowNet
+from dogmflow.model.registry import count_parameters
+from dogmflow.model.warp import FlowWarp
 
 SMALL = GridSpec(32, 32, 0.25)
 
 
 def tiny_config(**train) -> ForecastConfig:
-    net = NetworkConfig(encoder_channels=(8, 8, 8, 16), lstm_layers=2, hidden=16, latent_dim=4, gru_layers=2,
-                        head_channels=(8, 8, 8), future_encoder_channels=(4, 4, 8, 8))
-    return ForecastConfig(network=net, train=TrainConfig(**{"workers": 0, "log_every": 1, "image_every": 0, **train}))
+    net = NetworkConfig(
+        encoder_channels=(8, 8, 8, 16),
+        lstm_layers=2,
+        hidden=16,
+        latent_dim=4,
+        gru_layers=2,
+        head_channels=(8, 8, 8),
+        future_encoder_channels=(4, 4, 8, 8),
+    )
+    return ForecastConfig(
+        network=net, train=TrainConfig(**{"workers": 0, "log_every": 1, "image_every": 0, **train})
+    )
 
 
 def random_batch(grid: GridSpec, B: int = 2, seed: int = 0) -> dict:
@@ -30,13 +40,22 @@ def random_batch(grid: GridSpec, B: int = 2, seed: int = 0) -> dict:
     H, W = grid.shape
     P = torch.rand(B, 3, 4, H, W, generator=g)
     P = P / P.sum(dim=2, keepdim=True)
-    inputs = torch.cat([P[:, :, [3, 1, 2]], torch.randn(B, 3, 2, H, W, generator=g), torch.rand(B, 3, 1, H, W, generator=g)], 2)
+    inputs = torch.cat(
+        [P[:, :, [3, 1, 2]], torch.randn(B, 3, 2, H, W, generator=g), torch.rand(B, 3, 1, H, W, generator=g)],
+        2,
+    )
     fut_veh = (torch.rand(B, 5, H, W, generator=g) > 0.9).float()
     ogm = torch.rand(B, 5, 4, H, W, generator=g)
     ogm = (ogm / ogm.sum(2, keepdim=True))[:, :, :3]
-    return {"inputs": inputs, "det": (torch.rand(B, 2, H, W, generator=g) > 0.9).float(), "fut_veh": fut_veh,
-            "fut_flow": torch.randn(B, 5, 2, H, W, generator=g) * fut_veh[:, :, None], "fut_ogm": ogm,
-            "meta": torch.zeros(B, 3, dtype=torch.int64), "scene": ["s"] * B}
+    return {
+        "inputs": inputs,
+        "det": (torch.rand(B, 2, H, W, generator=g) > 0.9).float(),
+        "fut_veh": fut_veh,
+        "fut_flow": torch.randn(B, 5, 2, H, W, generator=g) * fut_veh[:, :, None],
+        "fut_ogm": ogm,
+        "meta": torch.zeros(B, 3, dtype=torch.int64),
+        "scene": ["s"] * B,
+    }
 
 
 # -- warping -------------------------------------------------------------------------------------
@@ -58,7 +77,9 @@ def test_a_one_hot_cell_moves_exactly_with_an_integer_cell_flow(dx, dy):
     flow[0, 0], flow[0, 1] = dx, dy
     out = warp(previous, flow)[0, 0]
     r, c, _ = SAMPLE_GRID.cell_index(float(x0) - dx, float(y0) - dy)  # the cell that reads (r0, c0)
-    assert out[int(r), int(c)] == pytest.approx(1.0, abs=1e-6) and float(out.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert out[int(r), int(c)] == pytest.approx(1.0, abs=1e-6) and float(out.sum()) == pytest.approx(
+        1.0, abs=1e-5
+    )
     reference = backward_warp(previous[0, 0].numpy(), flow[0].numpy(), SAMPLE_GRID)
     np.testing.assert_allclose(out.numpy(), reference, atol=1e-5)
 
@@ -67,7 +88,9 @@ def test_the_warp_matches_the_opencv_reference_on_a_fractional_flow_field():
     rng = np.random.default_rng(0)
     previous = rng.random((240, 240)).astype(np.float32)
     flow = rng.normal(0, 1.5, (2, 240, 240)).astype(np.float32)
-    out = FlowWarp(SAMPLE_GRID)(torch.from_numpy(previous)[None, None], torch.from_numpy(flow)[None])[0, 0].numpy()
+    out = FlowWarp(SAMPLE_GRID)(torch.from_numpy(previous)[None, None], torch.from_numpy(flow)[None])[
+        0, 0
+    ].numpy()
     # exact bilinear with zero padding outside, at the source cells the grid spec gives
     from scipy.ndimage import map_coordinates
 
@@ -96,29 +119,54 @@ def test_the_flow_head_receives_gradient_from_the_warped_loss_alone():
 # -- the loss, term by term ------------------------------------------------------------------------
 def test_each_loss_term_matches_a_hand_computed_value():
     z = torch.zeros
-    out = {"det_logits": z(1, 2, 2, 2), "veh_logits": z(1, 1, 2, 2), "veh": torch.full((1, 1, 2, 2), 0.5),
-           "flow": torch.tensor([[[[[1.0, 0.0], [0.0, 0.0]], [[0.0, 2.0], [0.0, 0.0]]]]]),
-           "ogm": torch.full((1, 1, 3, 2, 2), 0.5), "w_veh": torch.tensor([[[[1.0, 0.5], [0.0, 1.0]]]]),
-           "w_dyn": torch.ones(1, 1, 2, 2), "mu_q": torch.tensor([[1.0, 0.0]]), "logvar_q": z(1, 2),
-           "mu_p": z(1, 2), "logvar_p": torch.tensor([[0.0, math.log(4.0)]])}
+    out = {
+        "det_logits": z(1, 2, 2, 2),
+        "veh_logits": z(1, 1, 2, 2),
+        "veh": torch.full((1, 1, 2, 2), 0.5),
+        "flow": torch.tensor([[[[[1.0, 0.0], [0.0, 0.0]], [[0.0, 2.0], [0.0, 0.0]]]]]),
+        "ogm": torch.full((1, 1, 3, 2, 2), 0.5),
+        "w_veh": torch.tensor([[[[1.0, 0.5], [0.0, 1.0]]]]),
+        "w_dyn": torch.ones(1, 1, 2, 2),
+        "mu_q": torch.tensor([[1.0, 0.0]]),
+        "logvar_q": z(1, 2),
+        "mu_p": z(1, 2),
+        "logvar_p": torch.tensor([[0.0, math.log(4.0)]]),
+    }
     stat = torch.tensor([[0.0, 0.9], [0.2, 0.0]])
-    batch = {"det": torch.ones(1, 2, 2, 2), "fut_veh": torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]]),
-             "fut_flow": torch.tensor([[[[[0.5, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]]]]),
-             "fut_ogm": torch.stack([torch.tensor([[1.0, 0.0], [0.0, 0.0]]), stat, z(2, 2)])[None, None]}
+    batch = {
+        "det": torch.ones(1, 2, 2, 2),
+        "fut_veh": torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]]),
+        "fut_flow": torch.tensor([[[[[0.5, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]]]]),
+        "fut_ogm": torch.stack([torch.tensor([[1.0, 0.0], [0.0, 0.0]]), stat, z(2, 2)])[None, None],
+    }
     t = forecast_losses(out, batch, LossConfig(flow=10.0), NetworkConfig())
     ln2 = math.log(2.0)
     expected = {
-        "det_veh": ln2, "det_dyn": ln2, "veh": ln2,
+        "det_veh": ln2,
+        "det_dyn": ln2,
+        "veh": ln2,
         "flow": (0.5 + 2.0) / 4,  # masked: (0,0) by its true flow, (0,1) by O_stat 0.9 > 0.5
-        "ogm_unk": 0.25, "ogm_stat": (0.25 + 0.16 + 0.09 + 0.25) / 4, "ogm_dyn": 0.25,
+        "ogm_unk": 0.25,
+        "ogm_stat": (0.25 + 0.16 + 0.09 + 0.25) / 4,
+        "ogm_dyn": 0.25,
         "warp_veh": (ln2 - math.log(0.75) - math.log(1 - 1e-6) + ln2) / 4,  # W.P = [[.5, .25], [0, .5]]
         "warp_dyn": ln2,
         "kl": 0.5 * (2.0 - 1.0) + 0.5 * (math.log(4.0) + 0.25 - 1.0),
     }
     for name, value in expected.items():
         assert float(t[name]) == pytest.approx(value, rel=1e-5, abs=1e-6), name
-    weights = {"det_veh": 0.25, "det_dyn": 0.25, "veh": 1, "flow": 10, "ogm_unk": 1, "ogm_stat": 1, "ogm_dyn": 6,
-               "warp_veh": 0.1, "warp_dyn": 0.01, "kl": 0.005}
+    weights = {
+        "det_veh": 0.25,
+        "det_dyn": 0.25,
+        "veh": 1,
+        "flow": 10,
+        "ogm_unk": 1,
+        "ogm_stat": 1,
+        "ogm_dyn": 6,
+        "warp_veh": 0.1,
+        "warp_dyn": 0.01,
+        "kl": 0.005,
+    }
     assert float(t["total"]) == pytest.approx(sum(weights[k] * v for k, v in expected.items()), rel=1e-5)
 
 
@@ -141,8 +189,14 @@ def test_outputs_follow_the_contract_and_ogm_probabilities_sum_to_at_most_one():
     net = DogmFlowNet(tiny_config(), SMALL).eval()
     with torch.no_grad():
         out = net(random_batch(SMALL))
-    shapes = {"veh": (2, 5, 32, 32), "flow": (2, 5, 2, 32, 32), "ogm": (2, 5, 3, 32, 32), "det": (2, 2, 32, 32),
-              "w_veh": (2, 5, 32, 32), "w_dyn": (2, 5, 32, 32)}
+    shapes = {
+        "veh": (2, 5, 32, 32),
+        "flow": (2, 5, 2, 32, 32),
+        "ogm": (2, 5, 3, 32, 32),
+        "det": (2, 2, 32, 32),
+        "w_veh": (2, 5, 32, 32),
+        "w_dyn": (2, 5, 32, 32),
+    }
     for key, shape in shapes.items():
         assert tuple(out[key].shape) == shape and torch.isfinite(out[key]).all(), key
     assert float(out["ogm"].sum(dim=2).max()) <= 1 + 1e-5 and float(out["veh"].min()) >= 0
@@ -193,16 +247,16 @@ def car_batch(grid: GridSpec, B: int = 2) -> dict:
             frame = torch.zeros(3, H, W)
             frame[0] = 0.2
             frame[1, 2:4, :] = 0.9
-            frame[2, r:r + 4, c0:c0 + 2] = 0.9
+            frame[2, r : r + 4, c0 : c0 + 2] = 0.9
             if slot < 3:
                 batch["inputs"][i, slot, :3] = frame
-                batch["inputs"][i, slot, 3, r:r + 4, c0:c0 + 2] = 0.5
-                batch["inputs"][i, slot, 5, r:r + 4, c0:c0 + 2] = 1.0
+                batch["inputs"][i, slot, 3, r : r + 4, c0 : c0 + 2] = 0.5
+                batch["inputs"][i, slot, 5, r : r + 4, c0 : c0 + 2] = 1.0
                 if slot == 2:
-                    batch["det"][i, :, r:r + 4, c0:c0 + 2] = 1.0
+                    batch["det"][i, :, r : r + 4, c0 : c0 + 2] = 1.0
                 continue
-            batch["fut_veh"][i, slot - 3, r:r + 4, c0:c0 + 2] = 1.0
-            batch["fut_flow"][i, slot - 3, 0, r:r + 4, c0:c0 + 2] = -grid.resolution
+            batch["fut_veh"][i, slot - 3, r : r + 4, c0 : c0 + 2] = 1.0
+            batch["fut_flow"][i, slot - 3, 0, r : r + 4, c0 : c0 + 2] = -grid.resolution
             batch["fut_ogm"][i, slot - 3] = frame
     return batch
 
@@ -228,20 +282,28 @@ def test_a_small_batch_is_overfitted():
 def _weights(run_dir):
     from safetensors.torch import load_file
 
-    from model.checkpoint import resolve_checkpoint
+    from dogmflow.model.checkpoint import resolve_checkpoint
 
     return load_file(os.path.join(resolve_checkpoint(run_dir), "model.safetensors"))
 
 
 def test_resume_is_exact_2n_steps_equal_n_then_resume_then_n(forecast_store, tmp_path):
     """4 steps straight == 2 steps, a fresh process state, resume, 2 more (across an epoch edge)."""
-    from model.train import train
+    from dogmflow.model.train import train
 
     cfg = tiny_config(batch_size=2, epochs=10, checkpoint_every=0, val_every_epoch=False)
-    straight = train(cfg.with_overrides({"train.max_steps": 4}), forecast_store, str(tmp_path / "a"), progress=False)
+    straight = train(
+        cfg.with_overrides({"train.max_steps": 4}), forecast_store, str(tmp_path / "a"), progress=False
+    )
     train(cfg.with_overrides({"train.max_steps": 2}), forecast_store, str(tmp_path / "b"), progress=False)
     torch.manual_seed(12345)  # whatever the process did in between must not matter
-    resumed = train(cfg.with_overrides({"train.max_steps": 4}), forecast_store, str(tmp_path / "b"), resume=True, progress=False)
+    resumed = train(
+        cfg.with_overrides({"train.max_steps": 4}),
+        forecast_store,
+        str(tmp_path / "b"),
+        resume=True,
+        progress=False,
+    )
     assert straight.steps == resumed.steps == 4
     a, b = _weights(tmp_path / "a"), _weights(tmp_path / "b")
     assert a.keys() == b.keys()
@@ -250,16 +312,24 @@ def test_resume_is_exact_2n_steps_equal_n_then_resume_then_n(forecast_store, tmp
     assert straight.last_terms == resumed.last_terms
 
 
-def test_checkpoints_hold_weights_optimizer_rng_state_and_config_and_load_without_pickle(forecast_store, tmp_path):
+def test_checkpoints_hold_weights_optimizer_rng_state_and_config_and_load_without_pickle(
+    forecast_store, tmp_path
+):
     import json
 
-    from model.checkpoint import load_config, load_weights, resolve_checkpoint
-    from model.train import train
+    from dogmflow.model.checkpoint import load_config, load_weights, resolve_checkpoint
+    from dogmflow.model.train import train
 
     cfg = tiny_config(batch_size=2, epochs=1, val_every_epoch=True)
     result = train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
     folder = resolve_checkpoint(str(tmp_path / "run"))
-    assert sorted(os.listdir(folder)) == ["config.json", "model.safetensors", "optimizer.pt", "rng.pt", "trainer_state.json"]
+    assert sorted(os.listdir(folder)) == [
+        "config.json",
+        "model.safetensors",
+        "optimizer.pt",
+        "rng.pt",
+        "trainer_state.json",
+    ]
     for name in ("optimizer.pt", "rng.pt"):
         torch.load(os.path.join(folder, name), weights_only=True)  # plain tensors and containers only
     state = json.load(open(os.path.join(folder, "trainer_state.json")))
@@ -272,7 +342,7 @@ def test_checkpoints_hold_weights_optimizer_rng_state_and_config_and_load_withou
 
 
 def test_a_non_finite_loss_stops_the_run_and_names_the_batch(forecast_store, tmp_path, monkeypatch):
-    from model import train as train_module
+    from dogmflow.model import train as train_module
 
     real = train_module.ShardDataset.__getitem__
 
@@ -291,19 +361,59 @@ def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
     """The CLI end to end on a tiny network: train 2 steps, a panel and its GIF, the summary."""
     import cv2
 
-    from pipeline.cli import main
+    from dogmflow.pipeline.cli import main
 
     run = str(tmp_path / "run")
-    tiny = ["--set", "network.encoder_channels=[8,8,8,16]", "--set", "network.hidden=16", "--set", "network.lstm_layers=1",
-            "--set", "network.gru_layers=1", "--set", "network.head_channels=[8,8,8]", "--set", "network.latent_dim=4",
-            "--set", "network.future_encoder_channels=[4,4,8,8]"]
-    assert main(["train", "--store", forecast_store, "--out", run, "--epochs", "1", "--batch-size", "2", "--workers", "0",
-                 "--no-progress"] + tiny) == 0
+    tiny = [
+        "--set",
+        "network.encoder_channels=[8,8,8,16]",
+        "--set",
+        "network.hidden=16",
+        "--set",
+        "network.lstm_layers=1",
+        "--set",
+        "network.gru_layers=1",
+        "--set",
+        "network.head_channels=[8,8,8]",
+        "--set",
+        "network.latent_dim=4",
+        "--set",
+        "network.future_encoder_channels=[4,4,8,8]",
+    ]
+    assert (
+        main(
+            [
+                "train",
+                "--store",
+                forecast_store,
+                "--out",
+                run,
+                "--epochs",
+                "1",
+                "--batch-size",
+                "2",
+                "--workers",
+                "0",
+                "--no-progress",
+            ]
+            + tiny
+        )
+        == 0
+    )
     assert "trained dogmflow for 2 steps" in capsys.readouterr().out
     out = str(tmp_path / "pred")
-    assert main(["predict", run, "--store", forecast_store, "--out", out, "--scene", "scene-b", "--samples", "2"]) == 0
+    assert (
+        main(
+            ["predict", run, "--store", forecast_store, "--out", out, "--scene", "scene-b", "--samples", "2"]
+        )
+        == 0
+    )
     with np.load(os.path.join(out, "scene-b_001.npz")) as z:
-        assert z["veh"].shape == (5, 240, 240) and z["flow"].shape == (5, 2, 240, 240) and z["w_dyn"].shape == (5, 240, 240)
+        assert (
+            z["veh"].shape == (5, 240, 240)
+            and z["flow"].shape == (5, 2, 240, 240)
+            and z["w_dyn"].shape == (5, 240, 240)
+        )
     panel = cv2.imread(os.path.join(out, "scene-b_001.png"))
     assert panel is not None and panel.shape[0] > 9 * 240 and panel.shape[1] > 8 * 240
     assert os.path.getsize(os.path.join(out, "scene-b_001.gif")) > 0
@@ -321,21 +431,64 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
     import sys
 
     run = str(tmp_path / "ddp")
-    tiny = ["--set", "network.encoder_channels=[8,8,8,16]", "--set", "network.hidden=16", "--set", "network.lstm_layers=1",
-            "--set", "network.gru_layers=1", "--set", "network.head_channels=[8,8,8]", "--set", "network.latent_dim=4",
-            "--set", "network.future_encoder_channels=[4,4,8,8]"]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517", "-m", "pipeline.cli",
-           "train", "--store", forecast_store, "--out", run, "--epochs", "1", "--batch-size", "2", "--workers", "0", "--no-progress"] + tiny
+    tiny = [
+        "--set",
+        "network.encoder_channels=[8,8,8,16]",
+        "--set",
+        "network.hidden=16",
+        "--set",
+        "network.lstm_layers=1",
+        "--set",
+        "network.gru_layers=1",
+        "--set",
+        "network.head_channels=[8,8,8]",
+        "--set",
+        "network.latent_dim=4",
+        "--set",
+        "network.future_encoder_channels=[4,4,8,8]",
+    ]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "dogmflow.pipeline.cli",
+        "train",
+        "--store",
+        forecast_store,
+        "--out",
+        run,
+        "--epochs",
+        "1",
+        "--batch-size",
+        "2",
+        "--workers",
+        "0",
+        "--no-progress",
+    ] + tiny
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     assert json.load(open(os.path.join(run, "config.json")))["world_size"] == 2
-    state = json.load(open(os.path.join(run, "checkpoints", open(os.path.join(run, "checkpoints", "latest")).read().strip(), "trainer_state.json")))
+    state = json.load(
+        open(
+            os.path.join(
+                run,
+                "checkpoints",
+                open(os.path.join(run, "checkpoints", "latest")).read().strip(),
+                "trainer_state.json",
+            )
+        )
+    )
     assert state["step"] == 2  # 4 samples, 1 per process per step
 
 
 def test_the_fast_upsampling_is_the_transposed_convolution():
-    from model.layers import Upsample2x
+    from dogmflow.model.layers import Upsample2x
 
     torch.manual_seed(0)
     up = Upsample2x(8, 5)

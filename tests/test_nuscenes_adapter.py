@@ -4,6 +4,7 @@ The numbers asserted here (69 boxes holding exactly their 1009 LiDAR points, 3,0
 CAM_FRONT) are the ones the slice's README measured with nuscenes-devkit; our records and
 transforms must reproduce them.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,14 +19,14 @@ from nuscenes.utils.data_classes import Box as DevkitBox
 from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
-from datasets import geometry
-from datasets.adapter import SceneFailure, iter_scenes
-from datasets.categories import AgentClass
-from datasets.devkit_tables import SURROUND_CAMERAS
-from datasets.errors import DatasetError
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.projection import project_points_to_camera
-from datasets.records import Box, Camera, Frame, Scene
+from dogmflow.datasets import geometry
+from dogmflow.datasets.adapter import SceneFailure, iter_scenes
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.devkit_tables import SURROUND_CAMERAS
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.projection import project_points_to_camera
+from dogmflow.datasets.records import Box, Camera, Frame, Scene
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-derived"
@@ -87,7 +88,9 @@ def _write_table(root: Path, name: str, records: list[dict]) -> None:
 def _box_corners_global(box: Box) -> np.ndarray:
     """<3, 8> corners: the 4 of the front face (x = +l/2), then the 4 of the back face."""
     w, l, h = box.size_wlh
-    local = np.array([[sx * l / 2, sy * w / 2, sz * h / 2] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]).T
+    local = np.array(
+        [[sx * l / 2, sy * w / 2, sz * h / 2] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]
+    ).T
     return geometry.transform_points(box.global_from_box(), local)
 
 
@@ -112,7 +115,9 @@ def test_poses_come_from_the_right_records(root: Path, frame: Frame) -> None:
     lidar_sd = sd[frame.token]
     pose = poses[lidar_sd["ego_pose_token"]]
     np.testing.assert_allclose(frame.global_from_ego[:3, 3], pose["translation"])
-    np.testing.assert_allclose(frame.ego_from_lidar[:3, 3], calib[lidar_sd["calibrated_sensor_token"]]["translation"])
+    np.testing.assert_allclose(
+        frame.ego_from_lidar[:3, 3], calib[lidar_sd["calibrated_sensor_token"]]["translation"]
+    )
     cam = frame.cameras["CAM_FRONT"]
     cam_sd = next(r for r in sd.values() if r["filename"] == CAM_FRONT_FILE)
     cam_pose = poses[cam_sd["ego_pose_token"]]
@@ -169,7 +174,9 @@ def test_explicit_velocity_overrides_win(root: Path) -> None:
     a = NuScenesAdapter(root, VERSION, velocity_overrides={token: [1.5, -2.0]})
     boxes = {b.token: b for b in a.load_scene(SCENE).frames[0].boxes}
     np.testing.assert_allclose(boxes[token].velocity, [1.5, -2.0])
-    assert np.isfinite(boxes["442fbb8cbf339eb52ee16ab96ac5f219"].velocity).all()  # the rest still from the sidecar
+    assert np.isfinite(
+        boxes["442fbb8cbf339eb52ee16ab96ac5f219"].velocity
+    ).all()  # the rest still from the sidecar
 
 
 def test_points_fall_in_the_boxes_that_claim_them(frame: Frame, points_ego: np.ndarray) -> None:
@@ -218,7 +225,9 @@ def test_boxes_seen_by_a_camera_project_into_it(frame: Frame, provenance: dict[s
     assert (outside[0] < cam.width + 50).all() and (outside[1] >= 0).all() and (outside[1] < cam.height).all()
 
 
-def test_projection_picture(frame: Frame, points_ego: np.ndarray, provenance: dict[str, dict], tmp_path: Path) -> None:
+def test_projection_picture(
+    frame: Frame, points_ego: np.ndarray, provenance: dict[str, dict], tmp_path: Path
+) -> None:
     cam = frame.cameras["CAM_FRONT"]
     image = cv2.cvtColor(cam.load_image(), cv2.COLOR_RGB2BGR)
     assert image.shape == (cam.height, cam.width, 3)
@@ -243,7 +252,10 @@ def test_projection_picture(frame: Frame, points_ego: np.ndarray, provenance: di
     assert drawn >= 40
     artifacts = REPO_ROOT / "runs" / "test-artifacts"
     artifacts.mkdir(parents=True, exist_ok=True)
-    for path in (tmp_path / "nuscenes_cam_front_projection.png", artifacts / "nuscenes_cam_front_projection.png"):
+    for path in (
+        tmp_path / "nuscenes_cam_front_projection.png",
+        artifacts / "nuscenes_cam_front_projection.png",
+    ):
         assert cv2.imwrite(str(path), image)
         assert cv2.imread(str(path)).shape == image.shape
 
@@ -284,19 +296,43 @@ def _add_sweeps(root: Path, dt_us: list[int], last_in_other_scene: bool = False)
     prev, tokens = kf, []
     for i, dt in enumerate(dt_us):
         token = f"sweep{i}"
-        pose = {**kf_pose, "token": token, "timestamp": kf["timestamp"] + dt,
-                "translation": [kf_pose["translation"][0] + 0.46 * (i + 1)] + kf_pose["translation"][1:]}
-        sd = {**kf, "token": token, "ego_pose_token": token, "timestamp": kf["timestamp"] + dt,
-              "is_key_frame": False, "prev": prev["token"], "next": ""}
+        pose = {
+            **kf_pose,
+            "token": token,
+            "timestamp": kf["timestamp"] + dt,
+            "translation": [kf_pose["translation"][0] + 0.46 * (i + 1)] + kf_pose["translation"][1:],
+        }
+        sd = {
+            **kf,
+            "token": token,
+            "ego_pose_token": token,
+            "timestamp": kf["timestamp"] + dt,
+            "is_key_frame": False,
+            "prev": prev["token"],
+            "next": "",
+        }
         prev["next"] = token
         sds.append(sd)
         poses.append(pose)
         prev, tokens = sd, tokens + [token]
     if last_in_other_scene:
         scenes, samples = _table(root, "scene"), _table(root, "sample")
-        other_sample = {**samples[0], "token": "other-sample", "scene_token": "other-scene", "prev": "", "next": ""}
-        scenes.append({**scenes[0], "token": "other-scene", "name": "scene-other",
-                       "first_sample_token": "other-sample", "last_sample_token": "other-sample"})
+        other_sample = {
+            **samples[0],
+            "token": "other-sample",
+            "scene_token": "other-scene",
+            "prev": "",
+            "next": "",
+        }
+        scenes.append(
+            {
+                **scenes[0],
+                "token": "other-scene",
+                "name": "scene-other",
+                "first_sample_token": "other-sample",
+                "last_sample_token": "other-sample",
+            }
+        )
         samples.append(other_sample)
         prev["sample_token"] = "other-sample"
         _write_table(root, "scene", scenes)
@@ -419,8 +455,16 @@ def test_missing_camera_image(root_copy: Path) -> None:
 # -- iter_scenes -----------------------------------------------------------------------------------
 def test_iter_scenes_skips_a_broken_scene(root_copy: Path, caplog: pytest.LogCaptureFixture) -> None:
     scenes = _table(root_copy, "scene")
-    scenes.insert(0, {**scenes[0], "token": "broken-scene", "name": "scene-broken",
-                      "first_sample_token": "gone", "last_sample_token": "gone"})
+    scenes.insert(
+        0,
+        {
+            **scenes[0],
+            "token": "broken-scene",
+            "name": "scene-broken",
+            "first_sample_token": "gone",
+            "last_sample_token": "gone",
+        },
+    )
     _write_table(root_copy, "scene", scenes)
     a = NuScenesAdapter(root_copy, VERSION)
     failures: list[SceneFailure] = []

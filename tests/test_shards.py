@@ -1,4 +1,5 @@
 """The Zarr v3 sample store: atomic per-scene writes, the reader, and verify catching bad stores."""
+
 from __future__ import annotations
 
 import os
@@ -6,10 +7,10 @@ import os
 import numpy as np
 import pytest
 
-from datasets.errors import DatasetError
-from datasets.shards import ShardDataset, array_specs, open_store
-from pipeline.cli import main
-from pipeline.shards import create_store, verify_store, write_scene
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.shards import ShardDataset, array_specs, open_store
+from dogmflow.pipeline.cli import main
+from dogmflow.pipeline.shards import create_store, verify_store, write_scene
 
 
 def valid_samples(n, seed=0):
@@ -20,7 +21,11 @@ def valid_samples(n, seed=0):
         out[name] = np.zeros((n,) + shape, dtype)
     raw = rng.random((n, 3, 4, 240, 240)).astype(np.float32)
     P = raw / raw.sum(axis=2, keepdims=True)  # [free, stat, dyn, unk]
-    out["inputs"][:, :, 0], out["inputs"][:, :, 1], out["inputs"][:, :, 2] = P[:, :, 3], P[:, :, 1], P[:, :, 2]
+    out["inputs"][:, :, 0], out["inputs"][:, :, 1], out["inputs"][:, :, 2] = (
+        P[:, :, 3],
+        P[:, :, 1],
+        P[:, :, 2],
+    )
     out["inputs"][:, :, 3:5] = rng.normal(0, 3, (n, 3, 2, 240, 240))
     out["inputs"][:, :, 5] = rng.random((n, 3, 240, 240))
     out["fut_veh"][:, :, 100:110, 50:60] = 1
@@ -57,9 +62,13 @@ def test_a_valid_store_verifies_and_reads_back(store):
 
 
 def test_counts_against_the_manifest(store):
-    report = verify_store(store, {"train/scene-0001": 4, "train/scene-0002": 2, "val/scene-0003": 2, "val/scene-0009": 1})
+    report = verify_store(
+        store, {"train/scene-0001": 4, "train/scene-0002": 2, "val/scene-0003": 2, "val/scene-0009": 1}
+    )
     assert not report.ok
-    assert any("train/scene-0001" in p for p in report.problems) and any("scene-0009" in p for p in report.problems)
+    assert any("train/scene-0001" in p for p in report.problems) and any(
+        "scene-0009" in p for p in report.problems
+    )
 
 
 def test_an_unknown_schema_is_refused(store):
@@ -115,12 +124,47 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     import zarr
 
     world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
-    assert main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "2", "--seed", "11"]) == 0
+    assert (
+        main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "2", "--seed", "11"])
+        == 0
+    )
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
-    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames), "--workers", "2"] + small) == 0
-    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)] + small) == 0  # all skipped
+    assert (
+        main(
+            [
+                "frames",
+                "--dataroot",
+                str(world),
+                "--version",
+                "v1.0-synthetic",
+                "--out",
+                str(frames),
+                "--workers",
+                "2",
+            ]
+            + small
+        )
+        == 0
+    )
+    assert (
+        main(
+            ["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)] + small
+        )
+        == 0
+    )  # all skipped
     # shards, killed with SIGKILL once the first scene is in
-    cmd = [sys.executable, "-m", "pipeline.cli", "shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "dogmflow.pipeline.cli",
+        "shards",
+        "--frames",
+        str(frames),
+        "--out",
+        str(store),
+        "--workers",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (store / "train" / "scene-0001").exists():
@@ -128,7 +172,9 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (store / "train" / "scene-0001").exists()
-    written_before = sorted(p.name for p in (store / "train").iterdir()) + sorted(p.name for p in (store / "val").iterdir())
+    written_before = sorted(p.name for p in (store / "train").iterdir()) + sorted(
+        p.name for p in (store / "val").iterdir()
+    )
     assert main(["shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]) == 0  # resumes
     root = zarr.open_group(str(store), mode="r")
     manifest = dict(root.attrs["manifest"])
@@ -143,10 +189,20 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
 def test_the_ray_backend_on_a_local_instance(tmp_path):
     """frames + shards through Ray tasks on a local Ray instance this test starts."""
     world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
-    assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1", "--seed", "12"]) == 0
+    assert (
+        main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1", "--seed", "12"])
+        == 0
+    )
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "40000", "--births", "4000"]
     ray_args = ["--backend", "ray", "--workers", "2"]
-    assert main(["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)] + small + ray_args) == 0
+    assert (
+        main(
+            ["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)]
+            + small
+            + ray_args
+        )
+        == 0
+    )
     assert main(["shards", "--frames", str(frames), "--out", str(store)] + ray_args) == 0
     report = verify_store(str(store))
     assert report.ok and sum(report.counts.values()) == 12
@@ -154,7 +210,7 @@ def test_the_ray_backend_on_a_local_instance(tmp_path):
 
 def test_a_store_made_another_way_is_detected(tmp_path):
     """The shards stage refuses to mix scenes whose S (or flow) came from another source."""
-    from pipeline.shards import store_config_changes
+    from dogmflow.pipeline.shards import store_config_changes
 
     path = str(tmp_path / "s.zarr")
     config = {"flow_mode": "centroid", "s_source": {"source": "lss", "checkpoints": ["a/step_1"]}}

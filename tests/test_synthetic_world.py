@@ -3,6 +3,7 @@
 One small world (2 scenes of 6 s, 360 rays per ring) is generated once per session; the same
 code path as the default world, only fewer rays and shorter scenes.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -17,11 +18,11 @@ from nuscenes.utils.data_classes import Box as DevkitBox
 from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
-from datasets import geometry
-from datasets.nuscenes_adapter import NuScenesAdapter
-from datasets.projection import project_points_to_camera
-from datasets.synthetic import SynthConfig, generate_world
-from datasets.synthetic.motion import Path, SpeedProfile, Trajectory, arc, straight
+from dogmflow.datasets import geometry
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.projection import project_points_to_camera
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.datasets.synthetic.motion import Path, SpeedProfile, Trajectory, arc, straight
 
 CFG = SynthConfig.small()
 SEED = 7
@@ -43,7 +44,9 @@ def adapter(world):
 
 @pytest.fixture(scope="module")
 def scenes(adapter):
-    return {name: adapter.load_scene(name) for split in adapter.splits() for name in adapter.scene_names(split)}
+    return {
+        name: adapter.load_scene(name) for split in adapter.splits() for name in adapter.scene_names(split)
+    }
 
 
 def truth(world, name):
@@ -71,7 +74,14 @@ def test_official_devkit_loads_the_world(world):
     keyframes_per_scene = (CFG.n_sweeps - 1) // CFG.keyframe_every + 1
     assert len(nusc.sample) == 2 * keyframes_per_scene
     assert {s["channel"] for s in nusc.sensor} == {
-        "LIDAR_TOP", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"}
+        "LIDAR_TOP",
+        "CAM_FRONT",
+        "CAM_FRONT_RIGHT",
+        "CAM_BACK_RIGHT",
+        "CAM_BACK",
+        "CAM_BACK_LEFT",
+        "CAM_FRONT_LEFT",
+    }
     lidar = [sd for sd in nusc.sample_data if sd["channel"] == "LIDAR_TOP"]
     assert len(lidar) == 2 * CFG.n_sweeps and sum(not sd["is_key_frame"] for sd in lidar) > 0
     sample = nusc.sample[3]
@@ -114,7 +124,9 @@ def test_scene_contents_cover_the_cases(world):
         t = truth(world, name)
         keys = {a["key"]: tok for tok, a in t["agents"].items()}
         speeds = {k: np.array([s["agents"][tok]["speed"] for s in t["sweeps"]]) for k, tok in keys.items()}
-        yaw_rates = {k: np.array([s["agents"][tok]["yaw_rate"] for s in t["sweeps"]]) for k, tok in keys.items()}
+        yaw_rates = {
+            k: np.array([s["agents"][tok]["yaw_rate"] for s in t["sweeps"]]) for k, tok in keys.items()
+        }
         assert any(k.startswith("car-parked") and np.all(v == 0) for k, v in speeds.items())
         assert np.all(speeds["car-oncoming"] > 5) and np.all(yaw_rates["car-oncoming"] == 0)  # straight
         brake = speeds["car-braking"]
@@ -123,8 +135,12 @@ def test_scene_contents_cover_the_cases(world):
         assert any(t["agents"][tok]["agent_class"] == "pedestrian" for tok in keys.values())
         assert any(t["agents"][tok]["agent_class"] == "cyclist" for tok in keys.values())
     # With 6 s scenes the turns fall inside the scene for the ego or the turning cars.
-    turning = [np.abs(np.array([s["agents"][tok]["yaw_rate"] for s in truth(world, n)["sweeps"]])).max()
-               for n in ("scene-0001", "scene-0002") for tok, a in truth(world, n)["agents"].items() if a["key"].startswith("car-turn")]
+    turning = [
+        np.abs(np.array([s["agents"][tok]["yaw_rate"] for s in truth(world, n)["sweeps"]])).max()
+        for n in ("scene-0001", "scene-0002")
+        for tok, a in truth(world, n)["agents"].items()
+        if a["key"].startswith("car-turn")
+    ]
     assert max(turning) > 0.3
 
 
@@ -133,7 +149,9 @@ def test_agents_enter_and_leave_the_annotated_range(world):
     n_keyframes = (CFG.n_sweeps - 1) // CFG.keyframe_every + 1
     per_instance = [inst["nbr_annotations"] for inst in nusc.instance]
     assert min(per_instance) < n_keyframes  # some are annotated only part of the time
-    first = {nusc.get("sample_annotation", i["first_annotation_token"])["sample_token"] for i in nusc.instance}
+    first = {
+        nusc.get("sample_annotation", i["first_annotation_token"])["sample_token"] for i in nusc.instance
+    }
     assert len(first) > 2  # first annotated at different keyframes: they enter
 
 
@@ -158,7 +176,9 @@ def test_devkit_box_velocity_agrees_with_truth_for_straight_constant_motion(worl
             continue
         sample = nusc.get("sample", ann["sample_token"])
         true_v = by_sample[sample["data"]["LIDAR_TOP"]]["agents"][tok]
-        np.testing.assert_allclose(nusc.box_velocity(ann["token"])[:2], [true_v["vx"], true_v["vy"]], atol=1e-3)
+        np.testing.assert_allclose(
+            nusc.box_velocity(ann["token"])[:2], [true_v["vx"], true_v["vy"]], atol=1e-3
+        )
         checked += 1
     assert checked >= 2
 
@@ -217,7 +237,9 @@ def test_box_point_counts_match_the_truth(world, scenes):
         t = truth(world, name)
         hits = {s["sample_data_token"]: s["agents"] for s in t["sweeps"]}
         for frame in scene.keyframes:
-            pts = geometry.transform_points(frame.global_from_ego, frame.load_lidar().points.astype(np.float64))
+            pts = geometry.transform_points(
+                frame.global_from_ego, frame.load_lidar().points.astype(np.float64)
+            )
             for box in frame.boxes:
                 inside = int(points_in_box(_devkit_box(box), pts).sum())
                 assert inside == box.num_lidar_pts  # the tables hold the devkit's own count
@@ -243,7 +265,9 @@ def camera_agreement(world, scenes, project=project_points_to_camera):
                 owner[points_in_box(_devkit_box(box), pts_global)] = i
                 colours.append(np.array(agents[box.instance_token]["color_bgr"], dtype=np.float64))
             for channel, cam in frame.cameras.items():
-                uv, depth, inside = project(sweep.points.astype(np.float64), frame.global_from_ego, cam, min_depth=1.0)
+                uv, depth, inside = project(
+                    sweep.points.astype(np.float64), frame.global_from_ego, cam, min_depth=1.0
+                )
                 image = cv2.cvtColor(cam.load_image(), cv2.COLOR_RGB2BGR).astype(np.float64)
                 pix = image[np.floor(uv[1, inside]).astype(int), np.floor(uv[0, inside]).astype(int)]
                 rec = results.setdefault(channel, {"n": 0, "sky": 0, "agent_n": 0, "agent_ok": 0})
@@ -252,7 +276,9 @@ def camera_agreement(world, scenes, project=project_points_to_camera):
                 own = owner[inside]
                 for i in np.unique(own[own >= 0]):
                     p = pix[own == i]
-                    cosine = (p @ colours[i]) / (np.linalg.norm(p, axis=1) * np.linalg.norm(colours[i]) + 1e-9)
+                    cosine = (p @ colours[i]) / (
+                        np.linalg.norm(p, axis=1) * np.linalg.norm(colours[i]) + 1e-9
+                    )
                     rec["agent_n"] += len(p)
                     rec["agent_ok"] += int((cosine > 0.995).sum())
     return results
@@ -261,7 +287,14 @@ def camera_agreement(world, scenes, project=project_points_to_camera):
 def test_points_project_where_each_camera_sees_them(world, scenes):
     """LiDAR returns, projected into each camera, never land on sky and land on their agent's colour."""
     results = camera_agreement(world, scenes)
-    assert set(results) == {"CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"}
+    assert set(results) == {
+        "CAM_FRONT",
+        "CAM_FRONT_RIGHT",
+        "CAM_BACK_RIGHT",
+        "CAM_BACK",
+        "CAM_BACK_LEFT",
+        "CAM_FRONT_LEFT",
+    }
     for channel, rec in results.items():
         assert rec["n"] > 1000, channel
         assert rec["sky"] / rec["n"] < 0.01, (channel, rec)
@@ -292,14 +325,27 @@ def test_path_arc_ends_where_geometry_says():
 def test_a_broken_scene_is_skipped_and_the_others_load(world, tmp_path, caplog):
     import shutil
 
-    from datasets.adapter import iter_scenes
+    from dogmflow.datasets.adapter import iter_scenes
 
     copy = tmp_path / "world"
     shutil.copytree(world, copy)
-    victim = next(f for f in NuScenesAdapter(str(copy), CFG.version).load_scene("scene-0001").frames if not f.is_keyframe)
+    victim = next(
+        f
+        for f in NuScenesAdapter(str(copy), CFG.version).load_scene("scene-0001").frames
+        if not f.is_keyframe
+    )
     os.remove(victim.lidar_path)
     failures = []
-    loaded = list(iter_scenes(NuScenesAdapter(str(copy), CFG.version), ["scene-0001", "scene-0002"], failures=failures, check_files=True))
+    loaded = list(
+        iter_scenes(
+            NuScenesAdapter(str(copy), CFG.version),
+            ["scene-0001", "scene-0002"],
+            failures=failures,
+            check_files=True,
+        )
+    )
     assert [s.name for s in loaded] == ["scene-0002"]
-    assert [f.scene for f in failures] == ["scene-0001"] and os.path.basename(victim.lidar_path) in failures[0].reason
+    assert [f.scene for f in failures] == ["scene-0001"] and os.path.basename(victim.lidar_path) in failures[
+        0
+    ].reason
     assert "scene-0001" in caplog.text

@@ -3,6 +3,7 @@
 The world is written as a nuScenes dataroot, so the numbers mimic nuScenes' LIDAR_TOP (a
 Velodyne HDL-32E) and its six cameras, at a reduced image resolution.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -52,7 +53,7 @@ class SynthConfig:
         return asdict(self)
 
     @classmethod
-    def small(cls, **overrides) -> "SynthConfig":
+    def small(cls, **overrides) -> SynthConfig:
         """A light world for tests: shorter scenes, fewer rays; the same code path."""
         base = dict(scene_duration_s=6.0, n_azimuth=360)
         base.update(overrides)

@@ -14,6 +14,7 @@ the cross road, one turning across, a bus or truck, a car following the ego, par
 enter and leave view. All motion is analytic (:mod:`.motion`), timed against the moment the ego
 reaches the intersection so that no two agents are in one place at once.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -143,7 +144,14 @@ def _buildings(rng: np.random.Generator, world_half: float) -> list[Solid]:
                     solids.append(Solid((cx, -13.15), length + 0.5, 0.3, 2.5, 0.0, (120, 130, 140)))
                 else:
                     solids.append(
-                        Solid((cx, side * (13 + depth / 2)), length, depth, rng.uniform(5, 18), 0.0, _color(rng, 90, 220))
+                        Solid(
+                            (cx, side * (13 + depth / 2)),
+                            length,
+                            depth,
+                            rng.uniform(5, 18),
+                            0.0,
+                            _color(rng, 90, 220),
+                        )
                     )
                 x += length + rng.uniform(2, 6)
     for side in (-1, 1):  # along the cross road, beyond the corner blocks
@@ -198,7 +206,9 @@ def _ego(rng: np.random.Generator, cfg: SynthConfig) -> tuple[Trajectory, str, f
     return Trajectory(Path(x0, lane_y, 0.0, segments), speed), plan, t_x
 
 
-def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_half: float = WORLD_HALF) -> SceneLayout:
+def build_scene(
+    name: str, rng: np.random.Generator, cfg: SynthConfig, world_half: float = WORLD_HALF
+) -> SceneLayout:
     """Lay out one scene from ``rng``: same generator state, same scene."""
     ego, plan, t_x = _ego(rng, cfg)
     layout = SceneLayout(name=name, ego=ego, ego_plan=plan)
@@ -209,7 +219,9 @@ def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_hal
 
     # Oncoming car, westbound inner lane; clears the crossing 4 s before the ego arrives.
     v = rng.uniform(8, 12)
-    agents.append(Agent("car-oncoming", "vehicle.car", car, _lane_drive(v * (t_x - 4.0), 1.75, np.pi, v), _color(rng)))
+    agents.append(
+        Agent("car-oncoming", "vehicle.car", car, _lane_drive(v * (t_x - 4.0), 1.75, np.pi, v), _color(rng))
+    )
 
     # A car ahead in the ego's other lane brakes to a stop at the stop line, waits, drives on.
     # Timed as shares of the scene, so that a short test scene still holds the whole manoeuvre.
@@ -219,7 +231,11 @@ def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_hal
     x_stop, t_stop = -13.0, t_brake + v / decel
     x_start = x_stop - v * v / (2 * decel) - v * t_brake
     phases = ((t_brake, -decel), (t_stop + 0.15 * duration, 2.0), (t_stop + 0.15 * duration + 4.0, 0.0))
-    agents.append(Agent("car-braking", "vehicle.car", car, _lane_drive(x_start, other_lane_y, 0.0, v, phases), _color(rng)))
+    agents.append(
+        Agent(
+            "car-braking", "vehicle.car", car, _lane_drive(x_start, other_lane_y, 0.0, v, phases), _color(rng)
+        )
+    )
 
     # From the cross road, northbound outer lane, turning right into the eastbound outer lane.
     v = rng.uniform(5, 7)
@@ -239,35 +255,81 @@ def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_hal
     v = rng.uniform(6, 8)
     x0 = v * (t_x - rng.uniform(-2, 2))
     agents.append(
-        Agent(kind, "vehicle.bus.rigid" if kind == "bus" else "vehicle.truck", SIZES[kind], _lane_drive(x0, 5.25, np.pi, v), (0, 200, 230) if kind == "bus" else _color(rng))
+        Agent(
+            kind,
+            "vehicle.bus.rigid" if kind == "bus" else "vehicle.truck",
+            SIZES[kind],
+            _lane_drive(x0, 5.25, np.pi, v),
+            (0, 200, 230) if kind == "bus" else _color(rng),
+        )
     )
 
     # A car following the ego 15 m behind on the ego's own path and speed profile: moving, yet
     # still relative to the ego (a case ego-motion compensation must get right).
-    agents.append(Agent("car-following", "vehicle.car", car, Trajectory(ego.path, ego.speed, s_offset=-15.0), _color(rng)))
+    agents.append(
+        Agent(
+            "car-following", "vehicle.car", car, Trajectory(ego.path, ego.speed, s_offset=-15.0), _color(rng)
+        )
+    )
 
     # Parked cars in the parking strips, spaced along the road.
     n_parked = int(rng.integers(cfg.n_parked[0], cfg.n_parked[1] + 1))
-    slots = [(x, 8.0, np.pi) for x in np.arange(-90, -20, 7.0)] + [(x, -8.0, 0.0) for x in np.arange(-90, -20, 7.0)]
+    slots = [(x, 8.0, np.pi) for x in np.arange(-90, -20, 7.0)] + [
+        (x, -8.0, 0.0) for x in np.arange(-90, -20, 7.0)
+    ]
     slots += [(x, 8.0, np.pi) for x in np.arange(20, 90, 7.0)]
     for i, k in enumerate(rng.choice(len(slots), size=min(n_parked, len(slots)), replace=False)):
         x, y, yaw = slots[int(k)]
         agents.append(
-            Agent(f"car-parked-{i}", "vehicle.car", car, stationary(x + rng.uniform(-1, 1), y, yaw), _color(rng), attribute_still="vehicle.parked")
+            Agent(
+                f"car-parked-{i}",
+                "vehicle.car",
+                car,
+                stationary(x + rng.uniform(-1, 1), y, yaw),
+                _color(rng),
+                attribute_still="vehicle.parked",
+            )
         )
 
     # Pedestrians: walking along the sidewalks, one crossing the main road, some standing.
     ped, n_ped = SIZES["pedestrian"], int(rng.integers(cfg.n_pedestrians[0], cfg.n_pedestrians[1] + 1))
     x_cross, v_cross = 25.0, rng.uniform(1.2, 1.5)
     t_start = t_x + 3.0 - 12.0  # crosses the ego's lane ~5 s before the ego reaches x = 25
-    path = Path(x_cross, -11.0 - v_cross * t_start, np.pi / 2, (straight(22.0 + v_cross * t_start), arc(1.0, -np.pi / 2)))
-    agents.append(Agent("ped-crossing", "human.pedestrian.adult", ped, Trajectory(path, SpeedProfile(v_cross)), _color(rng), "pedestrian.moving", "pedestrian.standing"))
+    path = Path(
+        x_cross,
+        -11.0 - v_cross * t_start,
+        np.pi / 2,
+        (straight(22.0 + v_cross * t_start), arc(1.0, -np.pi / 2)),
+    )
+    agents.append(
+        Agent(
+            "ped-crossing",
+            "human.pedestrian.adult",
+            ped,
+            Trajectory(path, SpeedProfile(v_cross)),
+            _color(rng),
+            "pedestrian.moving",
+            "pedestrian.standing",
+        )
+    )
     for i in range(n_ped - 1):
         side = 1 if rng.random() < 0.5 else -1
         x0, heading = ego.path.x0 + rng.uniform(0, 150), (0.0 if rng.random() < 0.5 else np.pi)
         y0 = side * rng.uniform(9.6, 11.4)
-        traj = stationary(x0, y0, heading) if i % 3 == 2 else _lane_drive(x0, y0, heading, rng.uniform(1.0, 1.6))
-        agents.append(Agent(f"ped-{i}", "human.pedestrian.adult", ped, traj, _color(rng), "pedestrian.moving", "pedestrian.standing"))
+        traj = (
+            stationary(x0, y0, heading) if i % 3 == 2 else _lane_drive(x0, y0, heading, rng.uniform(1.0, 1.6))
+        )
+        agents.append(
+            Agent(
+                f"ped-{i}",
+                "human.pedestrian.adult",
+                ped,
+                traj,
+                _color(rng),
+                "pedestrian.moving",
+                "pedestrian.standing",
+            )
+        )
 
     # Cyclists on the cross road's outer edges, from far away.
     for i in range(int(rng.integers(cfg.n_cyclists[0], cfg.n_cyclists[1] + 1))):
@@ -275,5 +337,15 @@ def build_scene(name: str, rng: np.random.Generator, cfg: SynthConfig, world_hal
         v = rng.uniform(4, 6)
         y0 = (-1 if north else 1) * rng.uniform(40, 90)
         traj = _lane_drive(6.3 if north else -6.3, y0, np.pi / 2 if north else -np.pi / 2, v)
-        agents.append(Agent(f"cyclist-{i}", "vehicle.bicycle", SIZES["cyclist"], traj, (40, 170, 40), "cycle.with_rider", "cycle.with_rider"))
+        agents.append(
+            Agent(
+                f"cyclist-{i}",
+                "vehicle.bicycle",
+                SIZES["cyclist"],
+                traj,
+                (40, 170, 40),
+                "cycle.with_rider",
+                "cycle.with_rider",
+            )
+        )
     return layout

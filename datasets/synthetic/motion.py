@@ -3,6 +3,7 @@
 Both are analytic, so every pose, velocity and yaw rate at any time is known exactly: the truth
 that the DOGM filter and the flow targets are checked against.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

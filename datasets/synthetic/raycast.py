@@ -4,6 +4,7 @@ A Numba kernel, parallel over rays. Each ray returns its first hit (range and wh
 for every box whether the ray passes through it at all, so that the writer can tell how much of
 each box is visible (nuScenes' visibility levels) from the same rays.
 """
+
 from __future__ import annotations
 
 import numba as nb

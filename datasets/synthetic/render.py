@@ -5,6 +5,7 @@ boxes (buildings, walls, agents) from the farthest to the nearest. Polygons are 
 camera's near plane before projection, so geometry behind or beside the camera never folds
 into the image. Faces are shaded by their normal so that box edges read in the picture.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -34,12 +35,19 @@ def _clip_near(poly_cam: np.ndarray) -> np.ndarray:
     return np.array(out).T if out else np.zeros((3, 0))
 
 
-def _fill(image: np.ndarray, poly_layout: np.ndarray, camera_from_layout: np.ndarray, K: np.ndarray, color, edge=None) -> None:
+def _fill(
+    image: np.ndarray,
+    poly_layout: np.ndarray,
+    camera_from_layout: np.ndarray,
+    K: np.ndarray,
+    color,
+    edge=None,
+) -> None:
     poly = _clip_near(geometry.transform_points(camera_from_layout, poly_layout))
     if poly.shape[1] < 3:
         return
     uv = (K @ poly)[:2] / poly[2]
-    pts = np.clip(np.round(uv.T * 16), -2**26, 2**26).astype(np.int32)  # 4 bits of sub-pixel
+    pts = np.clip(np.round(uv.T * 16), -(2**26), 2**26).astype(np.int32)  # 4 bits of sub-pixel
     cv2.fillConvexPoly(image, pts, color, lineType=cv2.LINE_AA, shift=4)
     if edge is not None:
         cv2.polylines(image, [pts], True, edge, 1, lineType=cv2.LINE_AA, shift=4)
@@ -60,13 +68,21 @@ def _box_faces(cx, cy, cz, length, width, height, yaw):
         (np.array([0, 0, 1.0]), hh, fx, hl, fy, hw),
     ):
         mid = center + normal * half
-        corners = np.stack([mid + a * hu * u + b * hv * v for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1)
+        corners = np.stack(
+            [mid + a * hu * u + b * hv * v for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1
+        )
         faces.append((corners, normal))
     return faces
 
 
 def render_camera(
-    layout: SceneLayout, boxes: np.ndarray, colors: list, layout_from_camera: np.ndarray, K: np.ndarray, size: tuple[int, int], max_dist_m: float = 120.0
+    layout: SceneLayout,
+    boxes: np.ndarray,
+    colors: list,
+    layout_from_camera: np.ndarray,
+    K: np.ndarray,
+    size: tuple[int, int],
+    max_dist_m: float = 120.0,
 ) -> np.ndarray:
     """Draw one image.
 
@@ -84,11 +100,19 @@ def render_camera(
     camera_from_layout = geometry.invert(layout_from_camera)
     cam = layout_from_camera[:3, 3]
     r = 400.0
-    earth = np.array([[cam[0] - r, cam[0] + r, cam[0] + r, cam[0] - r], [cam[1] - r, cam[1] - r, cam[1] + r, cam[1] + r], [0, 0, 0, 0.0]])
+    earth = np.array(
+        [
+            [cam[0] - r, cam[0] + r, cam[0] + r, cam[0] - r],
+            [cam[1] - r, cam[1] - r, cam[1] + r, cam[1] + r],
+            [0, 0, 0, 0.0],
+        ]
+    )
     _fill(image, earth, camera_from_layout, K, _EARTH_BGR)
     for patch in layout.ground:
-        nearest = np.hypot(np.clip(cam[0], patch.polygon[0].min(), patch.polygon[0].max()) - cam[0],
-                           np.clip(cam[1], patch.polygon[1].min(), patch.polygon[1].max()) - cam[1])
+        nearest = np.hypot(
+            np.clip(cam[0], patch.polygon[0].min(), patch.polygon[0].max()) - cam[0],
+            np.clip(cam[1], patch.polygon[1].min(), patch.polygon[1].max()) - cam[1],
+        )
         if nearest < max_dist_m:
             poly = np.vstack([patch.polygon, np.zeros((1, patch.polygon.shape[1]))])
             _fill(image, poly, camera_from_layout, K, patch.color_bgr)

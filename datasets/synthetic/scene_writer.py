@@ -4,6 +4,7 @@ Runs in a worker process: it writes only files that belong to its own scene (nam
 and timestamp), and returns the table rows, which the parent merges in scene order. So the
 world is byte-identical whatever the number of workers.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -20,8 +21,8 @@ from pyquaternion import Quaternion
 from .. import geometry
 from .config import SynthConfig
 from .layout import ANNOTATION_Z0, BODY_MARGIN, WORLD_OFFSET, SceneLayout, build_scene
-from .sensors import CAMERAS, boxes_at, ego_from_lidar, image_size, layout_from_ego_at, simulate_sweep
 from .render import render_camera
+from .sensors import CAMERAS, boxes_at, ego_from_lidar, image_size, layout_from_ego_at, simulate_sweep
 
 #: nuScenes visibility levels by the share of an agent seen (upper bounds).
 VISIBILITY_LEVELS = ((0.4, "1"), (0.6, "2"), (0.8, "3"), (1.01, "4"))
@@ -72,25 +73,54 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
     cfg, seed, name = job.cfg, job.seed, job.name
     layout = build_scene(name, np.random.default_rng([seed, job.scene_index, 0]), cfg)
     logfile = f"synth-s{seed}-{name}"
-    tables: dict[str, list[dict]] = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sample_annotation", "instance")}
+    tables: dict[str, list[dict]] = {
+        k: []
+        for k in (
+            "log",
+            "scene",
+            "sample",
+            "sample_data",
+            "ego_pose",
+            "calibrated_sensor",
+            "sample_annotation",
+            "instance",
+        )
+    }
     log_token, scene_token = token(seed, name, "log"), token(seed, name, "scene")
-    tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth-ego", "date_captured": "2020-09-13", "location": "synthetic-crossing"})
+    tables["log"].append(
+        {
+            "token": log_token,
+            "logfile": logfile,
+            "vehicle": "synth-ego",
+            "date_captured": "2020-09-13",
+            "location": "synthetic-crossing",
+        }
+    )
 
     # Calibration, one set per log as in nuScenes.
     g_from_l = global_from_layout()
     lidar_cs = token(seed, name, "cs", "LIDAR_TOP")
     e_from_lidar = ego_from_lidar(cfg)
     tables["calibrated_sensor"].append(
-        {"token": lidar_cs, "sensor_token": sensor_token(seed, "LIDAR_TOP"), "translation": list(cfg.lidar_translation),
-         "rotation": geometry.quaternion_from_rotation(e_from_lidar), "camera_intrinsic": []}
+        {
+            "token": lidar_cs,
+            "sensor_token": sensor_token(seed, "LIDAR_TOP"),
+            "translation": list(cfg.lidar_translation),
+            "rotation": geometry.quaternion_from_rotation(e_from_lidar),
+            "camera_intrinsic": [],
+        }
     )
     width, height = image_size(cfg.image_scale)
     for cam in CAMERAS:
         e_from_c = cam.ego_from_camera()
         tables["calibrated_sensor"].append(
-            {"token": token(seed, name, "cs", cam.channel), "sensor_token": sensor_token(seed, cam.channel),
-             "translation": list(cam.translation), "rotation": geometry.quaternion_from_rotation(e_from_c),
-             "camera_intrinsic": cam.intrinsics(cfg.image_scale).tolist()}
+            {
+                "token": token(seed, name, "cs", cam.channel),
+                "sensor_token": sensor_token(seed, cam.channel),
+                "translation": list(cam.translation),
+                "rotation": geometry.quaternion_from_rotation(e_from_c),
+                "camera_intrinsic": cam.intrinsics(cfg.image_scale).tolist(),
+            }
         )
 
     t0_us = cfg.start_timestamp_us + job.scene_index * 1_000_000_000
@@ -110,20 +140,45 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
         sweep.points.T.astype(np.float32).tofile(os.path.join(job.dataroot, rel))
         sd_tok = token(seed, name, "sd", "LIDAR_TOP", k)
         global_from_ego = g_from_l @ layout_from_ego_at(layout, t)
-        sample_tok = token(seed, name, "sample", k // cfg.keyframe_every)  # sweeps point at the preceding sample
+        sample_tok = token(
+            seed, name, "sample", k // cfg.keyframe_every
+        )  # sweeps point at the preceding sample
         tables["ego_pose"].append(_pose_record(sd_tok, ts, global_from_ego))
-        lidar_sd.append({"token": sd_tok, "sample_token": sample_tok, "ego_pose_token": sd_tok, "calibrated_sensor_token": lidar_cs,
-                         "timestamp": ts, "fileformat": "pcd", "is_key_frame": keyframe, "height": 0, "width": 0, "filename": rel})
+        lidar_sd.append(
+            {
+                "token": sd_tok,
+                "sample_token": sample_tok,
+                "ego_pose_token": sd_tok,
+                "calibrated_sensor_token": lidar_cs,
+                "timestamp": ts,
+                "fileformat": "pcd",
+                "is_key_frame": keyframe,
+                "height": 0,
+                "width": 0,
+                "filename": rel,
+            }
+        )
 
         states = [a.trajectory.state(t) for a in layout.agents]
         ego = layout.ego.state(t)
-        truth_sweeps.append({
-            "timestamp": ts, "sample_data_token": sd_tok, "is_key_frame": keyframe,
-            "ego": {**ego, "x": ego["x"] + WORLD_OFFSET[0], "y": ego["y"] + WORLD_OFFSET[1]},
-            "agents": {agent_tokens[i]: {**s, "x": s["x"] + WORLD_OFFSET[0], "y": s["y"] + WORLD_OFFSET[1],
-                                         "lidar_hits": int(sweep.agent_hits[i]), "visibility": float(sweep.agent_visibility[i])}
-                       for i, s in enumerate(states)},
-        })
+        truth_sweeps.append(
+            {
+                "timestamp": ts,
+                "sample_data_token": sd_tok,
+                "is_key_frame": keyframe,
+                "ego": {**ego, "x": ego["x"] + WORLD_OFFSET[0], "y": ego["y"] + WORLD_OFFSET[1]},
+                "agents": {
+                    agent_tokens[i]: {
+                        **s,
+                        "x": s["x"] + WORLD_OFFSET[0],
+                        "y": s["y"] + WORLD_OFFSET[1],
+                        "lidar_hits": int(sweep.agent_hits[i]),
+                        "visibility": float(sweep.agent_visibility[i]),
+                    }
+                    for i, s in enumerate(states)
+                },
+            }
+        )
         if not keyframe:
             continue
         samples.append({"token": sample_tok, "timestamp": ts, "scene_token": scene_token})
@@ -132,7 +187,14 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             t_cam = t + cam.offset_ms * 1e-3
             ts_cam = t0_us + int(round(t_cam * 1e6))
             layout_from_camera = layout_from_ego_at(layout, t_cam) @ cam.ego_from_camera()
-            image = render_camera(layout, boxes_at(layout, t_cam), colors, layout_from_camera, cam.intrinsics(cfg.image_scale), (width, height))
+            image = render_camera(
+                layout,
+                boxes_at(layout, t_cam),
+                colors,
+                layout_from_camera,
+                cam.intrinsics(cfg.image_scale),
+                (width, height),
+            )
             rel_img = f"samples/{cam.channel}/{logfile}__{cam.channel}__{ts_cam}.jpg"
             os.makedirs(os.path.join(job.dataroot, "samples", cam.channel), exist_ok=True)
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
@@ -141,27 +203,54 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             with open(os.path.join(job.dataroot, rel_img), "wb") as f:
                 f.write(buf.tobytes())
             cam_tok = token(seed, name, "sd", cam.channel, k)
-            tables["ego_pose"].append(_pose_record(cam_tok, ts_cam, g_from_l @ layout_from_ego_at(layout, t_cam)))
-            cam_sd[cam.channel].append({"token": cam_tok, "sample_token": sample_tok, "ego_pose_token": cam_tok,
-                                        "calibrated_sensor_token": token(seed, name, "cs", cam.channel), "timestamp": ts_cam,
-                                        "fileformat": "jpg", "is_key_frame": True, "height": height, "width": width, "filename": rel_img})
+            tables["ego_pose"].append(
+                _pose_record(cam_tok, ts_cam, g_from_l @ layout_from_ego_at(layout, t_cam))
+            )
+            cam_sd[cam.channel].append(
+                {
+                    "token": cam_tok,
+                    "sample_token": sample_tok,
+                    "ego_pose_token": cam_tok,
+                    "calibrated_sensor_token": token(seed, name, "cs", cam.channel),
+                    "timestamp": ts_cam,
+                    "fileformat": "jpg",
+                    "is_key_frame": True,
+                    "height": height,
+                    "width": width,
+                    "filename": rel_img,
+                }
+            )
 
         # Annotations: agents near the ego, with nuScenes' definition of num_lidar_pts.
-        points_global = geometry.transform_points(global_from_ego @ e_from_lidar, sweep.points[:3].astype(np.float64))
+        points_global = geometry.transform_points(
+            global_from_ego @ e_from_lidar, sweep.points[:3].astype(np.float64)
+        )
         ego_xy = global_from_ego[:2, 3]
         for i, (agent, s) in enumerate(zip(layout.agents, states)):
-            center = (s["x"] + WORLD_OFFSET[0], s["y"] + WORLD_OFFSET[1], ANNOTATION_Z0 + agent.size_wlh[2] / 2)
+            center = (
+                s["x"] + WORLD_OFFSET[0],
+                s["y"] + WORLD_OFFSET[1],
+                ANNOTATION_Z0 + agent.size_wlh[2] / 2,
+            )
             if np.hypot(center[0] - ego_xy[0], center[1] - ego_xy[1]) > cfg.annotation_range_m:
                 continue
             n_pts = int(points_in_box(_devkit_box(center, agent.size_wlh, s["yaw"]), points_global).sum())
             vis = next(level for bound, level in VISIBILITY_LEVELS if sweep.agent_visibility[i] < bound)
             attribute = agent.attribute_moving if s["speed"] > STILL_SPEED else agent.attribute_still
-            annotations_by_agent[i].append({
-                "token": token(seed, name, "ann", agent.key, k), "sample_token": sample_tok, "instance_token": agent_tokens[i],
-                "visibility_token": vis, "attribute_tokens": [token("attribute", attribute)],
-                "translation": [float(v) for v in center], "size": [float(v) for v in agent.size_wlh],
-                "rotation": geometry.quaternion_from_yaw(s["yaw"]), "num_lidar_pts": n_pts, "num_radar_pts": 0,
-            })
+            annotations_by_agent[i].append(
+                {
+                    "token": token(seed, name, "ann", agent.key, k),
+                    "sample_token": sample_tok,
+                    "instance_token": agent_tokens[i],
+                    "visibility_token": vis,
+                    "attribute_tokens": [token("attribute", attribute)],
+                    "translation": [float(v) for v in center],
+                    "size": [float(v) for v in agent.size_wlh],
+                    "rotation": geometry.quaternion_from_yaw(s["yaw"]),
+                    "num_lidar_pts": n_pts,
+                    "num_radar_pts": 0,
+                }
+            )
 
     _link(samples)
     _link(lidar_sd)
@@ -175,11 +264,26 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             continue
         _link(anns)
         tables["sample_annotation"].extend(anns)
-        tables["instance"].append({"token": agent_tokens[i], "category_token": token("category", agent.category), "nbr_annotations": len(anns),
-                                   "first_annotation_token": anns[0]["token"], "last_annotation_token": anns[-1]["token"]})
-    tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(samples), "first_sample_token": samples[0]["token"],
-                            "last_sample_token": samples[-1]["token"], "name": name,
-                            "description": f"synthetic crossing, ego {layout.ego_plan}, seed {seed}"})
+        tables["instance"].append(
+            {
+                "token": agent_tokens[i],
+                "category_token": token("category", agent.category),
+                "nbr_annotations": len(anns),
+                "first_annotation_token": anns[0]["token"],
+                "last_annotation_token": anns[-1]["token"],
+            }
+        )
+    tables["scene"].append(
+        {
+            "token": scene_token,
+            "log_token": log_token,
+            "nbr_samples": len(samples),
+            "first_sample_token": samples[0]["token"],
+            "last_sample_token": samples[-1]["token"],
+            "name": name,
+            "description": f"synthetic crossing, ego {layout.ego_plan}, seed {seed}",
+        }
+    )
     _write_truth(job, layout, agent_tokens, truth_sweeps)
     return tables
 
@@ -194,16 +298,35 @@ def _link(rows: list[dict]) -> None:
 def _write_truth(job: SceneJob, layout: SceneLayout, agent_tokens: list[str], sweeps: list[dict]) -> None:
     """Exact per-sweep agent states beside the tables: ``<version>/truth/<scene>.json``."""
     agents = {
-        tok: {"key": a.key, "category": a.category, "agent_class": a.agent_class.value, "size_wlh": list(a.size_wlh),
-              "annotation_z0": ANNOTATION_Z0, "body_margin": BODY_MARGIN, "color_bgr": list(a.color_bgr)}
+        tok: {
+            "key": a.key,
+            "category": a.category,
+            "agent_class": a.agent_class.value,
+            "size_wlh": list(a.size_wlh),
+            "annotation_z0": ANNOTATION_Z0,
+            "body_margin": BODY_MARGIN,
+            "color_bgr": list(a.color_bgr),
+        }
         for tok, a in zip(agent_tokens, layout.agents)
     }
-    solids = [{"center": [s.center[0] + WORLD_OFFSET[0], s.center[1] + WORLD_OFFSET[1]], "length": s.length, "width": s.width,
-               "height": s.height, "yaw": s.yaw} for s in layout.solids]
+    solids = [
+        {
+            "center": [s.center[0] + WORLD_OFFSET[0], s.center[1] + WORLD_OFFSET[1]],
+            "length": s.length,
+            "width": s.width,
+            "height": s.height,
+            "yaw": s.yaw,
+        }
+        for s in layout.solids
+    ]
     doc = {
-        "scene": job.name, "seed": job.seed, "ego_plan": layout.ego_plan,
+        "scene": job.name,
+        "seed": job.seed,
+        "ego_plan": layout.ego_plan,
         "units": "metres, m/s, rad, rad/s; global frame; agent x, y = box centre; timestamps in microseconds",
-        "agents": agents, "solids": solids, "sweeps": sweeps,
+        "agents": agents,
+        "solids": solids,
+        "sweeps": sweeps,
     }
     folder = os.path.join(job.dataroot, job.cfg.version, "truth")
     os.makedirs(folder, exist_ok=True)

@@ -3,6 +3,7 @@
 The whole sweep is cast from the pose at the sweep's timestamp (no motion during the spin);
 real nuScenes sweeps smear by up to 50 ms of ego motion, which the devkit does not correct either.
 """
+
 from __future__ import annotations
 
 import functools
@@ -38,7 +39,9 @@ class CameraSpec:
     def intrinsics(self, scale: float) -> np.ndarray:
         """<np.float64: 3, 3> K for the image rendered at ``scale`` x 1600 x 900."""
         width, height = image_size(scale)
-        return np.array([[self.focal_px * scale, 0, width / 2], [0, self.focal_px * scale, height / 2], [0, 0, 1.0]])
+        return np.array(
+            [[self.focal_px * scale, 0, width / 2], [0, self.focal_px * scale, height / 2], [0, 0, 1.0]]
+        )
 
 
 CAMERAS = (
@@ -79,7 +82,17 @@ def boxes_at(layout: SceneLayout, t: float) -> np.ndarray:
         w, l, h = agent.size_wlh
         rows.append((s["x"], s["y"], ANNOTATION_Z0 + h / 2, l - 2 * m, w - 2 * m, h - 2 * m, s["yaw"]))
     for solid in layout.solids:
-        rows.append((solid.center[0], solid.center[1], solid.height / 2, solid.length, solid.width, solid.height, solid.yaw))
+        rows.append(
+            (
+                solid.center[0],
+                solid.center[1],
+                solid.height / 2,
+                solid.length,
+                solid.width,
+                solid.height,
+                solid.yaw,
+            )
+        )
     return np.asarray(rows, dtype=np.float64).reshape(-1, 7)
 
 
@@ -106,9 +119,13 @@ def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.rand
     boxes = boxes_at(layout, t)
     n_agents = len(layout.agents)
     # Cull boxes out of range: cheaper kernel, same answer.
-    reach = np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2
+    reach = (
+        np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2
+    )
     keep = np.flatnonzero(reach < cfg.max_range_m)
-    ranges, hit_local, crossed = cast_rays(origin, np.ascontiguousarray(dirs_layout), np.ascontiguousarray(boxes[keep]), cfg.max_range_m)
+    ranges, hit_local, crossed = cast_rays(
+        origin, np.ascontiguousarray(dirs_layout), np.ascontiguousarray(boxes[keep]), cfg.max_range_m
+    )
     hit = np.where(hit_local >= 0, keep[np.maximum(hit_local, 0)], hit_local)
 
     # Visibility per agent from the noiseless rays: seen first / passing through.
@@ -124,7 +141,11 @@ def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.rand
     valid &= (noisy > 0.5) & (noisy < cfg.max_range_m)
     xyz = dirs_lidar[valid] * noisy[valid, None]
     hit = hit[valid]
-    intensity = np.where(hit == GROUND, 8.0, np.where(hit < n_agents, 60.0, 35.0)) + rng.uniform(0, 10, size=len(hit))
-    points = np.concatenate([xyz.T, intensity[None], ring[valid][None].astype(np.float64)], axis=0).astype(np.float32)
+    intensity = np.where(hit == GROUND, 8.0, np.where(hit < n_agents, 60.0, 35.0)) + rng.uniform(
+        0, 10, size=len(hit)
+    )
+    points = np.concatenate([xyz.T, intensity[None], ring[valid][None].astype(np.float64)], axis=0).astype(
+        np.float32
+    )
     agent_hits = np.bincount(hit[(hit >= 0) & (hit < n_agents)], minlength=n_agents)
     return Sweep(points=points, hit=hit, agent_hits=agent_hits, agent_visibility=agent_visibility)

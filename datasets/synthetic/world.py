@@ -9,6 +9,7 @@ Layout of the output::
     DIR/maps/*.png                    drivable-area raster, 0.1 m/px (the devkit's map mask)
     DIR/synth_config.json             the resolved config, seed and scene count
 """
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,14 @@ CATEGORIES = {
     "vehicle.truck": 23,
 }
 ATTRIBUTES = (
-    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "pedestrian.moving", "pedestrian.standing",
-    "cycle.with_rider", "cycle.without_rider", "pedestrian.sitting_lying_down",
+    "vehicle.moving",
+    "vehicle.stopped",
+    "vehicle.parked",
+    "pedestrian.moving",
+    "pedestrian.standing",
+    "cycle.with_rider",
+    "cycle.without_rider",
+    "pedestrian.sitting_lying_down",
 )
 VISIBILITY = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
 MAP_RESOLUTION = 0.1  # m/px, nuScenes' MapMask default
@@ -59,10 +66,12 @@ class WorldSummary:
 def split_scene_names(names: list[str]) -> dict[str, list[str]]:
     """Deterministic split: the last fifth of the scenes (at least one, when there are 2+) is val."""
     n_val = 0 if len(names) < 2 else max(1, round(0.2 * len(names)))
-    return {"train": names[: len(names) - n_val], "val": names[len(names) - n_val:]}
+    return {"train": names[: len(names) - n_val], "val": names[len(names) - n_val :]}
 
 
-def generate_world(out: str, n_scenes: int = 2, seed: int = 0, cfg: SynthConfig | None = None, workers: int = 2) -> WorldSummary:
+def generate_world(
+    out: str, n_scenes: int = 2, seed: int = 0, cfg: SynthConfig | None = None, workers: int = 2
+) -> WorldSummary:
     """Generate ``n_scenes`` scenes into ``out``. The same seed and config give the same bytes."""
     cfg = cfg or SynthConfig()
     if n_scenes < 1:
@@ -90,13 +99,29 @@ def generate_world(out: str, n_scenes: int = 2, seed: int = 0, cfg: SynthConfig 
         for name, recs in rows.items():
             tables.setdefault(name, []).extend(recs)
     map_file = _write_map(out)
-    tables["sensor"] = [{"token": sensor_token(seed, "LIDAR_TOP"), "channel": "LIDAR_TOP", "modality": "lidar"}] + [
+    tables["sensor"] = [
+        {"token": sensor_token(seed, "LIDAR_TOP"), "channel": "LIDAR_TOP", "modality": "lidar"}
+    ] + [
         {"token": sensor_token(seed, c.channel), "channel": c.channel, "modality": "camera"} for c in CAMERAS
     ]
-    tables["category"] = [{"token": token("category", n), "name": n, "description": f"synthetic {n}", "index": i} for n, i in CATEGORIES.items()]
-    tables["attribute"] = [{"token": token("attribute", n), "name": n, "description": f"synthetic {n}"} for n in ATTRIBUTES]
-    tables["visibility"] = [{"token": t, "level": lvl, "description": f"visible share {lvl}"} for t, lvl in VISIBILITY]
-    tables["map"] = [{"token": token(seed, "map"), "log_tokens": [r["token"] for r in tables["log"]], "category": "semantic_prior", "filename": map_file}]
+    tables["category"] = [
+        {"token": token("category", n), "name": n, "description": f"synthetic {n}", "index": i}
+        for n, i in CATEGORIES.items()
+    ]
+    tables["attribute"] = [
+        {"token": token("attribute", n), "name": n, "description": f"synthetic {n}"} for n in ATTRIBUTES
+    ]
+    tables["visibility"] = [
+        {"token": t, "level": lvl, "description": f"visible share {lvl}"} for t, lvl in VISIBILITY
+    ]
+    tables["map"] = [
+        {
+            "token": token(seed, "map"),
+            "log_tokens": [r["token"] for r in tables["log"]],
+            "category": "semantic_prior",
+            "filename": map_file,
+        }
+    ]
     for name, recs in tables.items():
         with open(os.path.join(table_dir, f"{name}.json"), "w") as f:
             json.dump(recs, f, indent=0)

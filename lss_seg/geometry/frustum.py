@@ -7,6 +7,7 @@ convention of the intrinsics K (u = fx x/z + cx) and of ``cv2.warpAffine``. Imag
 network sees the augmented image; the frustum undoes the affine before un-projecting, so the
 geometry follows every augmentation exactly.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -69,13 +70,20 @@ def aug_affine(aug: ImageAug, out_hw: tuple[int, int]) -> tuple[np.ndarray, np.n
         m = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ m
     if aug.rotate_deg:
         # cv2's angle convention: positive = counter-clockwise on screen (v points down).
-        rot = np.vstack([cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), aug.rotate_deg, 1.0), [0.0, 0.0, 1.0]])
+        rot = np.vstack(
+            [cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), aug.rotate_deg, 1.0), [0.0, 0.0, 1.0]]
+        )
         m = rot @ m
     return m[:2, :2].copy(), m[:2, 2].copy()
 
 
-def warp_image(image: np.ndarray, post_rot: np.ndarray, post_trans: np.ndarray, out_hw: tuple[int, int],
-               source_scale: float = 1.0) -> np.ndarray:
+def warp_image(
+    image: np.ndarray,
+    post_rot: np.ndarray,
+    post_trans: np.ndarray,
+    out_hw: tuple[int, int],
+    source_scale: float = 1.0,
+) -> np.ndarray:
     """The network input: ``image`` moved by the augmentation affine (bilinear, black outside).
 
     :param image: <np.uint8: H', W', 3> the original image, or a copy pre-scaled by ``source_scale``.
@@ -86,7 +94,9 @@ def warp_image(image: np.ndarray, post_rot: np.ndarray, post_trans: np.ndarray, 
     if source_scale != 1.0:  # original pixel = (cached pixel + 0.5) / scale - 0.5
         inv = 1.0 / source_scale
         m = m @ np.array([[inv, 0.0, 0.5 * (inv - 1.0)], [0.0, inv, 0.5 * (inv - 1.0)], [0.0, 0.0, 1.0]])
-    return cv2.warpAffine(image, m[:2], (out_hw[1], out_hw[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.warpAffine(
+        image, m[:2], (out_hw[1], out_hw[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
 
 
 def frustum_lattice(cfg: LssConfig) -> torch.Tensor:
@@ -106,14 +116,23 @@ def frustum_lattice(cfg: LssConfig) -> torch.Tensor:
 
 
 def _check(name: str, t: torch.Tensor, tail: tuple[int, ...], bn: tuple[int, int] | None) -> tuple[int, int]:
-    if t.dim() != 2 + len(tail) or tuple(t.shape[2:]) != tail or (bn is not None and tuple(t.shape[:2]) != bn):
+    if (
+        t.dim() != 2 + len(tail)
+        or tuple(t.shape[2:]) != tail
+        or (bn is not None and tuple(t.shape[:2]) != bn)
+    ):
         want = ("B, N" if bn is None else f"{bn[0]}, {bn[1]}") + ", " + ", ".join(map(str, tail))
         raise ValueError(f"{name} must be <{want}>, got {tuple(t.shape)}")
     return int(t.shape[0]), int(t.shape[1])
 
 
-def frustum_to_ego(lattice: torch.Tensor, intrinsics: torch.Tensor, ego_from_camera: torch.Tensor,
-                   post_rot: torch.Tensor, post_trans: torch.Tensor) -> torch.Tensor:
+def frustum_to_ego(
+    lattice: torch.Tensor,
+    intrinsics: torch.Tensor,
+    ego_from_camera: torch.Tensor,
+    post_rot: torch.Tensor,
+    post_trans: torch.Tensor,
+) -> torch.Tensor:
     """Ego-frame points of the lattice for every camera: undo the augmentation, un-project, mount.
 
     :param lattice: <torch.float: D, h, w, 3> from :func:`frustum_lattice`.

@@ -4,11 +4,20 @@ Both keep the forecaster contract of :mod:`model` (``out = model(batch, step)``,
 ``terms = model.loss(out, batch)``) and return ``veh``, ``ogm`` (and, with 6 channels, ``flow``),
 plus ``frames`` (every next-frame prediction, for the loss) and, for PredRNN, ``decouple``.
 """
+
 from .prednet import PredNet, PredNetConfig, build_prednet
 from .predrnn import PredRNN, PredRNNConfig, build_predrnn, sampling_probabilities
 
-__all__ = ["PredNet", "PredNetConfig", "build_prednet", "PredRNN", "PredRNNConfig", "build_predrnn",
-           "sampling_probabilities", "n_parameters"]
+__all__ = [
+    "PredNet",
+    "PredNetConfig",
+    "build_prednet",
+    "PredRNN",
+    "PredRNNConfig",
+    "build_predrnn",
+    "sampling_probabilities",
+    "n_parameters",
+]
 
 
 def n_parameters(model) -> int:

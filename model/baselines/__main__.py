@@ -1,4 +1,6 @@
-"""``python -m model.baselines [--time]``: parameter counts (and CPU forward time) at the default configs."""
+"""``python -m dogmflow.model.baselines [--time]``: parameter counts (and CPU forward time) at the
+default configs."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,8 +18,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    models = {"prednet (4 ch)": build_prednet(), "predrnn (4 ch)": build_predrnn(channels=4),
-              "predrnn (6 ch)": build_predrnn(channels=6)}
+    models = {
+        "prednet (4 ch)": build_prednet(),
+        "predrnn (4 ch)": build_predrnn(channels=4),
+        "predrnn (6 ch)": build_predrnn(channels=6),
+    }
     batch = {"inputs": torch.rand(1, 3, 6, 240, 240, device=args.device)}
     for name, model in models.items():
         line = f"{name}: {n_parameters(model) / 1e6:.2f} M parameters"

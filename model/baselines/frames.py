@@ -19,9 +19,10 @@ Frame index k = 0 .. n_past + n_future - 1: frames 0..2 are t-1, t-0.5, t; frame
 futures. Both baselines output the next-frame prediction of frames 1..7 and are trained with MSE
 on all of them (the observed-part predictions are the PredNet/PredRNN training signal too).
 """
+
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 
@@ -41,7 +42,9 @@ def check_batch(batch: Mapping[str, torch.Tensor], n_past: int, divisor: int) ->
     return B, H, W
 
 
-def past_frames(batch: Mapping[str, torch.Tensor], channels: int, dt_s: float, flow_scale_m: float) -> torch.Tensor:
+def past_frames(
+    batch: Mapping[str, torch.Tensor], channels: int, dt_s: float, flow_scale_m: float
+) -> torch.Tensor:
     """Observed frames from the inputs.
 
     :return: <torch.float32: B, n_past, channels, H, W>.
@@ -92,17 +95,33 @@ def contract_outputs(predicted: torch.Tensor, n_future: int, flow_scale_m: float
     return out
 
 
-def frame_mse(out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor], n_past: int,
-              dt_s: float, flow_scale_m: float) -> dict[str, torch.Tensor]:
+def frame_mse(
+    out: Mapping[str, torch.Tensor],
+    batch: Mapping[str, torch.Tensor],
+    n_past: int,
+    dt_s: float,
+    flow_scale_m: float,
+) -> dict[str, torch.Tensor]:
     """MSE of the predicted frames 1..S-1 against the observed and future frames.
 
     :return: ``mse`` (all predicted frames and channels), ``mse_past``, ``mse_future`` (logging).
     """
     pred = out["frames"]
     channels = pred.shape[2]
-    target = torch.cat([past_frames(batch, channels, dt_s, flow_scale_m)[:, 1:],
-                        future_frames(batch, channels, flow_scale_m)], dim=1).to(pred.device)
+    target = torch.cat(
+        [
+            past_frames(batch, channels, dt_s, flow_scale_m)[:, 1:],
+            future_frames(batch, channels, flow_scale_m),
+        ],
+        dim=1,
+    ).to(pred.device)
     if target.shape != pred.shape:
-        raise ValueError(f"predicted frames {tuple(pred.shape)} do not match the targets {tuple(target.shape)}")
+        raise ValueError(
+            f"predicted frames {tuple(pred.shape)} do not match the targets {tuple(target.shape)}"
+        )
     sq = (pred - target) ** 2
-    return {"mse": sq.mean(), "mse_past": sq[:, : n_past - 1].mean().detach(), "mse_future": sq[:, n_past - 1:].mean().detach()}
+    return {
+        "mse": sq.mean(),
+        "mse_past": sq[:, : n_past - 1].mean().detach(),
+        "mse_future": sq[:, n_past - 1 :].mean().detach(),
+    }

@@ -13,10 +13,11 @@ sigmoid on the probability channels (Lotter clips pixels with a SatLU; a sigmoid
 gradient), linear on flow channels. Loss: MSE of the predicted frames (the brief's choice, instead
 of Lotter's weighted L1 on E; it trains the same Ahat_0).
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -54,7 +55,9 @@ class ConvLSTMCell(nn.Module):
         self.hidden = hidden
         self.gates = nn.Conv2d(in_channels + hidden, 4 * hidden, kernel, padding=kernel // 2)
 
-    def forward(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """:param x: <B, in, h, w>; :param state: (h, c) <B, hidden, h, w>; :return: new (h, c)."""
         h, c = state
         i, f, g, o = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
@@ -73,7 +76,8 @@ class PredNet(nn.Module):
         k = config.kernel
         L = len(a)
         self.cells = nn.ModuleList(
-            ConvLSTMCell(2 * a[l] + (a[l + 1] if l + 1 < L else 0), a[l], k) for l in range(L))
+            ConvLSTMCell(2 * a[l] + (a[l + 1] if l + 1 < L else 0), a[l], k) for l in range(L)
+        )
         self.to_ahat = nn.ModuleList(nn.Conv2d(a[l], a[l], k, padding=k // 2) for l in range(L))
         self.to_a = nn.ModuleList(nn.Conv2d(2 * a[l], a[l + 1], k, padding=k // 2) for l in range(L - 1))
 
@@ -90,7 +94,7 @@ class PredNet(nn.Module):
         B, H, W = check_batch(batch, cfg.n_past, 2 ** (L - 1))
         device = next(self.parameters()).device
         observed = past_frames(batch, cfg.frame_channels, cfg.dt_s, cfg.flow_scale_m).to(device)
-        sizes = [(H // 2 ** l, W // 2 ** l) for l in range(L)]
+        sizes = [(H // 2**l, W // 2**l) for l in range(L)]
         zeros = [observed.new_zeros(B, c, *s) for c, s in zip(self.a_channels, sizes)]
         r = list(zeros)
         c = list(zeros)
@@ -99,7 +103,11 @@ class PredNet(nn.Module):
         n_steps = cfg.n_past + cfg.n_future
         for k in range(n_steps):
             for l in reversed(range(L)):  # top-down: representations
-                x = e[l] if l + 1 == L else torch.cat([e[l], F.interpolate(r[l + 1], scale_factor=2, mode="nearest")], dim=1)
+                x = (
+                    e[l]
+                    if l + 1 == L
+                    else torch.cat([e[l], F.interpolate(r[l + 1], scale_factor=2, mode="nearest")], dim=1)
+                )
                 r[l], c[l] = self.cells[l](x, (r[l], c[l]))
             frame_hat = squash(self.to_ahat[0](r[0]))
             if k > 0:  # step 0 predicts from the zero state: no information, not a prediction
@@ -114,7 +122,9 @@ class PredNet(nn.Module):
                     target = F.max_pool2d(F.relu(self.to_a[l](e[l])), 2)
         return contract_outputs(torch.stack(predictions, dim=1), cfg.n_future, cfg.flow_scale_m)
 
-    def loss(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(
+        self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         """``mse`` of all predicted frames (= ``total``), with ``mse_past`` / ``mse_future`` for logs."""
         terms = frame_mse(out, batch, self.config.n_past, self.config.dt_s, self.config.flow_scale_m)
         terms["total"] = terms["mse"]

@@ -18,11 +18,12 @@ spatiotemporal predictive learning").
 Frames, the 6-channel velocity-in / flow-out mapping and the MSE follow :mod:`model.baselines.frames`.
 LPIPS, which the reference trainer reports with a downloaded network, is left out.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
-from typing import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -92,8 +93,9 @@ class STLSTMCell(nn.Module):
         self.conv_o = nn.Conv2d(2 * hidden, hidden, kernel, padding=p)  # output gate reads both memories
         self.conv_last = nn.Conv2d(2 * hidden, hidden, 1)  # fuses [C, M] into H
 
-    def forward(self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor, m: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor, m: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """:return: (h, c, m, delta_c, delta_m), each <B, hidden, h, w>."""
         xi, xf, xg, xi_m, xf_m, xg_m, xo = self.conv_x(x).chunk(7, dim=1)
         hi, hf, hg, ho = self.conv_h(h).chunk(4, dim=1)
@@ -114,10 +116,11 @@ class PredRNN(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        patch_channels = cfg.frame_channels * cfg.patch ** 2
+        patch_channels = cfg.frame_channels * cfg.patch**2
         self.cells = nn.ModuleList(
             STLSTMCell(patch_channels if l == 0 else cfg.hidden, cfg.hidden, cfg.kernel, cfg.forget_bias)
-            for l in range(cfg.layers))
+            for l in range(cfg.layers)
+        )
         self.to_frame = nn.Conv2d(cfg.hidden, patch_channels, 1)
         self.adapter = nn.Conv2d(cfg.hidden, cfg.hidden, 1, bias=False)  # shared by C and M increments
 
@@ -135,7 +138,9 @@ class PredRNN(nn.Module):
         device = next(self.parameters()).device
         observed = past_frames(batch, cfg.frame_channels, cfg.dt_s, cfg.flow_scale_m).to(device)
         r_eta, eta = sampling_probabilities(step, cfg) if (self.training and step is not None) else (1.0, 0.0)
-        truth_future = future_frames(batch, cfg.frame_channels, cfg.flow_scale_m).to(device) if eta > 0 else None
+        truth_future = (
+            future_frames(batch, cfg.frame_channels, cfg.flow_scale_m).to(device) if eta > 0 else None
+        )
 
         hw = (H // cfg.patch, W // cfg.patch)
         h = [observed.new_zeros(B, cfg.hidden, *hw) for _ in range(cfg.layers)]
@@ -171,7 +176,9 @@ class PredRNN(nn.Module):
         pick = torch.rand(predicted.shape[0], 1, 1, 1, device=predicted.device) < p_truth
         return torch.where(pick, truth, predicted)
 
-    def loss(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(
+        self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         """``total = mse + decouple_beta * decouple``; ``mse`` over all predicted frames."""
         terms = frame_mse(out, batch, self.config.n_past, self.config.dt_s, self.config.flow_scale_m)
         terms["decouple"] = out["decouple"]
