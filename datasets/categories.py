@@ -1,6 +1,6 @@
 """Map raw dataset categories to the four agent classes that dogmflow rasterises.
 
-DESIGN.md: vehicles = nuScenes ``vehicle.{car,truck,bus.*,trailer,construction,emergency.*}``;
+docs/design.md: vehicles = nuScenes ``vehicle.{car,truck,bus.*,trailer,construction,emergency.*}``;
 cyclists = ``vehicle.{bicycle,motorcycle}``; pedestrians = ``human.pedestrian.*``.
 Woven Planet / Lyft uses flat names (``car``, ``other_vehicle``, ``bicycle`` ...), mapped the same way.
 """

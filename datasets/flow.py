@@ -1,4 +1,4 @@
-"""Backward flow on the BEV grid (DESIGN.md): ``W_tau(p) = W_{tau-1}(p + flow_tau(p))``.
+"""Backward flow on the BEV grid (docs/design.md): ``W_tau(p) = W_{tau-1}(p + flow_tau(p))``.
 
 Flow is in metres, as (x, y) components of the grid's frame; it is converted to cells through
 the :class:`~datasets.grid.GridSpec`, never by hand. This NumPy/OpenCV warp is the reference

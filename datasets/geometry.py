@@ -1,6 +1,6 @@
 """Rigid transforms. The one module that writes rotations: every other module calls these.
 
-Conventions (../shared/DESIGN.md):
+Conventions (docs/design.md):
 - A transform is a 4x4 homogeneous float64 matrix named ``a_from_b``: it maps coordinates in
   frame b to frame a, ``p_a = a_from_b @ p_b``. Compose explicitly:
   ``ego_t_from_ego_s = invert(global_from_ego_t) @ global_from_ego_s``.

@@ -1,4 +1,4 @@
-"""The BEV grid spec: the one place that fixes the axis convention (../shared/DESIGN.md).
+"""The BEV grid spec: the one place that fixes the axis convention (docs/design.md).
 
 Ego-centric grid, ego at the centre, x forward pointing UP the image. Arrays are ``[..., C, H, W]``;
 row 0 is the farthest ahead, column 0 the farthest left. The centre of cell (r, c) is

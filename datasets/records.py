@@ -52,7 +52,7 @@ class Box:
         return float(np.hypot(self.velocity[0], self.velocity[1]))
 
     def is_dynamic(self, threshold_mps: float = 0.5) -> bool:
-        """Moving faster than ``threshold_mps`` by its annotation (DESIGN.md); unknown is static."""
+        """Moving faster than ``threshold_mps`` by its annotation (docs/design.md); unknown is static."""
         return bool(np.isfinite(self.speed) and self.speed > threshold_mps)
 
     def global_from_box(self) -> np.ndarray:

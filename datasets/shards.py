@@ -1,4 +1,4 @@
-"""The training-sample store: Zarr v3 schema and its reader (the data contract; DESIGN.md "Shards").
+"""The training-sample store: Zarr v3 schema and its reader (the data contract; docs/design.md "Shards").
 
 Layout (``SCHEMA_VERSION`` 1)::
 

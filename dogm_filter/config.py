@@ -1,7 +1,7 @@
 """Defaults of the DOGM filter: one dataclass, one comment per setting, saved with every output.
 
 Units: metres, seconds, m/s. Particle state is (x, y, vx, vy) in the ego frame of the current
-sweep, in metres and m/s (never cells: see ../shared/dogm-notes.md on cells/s reported as m/s).
+sweep, in metres and m/s (never cells: see docs/dogm-filter.md on cells/s reported as m/s).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dogmflow.datasets.grid import GridSpec
 @dataclass(frozen=True)
 class DogmConfig:
     # --- grid -----------------------------------------------------------------------------------
-    rows: int = 1000  # H: cells along x (forward is row 0), DESIGN.md
+    rows: int = 1000  # H: cells along x (forward is row 0), docs/design.md
     cols: int = 1000  # W: cells along y (left is column 0)
     resolution: float = 0.1  # m per cell: 100 x 100 m around the ego (paper §V-A)
 
@@ -41,7 +41,7 @@ class DogmConfig:
 
     # --- four states (see states.py) ------------------------------------------------------------
     dynamic_mahalanobis2: float = 1.0  # a segment's v^T I v above this: its velocity is not zero
-    dynamic_min_speed_mps: float = 0.5  # ... and faster than this (DESIGN.md's dynamic speed)
+    dynamic_min_speed_mps: float = 0.5  # ... and faster than this (docs/design.md's dynamic speed)
     segment_occupancy: float = 0.3  # cells with more occupied mass than this form the segments
     short_segment_m: float = 1.0  # segments under this keep all their velocity information; the
     #                               edge tangent is projected out fully from twice this length

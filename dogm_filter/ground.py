@@ -1,4 +1,4 @@
-"""Ground removal for 3-D LiDAR sweeps on sloped and uneven roads (../shared/dogm-notes.md).
+"""Ground removal for 3-D LiDAR sweeps on sloped and uneven roads (docs/dogm-filter.md).
 
 A fixed z threshold fails as soon as the road tilts: 8 % uphill puts the road 4 m above the ego
 at 50 m, and a pitched ego frame makes a flat road look sloped. So the ground is *grown* outward

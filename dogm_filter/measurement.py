@@ -1,6 +1,6 @@
 """The LiDAR inverse sensor model: one sweep -> measurement grid (m_occ, m_free) on cfg.grid.
 
-Pipeline (../shared/dogm-notes.md, "Measurement grid from 3-D LiDAR"):
+Pipeline (docs/dogm-filter.md, "The measurement grid"):
 
 1. :func:`~dogm_filter.ground.classify_returns` splits the sweep into obstacle returns (between
    ``obstacle_min_height_m`` and ``obstacle_max_height_m`` above the local ground) and ground
@@ -23,7 +23,7 @@ Pipeline (../shared/dogm-notes.md, "Measurement grid from 3-D LiDAR"):
    fast as ``cv2.remap`` plus a clamping pass. Past ``max_range_m`` the zero column fades the
    masses to unknown over one bin.
 4. Cells inside the ego box are set unknown: the sensor cannot see the road under the car, and
-   the ego must not appear as occupied (DESIGN.md: the ego is never a vehicle cell), nor as
+   the ego must not appear as occupied (docs/design.md: the ego is never a vehicle cell), nor as
    measured free. Masses are clamped to ``[mass_eps, 1 - mass_eps]`` with
    ``m_occ + m_free <= 1 - mass_eps``, so that the filter's conflict K never reaches 1.
 
@@ -267,7 +267,7 @@ def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarr
 
 
 def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse sensor model of one sweep on ``cfg.grid`` (ego-centric, DESIGN.md axes).
+    """Inverse sensor model of one sweep on ``cfg.grid`` (ego-centric, docs/design.md axes).
 
     :param sweep: points <np.float32: 3, n> and sensor origin <np.float64: 3> in the ego frame.
     :param cfg: sensor model, ground model and grid settings.

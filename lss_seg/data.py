@@ -23,7 +23,7 @@ from dogmflow.datasets.records import Camera
 from .config import LssConfig
 from .geometry.frustum import aug_affine, sample_aug, warp_image
 
-DOGM_FILL = (0.0, 0.0, 0.0, 1.0)  # [free, stat, dyn, unk] beyond the DOGM grid: unknown (DESIGN.md)
+DOGM_FILL = (0.0, 0.0, 0.0, 1.0)  # [free, stat, dyn, unk] beyond the DOGM grid: unknown (docs/design.md)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 The paper notes that its flow "lacks explicit kinematic constraints ... vectors may occasionally
 represent physically unfeasible transitions". This module counts them. For a cell p at future
-step tau with backward flow ``f_tau(p)`` (metres, (x, y), DESIGN.md: the occupancy at p was at
+step tau with backward flow ``f_tau(p)`` (metres, (x, y), docs/design.md: the occupancy at p was at
 ``p + f_tau(p)`` one step earlier), the implied motion is:
 
 * velocity ``v_tau(p) = -f_tau(p) / dt`` (the occupancy moved *from* the origin *to* p);

@@ -25,7 +25,7 @@ diversity/*                see :meth:`MetricAccumulator.update_diversity`
 
 **Dynamic vehicles** (``g_dyn``): the shards carry no per-future dynamic-vehicle mask, but their
 backward flow is the displacement of each vehicle's centroid over the step and is non-zero only on
-vehicle cells. A vehicle cell is dynamic when ``|fut_flow| > 0.25 m``: DESIGN.md's 0.5 m/s
+vehicle cells. A vehicle cell is dynamic when ``|fut_flow| > 0.25 m``: docs/design.md's 0.5 m/s
 dynamic-agent speed times the 0.5 s step, so the mask means the same as the ``*_dynamic`` rasters
 of the present. On ``runs/demo/store.zarr`` (train) 98.3 % of the cells with non-zero flow pass
 (83110 of 84559; 57 % of all vehicle cells); the rest are parked cars with annotation jitter.
@@ -67,7 +67,7 @@ OGM_NAMES = ("unk", "stat", "dyn")
 class MetricConfig:
     threshold: float = 0.5  # binary metrics: a prediction is positive when > threshold (paper §V-C)
     dynamic_flow_m: float = 0.25  # a GT vehicle cell is dynamic when |fut_flow| exceeds this:
-    #                               0.5 m/s (DESIGN.md's dynamic agent) x 0.5 s per step
+    #                               0.5 m/s (docs/design.md's dynamic agent) x 0.5 s per step
     dt_s: float = 0.5  # one future step
     limits: KinematicLimits = field(default_factory=KinematicLimits)
 

@@ -111,7 +111,7 @@ class DogmFlowNet(nn.Module):
         self.veh_head = UpDecoder(hid, widths, 1)
         self.flow_head = UpDecoder(hid, widths, 2) if n.flow else None
         # DOGM head: 4 logits -> softmax [free, stat, dyn, unk], so the three outputs are
-        # probabilities whose sum never exceeds 1 (DESIGN.md's channel invariant).
+        # probabilities whose sum never exceeds 1 (docs/design.md's channel invariant).
         self.ogm_head = UpDecoder(hid, widths, 4, skips=tuple(reversed(enc[:-1]))) if n.ogm else None
         self.warp = FlowWarp(grid)
         # Occupancy is rare (vehicles cover ~1 % of cells): start the logits at that prior, not at

@@ -1,6 +1,6 @@
 """Flow-guided warping (paper §IV-D): ``W_tau(p) = W_{tau-1}(p + flow_tau(p))``, differentiable.
 
-Backward flow is in metres, (x, y) of the grid's frame (DESIGN.md). It becomes a sampling grid
+Backward flow is in metres, (x, y) of the grid's frame (docs/design.md). It becomes a sampling grid
 for ``torch.nn.functional.grid_sample`` through the grid spec's own ego -> pixel map, so the
 axis convention is never restated here. Bilinear, zero outside the grid, ``align_corners=False``
 (pixel centres at (2i + 1) / n - 1), which is the convention of the NumPy/OpenCV reference

@@ -2,7 +2,7 @@
 
 Everything is rasterised directly in a *target* frame (``target_from_global``, e.g. ego(t) for
 all 8 frames of a sample): box polygons are transformed, then filled, never a raster warped.
-Cells follow :class:`~datasets.grid.GridSpec`; flow is in metres, DESIGN.md's backward flow:
+Cells follow :class:`~datasets.grid.GridSpec`; flow is in metres, docs/design.md's backward flow:
 ``flow(p) = (where the occupancy at p was at tau - 1) - p``.
 """
 
@@ -79,7 +79,7 @@ def rasterise_agents(
 ) -> AgentRasters:
     """Fill every box footprint in the target frame.
 
-    :param dynamic_speed_mps: an agent faster than this by its annotation is dynamic (DESIGN.md).
+    :param dynamic_speed_mps: an agent faster than this by its annotation is dynamic (docs/design.md).
     :param ego_footprints: convex counter-clockwise <np.float64: 2, k> polygons (target frame,
         metres) cleared from every mask: the ego is never an agent cell.
     """

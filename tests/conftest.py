@@ -1,30 +1,25 @@
 """Shared pytest fixtures.
 
-``shared/`` (design notes, real-data slices) lies beside the repository: ``<repo>/../shared``, in
-CI (a fresh clone in some folder, shared/ next to it) as on a workstation. The environment
-variable ``DOGMFLOW_SHARED`` is the fallback when it is not there.
+The real-data slices the tests read (one nuScenes keyframe, one Woven Planet / Lyft sample's
+tables) live in the repository, ``tests/data/realdata/``, with their README, provenance and
+licence (CC BY-NC-SA 4.0): a bare clone runs every test.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+REALDATA = REPO_ROOT / "tests" / "data" / "realdata"
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    """The ``shared/`` folder; fails (does not skip) when it cannot be found."""
-    candidates = [REPO_ROOT.parent / "shared"]
-    if os.environ.get("DOGMFLOW_SHARED"):
-        candidates.append(Path(os.environ["DOGMFLOW_SHARED"]))
-    for path in candidates:
-        if (path / "realdata").is_dir():
-            return path
-    pytest.fail(f"shared/ not found (looked in {[str(p) for p in candidates]}); set DOGMFLOW_SHARED")
+def realdata_dir() -> Path:
+    """``tests/data/realdata``: ``nuscenes-scene0061-kf0/`` and ``lyft-tables-1sample/``."""
+    assert (REALDATA / "nuscenes-scene0061-kf0").is_dir(), f"real-data fixtures missing under {REALDATA}"
+    return REALDATA
 
 
 def moving_car_samples(n: int, seed: int = 0):

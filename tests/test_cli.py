@@ -50,8 +50,8 @@ def test_inspect_reports_a_missing_dataroot_cleanly(tmp_path, capsys):
     assert "dataroot does not exist" in capsys.readouterr().err
 
 
-def test_inspect_reads_the_real_nuscenes_keyframe(shared_dir, tmp_path, capsys):
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def test_inspect_reads_the_real_nuscenes_keyframe(realdata_dir, tmp_path, capsys):
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     assert (
         main(["inspect", "--dataroot", str(root), "--version", "v1.0-derived", "--out", str(tmp_path)]) == 0
     )

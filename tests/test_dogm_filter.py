@@ -265,8 +265,8 @@ def test_nan_points_are_dropped_and_counted(world, tmp_path):
     assert np.array_equal(dogm.P, reference.P) and np.array_equal(dogm.V, reference.V)
 
 
-def test_real_nuscenes_sweep_boxes_occupied_free_space_up_to_them(shared_dir):
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def test_real_nuscenes_sweep_boxes_occupied_free_space_up_to_them(realdata_dir):
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     frame = NuScenesAdapter(str(root), "v1.0-derived").load_scene("scene-0061").frames[0]
     dogm = DogmFilter(CFG).process(frame)
     ego_from_global = geometry.invert(frame.global_from_ego)

@@ -81,8 +81,8 @@ def check_masses(m_occ: np.ndarray, m_free: np.ndarray, cfg: DogmConfig) -> None
 # the real nuScenes sweep
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def real(shared_dir: Path):
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def real(realdata_dir: Path):
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     frame = NuScenesAdapter(str(root), "v1.0-derived").load_scene("scene-0061").frames[0]
     sweep = frame.load_lidar()
     cfg = DogmConfig()

@@ -131,8 +131,8 @@ def test_correct_dogm_moves_occupied_mass_by_box_and_keeps_a_distribution():
     np.testing.assert_array_equal(out[:, outside], P[:, outside])
 
 
-def test_real_nuscenes_vehicle_raster_matches_the_box_footprints(shared_dir):
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def test_real_nuscenes_vehicle_raster_matches_the_box_footprints(realdata_dir):
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     frame = NuScenesAdapter(str(root), "v1.0-derived").load_scene("scene-0061").frames[0]
     grid = GridSpec(400, 400, 0.2)  # 80 x 80 m
     target = geometry.invert(frame.global_from_ego)

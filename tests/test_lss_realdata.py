@@ -34,8 +34,8 @@ COLOURS = {
 
 
 @pytest.fixture(scope="module")
-def setup(shared_dir: Path):
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def setup(realdata_dir: Path):
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     frame = NuScenesAdapter(root, "v1.0-derived").load_scene("scene-0061", check_files=True).frames[0]
     rec = KeyframeRecord(
         scene="scene-0061",

@@ -44,9 +44,9 @@ TINY = {
 
 
 @pytest.fixture(scope="module")
-def frames(shared_dir: Path, tmp_path_factory) -> str:
+def frames(realdata_dir: Path, tmp_path_factory) -> str:
     """A frames store of one scene: the real keyframe repeated at 0.5 s steps, standing still."""
-    root = shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+    root = realdata_dir / "nuscenes-scene0061-kf0"
     frame = NuScenesAdapter(root, "v1.0-derived").load_scene(SCENE).frames[0]
     out = tmp_path_factory.mktemp("lss") / "frames"
     (out / SCENE).mkdir(parents=True)
@@ -171,7 +171,7 @@ def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: 
     assert gt.max() == 0  # the raster comes from the boxes, and this scene has none
 
 
-def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, shared_dir: Path) -> None:
+def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path) -> None:
     from dataclasses import replace
 
     from dogmflow.datasets.errors import DatasetError

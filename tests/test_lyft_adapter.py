@@ -1,4 +1,4 @@
-"""LyftAdapter on the real one-sample Lyft Level 5 tables (shared/realdata/lyft-tables-1sample).
+"""LyftAdapter on the real one-sample Lyft Level 5 tables (tests/data/realdata/lyft-tables-1sample).
 
 The slice is a cut-out: the scene claims 126 samples, 1 is present, and every prev/next, the
 scene's first_sample_token and the instances' annotation links point at missing records. No
@@ -26,8 +26,8 @@ SCENE = "host-a101-lidar0-1240710366399037786-1240710391298976894"
 
 
 @pytest.fixture(scope="module")
-def root(shared_dir: Path) -> Path:
-    return shared_dir / "realdata" / "lyft-tables-1sample" / VERSION
+def root(realdata_dir: Path) -> Path:
+    return realdata_dir / "lyft-tables-1sample" / VERSION
 
 
 @pytest.fixture(scope="module")

@@ -68,7 +68,7 @@ def test_zero_flow_warps_a_grid_to_itself():
 
 @pytest.mark.parametrize("dx, dy", [(1.0, 0.0), (0.0, -0.5), (-2.25, 0.75)])
 def test_a_one_hot_cell_moves_exactly_with_an_integer_cell_flow(dx, dy):
-    """Backward flow (dx, dy) at a cell p pulls the value from p + (dx, dy) (DESIGN.md)."""
+    """Backward flow (dx, dy) at a cell p pulls the value from p + (dx, dy) (docs/design.md)."""
     warp = FlowWarp(SAMPLE_GRID)
     previous = torch.zeros(1, 1, 240, 240)
     x0, y0 = SAMPLE_GRID.metres_from_cell(100, 80)

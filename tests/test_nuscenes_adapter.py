@@ -1,4 +1,4 @@
-"""NuScenesAdapter on the real scene-0061 keyframe (shared/realdata/nuscenes-scene0061-kf0).
+"""NuScenesAdapter on the real scene-0061 keyframe (tests/data/realdata/nuscenes-scene0061-kf0).
 
 The numbers asserted here (69 boxes holding exactly their 1009 LiDAR points, 3,067 points in
 CAM_FRONT) are the ones the slice's README measured with nuscenes-devkit; our records and
@@ -38,8 +38,8 @@ N_CAM_FRONT = 3_067
 
 
 @pytest.fixture(scope="module")
-def root(shared_dir: Path) -> Path:
-    return shared_dir / "realdata" / "nuscenes-scene0061-kf0"
+def root(realdata_dir: Path) -> Path:
+    return realdata_dir / "nuscenes-scene0061-kf0"
 
 
 @pytest.fixture(scope="module")
