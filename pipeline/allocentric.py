@@ -9,7 +9,10 @@ two :class:`~datasets.grid.GridSpec` s and ``target_from_source`` (= ego_t_from_
   moved by the SE(2) map; outside the source grid they take ``fill`` (the DOGM's unknown:
   [0, 0, 0, 1]);
 - labels: nearest source cell of each target cell centre, 0 outside;
-- vectors (velocities, flows): resampled like probabilities, then rotated into the target frame.
+- vectors (velocities, flows): resampled like probabilities, weighted by the occupied mass when
+  it is given (a coarse cell's velocity is sum(m * v) / sum(m) over the fine cells it covers: the
+  DOGM's V is 0 where there is no occupied mass, and an area mean would slow objects at their
+  edges), then rotated into the target frame.
 """
 
 from __future__ import annotations
@@ -125,9 +128,29 @@ def resample_labels(
 
 
 def resample_vectors(
-    vectors: np.ndarray, target_from_source: np.ndarray, source: GridSpec, target: GridSpec
+    vectors: np.ndarray,
+    target_from_source: np.ndarray,
+    source: GridSpec,
+    target: GridSpec,
+    mass: np.ndarray | None = None,
+    min_mass: float = 1e-6,
 ) -> np.ndarray:
-    """<np.float32: 2, H, W> (x, y) vector field (m/s or m): resampled, then rotated into the target frame."""
-    moved = resample_probabilities(vectors, target_from_source, source, target)
+    """<np.float32: 2, H, W> (x, y) vector field (m/s or m): resampled, then rotated into the target frame.
+
+    :param mass: <np.float32: H, W> weight of each source cell (the DOGM's occupied mass
+        O_stat + O_dyn): each target cell gets sum(m * v) / sum(m) over the source it covers, and
+        0 where that mass is below ``min_mass``. Without it, the plain area mean.
+    """
+    if mass is None:
+        moved = resample_probabilities(vectors, target_from_source, source, target)
+    else:
+        mass = np.asarray(mass, np.float32)
+        if mass.shape != vectors.shape[1:]:
+            raise ValueError(f"mass must be {vectors.shape[1:]} like the vectors, got {mass.shape}")
+        weighted = np.concatenate([vectors * mass, mass[None]]).astype(np.float32)
+        sums = resample_probabilities(weighted, target_from_source, source, target)
+        m = sums[2]
+        ok = m > min_mass
+        moved = np.where(ok, sums[:2] / np.where(ok, m, 1.0), 0.0).astype(np.float32)
     rotated = geometry.rotate_vectors(target_from_source, moved.reshape(2, -1))
     return rotated.reshape(moved.shape).astype(np.float32)

@@ -113,3 +113,22 @@ def test_probabilities_sum_to_one_and_outside_is_unknown_and_vectors_rotate():
     moved = resample_vectors(V, geometry.transform_from_yaw(0.6, (5.0, 0.0, 0.0)), DOGM_GRID, SAMPLE_GRID)
     centre = moved[:, 120, 120]
     np.testing.assert_allclose(centre, [8 * np.cos(0.6), 8 * np.sin(0.6)], atol=1e-4)
+
+
+def test_velocity_is_mass_weighted_on_a_half_occupied_cell():
+    """A 0.2 m cell over four 0.1 m cells, two of them occupied at 2 m/s and two empty (V = 0,
+    no mass): the coarse cell moves at 2 m/s, not at the area mean of 1 m/s."""
+    from dogmflow.datasets.grid import GridSpec
+
+    fine, coarse = GridSpec(4, 4, 0.1), GridSpec(2, 2, 0.2)
+    V = np.zeros((2, 4, 4), np.float32)
+    mass = np.zeros((4, 4), np.float32)
+    V[0, 0:2, 0] = 2.0  # the left column of the top-left coarse cell: occupied, vx = 2 m/s
+    mass[0:2, 0] = 0.8
+    V[1, 2:4, 2:4] = -1.0  # the bottom-right coarse cell: fully occupied, vy = -1 m/s
+    mass[2:4, 2:4] = 0.5
+    out = resample_vectors(V, np.eye(4), fine, coarse, mass=mass)
+    np.testing.assert_allclose(out[0], [[2.0, 0.0], [0.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(out[1], [[0.0, 0.0], [0.0, -1.0]], atol=1e-6)
+    plain = resample_vectors(V, np.eye(4), fine, coarse)
+    assert plain[0, 0, 0] == pytest.approx(1.0)  # the area mean halves the speed at the edge
