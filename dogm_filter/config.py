@@ -6,8 +6,9 @@ sweep, in metres and m/s (never cells: see docs/dogm-filter.md on cells/s report
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
+from dogmflow.datasets import settings
 from dogmflow.datasets.grid import GridSpec
 
 
@@ -92,9 +93,6 @@ class DogmConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> DogmConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown DOGM config keys {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    def from_dict(cls, d: dict, where: str = "the DOGM config") -> DogmConfig:
+        """Rejects an unknown key (:class:`datasets.settings.ConfigError` naming it and ``where``)."""
+        return settings.from_dict(cls, d, where)

@@ -7,9 +7,10 @@ sample crop plus a second of ego motion fits with room to spare).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+from dogmflow.datasets import settings
 from dogmflow.datasets.grid import GridSpec
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
@@ -101,13 +102,9 @@ class LssConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> LssConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names - {"bev_grid"}
-        if unknown:
-            raise ValueError(f"unknown LSS config keys {sorted(unknown)}")
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
-        return cls(**kw)
+    def from_dict(cls, d: dict[str, Any], where: str = "the LSS config") -> LssConfig:
+        """Rejects an unknown key; ``bev_grid`` (derived, saved by :meth:`to_dict`) is dropped."""
+        return settings.from_dict(cls, d, where, ignore=("bev_grid",))
 
     def updated(self, **changes: Any) -> LssConfig:
         """A copy with ``changes`` (None values are ignored: unset CLI options)."""

@@ -1,10 +1,10 @@
 """Training / inference inputs of one keyframe: six augmented camera images with their geometry,
 the DOGM states and the ground-truth vehicle grid, all on the LSS BEV grid.
 
-The stage that owns the frames store (``pipeline.lss_stage``) lists the keyframes as
-:class:`KeyframeRecord` s: camera records from the dataset adapter and the path of the
-keyframe's grids file (``kf_<k>.npz``: ``P <float16: 4, H, W>`` = [free, stat, dyn, unk] and
-``vehicle <uint8: H, W>`` on the DOGM grid, ego frame of the keyframe).
+The LSS stage (``pipeline.lss_stage``) lists the keyframes as :class:`KeyframeRecord` s: camera
+records from the dataset adapter and the path of the keyframe's grids file in the frames store,
+read through :mod:`datasets.frames_store` (``kf_<k>.npz``: ``P <float16: 4, H, W>`` = [free, stat,
+dyn, unk] and ``vehicle <uint8: H, W>`` on the DOGM grid, ego frame of the keyframe).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import torch
 
 from dogmflow.datasets import geometry
 from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.frames_store import read_keyframe_file
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import Camera
 
@@ -90,14 +91,8 @@ def load_bev_grids(record: KeyframeRecord, cfg: LssConfig) -> tuple[np.ndarray, 
     """
     if record.dogm_grid is None or not record.grids_path:
         raise ValueError(f"keyframe {record.index} of {record.scene} has no grids file")
-    try:
-        with np.load(record.grids_path) as z:
-            P = z["P"].astype(np.float32)
-            vehicle = z["vehicle"].astype(np.float32)
-    except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(
-            f"scene {record.scene}: cannot read keyframe grids {record.grids_path}: {exc}"
-        ) from exc
+    grids = read_keyframe_file(record.grids_path, names=("P", "vehicle"), scene=record.scene)
+    P, vehicle = grids["P"].astype(np.float32), grids["vehicle"].astype(np.float32)
     if P.shape != (4,) + record.dogm_grid.shape or vehicle.shape != record.dogm_grid.shape:
         raise DatasetError(
             f"scene {record.scene}: {record.grids_path} has P {P.shape}, vehicle {vehicle.shape}; "

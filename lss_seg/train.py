@@ -3,10 +3,11 @@ checkpoints that resume exactly.
 
 A checkpoint is a folder ``RUN/checkpoints/step_<n>/`` holding ``model.safetensors`` (weights),
 ``optimizer.pt`` (a ``torch.load(weights_only=True)``-loadable state dict), ``rng.pt`` (torch
-RNG), ``state.json`` (step, seed, validation history) and ``config.json`` (the resolved
-:class:`LssConfig`). It is written under a temporary name and renamed; ``RUN/checkpoints/latest``
-names the newest. Batches and augmentations are functions of (seed, step), so a resumed run
-draws the same ones as an uninterrupted run.
+RNG), ``trainer_state.json`` (step, seed, validation history) and ``config.json`` (the resolved
+:class:`LssConfig`): the layout of :mod:`model.checkpoint` too (:mod:`datasets.publish`). It is
+written under a temporary name and renamed; ``RUN/checkpoints/latest`` names the newest.
+Batches and augmentations are functions of (seed, step), so a resumed run draws the same ones as
+an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import json
 import logging
 import os
 import random
-import shutil
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from dogmflow.datasets import publish
+from dogmflow.datasets.errors import DatasetError
 
 from .config import LssConfig
 from .data import KeyframeDataset, to_model_args
@@ -69,62 +72,75 @@ def evaluate(model: LiftSplatShoot, ds: KeyframeDataset, cfg: LssConfig) -> dict
     return {"iou": counts.iou, "loss": total / max(1, len(ds))}
 
 
+LEGACY_STATE = "state.json"  # the trainer state's name before the layouts were shared
+
+
 def save_checkpoint(
     run_dir: str, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: LssConfig, extra: dict
 ) -> str:
-    """Write ``RUN/checkpoints/step_<step>/`` atomically; returns its path."""
+    """Write ``RUN/checkpoints/step_<step>/`` atomically and point ``latest`` at it; returns its path."""
     from safetensors.torch import save_file
 
-    root = os.path.join(run_dir, "checkpoints")
-    final = os.path.join(root, f"step_{step:07d}")
-    tmp = os.path.join(root, f".step_{step:07d}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    save_file(
-        {k: v.contiguous() for k, v in model.state_dict().items()}, os.path.join(tmp, "model.safetensors")
-    )
-    torch.save(opt.state_dict(), os.path.join(tmp, "optimizer.pt"))
-    torch.save({"torch": torch.get_rng_state()}, os.path.join(tmp, "rng.pt"))
-    # torch's RNG (EfficientNet's drop-connect) is in rng.pt; batches and augmentations derive from
-    # (seed, step).
-    state = {"step": step, "seed": cfg.seed, **extra}
-    with open(os.path.join(tmp, "state.json"), "w") as f:
-        json.dump(state, f, indent=1)
-    with open(os.path.join(tmp, "config.json"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=1)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    with open(os.path.join(root, "latest.tmp"), "w") as f:
-        f.write(os.path.basename(final))
-    os.replace(os.path.join(root, "latest.tmp"), os.path.join(root, "latest"))
-    return final
+    def write(tmp: str) -> None:
+        weights = {k: v.contiguous() for k, v in model.state_dict().items()}
+        save_file(weights, os.path.join(tmp, publish.WEIGHTS))
+        torch.save(opt.state_dict(), os.path.join(tmp, "optimizer.pt"))
+        # torch's RNG (EfficientNet's drop-connect); batches and augmentations derive from (seed, step).
+        torch.save({"torch": torch.get_rng_state()}, os.path.join(tmp, "rng.pt"))
+        with open(os.path.join(tmp, publish.TRAINER_STATE), "w") as f:
+            json.dump({"step": step, "seed": cfg.seed, **extra}, f, indent=1)
+        with open(os.path.join(tmp, publish.CONFIG), "w") as f:
+            json.dump(cfg.to_dict(), f, indent=1)
+
+    return publish.publish_checkpoint(run_dir, f"step_{step:07d}", write)
 
 
 def resolve_checkpoint(path: str) -> str:
     """A checkpoint folder from itself, its run folder or the run's ``checkpoints`` folder."""
-    for root in (path, os.path.join(path, "checkpoints")):
-        latest = os.path.join(root, "latest")
-        if os.path.isfile(latest):
-            with open(latest) as f:
-                return os.path.join(root, f.read().strip())
-    if os.path.isfile(os.path.join(path, "model.safetensors")):
-        return path
-    raise FileNotFoundError(
-        f"no LSS checkpoint at {path} (want a step_* folder holding model.safetensors, or a run folder)"
-    )
+    return publish.resolve_checkpoint(path, what="LSS checkpoint")
+
+
+def read_trainer_state(ckpt: str) -> dict:
+    """``trainer_state.json`` of a checkpoint folder (``state.json`` in older ones)."""
+    for name in (publish.TRAINER_STATE, LEGACY_STATE):
+        path = os.path.join(ckpt, name)
+        if os.path.isfile(path):
+            try:
+                with open(path) as f:
+                    return json.load(f)
+            except (OSError, json.JSONDecodeError) as exc:
+                raise DatasetError(f"cannot read the trainer state: {exc}", path=path) from exc
+    raise DatasetError(f"no {publish.TRAINER_STATE} in the LSS checkpoint", path=ckpt)
+
+
+def read_weights(ckpt: str, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """The checkpoint's weights; a missing or truncated file is a :class:`DatasetError` naming it."""
+    from safetensors.torch import load_file
+
+    path = os.path.join(ckpt, publish.WEIGHTS)
+    try:
+        return load_file(path, device=device)
+    except Exception as exc:  # OSError, or safetensors' own error on a truncated header/body
+        raise DatasetError(f"cannot read the LSS weights: {exc}", path=path) from exc
 
 
 def load_checkpoint(path: str, map_location: str = "cpu") -> tuple[LiftSplatShoot, LssConfig, dict]:
-    """(model in eval mode, its config, state.json) of a checkpoint (see :func:`resolve_checkpoint`)."""
-    from safetensors.torch import load_file
-
+    """(model in eval mode, its config, trainer state) of a checkpoint (see :func:`resolve_checkpoint`)."""
     ckpt = resolve_checkpoint(path)
-    with open(os.path.join(ckpt, "config.json")) as f:
-        cfg = LssConfig.from_dict(json.load(f))
-    with open(os.path.join(ckpt, "state.json")) as f:
-        state = json.load(f)
+    config_path = os.path.join(ckpt, publish.CONFIG)
+    try:
+        with open(config_path) as f:
+            cfg = LssConfig.from_dict(json.load(f), f"the LSS config {config_path}")
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"cannot read the LSS config: {exc}", path=config_path) from exc
+    state = read_trainer_state(ckpt)
     model = LiftSplatShoot(cfg.updated(encoder_weights=""))  # the trunk's weights are in the checkpoint
-    model.load_state_dict(load_file(os.path.join(ckpt, "model.safetensors"), device=map_location))
+    try:
+        model.load_state_dict(read_weights(ckpt, map_location))
+    except RuntimeError as exc:
+        raise DatasetError(
+            f"the weights do not fit the checkpoint's config: {str(exc).splitlines()[0]}", path=ckpt
+        ) from exc
     state["path"] = os.path.abspath(ckpt)
     return model.eval(), cfg, state
 
@@ -159,20 +175,22 @@ def train(
     model = LiftSplatShoot(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, history, best = 0, [], -1.0
-    if resume and os.path.isfile(os.path.join(run_dir, "checkpoints", "latest")):
-        from safetensors.torch import load_file
-
+    if resume and publish.read_latest(os.path.join(run_dir, publish.CHECKPOINTS)):
+        # Everything is read and checked before anything of the run is written.
         ckpt = resolve_checkpoint(run_dir)
-        model.load_state_dict(load_file(os.path.join(ckpt, "model.safetensors")))
+        state = read_trainer_state(ckpt)
+        try:
+            model.load_state_dict(read_weights(ckpt))
+        except RuntimeError as exc:
+            raise DatasetError(
+                f"the run's checkpoint does not fit this config: {str(exc).splitlines()[0]}", path=ckpt
+            ) from exc
         opt.load_state_dict(torch.load(os.path.join(ckpt, "optimizer.pt"), weights_only=True))
         torch.set_rng_state(torch.load(os.path.join(ckpt, "rng.pt"), weights_only=True)["torch"])
-        with open(os.path.join(ckpt, "state.json")) as f:
-            state = json.load(f)
         step, history, best = state["step"], state.get("val_history", []), state.get("best_iou", -1.0)
         log.info("resumed from %s at step %d", ckpt, step)
     os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=1)
+    publish.write_json(os.path.join(run_dir, publish.CONFIG), cfg.to_dict())
     writer = SummaryWriter(os.path.join(run_dir, "tb"))
     bce = loss_fn(cfg)
     n = len(train_ds)
@@ -239,6 +257,5 @@ def train(
         "best_iou": best,
         "checkpoint": ckpt_path,
     }
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    publish.write_json(os.path.join(run_dir, "summary.json"), summary)
     return summary

@@ -9,7 +9,12 @@
     RUN/checkpoints/latest    the name of the newest complete folder
 
 A folder is built under a temporary name and renamed when complete, then ``latest`` is
-replaced atomically: a run killed mid-write leaves the previous checkpoint intact.
+replaced atomically: a run killed mid-write leaves the previous checkpoint intact. The layout (and
+its file names) is shared with the LSS stage's checkpoints: :mod:`datasets.publish`.
+
+Every reader here fails with a :class:`CheckpointError` (one line, naming the file) on a missing
+or truncated file, and :func:`check_resumable` says, before a resumed run writes anything, whether
+the run's checkpoint fits the configuration it is resumed with.
 """
 
 from __future__ import annotations
@@ -22,7 +27,14 @@ from dataclasses import dataclass
 import torch
 from safetensors.torch import load_file, save_file
 
+from dogmflow.datasets import publish
+from dogmflow.datasets.errors import DatasetError
+
 from .config import ForecastConfig
+
+
+class CheckpointError(DatasetError):
+    """A checkpoint that cannot be read, or does not fit the configuration it is used with."""
 
 
 @dataclass
@@ -31,13 +43,6 @@ class TrainerState:
     epoch: int = 0  # the epoch in progress
     batch_in_epoch: int = 0  # batches of that epoch already consumed
     metrics: dict | None = None  # the last validation figures
-
-
-def _replace_text(path: str, text: str) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def save_checkpoint(
@@ -49,26 +54,23 @@ def save_checkpoint(
     keep: int = 3,
 ) -> str:
     """Write a checkpoint of ``state.step``; keep the newest ``keep``; return its folder."""
-    root = os.path.join(run_dir, "checkpoints")
-    os.makedirs(root, exist_ok=True)
     name = f"step_{state.step:08d}"
-    final, tmp = os.path.join(root, name), os.path.join(root, f".{name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    weights = {k: v.detach().contiguous().cpu() for k, v in unwrap(model).state_dict().items()}
-    save_file(weights, os.path.join(tmp, "model.safetensors"))
-    torch.save(optimizer.state_dict(), os.path.join(tmp, "optimizer.pt"))
-    rng = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng["cuda"] = torch.cuda.get_rng_state_all()
-    torch.save(rng, os.path.join(tmp, "rng.pt"))
-    with open(os.path.join(tmp, "trainer_state.json"), "w") as f:
-        json.dump(state.__dict__, f, indent=1)
-    with open(os.path.join(tmp, "config.json"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=1)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    _replace_text(os.path.join(root, "latest"), name)
+
+    def write(tmp: str) -> None:
+        weights = {k: v.detach().contiguous().cpu() for k, v in unwrap(model).state_dict().items()}
+        save_file(weights, os.path.join(tmp, publish.WEIGHTS))
+        torch.save(optimizer.state_dict(), os.path.join(tmp, "optimizer.pt"))
+        rng = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        torch.save(rng, os.path.join(tmp, "rng.pt"))
+        with open(os.path.join(tmp, publish.TRAINER_STATE), "w") as f:
+            json.dump(state.__dict__, f, indent=1)
+        with open(os.path.join(tmp, publish.CONFIG), "w") as f:
+            json.dump(cfg.to_dict(), f, indent=1)
+
+    final = publish.publish_checkpoint(run_dir, name, write)
+    root = os.path.dirname(final)
     done = sorted(d for d in os.listdir(root) if d.startswith("step_"))
     for old in done[:-keep] if keep > 0 else []:
         shutil.rmtree(os.path.join(root, old), ignore_errors=True)
@@ -77,28 +79,42 @@ def save_checkpoint(
 
 def resolve_checkpoint(path: str) -> str:
     """A checkpoint folder from itself, a run folder or a ``checkpoints`` folder (-> its latest)."""
-    for candidate in (path, os.path.join(path, "checkpoints")):
-        latest = os.path.join(candidate, "latest")
-        if os.path.isfile(latest):
-            with open(latest) as f:
-                return os.path.join(candidate, f.read().strip())
-    if os.path.isfile(os.path.join(path, "model.safetensors")):
-        return path
-    raise FileNotFoundError(
-        f"no checkpoint at {path} (expected a run folder, its checkpoints/ or a step_* folder)"
-    )
+    try:
+        return publish.resolve_checkpoint(path)
+    except FileNotFoundError as exc:
+        raise CheckpointError(str(exc)) from exc
 
 
 def load_config(checkpoint: str) -> ForecastConfig:
-    with open(os.path.join(resolve_checkpoint(checkpoint), "config.json")) as f:
-        return ForecastConfig.from_dict(json.load(f))
+    path = os.path.join(resolve_checkpoint(checkpoint), publish.CONFIG)
+    try:
+        with open(path) as f:
+            return ForecastConfig.from_dict(json.load(f), f"the checkpoint config {path}")
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"cannot read the checkpoint's config: {exc}", path=path) from exc
+
+
+def read_weights(checkpoint: str) -> dict[str, torch.Tensor]:
+    """The weights of a checkpoint; a missing or truncated file is one :class:`CheckpointError`."""
+    path = os.path.join(resolve_checkpoint(checkpoint), publish.WEIGHTS)
+    try:
+        return load_file(path)
+    except Exception as exc:  # OSError, or safetensors' error on a truncated header or body
+        raise CheckpointError(f"cannot read the weights ({type(exc).__name__}: {exc})", path=path) from exc
 
 
 def load_weights(model: torch.nn.Module, checkpoint: str) -> None:
-    """Weights only (inference): strict, so a config/weights mismatch fails loudly."""
-    unwrap(model).load_state_dict(
-        load_file(os.path.join(resolve_checkpoint(checkpoint), "model.safetensors")), strict=True
-    )
+    """Weights only (inference): strict, so a config/weights mismatch fails loudly (in one line)."""
+    weights = read_weights(checkpoint)
+    try:
+        unwrap(model).load_state_dict(weights, strict=True)
+    except RuntimeError as exc:
+        theirs, ours = set(weights), set(unwrap(model).state_dict())
+        raise CheckpointError(
+            f"the weights do not fit the network ({len(ours - theirs)} missing, "
+            f"{len(theirs - ours)} unexpected, or differently shaped tensors)",
+            path=resolve_checkpoint(checkpoint),
+        ) from exc
 
 
 def load_checkpoint(
@@ -107,15 +123,38 @@ def load_checkpoint(
     """Everything needed to continue exactly: weights, optimizer, RNG and the trainer's position."""
     folder = resolve_checkpoint(checkpoint)
     load_weights(model, folder)
-    optimizer.load_state_dict(
-        torch.load(os.path.join(folder, "optimizer.pt"), weights_only=True, map_location="cpu")
-    )
-    rng = torch.load(os.path.join(folder, "rng.pt"), weights_only=True)
+    try:
+        optimizer.load_state_dict(
+            torch.load(os.path.join(folder, "optimizer.pt"), weights_only=True, map_location="cpu")
+        )
+        rng = torch.load(os.path.join(folder, "rng.pt"), weights_only=True)
+        with open(os.path.join(folder, publish.TRAINER_STATE)) as f:
+            state = TrainerState(**json.load(f))
+    except (OSError, RuntimeError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"cannot restore the training state: {exc}", path=folder) from exc
     torch.set_rng_state(rng["torch"])
     if "cuda" in rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(rng["cuda"])
-    with open(os.path.join(folder, "trainer_state.json")) as f:
-        return TrainerState(**json.load(f))
+    return state
+
+
+def check_resumable(run_dir: str, cfg: ForecastConfig) -> str | None:
+    """Before a resumed run writes anything: its latest checkpoint, checked to fit ``cfg``.
+
+    :return: the checkpoint folder, or None when the run has none yet (a fresh start).
+    :raises CheckpointError: ``RUN was trained with --arch prednet; this is dogmflow``, or the
+        weights do not fit ``cfg``'s network, or a file of the checkpoint is unreadable.
+    """
+    from .registry import build_model
+
+    if publish.read_latest(os.path.join(run_dir, publish.CHECKPOINTS)) is None:
+        return None
+    folder = resolve_checkpoint(run_dir)
+    saved = load_config(folder)
+    if saved.arch != cfg.arch:
+        raise CheckpointError(f"{run_dir} was trained with --arch {saved.arch}; this is {cfg.arch}")
+    load_weights(build_model(cfg), folder)
+    return folder
 
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:

@@ -7,8 +7,10 @@ each checkpoint; ``ForecastConfig.from_dict`` reads it back. The paper's values 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
+
+from dogmflow.datasets import settings
 
 
 @dataclass(frozen=True)
@@ -98,34 +100,30 @@ class ForecastConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ForecastConfig:
-        def build(kind, values):
-            known = {f.name for f in fields(kind)}
-            unknown = set(values) - known
-            if unknown:
-                raise ValueError(f"unknown {kind.__name__} settings {sorted(unknown)}")
-            return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    #: Keys a run folder's config.json adds beside the config (where it trained); not settings.
+    RUN_KEYS = ("store", "world_size")
 
-        top = dict(d)
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "the model config") -> ForecastConfig:
+        """Rejects an unknown key in any section (:class:`datasets.settings.ConfigError`)."""
+        sections = {"network": NetworkConfig, "loss": LossConfig, "train": TrainConfig}
+        settings.check_keys(d, [f for f in settings.field_names(cls)] + list(cls.RUN_KEYS), where)
+        baseline = d.get("baseline", {})
+        if not isinstance(baseline, dict):
+            raise settings.ConfigError(f"baseline in {where} must be an object, got {baseline!r}")
         return cls(
-            arch=top.get("arch", "dogmflow"),
-            dataset=top.get("dataset", "nuscenes"),
-            network=build(NetworkConfig, top.get("network", {})),
-            loss=build(LossConfig, top.get("loss", {})),
-            train=build(TrainConfig, top.get("train", {})),
-            baseline=dict(top.get("baseline", {})),
+            arch=d.get("arch", "dogmflow"),
+            dataset=d.get("dataset", "nuscenes"),
+            baseline=dict(baseline),
+            **{
+                name: settings.from_dict(kind, d.get(name, {}), f"section {name!r} of {where}")
+                for name, kind in sections.items()
+            },
         )
 
     def with_overrides(self, overrides: dict[str, Any]) -> ForecastConfig:
         """``{"train.lr": 1e-3, "network.ogm": False}`` -> a new config (the CLI's ``--set``)."""
-        d = self.to_dict()
-        for key, value in overrides.items():
-            section, _, name = key.rpartition(".")
-            target = d[section] if section else d
-            if section and section != "baseline" and name not in target:
-                raise ValueError(f"unknown setting {key!r}")
-            target[name] = value
+        d = settings.set_nested(self.to_dict(), overrides, "the model config", open_sections=("baseline",))
         return ForecastConfig.from_dict(d)
 
 

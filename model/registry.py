@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
-
 import torch
+
+from dogmflow.datasets import settings
 
 from .config import ForecastConfig
 
@@ -28,13 +28,9 @@ def build_model(cfg: ForecastConfig) -> torch.nn.Module:
     raise ValueError(f"unknown architecture {cfg.arch!r}; known: {', '.join(ARCHS)}")
 
 
-def _baseline_config(kind, settings: dict):
+def _baseline_config(kind, values: dict):
     """The baseline's own config dataclass from ``cfg.baseline`` (lists from JSON become tuples)."""
-    known = {f.name for f in fields(kind)}
-    unknown = set(settings) - known
-    if unknown:
-        raise ValueError(f"unknown {kind.__name__} settings {sorted(unknown)}; known: {sorted(known)}")
-    return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()})
+    return settings.from_dict(kind, values, f"the {kind.__name__} settings (baseline.*)")
 
 
 def count_parameters(model: torch.nn.Module) -> dict[str, int]:

@@ -1,76 +1,42 @@
 """``dogmflow demo``: the whole pipeline on the built-in synthetic world, end to end.
 
-synth -> devkit load -> adapter summary + overviews -> frames (the DOGM filter over every sweep,
-kept at keyframes) + a DOGM GIF of one scene -> LSS train + infer (the S channel) -> shards -> the predictor
-and its baselines
--> evaluation tables and figures. Every step reuses what a previous run completed (the world if
-its seed and config match, complete frames/shard scenes, finished trainings), so a second run
-only redoes what is missing. ``--small`` shrinks every step to seconds, for the tests.
+The demo writes the synthetic world (a nuScenes-format dataroot with exact truth), loads it back
+with the official nuscenes-devkit, summarises it and draws overviews through dogmflow's adapter,
+and then runs exactly what a user runs on their own data: :func:`pipeline.run.run_pipeline`
+(``dogmflow run``) with ``configs/demo.json`` (``--small``: ``configs/tiny.json``), plus a DOGM GIF
+of one scene's keyframes. Every step reuses what a previous run completed (the world if its seed
+and config match, complete frames/shard scenes, finished trainings), so a second run only redoes
+what is missing.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import time
 
-#: The demo's LSS run: light enough for 2 CPU cores (64 x 176 images, a 100 m grid at 1 m).
-LSS_DEMO = {
-    "image_h": 64,
-    "image_w": 176,
-    "bev_rows": 100,
-    "bev_cols": 100,
-    "bev_resolution_m": 1.0,
-    "pos_weight": 10.0,
-    "lr": 2e-3,
-    "bev_channels": 32,
-    "threads": 2,
-}
-#: The baselines at demo size (the defaults are the papers' sizes: 6.9 M and 25 M parameters).
-BASELINES_DEMO = {
-    "prednet": ["--set", "baseline.layer_channels=[16,32,64]"],
-    "predrnn": ["--set", "baseline.hidden=32", "--set", "baseline.layers=2"],
-}
-BASELINES_TINY = {
-    "prednet": ["--set", "baseline.layer_channels=[4,8,8]"],
-    "predrnn": ["--set", "baseline.hidden=8", "--set", "baseline.layers=1"],
-}
-TINY_NETWORK = [
-    "--set",
-    "network.encoder_channels=[8,8,8,16]",
-    "--set",
-    "network.hidden=16",
-    "--set",
-    "network.lstm_layers=1",
-    "--set",
-    "network.gru_layers=1",
-    "--set",
-    "network.head_channels=[8,8,8]",
-    "--set",
-    "network.latent_dim=4",
-    "--set",
-    "network.future_encoder_channels=[4,4,8,8]",
-]
+from dogmflow.datasets.publish import write_json
+
+from .run_config import RunConfig
 
 
-def _world(args: argparse.Namespace, world: str):
+def write_world(world: str, scenes: int, seed: int, small: bool, workers: int, say=print):
+    """The synthetic world in ``world`` (reused when its seed and config match); its SynthConfig."""
     from dogmflow.datasets.synthetic import SynthConfig, generate_world
 
-    cfg = SynthConfig.small() if args.small else SynthConfig()
-    wanted = {"seed": args.seed, "scenes": args.scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
+    cfg = SynthConfig.small() if small else SynthConfig()
+    wanted = {"seed": seed, "scenes": scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
     config_path = os.path.join(world, "synth_config.json")
     if os.path.exists(config_path):
         with open(config_path) as f:
             if json.load(f) == wanted:
-                print(f"[1/9] reusing the synthetic world in {world} (same seed and config)")
+                say(f"[world] reusing the synthetic world in {world} (same seed and config)")
                 return cfg
-    print(f"[1/9] generating {args.scenes} synthetic scenes (seed {args.seed}) into {world}")
-    summary = generate_world(world, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
-    print(
-        f"      {summary.seconds:.1f} s, {summary.bytes_on_disk / 1e6:.1f} MB on disk; "
-        f"splits {summary.splits}"
-    )
+    say(f"[world] generating {scenes} synthetic scenes (seed {seed}) into {world}")
+    summary = generate_world(world, n_scenes=scenes, seed=seed, cfg=cfg, workers=workers)
+    size = summary.bytes_on_disk / 1e6
+    say(f"        {summary.seconds:.1f} s, {size:.1f} MB on disk; splits {summary.splits}")
     return cfg
 
 
@@ -78,9 +44,9 @@ def keyframe_gif(frames_dir: str, scene: str, path: str) -> str:
     """A GIF of a frames scene's keyframe DOGMs (2 Hz), drawn as everywhere in dogmflow."""
     import numpy as np
 
+    from dogmflow.datasets.frames_store import load_frames_scene, load_keyframe_grids
     from dogmflow.dogm_filter.config import DogmConfig
     from dogmflow.dogm_filter.render import draw_dogm, write_gif
-    from dogmflow.pipeline.frames import load_frames_scene, load_keyframe_grids
 
     doc = load_frames_scene(frames_dir, scene)
     grid = DogmConfig.from_dict(doc["dogm_config"]).grid
@@ -101,189 +67,102 @@ def keyframe_gif(frames_dir: str, scene: str, path: str) -> str:
     return path
 
 
-def run_demo(args: argparse.Namespace) -> int:
+def demo_config(
+    small: bool,
+    workers: int | None = None,
+    lss_steps: int | None = None,
+    steps: int | None = None,
+    baseline_steps: int | None = None,
+    baselines: bool = True,
+    overrides: dict | None = None,
+) -> RunConfig:
+    """``configs/demo.json`` (``small``: ``configs/tiny.json``) with the demo's flags, then ``overrides``
+    (``--set``), applied."""
+    name = "tiny" if small else "demo"
+    doc = RunConfig.load(name).to_dict()
+    flags: dict = {}
+    if workers is not None:
+        flags.update({"frames.workers": workers, "shards.workers": workers})
+    if lss_steps is not None:
+        flags.update({"lss.steps": lss_steps, "lss.val_every": lss_steps})
+    nets = [n for n in doc["networks"] if baselines or n == "dogmflow"]
+    for net in nets:
+        if net == "dogmflow" and steps is not None:
+            flags[f"networks.{net}.train.max_steps"] = steps
+        if net != "dogmflow" and baseline_steps is not None:
+            flags[f"networks.{net}.train.max_steps"] = baseline_steps
+    cfg = RunConfig.load(name, {**flags, **(overrides or {})})
+    return dataclasses.replace(cfg, networks={n: cfg.networks[n] for n in nets})
+
+
+def run_demo(
+    out: str,
+    scenes: int = 4,
+    seed: int = 0,
+    cfg: RunConfig | None = None,
+    small: bool = False,
+    progress: bool = True,
+    say=print,
+) -> int:
+    """The demo into ``out``; returns the exit code (0: every stage and scene succeeded)."""
     from nuscenes.nuscenes import NuScenes
 
-    from dogmflow.pipeline.cli import _inspect, _open_adapter, main
+    from dogmflow.datasets.open import open_adapter
 
+    from .overview import inspect_split
+    from .run import run_pipeline
+
+    cfg = cfg or demo_config(small)
     start = time.perf_counter()
-    marks: dict[str, float] = {}
-
-    def mark(step: str) -> None:
-        marks[step] = time.perf_counter()
-
-    world = os.path.join(args.out, "world")
-    cfg = _world(args, world)
-    mark("world")
-    print(
-        "[2/9] loading it back with the official nuscenes-devkit: "
-        f"NuScenes(version={cfg.version!r}, dataroot=...)"
-    )
-    nusc = NuScenes(version=cfg.version, dataroot=world, verbose=False)
-    print(
-        "      "
+    seconds: dict[str, float] = {}
+    world = os.path.join(out, "world")
+    synth = write_world(world, scenes, seed, small, cfg.frames.workers, say)
+    seconds["world"] = round(time.perf_counter() - start, 1)
+    say(f"[devkit] loading it back with the official nuscenes-devkit: NuScenes({synth.version!r}, ...)")
+    nusc = NuScenes(version=synth.version, dataroot=world, verbose=False)
+    say(
+        "        "
         + ", ".join(
             f"{len(getattr(nusc, t))} {t}"
             for t in ("scene", "sample", "sample_data", "sample_annotation", "instance", "ego_pose")
         )
     )
-
-    print("[3/9] reading every scene through dogmflow's nuScenes adapter")
-    adapter = _open_adapter("nuscenes", world, cfg.version)
+    say("[inspect] reading every scene through dogmflow's nuScenes adapter")
+    adapter = open_adapter("nuscenes", world, synth.version)
     rows, failures = [], []
     for split in adapter.splits():
-        r, f = _inspect(adapter, split, os.path.join(args.out, "pictures"))
+        r, f = inspect_split(adapter, split, os.path.join(out, "pictures"))
         rows, failures = rows + r, failures + f
     for r in rows:
-        print(f"overview picture: {r['overview']}")
-    mark("inspect")
-
-    frames, store = os.path.join(args.out, "frames"), os.path.join(args.out, "store.zarr")
-    workers = ["--workers", str(args.workers)]
-    light = (
-        ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
-        if args.small
-        else []
-    )
-    print(
-        f"[4/9] frames stage: the DOGM filter over every sweep of every scene (1000 x 1000 cells at 0.1 m, "
-        f"10^6 particles), kept at keyframes -> {frames}"
-    )
-    code = main(["frames", "--dataroot", world, "--version", cfg.version, "--out", frames] + workers + light)
-    mark("frames")
+        say(f"overview picture: {r['overview']}")
+    seconds["inspect"] = round(time.perf_counter() - start - sum(seconds.values()), 1)
     first = adapter.scene_names(adapter.splits()[0])[0]
-    if not code:
-        gif = keyframe_gif(frames, first, os.path.join(args.out, "dogm", f"{first}.gif"))
-        print(
-            f"[5/9] DOGM GIF of {first}'s keyframes: {gif}  (R = "
-            "unknown, G = dynamic, B = static, black = free; "
-            "arrows: 0.5 s of velocity; `dogmflow dogm` draws every sweep)"
-        )
 
-    lss_run = os.path.join(args.out, "lss")
-    print(
-        "[6/9] LSS camera -> BEV vehicle segmentation fused with the "
-        f"DOGM: train, then S for every keyframe -> {lss_run}"
+    def after(stage: str, report) -> None:
+        if stage == "frames" and first not in report.failed:
+            gif = keyframe_gif(report.out, first, os.path.join(out, "dogm", f"{first}.gif"))
+            say(
+                f"[gif] DOGM GIF of {first}'s keyframes: {gif}  (R = unknown, G = dynamic, B = static, "
+                "black = free; arrows: 0.5 s of velocity; `dogmflow dogm` draws every sweep)"
+            )
+
+    result = run_pipeline(
+        world, synth.version, out, cfg, "nuscenes", progress=progress, say=say, on_stage=after
     )
-    lss_cfg = dict(
-        LSS_DEMO,
-        **({"encoder": "tiny", "image_h": 32, "image_w": 96, "bev_channels": 8} if args.small else {}),
-    )
-    os.makedirs(lss_run, exist_ok=True)
-    with open(os.path.join(lss_run, "demo_lss.json"), "w") as f:
-        json.dump(lss_cfg, f)
-    lss_steps = "4" if args.small else str(args.lss_steps)
-    code = code or main(
-        [
-            "train-lss",
-            "--frames",
-            frames,
-            "--out",
-            lss_run,
-            "--config",
-            os.path.join(lss_run, "demo_lss.json"),
-            "--steps",
-            lss_steps,
-            "--val-every",
-            lss_steps,
-            "--resume",
-        ]
-    )
-    code = code or main(["infer-lss", lss_run, "--frames", frames, "--threads", "2"])
-    mark("lss")
-
-    print(f"[7/9] shards (S from the LSS output) -> {store}")
-    if not code:
-        from dogmflow.pipeline.shards import store_config_changes
-        from dogmflow.pipeline.stages import frames_scenes, shards_config
-
-        stale = store_config_changes(store, shards_config(frames, frames_scenes(frames), "centroid"))
-        code = main(
-            ["shards", "--frames", frames, "--out", store] + workers + (["--rebuild"] if stale else [])
-        )
-    mark("shards")
-
-    runs = os.path.join(args.out, "runs")
-    steps = "2" if args.small else str(args.steps)
-    common = [
-        "--store",
-        store,
-        "--batch-size",
-        "2",
-        "--workers",
-        "1",
-        "--resume",
-        "--set",
-        "train.image_every=20",
-        "--set",
-        "train.checkpoint_every=0",
-    ]
-    trainings = [("dogmflow", ["--max-steps", steps, "--lr", "1e-3"] + (TINY_NETWORK if args.small else []))]
-    if args.baselines:
-        base_steps = "2" if args.small else str(args.baseline_steps)
-        sizes = BASELINES_TINY if args.small else BASELINES_DEMO
-        trainings += [
-            ("prednet", ["--arch", "prednet", "--max-steps", base_steps, "--lr", "1e-3"] + sizes["prednet"]),
-            (
-                "predrnn4",
-                ["--arch", "predrnn", "--channels", "4", "--max-steps", base_steps, "--lr", "1e-3"]
-                + sizes["predrnn"],
-            ),
-            (
-                "predrnn6",
-                ["--arch", "predrnn", "--channels", "6", "--max-steps", base_steps, "--lr", "1e-3"]
-                + sizes["predrnn"],
-            ),
-        ]
-    print(
-        f"[8/9] training the predictor ({steps} steps"
-        f"{', and the PredNet / PredRNN baselines' if args.baselines else ''}) -> {runs}"
-    )
-    for name, extra in trainings:
-        code = code or main(["train", "--out", os.path.join(runs, name), "--epochs", "1000"] + common + extra)
-    mark("train")
-
-    evaluation = os.path.join(args.out, "evaluation")
-    print(f"[9/9] evaluation on the validation split, tables and figures -> {evaluation}")
-    checkpoints = [os.path.join(runs, name) for name, _ in trainings]
-    code = code or main(
-        ["evaluate", *checkpoints, "--store", store, "--out", evaluation, "--samples", "2"]
-        + (["--max-batches", "2"] if args.small else [])
-    )
-    mark("evaluate")
-
-    previous, timing = start, {}
-    for step, t in marks.items():
-        timing[step] = round(t - previous, 1)
-        previous = t
+    seconds.update(result.seconds)
     total = time.perf_counter() - start
-    with open(os.path.join(args.out, "demo_timing.json"), "w") as f:
-        json.dump(
-            {
-                "seconds": timing,
-                "total_s": round(total, 1),
-                "args": {k: v for k, v in vars(args).items() if k != "func"},
-            },
-            f,
-            indent=1,
-        )
-    print("step times (s): " + ", ".join(f"{k} {v}" for k, v in timing.items()))
-    print(f"tables: {os.path.join(evaluation, 'tables.md')}; figures: {os.path.join(evaluation, 'figures')}")
-    print(f"demo done in {total:.1f} s")
-    return 1 if failures or code else 0
-
-
-def add_demo_command(sub) -> None:
-    p = sub.add_parser("demo", help="the README's demo: the whole pipeline on the built-in synthetic world")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--scenes", type=int, default=4, help="20 s scenes (the last fifth are validation)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--lss-steps", type=int, default=300, help="LSS training steps")
-    p.add_argument("--steps", type=int, default=40, help="predictor training steps (batch 2)")
-    p.add_argument("--baseline-steps", type=int, default=15, help="training steps of each baseline")
-    p.add_argument(
-        "--no-baselines", dest="baselines", action="store_false", help="train and evaluate the predictor only"
+    write_json(
+        os.path.join(out, "demo_timing.json"),
+        {
+            "seconds": seconds,
+            "total_s": round(total, 1),
+            "args": {"scenes": scenes, "seed": seed, "small": small},
+        },
     )
-    p.add_argument("--small", action="store_true", help="a light world and tiny networks, for tests")
-    p.set_defaults(func=run_demo)
+    evaluation = os.path.join(out, "evaluation")
+    say("step times (s): " + ", ".join(f"{k} {v}" for k, v in seconds.items()))
+    say(f"tables: {os.path.join(evaluation, 'tables.md')}; figures: {os.path.join(evaluation, 'figures')}")
+    say(f"demo done in {total:.1f} s")
+    for name, why in result.failed.items():
+        say(f"FAILED {name}: {why}")
+    return 1 if failures or not result.ok else 0

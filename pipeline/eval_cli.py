@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import os
+
+from .argtypes import nonnegative_int, positive_float, positive_int
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    import torch
+    from dogmflow.model.evaluate import all_tables
 
-    from dogmflow.model.evaluate import all_tables, evaluate
+    from .model_stage import run_evaluate
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    report = evaluate(
+    report = run_evaluate(
         args.checkpoint,
         args.store,
         args.out,
@@ -22,18 +21,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         samples=args.samples,
         max_batches=args.max_batches,
         persistence=not args.no_persistence,
-        progress=not args.no_progress,
+        figures=not args.no_figures,
+        threads=args.threads,
         workers=args.workers,
+        progress=not args.no_progress,
     )
     for table in all_tables(report).values():
         print(table.markdown())
     for name, path in report["files"].items():
         print(f"{name}: {path}")
-    if not args.no_figures:
-        from dogmflow.model.figures import draw_figures
-
-        for path in draw_figures(report, os.path.join(args.out, "figures")):
-            print(f"figure: {path}")
+    for path in report["figures"]:
+        print(f"figure: {path}")
     return 0
 
 
@@ -64,7 +62,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_eval_commands(sub) -> None:
+def add_commands(sub) -> None:
     from dogmflow.model.config import ABLATIONS
 
     p = sub.add_parser(
@@ -77,12 +75,15 @@ def add_eval_commands(sub) -> None:
     p.add_argument("--out", required=True, help="folder for metrics.json, tables.md, table_*.csv, figures/")
     p.add_argument("--split", default="val")
     p.add_argument(
-        "--samples", type=int, default=0, help="K >= 2: score the diversity of K sampled futures (Ours)"
+        "--samples",
+        type=nonnegative_int,
+        default=0,
+        help="K >= 2: score the diversity of K sampled futures (Ours)",
     )
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--max-batches", type=int, help="stop after this many batches")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--batch-size", type=positive_int, default=2)
+    p.add_argument("--max-batches", type=positive_int, help="stop after this many batches")
+    p.add_argument("--workers", type=nonnegative_int, default=0, help="DataLoader workers")
+    p.add_argument("--threads", type=positive_int, help="torch CPU threads")
     p.add_argument(
         "--no-persistence", action="store_true", help="leave out the persistence and ground-truth rows"
     )
@@ -94,17 +95,17 @@ def add_eval_commands(sub) -> None:
     p.add_argument("--store", required=True)
     p.add_argument("--out", required=True, help="one run folder per row, and table_3.md / .csv")
     p.add_argument("--rows", nargs="+", choices=list(ABLATIONS), help=f"default all: {' '.join(ABLATIONS)}")
-    p.add_argument("--config", help="a saved config.json to start from")
+    p.add_argument("--config", help="a saved config.json, or a run config (configs/) whose 'model' is used")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any setting (repeatable)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int, help="training batch")
-    p.add_argument("--max-steps", type=int)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--workers", type=int)
-    p.add_argument("--seed", type=int)
+    p.add_argument("--epochs", type=positive_int)
+    p.add_argument("--batch-size", type=positive_int, help="training batch")
+    p.add_argument("--max-steps", type=positive_int)
+    p.add_argument("--lr", type=positive_float)
+    p.add_argument("--workers", type=nonnegative_int)
+    p.add_argument("--seed", type=nonnegative_int)
     p.add_argument("--split", default="val", help="evaluation split")
-    p.add_argument("--eval-batch-size", type=int, default=2)
-    p.add_argument("--max-batches", type=int, help="evaluation batches per row")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--eval-batch-size", type=positive_int, default=2)
+    p.add_argument("--max-batches", type=positive_int, help="evaluation batches per row")
+    p.add_argument("--threads", type=positive_int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_ablate)

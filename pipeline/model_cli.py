@@ -1,23 +1,25 @@
-"""``dogmflow train``, ``predict`` and ``model-summary``: the forecasting network's commands."""
+"""``dogmflow train``, ``predict`` and ``model-summary``: the forecasting network's commands (the
+stages: :mod:`pipeline.model_stage`)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
+from dogmflow.datasets import settings
+
+from .argtypes import nonnegative_int, positive_float, positive_int
+from .config_args import config_doc
+
 
 def forecast_config(args: argparse.Namespace):
-    """The config from ``--config`` (a saved config.json), then the flags, then ``--set k=v``."""
+    """The config: defaults < ``--config`` (a saved config.json, or a run config's ``model``) <
+    the flags < ``--set k=v`` (keys with or without the ``model.`` prefix)."""
     from dogmflow.model.config import ForecastConfig
 
-    cfg = ForecastConfig()
-    if getattr(args, "config", None):
-        with open(args.config) as f:
-            cfg = ForecastConfig.from_dict(
-                {k: v for k, v in json.load(f).items() if k not in ("store", "world_size")}
-            )
+    doc, where = config_doc(args, "model")
+    cfg = ForecastConfig.from_dict(doc, where)
     overrides = {}
     if getattr(args, "arch", None):
         overrides["arch"] = args.arch
@@ -33,23 +35,18 @@ def forecast_config(args: argparse.Namespace):
     ):
         if getattr(args, flag, None) is not None:
             overrides[key] = getattr(args, flag)
-    for item in getattr(args, "set", None) or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set wants KEY=VALUE, got {item!r}")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value  # a bare string
+    overrides.update(settings.strip_prefix(settings.parse_sets(getattr(args, "set", None)), "model"))
     return cfg.with_overrides(overrides)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from dogmflow.model.train import NonFiniteLoss, train
+    from dogmflow.model.train import NonFiniteLoss
+
+    from .model_stage import run_train
 
     cfg = forecast_config(args)
     try:
-        result = train(cfg, args.store, args.out, resume=args.resume, progress=not args.no_progress)
+        result = run_train(cfg, args.store, args.out, resume=args.resume, progress=not args.no_progress)
     except NonFiniteLoss as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
@@ -69,9 +66,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from dogmflow.model.predict import predict
+    from .model_stage import run_predict
 
-    written = predict(
+    written = run_predict(
         args.checkpoint,
         args.store,
         args.out,
@@ -105,7 +102,9 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--channels", type=int, choices=(4, 6), help="PredRNN frame channels: 4, or 6 (velocity in, flow out)"
     )
-    p.add_argument("--config", help="a saved config.json to start from")
+    p.add_argument(
+        "--config", help="a saved config.json to start from, or a run config (configs/) whose 'model' is used"
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -114,19 +113,19 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_model_commands(sub) -> None:
+def add_commands(sub) -> None:
     p = sub.add_parser(
         "train", help="train the forecaster (or a baseline) on a sample store; DDP under torchrun"
     )
     p.add_argument("--store", required=True, help="STORE.zarr (train and val splits)")
     p.add_argument("--out", required=True, help="run folder: config, checkpoints, TensorBoard, metrics")
     _model_args(p)
-    p.add_argument("--epochs", type=int, help="default 20 (paper)")
-    p.add_argument("--batch-size", type=int, help="global batch, default 18 (paper)")
-    p.add_argument("--lr", type=float, help="default 3e-4 (paper)")
-    p.add_argument("--max-steps", type=int, help="stop after this many steps")
-    p.add_argument("--workers", type=int, help="DataLoader workers per process (default 2)")
-    p.add_argument("--seed", type=int, help="default 0")
+    p.add_argument("--epochs", type=positive_int, help="default 20 (paper)")
+    p.add_argument("--batch-size", type=positive_int, help="global batch, default 18 (paper)")
+    p.add_argument("--lr", type=positive_float, help="default 3e-4 (paper)")
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many steps")
+    p.add_argument("--workers", type=nonnegative_int, help="DataLoader workers per process (default 2)")
+    p.add_argument("--seed", type=nonnegative_int, help="default 0")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
@@ -139,8 +138,10 @@ def add_model_commands(sub) -> None:
     p.add_argument(
         "--scene", help="a scene of the split (--index then counts within it; default its middle sample)"
     )
-    p.add_argument("--index", type=int, help="sample index in the split (or in --scene)")
-    p.add_argument("--samples", type=int, default=0, help="also draw K futures from the present distribution")
+    p.add_argument("--index", type=nonnegative_int, help="sample index in the split (or in --scene)")
+    p.add_argument(
+        "--samples", type=nonnegative_int, default=0, help="also draw K futures from the present distribution"
+    )
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("model-summary", help="parameters per module of a configuration or checkpoint")

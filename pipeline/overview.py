@@ -1,4 +1,5 @@
-"""Overview pictures of a loaded scene: a BEV of one keyframe beside its six camera images.
+"""``dogmflow inspect``: a summary row per scene, and overview pictures of a loaded scene (a BEV of
+one keyframe beside its six camera images).
 
 The BEV is drawn on a :class:`~datasets.grid.GridSpec`, so it follows the project's one axis
 convention (x forward = up, y left = left): LiDAR points coloured by height, annotated boxes
@@ -7,11 +8,16 @@ coloured by agent class with their velocity arrows (1 s of motion), and the ego'
 
 from __future__ import annotations
 
+import os
+from collections import Counter
+
 import cv2
 import numpy as np
 
 from dogmflow.datasets import geometry
+from dogmflow.datasets.adapter import DatasetAdapter, SceneFailure, iter_scenes
 from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import Frame, Scene
 
@@ -127,3 +133,59 @@ def scene_overview(scene: Scene, keyframe_index: int | None = None) -> np.ndarra
         interpolation=cv2.INTER_AREA,
     )
     return np.hstack([bev, cams])
+
+
+def scene_summary(scene: Scene) -> dict:
+    """One row of ``dogmflow inspect``: frames, keyframes, duration, rates, cameras, points, classes."""
+    classes = Counter(b.agent_class.value for f in scene.keyframes for b in f.boxes)
+    first = scene.keyframes[0] if scene.keyframes else scene.frames[0]
+    sweep = first.load_lidar()
+    return {
+        "scene": scene.name,
+        "frames": len(scene.frames),
+        "keyframes": len(scene.keyframes),
+        "duration_s": round(scene.duration_s, 2),
+        "sweep_hz": round((len(scene.frames) - 1) / scene.duration_s, 2) if scene.duration_s else None,
+        "cameras": len(first.cameras),
+        "points_first_keyframe": int(sweep.points.shape[1]),
+        "annotations": dict(sorted(classes.items())),
+    }
+
+
+def print_summaries(rows: list[dict]) -> None:
+    print(
+        f"{'scene':<14}{'frames':>7}{'keyfr':>7}{'dur s':>7}"
+        f"{'Hz':>6}{'cams':>5}{'points':>8}  annotations (all keyframes)"
+    )
+    for r in rows:
+        print(
+            f"{r['scene']:<14}{r['frames']:>7}{r['keyframes']:>7}{r['duration_s']:>7}{r['sweep_hz'] or 0:>6}"
+            f"{r['cameras']:>5}{r['points_first_keyframe']:>8}  {r['annotations']}"
+        )
+
+
+def inspect_split(
+    adapter: DatasetAdapter, split: str, out: str | None
+) -> tuple[list[dict], list[SceneFailure]]:
+    """Load every scene of ``split``, print a summary, and write overview pictures to ``out``.
+
+    :return: (the summary rows, the scenes skipped with why).
+    """
+    rows, failures = [], []
+    names = adapter.scene_names(split)
+    # check_files: a scene with a missing sweep or image is skipped whole, before any work on it.
+    for scene in iter_scenes(adapter, names, failures=failures, check_files=True):
+        try:
+            row = scene_summary(scene)
+            if out:
+                os.makedirs(out, exist_ok=True)
+                row["overview"] = os.path.join(out, f"overview_{scene.name}.png")
+                cv2.imwrite(row["overview"], scene_overview(scene))
+        except DatasetError as exc:  # a file that exists but is corrupt
+            failures.append(SceneFailure(scene.name, str(exc), exc))
+            continue
+        rows.append(row)
+    print_summaries(rows)
+    for failure in failures:
+        print(f"SKIPPED {failure.scene}: {failure.reason}")
+    return rows, failures

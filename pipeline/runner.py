@@ -1,6 +1,11 @@
 """The stage runner: scenes are independent units, run by worker processes; a bad scene never
 stops the others, and each scene's output appears only when complete (see frames.py, shards.py).
 
+Hooks: ``on_result(result)`` is called in the calling process after each unit has finished (its
+output published), in completion order. ``DOGMFLOW_KILL_AFTER_UNITS=N`` in the environment makes
+the calling process SIGKILL itself right after the N-th unit has finished: a kill at a known point,
+for the tests of resumption (no polling, no race with later units).
+
 Backends:
 
 - ``local``: a spawn-context process pool (spawn, not fork: a forked child of a process whose
@@ -13,6 +18,8 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
+import signal
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -22,6 +29,7 @@ from typing import Any
 from tqdm import tqdm
 
 log = logging.getLogger(__name__)
+KILL_AFTER_ENV = "DOGMFLOW_KILL_AFTER_UNITS"
 
 
 @dataclass(frozen=True)
@@ -62,11 +70,28 @@ def run_units(
     desc: str = "scenes",
     backend: str = "local",
     address: str | None = None,
+    on_result: Callable[[UnitResult], None] | None = None,
 ) -> list[UnitResult]:
-    """Run ``func(*args)`` for every ``(name, args)``; returns one result per unit, in input order."""
+    """Run ``func(*args)`` for every ``(name, args)``; returns one result per unit, in input order.
+
+    :param on_result: called with each result as soon as its unit has finished.
+    """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     results: dict[str, UnitResult] = {}
+    kill_after = int(os.environ.get(KILL_AFTER_ENV, "0") or 0)
+
+    def finished(result: UnitResult) -> None:
+        results[result.name] = result
+        bar.update()
+        if on_result is not None:
+            on_result(result)
+        if kill_after and len(results) >= kill_after:
+            log.warning("%s=%d: killing this process after unit %s", KILL_AFTER_ENV, kill_after, result.name)
+            os.kill(os.getpid(), signal.SIGKILL)
+
     with tqdm(total=len(units), desc=desc, unit="scene") as bar:
         if backend == "ray":
             import ray
@@ -86,17 +111,16 @@ def run_units(
                     done, _ = ray.wait(list(pending), num_returns=1)
                     name = pending.pop(done[0])
                     try:
-                        results[name] = ray.get(done[0])
+                        result = ray.get(done[0])
                     except Exception as exc:  # a worker died: that scene alone fails
-                        results[name] = UnitResult(name, False, f"{type(exc).__name__}: {exc}")
-                    bar.update()
+                        result = UnitResult(name, False, f"{type(exc).__name__}: {exc}")
+                    finished(result)
             finally:
                 if started:
                     ray.shutdown()
         elif workers <= 1 or len(units) <= 1:
             for name, args in units:
-                results[name] = _guarded(func, name, args)
-                bar.update()
+                finished(_guarded(func, name, args))
         else:
             with ProcessPoolExecutor(
                 max_workers=workers,
@@ -105,8 +129,11 @@ def run_units(
             ) as pool:
                 futures = {pool.submit(_guarded, func, name, args): name for name, args in units}
                 for future in as_completed(futures):
-                    results[futures[future]] = future.result()
-                    bar.update()
+                    try:
+                        result = future.result()
+                    except Exception as exc:  # the worker process died (BrokenProcessPool): that unit fails
+                        result = UnitResult(futures[future], False, f"{type(exc).__name__}: {exc}")
+                    finished(result)
     for r in results.values():
         if not r.ok:
             log.warning("%s failed: %s", r.name, r.detail)

@@ -9,7 +9,7 @@ that frame directly (:mod:`pipeline.ground_truth`).
 The S channel (vehicle probability) of each past frame is the LSS output (``dogmflow infer-lss``:
 ``lss_<k>.npz`` on its own BEV grid, resampled here into ego(t)'s sample grid) when the frames
 scene has it complete; otherwise, or when asked (``s_source="gt"``), the ground-truth vehicle
-raster. ``s_source`` in the store's config says which (:func:`pipeline.lss_stage.describe_s_source`).
+raster. ``s_source`` in the store's config says which (:func:`datasets.frames_store.describe_s_source`).
 """
 
 from __future__ import annotations
@@ -17,14 +17,19 @@ from __future__ import annotations
 import numpy as np
 
 from dogmflow.datasets import geometry
+from dogmflow.datasets.frames_store import (
+    load_frames_scene,
+    load_keyframe_grids,
+    load_lss_s,
+    lss_scene_status,
+)
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
 from .allocentric import resample_probabilities, resample_vectors
-from .frames import ego_footprint, load_frames_scene, load_keyframe_grids
+from .frames import ego_footprint
 from .ground_truth import backward_flow, correct_dogm, rasterise_agents
-from .lss_stage import load_lss_s, lss_scene_status
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 

@@ -1,24 +1,61 @@
-"""The per-scene jobs of the frames and shards stages (top-level functions: they go to workers)."""
+"""The frames and shards stages as functions: typed arguments in, a :class:`StageReport` out.
+
+Each stage lists its scenes, skips the complete ones (resumption), runs the rest as independent
+units (:func:`pipeline.runner.run_units`: a failing scene is reported and the others go on),
+records its config and its failures, and returns what happened. The command line
+(:mod:`pipeline.data_cli`), ``dogmflow run`` and the demo (:mod:`pipeline.run`) call these.
+The per-scene jobs are top-level functions: they go to worker processes.
+"""
 
 from __future__ import annotations
 
-import functools
-import json
+import logging
 import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
+from dogmflow.datasets import frames_store
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.frames_store import complete_scenes, describe_s_source
+from dogmflow.datasets.open import cached_adapter
+from dogmflow.datasets.publish import write_json
 from dogmflow.dogm_filter.config import DogmConfig
 
+from .runner import UnitResult, run_units
 
-def open_adapter(dataset: str, dataroot: str, version: str):
-    """The adapter of ``dataset`` (``'nuscenes'`` or ``'lyft'``)."""
-    from dogmflow.datasets.lyft_adapter import LyftAdapter
-    from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+log = logging.getLogger(__name__)
 
-    return (LyftAdapter if dataset == "lyft" else NuScenesAdapter)(dataroot, version)
+#: The old names of the frames-store readers, for callers of this module (bench/pipeline.py).
+frames_scenes = complete_scenes
 
 
-#: One adapter per worker process and dataset: loading the tables is the slow part.
-_adapter = functools.lru_cache(maxsize=4)(open_adapter)
+@dataclass
+class StageReport:
+    """What one run of a stage did: scenes done now, skipped as complete, failed (with why)."""
+
+    stage: str
+    out: str
+    done: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)  # whole-stage problems (verify, a failed write)
+    samples: int | None = None  # shards: samples in the store
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.problems
+
+
+def _record_failures(path: str, report: StageReport) -> None:
+    """This run's per-scene report; a failed write (a full disk) becomes a problem of the stage,
+    so that what was written stays and the stage still says what happened."""
+    try:
+        write_json(path, report.failed)
+    except OSError as exc:
+        report.problems.append(f"cannot write {path}: {exc.strerror or exc}")
+
+
+# --- frames -------------------------------------------------------------------------------------
 
 
 def frames_job(
@@ -26,44 +63,82 @@ def frames_job(
 ) -> str:
     from .frames import run_frames_scene
 
-    adapter = _adapter(dataset, dataroot, version)
+    adapter = cached_adapter(dataset, dataroot, version)
     return run_frames_scene(
         adapter.load_scene(scene, check_files=True), frames_dir, DogmConfig.from_dict(cfg), dataset, split
     )
 
 
-def shards_job(frames_dir: str, store: str, scene: str, split: str, flow_mode: str) -> int:
+def run_frames(
+    dataset: str,
+    dataroot: str,
+    version: str,
+    out: str,
+    cfg: DogmConfig,
+    workers: int = 2,
+    rebuild: bool = False,
+    backend: str = "local",
+    address: str | None = None,
+    on_result: Callable[[UnitResult], None] | None = None,
+) -> StageReport:
+    """The DOGM filter over every scene of every split of ``dataroot`` -> the frames store ``out``.
+
+    Complete scenes are skipped unless ``rebuild``; ``out/frames_config.json`` records the dataset
+    and ``cfg``; ``out/failures.json`` this run's failed scenes.
+    """
+    adapter = cached_adapter(dataset, dataroot, version)  # a missing dataroot fails here, clearly
+    os.makedirs(out, exist_ok=True)
+    write_json(
+        os.path.join(out, frames_store.FRAMES_CONFIG),
+        {
+            "dataset": dataset,
+            "dataroot": os.path.abspath(dataroot),
+            "version": version,
+            "dogm_config": cfg.to_dict(),
+        },
+    )
+    report = StageReport("frames", out)
+    units = []
+    for split in adapter.splits():
+        for scene in adapter.scene_names(split):
+            if frames_store.is_complete(out, scene) and not rebuild:
+                report.skipped.append(scene)
+                continue
+            units.append(
+                (scene, (dataset, os.path.abspath(dataroot), version, scene, split, out, cfg.to_dict()))
+            )
+    results = run_units(
+        frames_job,
+        units,
+        workers=workers,
+        desc="frames",
+        backend=backend,
+        address=address,
+        on_result=on_result,
+    )
+    report.done = [r.name for r in results if r.ok]
+    report.failed = {r.name: r.detail for r in results if not r.ok}
+    _record_failures(os.path.join(out, frames_store.FAILURES), report)
+    return report
+
+
+# --- shards -------------------------------------------------------------------------------------
+
+
+def shards_job(
+    frames_dir: str, store: str, scene: str, split: str, flow_mode: str, s_source: str = "auto"
+) -> int:
     from .sequences import build_scene_samples
     from .shards import write_scene
 
-    samples = build_scene_samples(frames_dir, scene, flow_mode=flow_mode)
-    write_scene(store, split, scene, samples)
+    skipped: dict = {}  # windows across a filter reset, kept in the scene's attributes
+    samples = build_scene_samples(frames_dir, scene, flow_mode=flow_mode, s_source=s_source, report=skipped)
+    write_scene(store, split, scene, samples, attrs=skipped)
     return len(samples["meta"])
-
-
-def frames_scenes(frames_dir: str) -> dict[str, dict]:
-    """{scene: its scene.json head (split, dataset, keyframe timestamps)} of the complete scenes."""
-    from .frames import COMPLETE
-
-    out = {}
-    for name in sorted(os.listdir(frames_dir)):
-        if name.startswith(".") or not os.path.isfile(os.path.join(frames_dir, name, COMPLETE)):
-            continue
-        with open(os.path.join(frames_dir, name, "scene.json")) as f:
-            doc = json.load(f)
-        out[name] = {
-            "split": doc["split"],
-            "dataset": doc["dataset"],
-            "dogm_config": doc["dogm_config"],
-            "timestamps": [kf["timestamp_us"] for kf in doc["keyframes"]],
-        }
-    return out
 
 
 def shards_config(frames_dir: str, scenes: dict, flow_mode: str) -> dict:
     """The config a sample store built from ``frames_dir`` records (root attribute ``config``)."""
-    from dogmflow.pipeline.lss_stage import describe_s_source
-
     first = next(iter(scenes.values()))
     return {
         "flow_mode": flow_mode,
@@ -71,3 +146,86 @@ def shards_config(frames_dir: str, scenes: dict, flow_mode: str) -> dict:
         "dogm_config": first["dogm_config"],
         "frames": os.path.abspath(frames_dir),
     }
+
+
+def shards_need_rebuild(frames_dir: str, store: str, flow_mode: str = "centroid") -> bool:
+    """Whether ``store`` was built from another S source or flow than ``frames_dir`` gives now
+    (e.g. the LSS output arrived after the store was built)."""
+    from .shards import store_config_changes
+
+    scenes = complete_scenes(frames_dir)
+    return bool(scenes) and bool(store_config_changes(store, shards_config(frames_dir, scenes, flow_mode)))
+
+
+def run_shards(
+    frames_dir: str,
+    out: str,
+    flow: str = "centroid",
+    workers: int = 2,
+    rebuild: bool = False,
+    backend: str = "local",
+    address: str | None = None,
+    on_result: Callable[[UnitResult], None] | None = None,
+    s_source: str = "auto",
+) -> StageReport:
+    """Windows of the complete frames scenes -> the Zarr v3 sample store ``out``, then verify.
+
+    ``s_source``: the S channel from the LSS output (``"lss"``: every scene must have it), the
+    ground-truth vehicle raster (``"gt"``), or the LSS output where a scene has it (``"auto"``).
+
+    Scenes already in the store are skipped unless ``rebuild``. A store built with another S
+    source or flow is refused (:class:`DatasetError`) unless ``rebuild``. The store's root
+    attributes get the ``manifest`` (samples expected per ``split/scene``) and this run's ``failures``.
+    """
+    import zarr
+
+    from .sequences import expected_samples, s_source_config
+    from .shards import create_store, store_config_changes, verify_store
+
+    scenes = complete_scenes(frames_dir)
+    if not scenes:
+        raise DatasetError("no complete scenes in the frames store (run dogmflow frames)", path=frames_dir)
+    first = next(iter(scenes.values()))
+    config = shards_config(frames_dir, scenes, flow)
+    config["s_source"] = s_source_config(config["s_source"], s_source)
+    changed = store_config_changes(out, config)
+    if changed and not rebuild:
+        raise DatasetError(
+            f"the store was built with another {', '.join(sorted(changed))}; "
+            "rerun with --rebuild (rewrites every scene) or give a new --out",
+            path=out,
+        )
+    # the manifest goes in before the first scene (a killed run's store is visibly incomplete), and
+    # create_store removes the temporary folders of dead writers
+    manifest = {f"{h['split']}/{s}": expected_samples(frames_dir, s) for s, h in scenes.items()}
+    create_store(out, dataset=first["dataset"], config=config, manifest=manifest)
+    if changed:
+        zarr.open_group(out, mode="r+").attrs["config"] = config
+    root = zarr.open_group(out, mode="r")
+    report = StageReport("shards", out)
+    units = []
+    for scene, head in scenes.items():
+        if not rebuild and head["split"] in root and scene in root[head["split"]]:
+            report.skipped.append(scene)
+            continue
+        units.append((scene, (frames_dir, out, scene, head["split"], flow, s_source)))
+    results = run_units(
+        shards_job,
+        units,
+        workers=workers,
+        desc="shards",
+        backend=backend,
+        address=address,
+        on_result=on_result,
+    )
+    report.done = [r.name for r in results if r.ok]
+    report.failed = {r.name: r.detail for r in results if not r.ok}
+    attrs = zarr.open_group(out, mode="r+").attrs  # written by this process alone
+    attrs["manifest"] = manifest
+    attrs["failures"] = report.failed
+    verified = verify_store(out, {k: v for k, v in manifest.items() if k.split("/")[1] not in report.failed})
+    report.samples = sum(verified.counts.values())
+    if verified.skipped_at_resets:
+        log.info("shards: %d windows span a DOGM filter reset and were skipped", verified.skipped_at_resets)
+    report.problems.extend(verified.problems)
+    return report

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import cv2
+import pytest
 
 from dogmflow.pipeline.cli import main
 
@@ -17,6 +18,7 @@ def test_help_lists_the_subcommands():
         assert command in out
 
 
+@pytest.mark.slow
 def test_demo_generates_loads_summarises_and_draws(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--scenes", "2", "--small", "--workers", "1"]) == 0
@@ -60,6 +62,7 @@ def test_inspect_reads_the_real_nuscenes_keyframe(realdata_dir, tmp_path, capsys
     assert cv2.imread(str(tmp_path / "overview_scene-0061.png")) is not None
 
 
+@pytest.mark.slow
 def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
     import json
 
@@ -110,6 +113,7 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
     world = tmp_path / "world"
     assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1"]) == 0

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from safetensors.torch import load_file
 
+from dogmflow.datasets.frames_store import describe_s_source, lss_path, lss_scene_status
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.run import save_npz
 from dogmflow.pipeline.cli import main
-from dogmflow.pipeline.lss_stage import describe_s_source, lss_path, lss_scene_status
 from dogmflow.pipeline.sequences import build_scene_samples
 
 SCENE = "scene-0061"
@@ -121,6 +121,7 @@ def _train(frames: str, out: Path, steps: int, resume: bool = False) -> int:
     return main(argv + (["--resume"] if resume else []))
 
 
+@pytest.mark.slow
 def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: Path, capsys) -> None:
     # Training: 4 steps straight, or 2 + resume to 4: the same weights (batches and augmentation
     # follow the step).
@@ -130,7 +131,7 @@ def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: 
     a = load_file(str(tmp_path / "straight/checkpoints/step_0000004/model.safetensors"))
     b = load_file(str(tmp_path / "resumed/checkpoints/step_0000004/model.safetensors"))
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
-    state = json.load(open(tmp_path / "resumed/checkpoints/step_0000004/state.json"))
+    state = json.load(open(tmp_path / "resumed/checkpoints/step_0000004/trainer_state.json"))
     assert state["step"] == 4 and [h["step"] for h in state["val_history"]] == [2, 4]
     assert (tmp_path / "resumed/checkpoints/latest").read_text() == "step_0000004"
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "straight/tb"))
@@ -171,7 +172,7 @@ def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: 
     assert gt.max() == 0  # the raster comes from the boxes, and this scene has none
 
 
-def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path) -> None:
+def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path, capsys) -> None:
     from dataclasses import replace
 
     from dogmflow.datasets.errors import DatasetError
@@ -179,8 +180,10 @@ def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path
     from dogmflow.lss_seg.data import ImageCache, camera_inputs
     from dogmflow.pipeline.lss_stage import frame_records
 
-    with pytest.raises(FileNotFoundError, match="no LSS checkpoint"):
-        main(["infer-lss", str(tmp_path / "nothing"), "--frames", frames])
+    assert main(["infer-lss", str(tmp_path / "nothing"), "--frames", frames]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: no LSS checkpoint at ") and str(tmp_path / "nothing") in err
+    assert len(err.strip().splitlines()) == 1
     with pytest.raises(ValueError, match="s_source"):
         build_scene_samples(frames, SCENE, s_source="lidar")
     rec = frame_records(frames)[0][SCENE][0]

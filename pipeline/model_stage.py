@@ -1,0 +1,99 @@
+"""The forecaster's stages as functions: train, predict, evaluate (``dogmflow train``, ``predict``,
+``evaluate``: :mod:`pipeline.model_cli`, :mod:`pipeline.eval_cli`; and ``dogmflow run``).
+
+A resumed training checks its run's checkpoint against the configuration first
+(:func:`model.checkpoint.check_resumable`), so a failed start never touches the run folder.
+"""
+
+from __future__ import annotations
+
+import os
+
+from dogmflow.model.config import ForecastConfig
+
+
+def run_train(cfg: ForecastConfig, store: str, out: str, resume: bool = False, progress: bool = True):
+    """Train ``cfg.arch`` on ``store`` into the run folder ``out``; returns :class:`model.train.TrainResult`.
+
+    :raises model.checkpoint.CheckpointError: with ``resume``, when the run's checkpoint is of
+        another architecture or does not fit ``cfg`` (nothing written).
+    """
+    from dogmflow.datasets.shards import open_store
+    from dogmflow.model.checkpoint import check_resumable
+    from dogmflow.model.train import train
+
+    open_store(store)  # an empty or foreign folder fails here, naming it, before any output
+    if resume:
+        check_resumable(out, cfg)
+    return train(cfg, store, out, resume=resume, progress=progress)
+
+
+def run_predict(
+    checkpoint: str,
+    store: str,
+    out: str,
+    split: str = "val",
+    scene: str | None = None,
+    index: int | None = None,
+    samples: int = 0,
+) -> list[str]:
+    """Predicted grids, panel and GIF of one stored sample; returns the paths written."""
+    from dogmflow.datasets.errors import DatasetError
+    from dogmflow.datasets.shards import open_store
+    from dogmflow.model.checkpoint import load_config
+    from dogmflow.model.predict import predict
+
+    load_config(checkpoint)  # a missing or unreadable checkpoint fails before any output
+    open_store(store)
+    try:
+        return predict(checkpoint, store, out, split=split, scene=scene, index=index, samples=samples)
+    except IndexError as exc:  # a bad --index: say which store and split it was counted in
+        raise DatasetError(f"split {split!r}: {exc}", path=store) from exc
+
+
+def run_evaluate(
+    checkpoints: list[str],
+    store: str,
+    out: str,
+    split: str = "val",
+    batch_size: int = 2,
+    samples: int = 0,
+    max_batches: int | None = None,
+    persistence: bool = True,
+    figures: bool = True,
+    threads: int | None = None,
+    workers: int = 0,
+    progress: bool = True,
+) -> dict:
+    """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
+    ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths)."""
+    import torch
+
+    from dogmflow.datasets.shards import open_store
+    from dogmflow.model.checkpoint import load_config, load_weights
+    from dogmflow.model.evaluate import evaluate
+    from dogmflow.model.registry import build_model
+
+    open_store(store)
+    for checkpoint in checkpoints:  # every checkpoint is checked before the first is scored
+        load_weights(build_model(load_config(checkpoint)), checkpoint)
+    if threads:
+        torch.set_num_threads(threads)
+    report = evaluate(
+        checkpoints,
+        store,
+        out,
+        split=split,
+        batch_size=batch_size,
+        samples=samples,
+        max_batches=max_batches,
+        persistence=persistence,
+        progress=progress,
+        workers=workers,
+    )
+    report["figures"] = []
+    if figures:
+        from dogmflow.model.figures import draw_figures
+
+        report["figures"] = draw_figures(report, os.path.join(out, "figures"))
+    return report
