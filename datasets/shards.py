@@ -1,14 +1,19 @@
 """The training-sample store: Zarr v3 schema and its reader (the data contract; docs/design.md "Shards").
 
-Layout (``SCHEMA_VERSION`` 1)::
+Layout (``SCHEMA_VERSION`` 2)::
 
-    STORE.zarr/                      root group; attrs: schema_version, grid, channels, units, ...
+    STORE.zarr/                      root group; attrs: schema_version, grid, channels, units, ...,
+                                     manifest {"split/scene": n_samples} (every scene the run
+                                     will write, set before the first one), failures {scene: why}
       <split>/                       one group per split (train, val)
         <scene>/                     one group per scene, written whole by one worker under a
-                                     temporary name and renamed when complete (attrs: n_samples)
+                                     temporary name and renamed when complete (attrs: n_samples,
+                                     windows_skipped_at_resets)
           inputs   [N, 3, 6, H, W]   float16  X = [O_unk, O_stat, O_dyn, vx, vy, S] at t-1, t-0.5, t
           det      [N, 2, H, W]      uint8    det_veh, det_dyn at t (det_dyn: every dynamic agent, any class)
+          det_dyn_class [N, 3, H, W] uint8    dynamic vehicle, pedestrian, cyclist at t (per class)
           fut_veh  [N, 5, H, W]      uint8    vehicle grids at t+0.5 .. t+2.5
+          fut_veh_dyn [N, 5, H, W]   uint8    dynamic vehicles (annotated speed > dynamic_speed_mps)
           fut_flow [N, 5, 2, H, W]   float16  backward flow (x, y), metres
           fut_ogm  [N, 5, 3, H, W]   float16  annotation-corrected [O_unk, O_stat, O_dyn]
           fut_ped  [N, 5, 2, H, W]   uint8    pedestrian, dynamic pedestrian
@@ -16,9 +21,14 @@ Layout (``SCHEMA_VERSION`` 1)::
           meta     [N, 3]            int64    keyframe index of t, timestamp of t (us), sample index
 
 One chunk is one sample; one shard is a scene's whole array, so no two workers ever write into
-the same shard file (partial concurrent writes into one Zarr shard lose data). Grids are drawn
-in ego(t)'s frame on :data:`~datasets.grid.SAMPLE_GRID`. float16 keeps probabilities to 1e-3 and
-metres/velocities to 1 cm/s at these magnitudes, at half the bytes.
+the same shard file (partial concurrent writes into one Zarr shard lose data). Every chunk carries
+a CRC32C of its compressed bytes (and zstd's content checksum), so a flipped bit fails the read of
+that chunk instead of returning wrong values. Grids are drawn in ego(t)'s frame on
+:data:`~datasets.grid.SAMPLE_GRID`. float16 keeps probabilities to 1e-3 and metres/velocities to
+1 cm/s at these magnitudes, at half the bytes.
+
+Schema history: 1 had no ``det_dyn_class``/``fut_veh_dyn`` and no chunk checksums, and wrote no
+file for an all-zero shard (so a deleted file could not be told from an empty one).
 """
 
 from __future__ import annotations
@@ -31,7 +41,9 @@ import numpy as np
 from .errors import DatasetError
 from .grid import SAMPLE_GRID, GridSpec
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: What changed since each older schema: said when a reader refuses an old store.
+SCHEMA_CHANGES = {1: "no det_dyn_class / fut_veh_dyn arrays and no chunk checksums"}
 N_PAST, N_FUTURE = 3, 5
 INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
 OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
@@ -49,7 +61,9 @@ def array_specs(grid: GridSpec = SAMPLE_GRID) -> dict[str, tuple[tuple[int, ...]
     return {
         "inputs": ((N_PAST, len(INPUT_CHANNELS), H, W), "float16"),
         "det": ((2, H, W), "uint8"),
+        "det_dyn_class": ((3, H, W), "uint8"),
         "fut_veh": ((N_FUTURE, H, W), "uint8"),
+        "fut_veh_dyn": ((N_FUTURE, H, W), "uint8"),
         "fut_flow": ((N_FUTURE, 2, H, W), "float16"),
         "fut_ogm": ((N_FUTURE, len(OGM_CHANNELS), H, W), "float16"),
         "fut_ped": ((N_FUTURE, 2, H, W), "uint8"),
@@ -66,11 +80,42 @@ def open_store(path: str):
         raise DatasetError("sample store does not exist", path=path)
     root = zarr.open_group(path, mode="r")
     version = root.attrs.get("schema_version")
+    if version in SCHEMA_CHANGES:
+        raise DatasetError(
+            f"the store has schema version {version} ({SCHEMA_CHANGES[version]}); this reader needs "
+            f"{SCHEMA_VERSION}: rebuild it with dogmflow shards --rebuild --out {path}",
+            path=path,
+        )
     if version != SCHEMA_VERSION:
         raise DatasetError(
             f"unknown schema version {version!r}; this reader knows {SCHEMA_VERSION}", path=path
         )
     return root
+
+
+def store_completeness(root) -> list[str]:
+    """Why the store is not complete (empty when it is): its manifest, written before the first
+    scene, against the scene groups present and their sample counts. Scenes the run recorded as
+    failed (root attribute ``failures``) count as accounted for.
+    """
+    manifest = root.attrs.get("manifest")
+    if manifest is None:
+        return [
+            "no manifest: the store was not made by a dogmflow shards run, so nothing says it is complete"
+        ]
+    failed = set(root.attrs.get("failures") or {})
+    problems = []
+    for key, n in sorted(manifest.items()):
+        split, scene = key.split("/", 1)
+        if scene in failed:
+            continue
+        if split not in root or scene not in root[split]:
+            problems.append(f"{key}: in the manifest ({n} samples) but not in the store")
+            continue
+        have = int(root[split][scene].attrs.get("n_samples", -1))
+        if have != int(n):
+            problems.append(f"{key}: {have} samples in the store, manifest says {n}")
+    return problems
 
 
 def complete_scenes(root, split: str) -> list[str]:
@@ -90,11 +135,23 @@ class ShardDataset:
     """A ``torch.utils.data.Dataset`` over one split: each item a dict of float32 tensors.
 
     :param store: path of ``STORE.zarr``; :param split: ``'train'`` or ``'val'``.
+    :param allow_incomplete: read a store whose manifest lists scenes it lacks (a killed or
+        unfinished shards run) or that has no manifest; by default that is a :class:`DatasetError`.
     """
 
-    def __init__(self, store: str, split: str) -> None:
+    def __init__(self, store: str, split: str, allow_incomplete: bool = False) -> None:
         self.store, self.split = store, split
         root = open_store(store)
+        missing = store_completeness(root)
+        if missing and not allow_incomplete:
+            more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
+            raise DatasetError(
+                "the store is incomplete: "
+                + "; ".join(missing[:3])
+                + more
+                + ". Finish it (rerun dogmflow shards) or pass allow_incomplete=True",
+                path=store,
+            )
         self.attrs = dict(root.attrs)
         self._index = [
             _Index(scene, i)

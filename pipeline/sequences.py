@@ -1,10 +1,21 @@
 """The sequences stage (``dogmflow shards``): windows of keyframes -> training samples in ego(t)'s frame.
 
-A sample at keyframe t takes the past keyframes t-1.0, t-0.5, t and the futures t+0.5 ... t+2.5 s
-of the same scene (the nearest keyframe within ``tolerance_s`` of each offset: nuScenes' 2 Hz
-keyframes hit them exactly, Woven Planet's 5 Hz ones to 0.1 s). Every grid is brought into
-ego(t)'s frame and the 60 m crop (:mod:`pipeline.allocentric`); ground truth is rasterised in
-that frame directly (:mod:`pipeline.ground_truth`).
+A sample at keyframe t takes the past frames t-1.0, t-0.5, t and the futures t+0.5 ... t+2.5 s
+of the same scene, at exact 0.5 s steps (:func:`windows`): a keyframe at the offset (within
+``exact_s``), else the two keyframes around it, at most ``max_gap_s`` apart, interpolated (5 Hz
+logs such as Woven Planet's: every other offset lies halfway between two keyframes), else the
+nearest keyframe within ``tolerance_s`` (sparse 2 Hz logs with jitter). An interpolated frame's
+boxes are interpolated per instance (centre and velocity linearly, rotation by slerp); its grids
+are the two keyframes' grids, each brought into ego(t)'s frame, mixed with the same weight
+(velocities weighted by occupied mass). A 5 Hz log of N keyframes gives N - 18 windows (t from
+keyframe 5 to keyframe N - 14: t + 2.5 s needs the keyframe at t + 2.6 s).
+
+A window never spans a reset of the DOGM filter (a pose or time jump: ``resets_us`` in the
+frames scene.json): its inputs would mix two filter histories and its frames two localisations.
+Such windows are skipped and counted (scene attribute ``windows_skipped_at_resets``).
+
+Every grid is brought into ego(t)'s frame and the 60 m crop (:mod:`pipeline.allocentric`);
+ground truth is rasterised in that frame directly (:mod:`pipeline.ground_truth`).
 
 The S channel (vehicle probability) of each past frame is the LSS output (``dogmflow infer-lss``:
 ``lss_<k>.npz`` on its own BEV grid, resampled here into ego(t)'s sample grid) when the frames
@@ -14,9 +25,16 @@ raster. ``s_source`` in the store's config says which (:func:`datasets.frames_st
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+from dataclasses import dataclass, replace
+
 import numpy as np
+from pyquaternion import Quaternion
 
 from dogmflow.datasets import geometry
+from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import (
     load_frames_scene,
     load_keyframe_grids,
@@ -24,6 +42,7 @@ from dogmflow.datasets.frames_store import (
     lss_scene_status,
 )
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.records import Box
 from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
@@ -33,25 +52,143 @@ from .ground_truth import backward_flow, correct_dogm, rasterise_agents
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
+log = logging.getLogger(__name__)
 PAST_S = (-1.0, -0.5, 0.0)
 FUTURE_S = (0.5, 1.0, 1.5, 2.0, 2.5)
 UNKNOWN_FILL = (0.0, 0.0, 0.0, 1.0)  # [free, stat, dyn, unk] outside the DOGM grid: unknown
+S_SOURCES = ("auto", "lss", "gt")
 
 
-def windows(timestamps_us: list[int], tolerance_s: float = 0.1) -> list[list[int]]:
-    """Keyframe indices [t-1.0, t-0.5, t, t+0.5, ..., t+2.5] of every complete window."""
+@dataclass(frozen=True)
+class FrameRef:
+    """Where one frame of a window comes from: keyframe ``a`` (``w = 0``), or ``(1 - w) * a + w * b``
+    between keyframes ``a`` and ``b = a + 1``."""
+
+    a: int
+    b: int
+    w: float = 0.0
+
+    @property
+    def keyframes(self) -> tuple[int, ...]:
+        return (self.a,) if self.w == 0 else (self.a, self.b)
+
+
+def _frame_at(ts: np.ndarray, target: float, exact_s: float, max_gap_s: float, tolerance_s: float):
+    """The :class:`FrameRef` of time ``target`` (us) among the keyframe times ``ts``, or None."""
+    j = int(np.argmin(np.abs(ts - target)))
+    if abs(ts[j] - target) <= exact_s * 1e6:
+        return FrameRef(j, j)
+    a = int(np.searchsorted(ts, target, side="right")) - 1
+    if 0 <= a < len(ts) - 1 and ts[a + 1] - ts[a] <= max_gap_s * 1e6:
+        return FrameRef(a, a + 1, float((target - ts[a]) / (ts[a + 1] - ts[a])))
+    # a sparse log (2 Hz with jitter): the nearest keyframe will do; a dense one (5 Hz) must interpolate
+    spacing = np.diff(ts[max(j - 1, 0) : j + 2]).min() if len(ts) > 1 else np.inf
+    if abs(ts[j] - target) <= tolerance_s * 1e6 and spacing > max_gap_s * 1e6:
+        return FrameRef(j, j)
+    return None
+
+
+def plan_windows(
+    timestamps_us: list[int],
+    resets_us: list[int] = (),
+    exact_s: float = 0.025,
+    max_gap_s: float = 0.3,
+    tolerance_s: float = 0.1,
+) -> tuple[list[list[FrameRef]], int]:
+    """The frames [t-1.0, t-0.5, t, t+0.5, ..., t+2.5] of every complete window at a keyframe t,
+    and how many complete windows were left out because a filter reset lies inside them.
+
+    :param timestamps_us: keyframe times, increasing (us).
+    :param resets_us: times of the sweeps at which the DOGM filter restarted (us); a window whose
+        first keyframe is before a reset and whose last keyframe is at or after it is skipped.
+    """
     ts = np.asarray(timestamps_us, dtype=np.int64)
-    out = []
+    resets = np.asarray(sorted(resets_us), dtype=np.int64)
+    out, skipped = [], 0
     for t in ts:
-        picks = []
-        for offset in PAST_S + FUTURE_S:
-            j = int(np.argmin(np.abs(ts - (t + offset * 1e6))))
-            if abs(ts[j] - (t + offset * 1e6)) > tolerance_s * 1e6:
-                break
-            picks.append(j)
-        if len(picks) == len(PAST_S) + len(FUTURE_S):
-            out.append(picks)
+        refs = [
+            _frame_at(ts, t + offset * 1e6, exact_s, max_gap_s, tolerance_s) for offset in PAST_S + FUTURE_S
+        ]
+        if any(r is None for r in refs):
+            continue
+        first, last = ts[min(r.a for r in refs)], ts[max(r.b for r in refs)]
+        if np.any((resets > first) & (resets <= last)):
+            skipped += 1
+            continue
+        out.append(refs)
+    return out, skipped
+
+
+def windows(timestamps_us: list[int], resets_us: list[int] = (), **kw) -> list[list[FrameRef]]:
+    """The frames of every complete window that spans no filter reset (see :func:`plan_windows`)."""
+    return plan_windows(timestamps_us, resets_us, **kw)[0]
+
+
+def scene_resets(doc: dict) -> list[int]:
+    """Reset times (us) of a frames ``scene.json``: ``resets_us`` (every sweep), or in a frames
+    store written before it was recorded, the keyframes flagged ``reset``."""
+    if "resets_us" in doc:
+        return [int(r) for r in doc["resets_us"]]
+    return [int(kf["timestamp_us"]) for kf in doc["keyframes"] if kf.get("reset")]
+
+
+def expected_samples(frames_dir: str, scene: str) -> int:
+    """How many samples :func:`build_scene_samples` makes of a complete frames scene (the manifest)."""
+    with open(os.path.join(frames_dir, scene, "scene.json")) as f:
+        doc = json.load(f)
+    return len(windows([kf["timestamp_us"] for kf in doc["keyframes"]], scene_resets(doc)))
+
+
+def s_source_config(described: str | dict, s_source: str) -> str | dict:
+    """The ``s_source`` a store records, for the S source asked for (``dogmflow shards --s-source``).
+
+    :param described: what the frames store offers (:func:`datasets.frames_store.describe_s_source`),
+        which is what ``"auto"`` takes.
+    :raises DatasetError: ``"lss"`` when some scene has no complete LSS output (named).
+    """
+    if s_source not in S_SOURCES:
+        raise ValueError(f"s_source must be one of {', '.join(S_SOURCES)}, got {s_source!r}")
+    if s_source == "gt":
+        return "ground-truth vehicle raster (--s-source gt)"
+    if s_source == "lss" and not (isinstance(described, dict) and described.get("source") == "lss"):
+        lacking = described.get("ground_truth_scenes", []) if isinstance(described, dict) else ["every scene"]
+        raise DatasetError(
+            "--s-source lss, but these scenes have no complete LSS output (run dogmflow infer-lss): "
+            + ", ".join(lacking[:5])
+            + (" ..." if len(lacking) > 5 else "")
+        )
+    return described
+
+
+def _lerp_pose(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """<np.float64: 4, 4> planar pose between ``a`` and ``b`` (translation linear, yaw on the short arc)."""
+    ya, yb = geometry.yaw_from_transform(a), geometry.yaw_from_transform(b)
+    yaw = ya + w * float(np.angle(np.exp(1j * (yb - ya))))
+    out = geometry.transform_from_yaw(yaw, (1 - w) * a[:3, 3] + w * b[:3, 3])
     return out
+
+
+def interpolate_boxes(before: list[Box], after: list[Box], w: float) -> list[Box]:
+    """Boxes at ``(1 - w)`` of the way from ``before`` to ``after``: an instance in both gets its
+    centre and velocity interpolated linearly and its rotation by slerp; one in only one of them
+    is taken as it is (it enters or leaves the log between the two keyframes)."""
+    later = {b.instance_token: b for b in after}
+    out = []
+    for box in before:
+        nxt = later.pop(box.instance_token, None)
+        if nxt is None:
+            out.append(box)
+            continue
+        q = Quaternion.slerp(Quaternion(box.rotation), Quaternion(nxt.rotation), amount=w)
+        out.append(
+            replace(
+                box,
+                center=(1 - w) * box.center + w * nxt.center,
+                rotation=np.asarray(q.elements),
+                velocity=(1 - w) * box.velocity + w * nxt.velocity,
+            )
+        )
+    return out + list(later.values())
 
 
 def build_scene_samples(
@@ -60,14 +197,16 @@ def build_scene_samples(
     flow_mode: str = "centroid",
     grid: GridSpec = SAMPLE_GRID,
     s_source: str = "auto",
+    report: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """All samples of one frames scene, as the arrays of :func:`datasets.shards.array_specs`.
 
     :param s_source: where the S channel comes from: ``"auto"`` (the LSS output when the scene
         has it complete, else the ground-truth vehicle raster), ``"lss"`` (the LSS output; an
         error without it) or ``"gt"`` (the raster).
+    :param report: if given, gets ``windows_skipped_at_resets`` (windows left out at filter resets).
     """
-    if s_source not in ("auto", "lss", "gt"):
+    if s_source not in S_SOURCES:
         raise ValueError(f"s_source must be 'auto', 'lss' or 'gt', got {s_source!r}")
     lss = lss_scene_status(frames_dir, scene) if s_source != "gt" else None
     if s_source == "lss" and lss is None:
@@ -79,7 +218,11 @@ def build_scene_samples(
     dogm_grid, ego_body = dogm_cfg.grid, np.vstack([ego_footprint(dogm_cfg), np.zeros((1, 4))])
     dyn_speed = doc["dynamic_speed_mps"]
     specs = array_specs(grid)
-    picks = windows([kf["timestamp_us"] for kf in keyframes])
+    picks, skipped = plan_windows([kf["timestamp_us"] for kf in keyframes], scene_resets(doc))
+    if skipped:
+        log.warning("scene %s: %d windows span a DOGM filter reset and are skipped", scene, skipped)
+    if report is not None:
+        report["windows_skipped_at_resets"] = skipped
     out = {name: np.zeros((len(picks),) + shape, dtype) for name, (shape, dtype) in specs.items()}
     cache: dict[int, dict[str, np.ndarray]] = {}
 
@@ -90,23 +233,51 @@ def build_scene_samples(
             cache[k] = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
         return cache[k]
 
-    for n, idx in enumerate(picks):
-        for old in [k for k in cache if k < idx[0]]:  # windows move forward: older ones are done
+    def P_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
+        return resample_probabilities(grids(k)["P"], t_from_k, dogm_grid, grid, fill=UNKNOWN_FILL)
+
+    def V_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
+        mass = grids(k)["P"][1] + grids(k)["P"][2]  # occupied: stat + dyn
+        return resample_vectors(grids(k)["V"], t_from_k, dogm_grid, grid, mass=mass)
+
+    def S_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
+        S = load_lss_s(frames_dir, scene, k)[None]
+        return resample_probabilities(S, t_from_k, s_grid, grid, fill=(0.0,))[0]
+
+    def mix(ref: FrameRef, t_from: dict, one) -> list[tuple[float, np.ndarray]]:
+        """``one(k, ego(t)_from_k)`` of each keyframe of ``ref``, with its weight."""
+        if ref.w == 0:
+            return [(1.0, one(ref.a, t_from[ref.a]))]
+        return [(1.0 - ref.w, one(ref.a, t_from[ref.a])), (ref.w, one(ref.b, t_from[ref.b]))]
+
+    for n, refs in enumerate(picks):
+        first = min(r.a for r in refs)
+        for old in [k for k in cache if k < first]:  # windows move forward: older ones are done
             del cache[old]
-        t = keyframes[idx[N_PAST - 1]]
+        t = keyframes[refs[N_PAST - 1].a]  # t itself is always a keyframe
         t_from_global = geometry.invert(t["global_from_ego"])
-        for slot, k in enumerate(idx):
-            kf = keyframes[k]
-            t_from_tau = t_from_global @ kf["global_from_ego"]
+        t_from = {k: t_from_global @ keyframes[k]["global_from_ego"] for r in refs for k in r.keyframes}
+        previous_boxes = None
+        for slot, ref in enumerate(refs):
+            ka, kb = keyframes[ref.a], keyframes[ref.b]
+            boxes = ka["boxes"] if ref.w == 0 else interpolate_boxes(ka["boxes"], kb["boxes"], ref.w)
+            t_from_tau = t_from[ref.a] if ref.w == 0 else _lerp_pose(t_from[ref.a], t_from[ref.b], ref.w)
             ego_here = geometry.transform_points(t_from_tau, ego_body)[:2]
-            gt = rasterise_agents(kf["boxes"], t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
-            P = resample_probabilities(grids(k)["P"], t_from_tau, dogm_grid, grid, fill=UNKNOWN_FILL)
+            gt = rasterise_agents(boxes, t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
+            Ps = mix(ref, t_from, P_of)
+            P = sum(w * p for w, p in Ps)
             if slot < N_PAST:
-                V = resample_vectors(grids(k)["V"], t_from_tau, dogm_grid, grid)
-                if s_grid is not None:  # the LSS S of keyframe k, from its own grid into ego(t)'s crop
-                    S = resample_probabilities(
-                        load_lss_s(frames_dir, scene, k)[None], t_from_tau, s_grid, grid, fill=(0.0,)
-                    )[0]
+                # V weighted by occupied mass, within each keyframe (resample_vectors) and across two
+                Vs = mix(ref, t_from, V_of)
+                if len(Vs) == 1:
+                    V = Vs[0][1]
+                else:
+                    masses = [w * (p[1] + p[2]) for w, p in Ps]
+                    total = sum(masses)
+                    V = sum(m * v for m, (_, v) in zip(masses, Vs)) / np.maximum(total, 1e-6)
+                    V = np.where(total > 1e-6, V, 0.0)
+                if s_grid is not None:  # the LSS S of each keyframe, from its own grid into ego(t)'s crop
+                    S = sum(w * s for w, s in mix(ref, t_from, S_of))
                 else:
                     S = gt.vehicle.astype(np.float32)
                 out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], S])
@@ -114,20 +285,23 @@ def build_scene_samples(
                     out["det"][n] = np.stack(
                         [gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic]
                     )
+                    out["det_dyn_class"][n] = np.stack(
+                        [gt.vehicle_dynamic, gt.pedestrian_dynamic, gt.cyclist_dynamic]
+                    )
+                previous_boxes = boxes
                 continue
             f = slot - N_PAST
-            before = keyframes[idx[slot - 1]]
             out["fut_veh"][n, f] = gt.vehicle
-            out["fut_flow"][n, f] = backward_flow(
-                kf["boxes"], before["boxes"], t_from_global, grid, mode=flow_mode
-            )
+            out["fut_veh_dyn"][n, f] = gt.vehicle_dynamic
+            out["fut_flow"][n, f] = backward_flow(boxes, previous_boxes, t_from_global, grid, mode=flow_mode)
             moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
             still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
             corrected = correct_dogm(P, moving, still)
             out["fut_ogm"][n, f] = np.stack([corrected[3], corrected[1], corrected[2]])
             out["fut_ped"][n, f] = np.stack([gt.pedestrian, gt.pedestrian_dynamic])
             out["fut_cyc"][n, f] = np.stack([gt.cyclist, gt.cyclist_dynamic])
-        out["meta"][n] = (idx[N_PAST - 1], t["timestamp_us"], n)
+            previous_boxes = boxes
+        out["meta"][n] = (refs[N_PAST - 1].a, t["timestamp_us"], n)
     # Flow lives on vehicle cells only (the schema's invariant): the ego's cleared footprint too.
     out["fut_flow"][np.broadcast_to((out["fut_veh"] == 0)[:, :, None], out["fut_flow"].shape)] = 0
     return out

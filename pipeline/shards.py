@@ -2,13 +2,22 @@
 
 A scene's samples are written by one worker into ``<split>/.<scene>.partial-<pid>`` and renamed
 to ``<split>/<scene>`` only when every array is complete, so a killed run leaves nothing that a
-reader would take for data, and a rerun simply writes the scene again.
+reader would take for data, and a rerun simply writes the scene again. The run first records the
+manifest (every scene it will write, :func:`begin_run`), so a store whose run died is visibly
+incomplete, and removes the temporary folders of writers that are no longer running.
+
+Nothing corrupt passes :func:`verify_store`: every chunk is read (each carries a CRC32C, so a
+flipped bit fails its read, named by array and chunk), every shard file the array's grid implies
+must exist (Zarr would read a missing one as zeros), and every chunk must be in its shard's index.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import re
 import shutil
+import socket
 import subprocess
 from dataclasses import dataclass, field
 
@@ -23,9 +32,17 @@ from dogmflow.datasets.shards import (
     UNITS,
     array_specs,
     open_store,
+    store_completeness,
 )
 
+log = logging.getLogger(__name__)
 PARTIAL = ".partial-"
+#: ``.<scene>.partial-<pid>@<host>``: the host, so that a run on one node of a cluster never takes
+#: a live writer on another node (same shared folder, another PID space) for a dead one.
+_PARTIAL_NAME = re.compile(r"^\.(?P<scene>.+)\.partial-(?P<pid>\d+)(?:@(?P<host>[^/]+))?$")
+#: Sharding index of one shard: (offset, nbytes) uint64 per inner chunk, then its CRC32C (4 bytes);
+#: both all-ones for a chunk that was never written (Zarr v3 sharding codec, index at the end).
+_INDEX_ENTRY_BYTES, _INDEX_CRC_BYTES, _EMPTY = 16, 4, np.uint64(2**64 - 1)
 
 
 def code_version() -> str:
@@ -47,13 +64,24 @@ def code_version() -> str:
 
 
 def create_store(
-    path: str, dataset: str, config: dict, grid: GridSpec = SAMPLE_GRID, splits=("train", "val")
+    path: str,
+    dataset: str,
+    config: dict,
+    grid: GridSpec = SAMPLE_GRID,
+    splits=("train", "val"),
+    manifest: dict[str, int] | None = None,
 ) -> None:
-    """Create the root group with its attributes and the split groups (no-op if it exists)."""
+    """Create the root group with its attributes and the split groups (no-op if it exists).
+
+    :param manifest: ``{"split/scene": n_samples}`` of every scene to be written, recorded now
+        (see :func:`begin_run`); without it a reader takes the store for incomplete.
+    """
     import zarr
 
     if os.path.isdir(path):
         open_store(path)  # refuses a store of another schema
+        if manifest is not None:
+            begin_run(path, manifest)
         return
     root = zarr.open_group(path, mode="w", zarr_format=3)
     root.attrs.update(
@@ -70,6 +98,74 @@ def create_store(
     )
     for split in splits:
         root.create_group(split)
+    if manifest is not None:
+        root.attrs["manifest"] = {k: int(v) for k, v in manifest.items()}
+
+
+def begin_run(path: str, manifest: dict[str, int]) -> list[str]:
+    """Start a shards run on an existing store: remove the temporary folders of dead writers and
+    record ``manifest`` (``{"split/scene": n_samples}``, every scene this run expects) before the
+    first scene is written, so that a run killed midway leaves a store that says it is incomplete.
+
+    :return: the temporary folders removed.
+    """
+    import zarr
+
+    removed = clean_dead_partials(path)
+    root = zarr.open_group(path, mode="r+")
+    for split in sorted({key.split("/", 1)[0] for key in manifest}):
+        if split not in root:
+            root.create_group(split)
+    root.attrs["manifest"] = {k: int(v) for k, v in manifest.items()}
+    return removed
+
+
+def _pid_running(pid: int) -> bool:
+    """True if a process ``pid`` exists on this machine (ours, or another user's)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _is_dead_writer(match: re.Match) -> bool:
+    """A temporary folder's writer is known to be gone: made on this host, and its PID not running."""
+    host = match["host"]
+    return (host is None or host == socket.gethostname()) and not _pid_running(int(match["pid"]))
+
+
+def clean_dead_partials(path: str) -> list[str]:
+    """Remove ``<split>/.<scene>.partial-<pid>`` folders whose writer ``pid`` is not running
+    (a killed run's leftovers), each with a log line; a running PID's folder is left alone.
+
+    :return: the folders removed.
+    """
+    removed = []
+    if not os.path.isdir(path):
+        return removed
+    for split in sorted(os.listdir(path)):
+        split_dir = os.path.join(path, split)
+        if not os.path.isdir(split_dir):
+            continue
+        for name in sorted(os.listdir(split_dir)):
+            match = _PARTIAL_NAME.match(name)
+            if match is None or not _is_dead_writer(match):
+                continue
+            folder = os.path.join(split_dir, name)
+            shutil.rmtree(folder, ignore_errors=True)
+            log.info(
+                "removed %s: scene %s left incomplete by writer PID %s, which is no longer running",
+                folder,
+                match["scene"],
+                match["pid"],
+            )
+            removed.append(folder)
+    return removed
 
 
 def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source")) -> set[str]:
@@ -86,13 +182,16 @@ def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source")
     return {k for k in keys if canonical(old.get(k)) != canonical(config.get(k))}
 
 
-def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray]) -> str:
+def write_scene(
+    path: str, split: str, scene: str, samples: dict[str, np.ndarray], attrs: dict | None = None
+) -> str:
     """Write one scene's samples atomically; returns the final group path.
 
     :param samples: every array of :func:`datasets.shards.array_specs`, each ``[N, ...]``.
+    :param attrs: more attributes of the scene group (e.g. ``windows_skipped_at_resets``).
     """
     import zarr
-    from zarr.codecs import ZstdCodec
+    from zarr.codecs import Crc32cCodec, ZstdCodec
 
     specs = array_specs()
     n = {name: len(samples[name]) for name in specs if name in samples}
@@ -101,7 +200,7 @@ def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray
         raise ValueError(f"scene {scene}: arrays missing {missing} or sample counts differ {n}")
     count = next(iter(n.values()))
     split_dir = os.path.join(path, split)
-    tmp = os.path.join(split_dir, f".{scene}{PARTIAL}{os.getpid()}")
+    tmp = os.path.join(split_dir, f".{scene}{PARTIAL}{os.getpid()}@{socket.gethostname()}")
     shutil.rmtree(tmp, ignore_errors=True)
     group = zarr.open_group(tmp, mode="w", zarr_format=3)
     for name, (shape, dtype) in specs.items():
@@ -117,10 +216,13 @@ def write_scene(path: str, split: str, scene: str, samples: dict[str, np.ndarray
                 chunks=(1,) + shape,
                 shards=(count,) + shape,
                 dtype=dtype,
-                compressors=ZstdCodec(level=3),
+                # CRC32C over each compressed chunk: a flipped bit fails that chunk's read
+                compressors=(ZstdCodec(level=3, checksum=True), Crc32cCodec()),
+                # every chunk is stored, zeros too: a missing shard file is then always an error
+                config={"write_empty_chunks": True},
             )
             array[:] = data.astype(dtype)
-    group.attrs.update({"scene": scene, "n_samples": int(count)})
+    group.attrs.update({"scene": scene, "n_samples": int(count), **(attrs or {})})
     final = os.path.join(split_dir, scene)
     if os.path.isdir(final):
         shutil.rmtree(final)  # --rebuild, or a rerun of a scene that did complete
@@ -134,6 +236,7 @@ class VerifyReport:
     problems: list[str] = field(default_factory=list)
     balance: dict[str, float] = field(default_factory=dict)  # share of cells per class
     bytes_per_split: dict[str, int] = field(default_factory=dict)
+    skipped_at_resets: int = 0  # windows the shards stage left out because they span a filter reset
 
     @property
     def ok(self) -> bool:
@@ -141,10 +244,12 @@ class VerifyReport:
 
 
 def verify_store(path: str, expected: dict[str, int] | None = None, tol: float = 2e-3) -> VerifyReport:
-    """Check schema, shapes, dtypes, ranges, probability sums, NaN/inf, flow off agents, counts.
+    """Check schema, files, chunk checksums, shapes, dtypes, ranges, probability sums, NaN/inf,
+    flow off agents, and counts.
 
-    :param expected: ``{"split/scene": n_samples}`` from the manifest; missing or extra scenes
-        and wrong counts are problems.
+    :param expected: ``{"split/scene": n_samples}``; missing or extra scenes and wrong counts are
+        problems. Default: the store's own manifest (and its ``failures``); a store without one
+        is a problem, since nothing then says it is complete.
     """
     report = VerifyReport()
     try:
@@ -160,26 +265,84 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
             os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(split_dir) for f in fs
         )
         for name in sorted(os.listdir(os.path.join(path, split))):
-            if PARTIAL in name:
-                report.problems.append(f"{split}/{name}: an incomplete scene left by an interrupted run")
+            match = _PARTIAL_NAME.match(name)
+            if match is None:
+                continue
+            pid = int(match["pid"])
+            report.problems.append(
+                f"{split}/{name}: an incomplete scene "
+                + (
+                    f"left by writer PID {pid}, which is gone: the next dogmflow shards removes it"
+                    if _is_dead_writer(match)
+                    else f"being written by PID {pid} (still running, or on host {match['host']})"
+                )
+            )
         for scene in sorted(k for k in root[split].group_keys() if not k.startswith(".")):
             key = f"{split}/{scene}"
+            group = root[split][scene]
+            report.skipped_at_resets += int(group.attrs.get("windows_skipped_at_resets", 0))
             try:
                 report.counts[key] = _verify_scene(
-                    root[split][scene], key, specs, tol, report.problems, cells
+                    group, os.path.join(split_dir, scene), key, specs, tol, report.problems, cells
                 )
             except Exception as exc:  # a corrupt shard: name it, go on with the others
                 report.problems.append(f"{key}: cannot be read ({type(exc).__name__}: {exc})")
     report.balance = {
         k: cells[k] / cells[k + " cells"] for k in cells if not k.endswith(" cells") and cells[k + " cells"]
     }
-    if expected is not None:
+    if expected is None:
+        report.problems.extend(f"incomplete store: {p}" for p in store_completeness(root))
+    else:
         for key in sorted(set(expected) | set(report.counts)):
             if expected.get(key) != report.counts.get(key):
+                what = "missing from the store" if key not in report.counts else "in the store"
                 report.problems.append(
-                    f"{key}: {report.counts.get(key)} samples in the store, manifest says {expected.get(key)}"
+                    f"{key}: {report.counts.get(key)} samples {what}, manifest says {expected.get(key)}"
                 )
     return report
+
+
+def _missing_files(array, array_dir: str) -> list[str]:
+    """Shard files the array's grid implies that are not on disk, and chunks absent from the index
+    of a shard that is there: Zarr reads both as zeros without complaint."""
+    meta = array.metadata
+    shard_shape = tuple(array.shards or array.chunks)
+    inner = int(np.prod([s // c for s, c in zip(shard_shape, array.chunks)]))
+    out = []
+    for coords in meta.chunk_grid.all_chunk_coords(array.shape):
+        key = meta.chunk_key_encoding.encode_chunk_key(coords)
+        file = os.path.join(array_dir, *key.split("/"))
+        if not os.path.isfile(file):
+            out.append(f"shard file {key} is missing")
+            continue
+        if array.shards is None:
+            continue
+        size = inner * _INDEX_ENTRY_BYTES + _INDEX_CRC_BYTES
+        with open(file, "rb") as f:
+            if os.path.getsize(file) < size:
+                out.append(f"shard file {key} is shorter than its index")
+                continue
+            f.seek(-size, os.SEEK_END)
+            index = np.frombuffer(f.read(size - _INDEX_CRC_BYTES), "<u8").reshape(inner, 2)
+        empty = np.flatnonzero((index == _EMPTY).all(axis=1))
+        if len(empty):
+            out.append(f"shard file {key} lacks chunks {', '.join(map(str, empty[:5]))}")
+    return out
+
+
+def _read_array(array, key: str, name: str, n: int, problems: list[str]) -> np.ndarray | None:
+    """The whole array, or None after naming each chunk (= sample) whose read fails its checksum."""
+    try:
+        return np.asarray(array[:])
+    except Exception:  # find which chunks: one sample per chunk
+        for i in range(n):
+            try:
+                array[i]
+            except Exception as exc:
+                problems.append(
+                    f"{key}/{name}: chunk {i} (sample {i}) is corrupt ({type(exc).__name__}: {exc})"
+                )
+        return None
 
 
 def _samples(bad: np.ndarray) -> str:
@@ -188,7 +351,9 @@ def _samples(bad: np.ndarray) -> str:
     return "samples " + ", ".join(str(i) for i in idx[:5]) + (" ..." if len(idx) > 5 else "")
 
 
-def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str], balance: dict) -> int:
+def _verify_scene(
+    group, scene_dir: str, key: str, specs: dict, tol: float, problems: list[str], balance: dict
+) -> int:
     n = int(group.attrs["n_samples"])
     if n == 0:
         return 0
@@ -202,7 +367,11 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
             problems.append(
                 f"{key}/{name}: shape {array.shape} {array.dtype}, schema says {(n,) + shape} {dtype}"
             )
-        data[name] = np.asarray(array[:])
+        gaps = _missing_files(array, os.path.join(scene_dir, name))
+        problems.extend(f"{key}/{name}: {gap} (it would read as zeros)" for gap in gaps)
+        values = _read_array(array, key, name, n, problems)
+        if values is not None and not gaps:
+            data[name] = values
     per_sample = lambda x, reduce: reduce(x.reshape(n, -1), axis=1)  # noqa: E731
     for name in ("inputs", "fut_flow", "fut_ogm"):
         if name in data:
@@ -227,11 +396,15 @@ def _verify_scene(group, key: str, specs: dict, tol: float, problems: list[str],
         )
         if bad.any():
             problems.append(f"{key}/fut_ogm: not probabilities (range or sum) in {_samples(bad)}")
-    for name in ("det", "fut_veh", "fut_ped", "fut_cyc"):
+    for name in ("det", "det_dyn_class", "fut_veh", "fut_veh_dyn", "fut_ped", "fut_cyc"):
         if name in data:
             bad = per_sample(data[name], np.max) > 1
             if bad.any():
                 problems.append(f"{key}/{name}: labels other than 0/1 in {_samples(bad)}")
+    if "fut_veh_dyn" in data and "fut_veh" in data:
+        bad = per_sample(data["fut_veh_dyn"] > data["fut_veh"], np.any)
+        if bad.any():
+            problems.append(f"{key}/fut_veh_dyn: dynamic vehicle cells off vehicles in {_samples(bad)}")
     if "fut_flow" in data and "fut_veh" in data:
         off = np.broadcast_to((data["fut_veh"] == 0)[:, :, None], data["fut_flow"].shape)
         bad = per_sample(np.where(off, np.abs(data["fut_flow"].astype(np.float32)), 0), np.max) > 0

@@ -50,9 +50,11 @@ def moving_car_samples(n: int, seed: int = 0):
                 out["inputs"][i, slot, 5, r : r + 16, c0 : c0 + 8] = 1.0  # S
                 if slot == 2:
                     out["det"][i, :, r : r + 16, c0 : c0 + 8] = 1
+                    out["det_dyn_class"][i, 0, r : r + 16, c0 : c0 + 8] = 1  # a moving vehicle
                 continue
             f = slot - 3
             out["fut_veh"][i, f, r : r + 16, c0 : c0 + 8] = 1
+            out["fut_veh_dyn"][i, f, r : r + 16, c0 : c0 + 8] = 1  # 2 m/s: dynamic
             out["fut_flow"][i, f, 0, r : r + 16, c0 : c0 + 8] = -1.0  # origin 1 m behind (-x)
             out["fut_ogm"][i, f] = np.stack([unk, stat, dyn])
         out["meta"][i] = (i, 1_000_000 * i, i)
@@ -65,7 +67,12 @@ def forecast_store(tmp_path_factory) -> str:
     from dogmflow.pipeline.shards import create_store, write_scene
 
     path = str(tmp_path_factory.mktemp("forecast") / "store.zarr")
-    create_store(path, dataset="synthetic", config={"test": "moving car"})
+    create_store(
+        path,
+        dataset="synthetic",
+        config={"test": "moving car"},
+        manifest={"train/scene-a": 4, "val/scene-b": 2},  # complete: readers accept it
+    )
     write_scene(path, "train", "scene-a", moving_car_samples(4, seed=0))
     write_scene(path, "val", "scene-b", moving_car_samples(2, seed=1))
     return path

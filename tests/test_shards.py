@@ -36,10 +36,13 @@ def valid_samples(n, seed=0):
     return out
 
 
+MANIFEST = {"train/scene-0001": 3, "train/scene-0002": 2, "val/scene-0003": 2}
+
+
 @pytest.fixture()
 def store(tmp_path):
     path = str(tmp_path / "store.zarr")
-    create_store(path, dataset="synthetic", config={"test": True})
+    create_store(path, dataset="synthetic", config={"test": True}, manifest=MANIFEST)
     write_scene(path, "train", "scene-0001", valid_samples(3))
     write_scene(path, "train", "scene-0002", valid_samples(2, seed=1))
     write_scene(path, "val", "scene-0003", valid_samples(2, seed=2))
@@ -58,7 +61,7 @@ def test_a_valid_store_verifies_and_reads_back(store):
     expected = valid_samples(2, seed=1)["inputs"][1].astype(np.float32)
     np.testing.assert_array_equal(item["inputs"].numpy(), expected)
     attrs = open_store(store).attrs
-    assert attrs["schema_version"] == 1 and attrs["grid"]["rows"] == 240 and attrs["code_version"]
+    assert attrs["schema_version"] == 2 and attrs["grid"]["rows"] == 240 and attrs["code_version"]
 
 
 def test_counts_against_the_manifest(store):
@@ -112,14 +115,107 @@ def test_an_interrupted_write_is_invisible_and_reported(store):
 
 def test_writing_a_scene_again_replaces_it(store):
     write_scene(store, "train", "scene-0001", valid_samples(1, seed=5))
-    assert len(ShardDataset(store, "train")) == 3 and verify_store(store).ok
+    assert len(ShardDataset(store, "train", allow_incomplete=True)) == 3
+    assert verify_store(store, {**MANIFEST, "train/scene-0001": 1}).ok
+
+
+def _flip_bit(path: str, offset: int) -> None:
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)[0]
+        f.seek(offset)
+        f.write(bytes([byte ^ 0x10]))
+
+
+def test_a_flipped_bit_fails_verify_naming_the_array_and_chunk(store):
+    """Schema 1 had no checksum: 8 of 12 such flips passed verify with values off by up to 7e3."""
+    shard = os.path.join(store, "train", "scene-0002", "fut_flow", "c", "0", "0", "0", "0", "0")
+    size = os.path.getsize(shard)
+    index_bytes = 2 * 16 + 4  # two chunks (samples) in this shard, then the index at the end
+    _flip_bit(shard, (size - index_bytes) // 4)  # inside the first chunk's compressed bytes
+    report = verify_store(store)
+    assert not report.ok
+    assert any(
+        p.startswith("train/scene-0002/fut_flow: chunk 0 (sample 0) is corrupt") for p in report.problems
+    )
+    assert not any("scene-0001" in p or "scene-0003" in p for p in report.problems)
+
+
+@pytest.mark.parametrize("array", ["inputs", "fut_cyc"])  # fut_cyc is all zeros: its file must exist too
+def test_a_deleted_shard_file_fails_verify(store, array):
+    """Zarr reads a missing shard as zeros: schema 1 stores passed verify and trained on zeros."""
+    shard = os.path.join(store, "val", "scene-0003", array, "c", "0", "0", "0", "0")
+    shard = shard if os.path.isfile(shard) else os.path.join(shard, "0")
+    assert os.path.isfile(shard)
+    os.remove(shard)
+    problems = verify_store(store).problems
+    assert any(p.startswith(f"val/scene-0003/{array}: shard file c/0/") and "missing" in p for p in problems)
+
+
+def test_a_run_killed_after_one_of_two_scenes_is_incomplete(tmp_path):
+    """The manifest is written before the first scene: a store a killed run left says so."""
+    path = str(tmp_path / "store.zarr")
+    create_store(path, dataset="synthetic", config={}, manifest={"train/a": 2, "val/b": 2})
+    write_scene(path, "train", "a", valid_samples(2))  # ... and the run dies here
+    report = verify_store(path)
+    assert not report.ok and any("val/b" in p and "not in the store" in p for p in report.problems)
+    assert main(["verify", path]) == 1
+    with pytest.raises(DatasetError, match="incomplete.*val/b"):
+        ShardDataset(path, "train")
+    assert len(ShardDataset(path, "train", allow_incomplete=True)) == 2
+    write_scene(path, "val", "b", valid_samples(2, seed=3))  # the rerun completes it
+    assert verify_store(path).ok and len(ShardDataset(path, "val")) == 2
+
+
+def test_a_store_without_a_manifest_is_refused(tmp_path):
+    path = str(tmp_path / "store.zarr")
+    create_store(path, dataset="synthetic", config={})
+    write_scene(path, "train", "a", valid_samples(1))
+    with pytest.raises(DatasetError, match="no manifest"):
+        ShardDataset(path, "train")
+    assert any("no manifest" in p for p in verify_store(path).problems)
+
+
+def test_leftover_partials_of_dead_writers_are_cleaned_with_a_log_line(store, caplog):
+    import logging
+    import subprocess
+    import sys
+
+    from dogmflow.pipeline.shards import begin_run
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True)
+    dead_pid = int(dead.stdout)  # that process has exited
+    left = os.path.join(store, "train", f".scene-0004.partial-{dead_pid}")
+    live = os.path.join(store, "train", f".scene-0005.partial-{os.getpid()}")  # a running writer
+    elsewhere = os.path.join(
+        store, "val", f".scene-0006.partial-{dead_pid}@another-node"
+    )  # not ours to judge
+    for folder in (left, live, elsewhere):
+        os.makedirs(folder)
+    assert any(f"writer PID {dead_pid}, which is gone" in p for p in verify_store(store).problems)
+    with caplog.at_level(logging.INFO, logger="dogmflow.pipeline.shards"):
+        removed = begin_run(store, MANIFEST)
+    assert removed == [left] and not os.path.exists(left)
+    assert os.path.isdir(live) and os.path.isdir(elsewhere)
+    assert any(f"writer PID {dead_pid}" in r.getMessage() and left in r.getMessage() for r in caplog.records)
+    os.rmdir(live)
+    os.rmdir(elsewhere)
+    assert verify_store(store).ok
+
+
+def test_an_old_schema_store_gives_a_clear_error(store):
+    import zarr
+
+    zarr.open_group(store, mode="r+").attrs["schema_version"] = 1
+    with pytest.raises(DatasetError, match=r"schema version 1 \(no det_dyn_class / fut_veh_dyn.*--rebuild"):
+        ShardDataset(store, "train")
+    assert any("schema version 1" in p for p in verify_store(store).problems)
 
 
 def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
     import zarr
 
@@ -152,7 +248,7 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
         )
         == 0
     )  # all skipped
-    # shards, killed with SIGKILL once the first scene is in
+    # shards, SIGKILLed by the runner's hook right after the first scene is published
     cmd = [
         sys.executable,
         "-m",
@@ -165,16 +261,15 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
         "--workers",
         "1",
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (store / "train" / "scene-0001").exists():
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert (store / "train" / "scene-0001").exists()
-    written_before = sorted(p.name for p in (store / "train").iterdir()) + sorted(
-        p.name for p in (store / "val").iterdir()
-    )
+    env = {**os.environ, "DOGMFLOW_KILL_AFTER_UNITS": "1"}
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, timeout=300)
+    assert proc.returncode == -signal.SIGKILL
+    written_before = [p.name for split in ("train", "val") for p in (store / split).iterdir() if p.is_dir()]
+    assert written_before == ["scene-0001"]
+    killed = verify_store(str(store))  # the manifest went in before the first scene
+    assert not killed.ok and sum("missing from the store" in p for p in killed.problems) == 2
+    with pytest.raises(DatasetError, match="incomplete"):
+        ShardDataset(str(store), "train")
     assert main(["shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]) == 0  # resumes
     root = zarr.open_group(str(store), mode="r")
     manifest = dict(root.attrs["manifest"])
@@ -183,7 +278,6 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     assert report.ok, report.problems
     assert report.counts == manifest  # no loss, no duplicates
     assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
-    assert "scene-0003" not in written_before  # the kill did land midway
 
 
 def test_the_ray_backend_on_a_local_instance(tmp_path):
