@@ -16,12 +16,13 @@ from __future__ import annotations
 import abc
 import hashlib
 import logging
-from collections.abc import Iterable, Iterator
+import os
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from .errors import DatasetError
-from .records import Scene
+from .records import Frame, Scene
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +107,48 @@ def iter_scenes(
             log.warning("%s: skipping scene %r: %s", getattr(adapter, "name", "dataset"), name, reason)
             continue
         yield scene
+
+
+def require_cameras(source: Any, channels: Sequence[str], check_files: bool = False) -> None:
+    """Refuse a dataset, scene or frame that lacks cameras a camera stage needs.
+
+    :param source: an adapter (its opened ``cameras``), a :class:`Scene` (every keyframe must
+        carry each channel) or a :class:`~datasets.records.Frame` (a keyframe).
+    :param channels: the camera channels needed, e.g. ``LssConfig.cameras``.
+    :param check_files: also require every needed image file to exist (scenes and frames).
+    :raises DatasetError: naming the missing cameras (and the scene and keyframe), or the
+        missing image file.
+    """
+    channels = tuple(channels)
+    if isinstance(source, Scene):
+        frames, scene = source.keyframes, source.name
+    elif isinstance(source, Frame):
+        frames, scene = (source,), source.scene
+    else:  # an adapter
+        have = tuple(getattr(source, "cameras", ()))
+        missing = [c for c in channels if c not in have]
+        if missing:
+            where = getattr(source, "table_root", None) or getattr(source, "dataroot", None)
+            raise DatasetError(
+                f"this dataset has no camera {', '.join(missing)} (it has "
+                f"{', '.join(have) if have else 'no camera at all: LiDAR only'}); "
+                "the camera stages need them",
+                path=where,
+            )
+        return
+    for frame in frames:
+        missing = [c for c in channels if c not in frame.cameras]
+        if missing:
+            raise DatasetError(
+                f"keyframe {frame.token} has no camera {', '.join(missing)}", scene=scene or None
+            )
+        if check_files:
+            for c in channels:
+                path = frame.cameras[c].image_path
+                if not os.path.isfile(path):
+                    raise DatasetError(
+                        f"camera image of {c} at keyframe {frame.token} is missing", path=path, scene=scene
+                    )
 
 
 def hash_split(

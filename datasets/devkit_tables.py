@@ -75,8 +75,10 @@ class DevkitTablesAdapter(DatasetAdapter):
 
     :param dataroot: the folder holding ``<version>/`` and the sensor files.
     :param version: the table folder name, e.g. ``'v1.0-mini'``; default :attr:`default_version`.
-    :param cameras: camera channels attached to keyframes (default :attr:`default_cameras`);
-        each must be a camera channel of the ``sensor`` table.
+    :param cameras: camera channels attached to keyframes. Default: those of
+        :attr:`default_cameras` that the ``sensor`` table has (a LiDAR-only dataroot has none:
+        the absent ones are logged once and listed in :attr:`absent_cameras`). Channels given
+        explicitly must all be camera channels of the ``sensor`` table.
     :param velocity_overrides: ``{annotation_token: [vx, vy] | None}`` global m/s, preferred over
         ``NuScenes.box_velocity`` (None = unknown, NaN). Merged over ``<dataroot>/boxes_velocity.json``,
         which is loaded automatically when present.
@@ -110,6 +112,9 @@ class DevkitTablesAdapter(DatasetAdapter):
         try:
             self.nusc = NuScenes(version=version, dataroot=self.dataroot, verbose=verbose)
         except Exception as exc:  # the devkit asserts and raises bare Exceptions on bad tables
+            bad = _unreadable_table(self.table_root) if isinstance(exc, ValueError) else None
+            if bad is not None:  # name the table, not the folder
+                raise DatasetError(f"table is not valid JSON: {bad[1]}", path=bad[0]) from exc
             raise DatasetError(
                 f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
             ) from exc
@@ -118,8 +123,9 @@ class DevkitTablesAdapter(DatasetAdapter):
             self._scenes.setdefault(rec["name"], []).append(rec)
         if isinstance(cameras, str):  # one channel, not its characters
             cameras = (cameras,)
-        self.cameras = tuple(self.default_cameras if cameras is None else cameras)
-        self._check_cameras()
+        #: default cameras the dataset does not have (a LiDAR-only dataroot: all of them)
+        self.absent_cameras: tuple[str, ...] = ()
+        self.cameras = self._open_cameras(None if cameras is None else tuple(cameras))
         self.velocity_overrides: dict[str, Sequence[float] | None] = self._load_velocity_sidecar()
         self.velocity_overrides.update(velocity_overrides or {})
         self._split_table: dict[str, list[str]] | None = None
@@ -206,8 +212,10 @@ class DevkitTablesAdapter(DatasetAdapter):
         cut-out: logged, not an error).
 
         :param name: scene name, e.g. ``'scene-0061'``.
-        :param check_files: also verify that every LiDAR file and camera image exists, raising one
-            :class:`DatasetError` that lists the missing ones.
+        :param check_files: also verify that every LiDAR file exists, raising one
+            :class:`DatasetError` that lists the missing ones. Camera images are not checked
+            here (the DOGM stages never read them): the camera stages check theirs with
+            :func:`~datasets.adapter.require_cameras` (``check_files=True``).
         :return: the scene, frames strictly increasing in time (else :class:`DatasetError`).
         """
         records = self._scenes.get(name)
@@ -372,14 +380,27 @@ class DevkitTablesAdapter(DatasetAdapter):
         with self._record("sample_annotation", token, name):
             attributes = tuple(self._require("attribute", t, name)["name"] for t in ann["attribute_tokens"])
             category = ann["category_name"]  # added by the devkit's reverse index
+            center = np.asarray(ann["translation"], dtype=np.float64).reshape(3)
+            size_wlh = np.asarray(ann["size"], dtype=np.float64).reshape(3)
+            rotation = np.asarray(ann["rotation"], dtype=np.float64).reshape(4)
+        problem = _box_problem(center, size_wlh, rotation)
+        if problem:
+            # A zero-size box vanishes from every raster and a negative one is drawn as if
+            # positive; a NaN one crashes a rasteriser far from here: refuse it by its token.
+            raise DatasetError(
+                f"sample_annotation {token} ({category}): {problem}",
+                path=self._table_path("sample_annotation"),
+                scene=name,
+            )
+        with self._record("sample_annotation", token, name):
             return Box(
                 token=token,
                 instance_token=ann["instance_token"],
                 category=category,
                 agent_class=self.agent_class(category),
-                center=np.asarray(ann["translation"], dtype=np.float64).reshape(3),
-                size_wlh=np.asarray(ann["size"], dtype=np.float64).reshape(3),
-                rotation=np.asarray(ann["rotation"], dtype=np.float64).reshape(4),
+                center=center,
+                size_wlh=size_wlh,
+                rotation=rotation,
                 velocity=self._velocity(token, name),
                 num_lidar_pts=int(ann.get("num_lidar_pts", -1)),
                 attributes=attributes,
@@ -424,21 +445,43 @@ class DevkitTablesAdapter(DatasetAdapter):
                 f"tables missing: {', '.join(t + '.json' for t in missing)}", path=self.table_root
             )
 
-    def _check_cameras(self) -> None:
-        available = sorted(s["channel"] for s in self.nusc.sensor if s["modality"] == "camera")
-        unknown = [c for c in self.cameras if c not in available]
-        if unknown:
-            raise DatasetError(
-                f"unknown camera channels {unknown}; this dataset has {available}",
-                path=self._table_path("sensor"),
+    def available_cameras(self) -> list[str]:
+        """Camera channels of the ``sensor`` table, sorted."""
+        return sorted(s["channel"] for s in self.nusc.sensor if s["modality"] == "camera")
+
+    def _open_cameras(self, requested: tuple[str, ...] | None) -> tuple[str, ...]:
+        """The cameras to attach: the requested ones (all must exist), or the defaults that exist.
+
+        The DOGM stages need no camera, so a dataroot without some or all of the default cameras
+        opens; the camera stages ask :func:`~datasets.adapter.require_cameras` for theirs.
+        """
+        available = self.available_cameras()
+        if requested is not None:
+            unknown = [c for c in requested if c not in available]
+            if unknown:
+                raise DatasetError(
+                    f"unknown camera channels {unknown}; this dataset has {available}",
+                    path=self._table_path("sensor"),
+                )
+            return requested
+        self.absent_cameras = tuple(c for c in self.default_cameras if c not in available)
+        if self.absent_cameras:  # said once, here: frames simply come without these cameras
+            log.warning(
+                "%s %s: %s absent from the sensor table (%s); the LiDAR stages run, "
+                "the camera stages (train-lss, infer-lss) refuse this dataroot",
+                self.name,
+                self.version,
+                "every camera is" if not available else f"{len(self.absent_cameras)} camera(s)",
+                ", ".join(self.absent_cameras),
             )
+        return tuple(c for c in self.default_cameras if c in available)
 
     def _check_files(self, frames: list[Frame], name: str) -> None:
-        paths = [f.lidar_path for f in frames] + [c.image_path for f in frames for c in f.cameras.values()]
+        paths = [f.lidar_path for f in frames]
         missing = [p for p in paths if not os.path.isfile(p)]
         if missing:
             raise DatasetError(
-                f"{len(missing)} of {len(paths)} sensor files are missing: "
+                f"{len(missing)} of {len(paths)} LiDAR files are missing: "
                 f"{', '.join(missing[:_MAX_LISTED])}{' ...' if len(missing) > _MAX_LISTED else ''}",
                 path=self.dataroot,
                 scene=name,
@@ -490,6 +533,36 @@ class DevkitTablesAdapter(DatasetAdapter):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.dataroot!r}, {self.version!r}, {len(self._scenes)} scenes)"
+
+
+def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> str:
+    """What is wrong with an annotation's geometry, in words ('' if nothing)."""
+    if not np.isfinite(size_wlh).all() or not (size_wlh > 0).all():
+        return f"size (w, l, h) {size_wlh.tolist()} m must be positive and finite"
+    if not np.isfinite(center).all():
+        return f"centre {center.tolist()} is not finite"
+    if not np.isfinite(rotation).all() or np.linalg.norm(rotation) < 1e-6:
+        return f"rotation quaternion {rotation.tolist()} is not a finite, non-zero quaternion"
+    return ""
+
+
+def _unreadable_table(table_root: str) -> tuple[str, str] | None:
+    """(path, reason) of the first table in ``table_root`` that is not valid JSON, else None.
+
+    Only called after the devkit failed to load (it names neither table nor reason), so the
+    second read of the tables costs nothing on the good path.
+    """
+    for table in TABLES:
+        path = os.path.join(table_root, f"{table}.json")
+        try:
+            with open(path) as f:
+                json.load(f)
+        except ValueError as exc:
+            size = os.path.getsize(path)
+            return path, f"{exc} ({'empty file' if size == 0 else f'{size} bytes'})"
+        except OSError:
+            continue  # a missing table is reported by _check_layout before the devkit runs
+    return None
 
 
 def _timestamp_us(value: float | int) -> int:

@@ -20,7 +20,7 @@ from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
 from dogmflow.datasets import geometry
-from dogmflow.datasets.adapter import SceneFailure, iter_scenes
+from dogmflow.datasets.adapter import SceneFailure, iter_scenes, require_cameras
 from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.devkit_tables import SURROUND_CAMERAS
 from dogmflow.datasets.errors import DatasetError
@@ -448,8 +448,104 @@ def test_missing_camera_image(root_copy: Path) -> None:
         frame.cameras["CAM_FRONT"].load_image()
     assert str(root_copy / CAM_FRONT_FILE) in str(err.value) and SCENE in str(err.value)
     assert frame.cameras["CAM_BACK"].load_image().shape == (900, 1600, 3)
-    with pytest.raises(DatasetError, match="1 of 7 sensor files are missing"):
-        a.load_scene(SCENE, check_files=True)
+    # The LiDAR stages never read images: the file check of a scene is LiDAR only ...
+    scene = a.load_scene(SCENE, check_files=True)
+    # ... and the camera stages check their own, naming the file.
+    require_cameras(scene, ["CAM_BACK"], check_files=True)
+    with pytest.raises(DatasetError, match="camera image of CAM_FRONT .* is missing") as err:
+        require_cameras(scene, SURROUND_CAMERAS, check_files=True)
+    assert str(root_copy / CAM_FRONT_FILE) in str(err.value) and err.value.scene == SCENE
+
+
+def _strip_cameras(root: Path) -> None:
+    """Make the dataroot LiDAR only: no camera sensor, calibration or sample_data record, no image."""
+    sensors = _table(root, "sensor")
+    cams = {s["token"] for s in sensors if s["modality"] == "camera"}
+    calib = _table(root, "calibrated_sensor")
+    cam_calib = {c["token"] for c in calib if c["sensor_token"] in cams}
+    data = _table(root, "sample_data")
+    for sd in data:
+        if sd["calibrated_sensor_token"] in cam_calib:
+            (root / sd["filename"]).unlink(missing_ok=True)
+    _write_table(root, "sensor", [s for s in sensors if s["token"] not in cams])
+    _write_table(root, "calibrated_sensor", [c for c in calib if c["token"] not in cam_calib])
+    _write_table(root, "sample_data", [d for d in data if d["calibrated_sensor_token"] not in cam_calib])
+
+
+def test_lidar_only_dataroot_opens_and_says_which_cameras_are_absent(
+    root_copy: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    _strip_cameras(root_copy)
+    with caplog.at_level(logging.WARNING, logger="dogmflow.datasets.devkit_tables"):
+        a = NuScenesAdapter(root_copy, VERSION)  # raised "unknown camera channels" before
+        scene = a.load_scene(SCENE, check_files=True)
+    assert a.cameras == () and a.absent_cameras == SURROUND_CAMERAS
+    said = [r.getMessage() for r in caplog.records if "absent" in r.getMessage()]
+    assert len(said) == 1 and all(c in said[0] for c in SURROUND_CAMERAS)  # once, naming them
+    frame = scene.frames[0]
+    assert frame.cameras == {} and len(frame.boxes) == 69 and frame.load_lidar().points.shape[1] == N_POINTS
+    with pytest.raises(DatasetError, match="no camera CAM_FRONT, CAM_FRONT_RIGHT") as err:
+        require_cameras(a, SURROUND_CAMERAS)
+    assert "LiDAR only" in str(err.value)
+    with pytest.raises(DatasetError, match=f"keyframe {frame.token} has no camera CAM_FRONT") as err:
+        require_cameras(scene, ["CAM_FRONT"])
+    assert err.value.scene == SCENE
+    with pytest.raises(DatasetError, match="unknown camera channels"):  # asked for by name: refused
+        NuScenesAdapter(root_copy, VERSION, cameras=["CAM_FRONT"])
+
+
+def test_some_cameras_absent_opens_the_others(root_copy: Path) -> None:
+    sensors = _table(root_copy, "sensor")
+    back = next(s for s in sensors if s["channel"] == "CAM_BACK")
+    calib = [c for c in _table(root_copy, "calibrated_sensor") if c["sensor_token"] != back["token"]]
+    keep = {c["token"] for c in calib}
+    _write_table(root_copy, "sensor", [s for s in sensors if s is not back])
+    _write_table(root_copy, "calibrated_sensor", calib)
+    data = _table(root_copy, "sample_data")
+    _write_table(root_copy, "sample_data", [d for d in data if d["calibrated_sensor_token"] in keep])
+    a = NuScenesAdapter(root_copy, VERSION)
+    assert a.absent_cameras == ("CAM_BACK",) and "CAM_BACK" not in a.cameras and len(a.cameras) == 5
+    assert set(a.load_scene(SCENE).frames[0].cameras) == set(a.cameras)
+    with pytest.raises(DatasetError, match="no camera CAM_BACK "):
+        require_cameras(a, SURROUND_CAMERAS)
+
+
+# -- bad annotations and tables ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "field, value, words",
+    [
+        ("size", [0.0, 4.0, 1.5], "size"),
+        ("size", [-1.9, 4.6, 1.6], "size"),
+        ("size", [1.9, float("nan"), 1.6], "size"),
+        ("size", [1.9, 4.6, float("inf")], "size"),
+        ("translation", [float("nan"), 600.0, 1.0], "centre"),
+        ("translation", [400.0, float("inf"), 1.0], "centre"),
+        ("rotation", [float("nan"), 0.0, 0.0, 1.0], "rotation"),
+        ("rotation", [0.0, 0.0, 0.0, 0.0], "rotation"),
+    ],
+)
+def test_bad_annotation_is_an_error_naming_its_token(
+    root_copy: Path, field: str, value: list, words: str
+) -> None:
+    anns = _table(root_copy, "sample_annotation")
+    victim = anns[5]
+    victim[field] = value
+    _write_table(root_copy, "sample_annotation", anns)
+    with pytest.raises(DatasetError, match=words) as err:
+        NuScenesAdapter(root_copy, VERSION).load_scene(SCENE)
+    assert victim["token"] in str(err.value) and err.value.scene == SCENE
+    assert err.value.path.endswith("sample_annotation.json")
+
+
+@pytest.mark.parametrize("content", ["", '[{"token": "abc", ', "not json at all"])
+@pytest.mark.parametrize("table", ["sample_data", "ego_pose", "sensor"])
+def test_a_table_that_is_not_json_is_named(root_copy: Path, table: str, content: str) -> None:
+    path = root_copy / VERSION / f"{table}.json"
+    path.write_text(content)
+    with pytest.raises(DatasetError, match="not valid JSON") as err:
+        NuScenesAdapter(root_copy, VERSION)
+    assert err.value.path == str(path) and f"{table}.json" in str(err.value)
+    assert ("empty file" in str(err.value)) == (content == "")
 
 
 # -- iter_scenes -----------------------------------------------------------------------------------
