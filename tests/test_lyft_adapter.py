@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dogmflow.datasets.adapter import hash_split
+from dogmflow.datasets.adapter import hash_split, require_cameras
 from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.devkit_tables import SURROUND_CAMERAS
 from dogmflow.datasets.errors import DatasetError
@@ -131,9 +131,12 @@ def test_no_sensor_files(adapter: LyftAdapter, scene: Scene) -> None:
     with pytest.raises(DatasetError, match="LiDAR file is missing") as err:
         frame.load_lidar()
     assert SCENE in str(err.value)
-    with pytest.raises(DatasetError, match="7 of 7 sensor files are missing") as err:
-        adapter.load_scene(SCENE, check_files=True)
+    with pytest.raises(DatasetError, match="1 of 1 LiDAR files are missing") as err:
+        adapter.load_scene(SCENE, check_files=True)  # images are the camera stages' check
     assert frame.lidar_path in str(err.value)
+    with pytest.raises(DatasetError, match="camera image of CAM_FRONT at keyframe .* is missing") as err:
+        require_cameras(scene, ["CAM_FRONT"], check_files=True)
+    assert frame.cameras["CAM_FRONT"].image_path in str(err.value)
 
 
 def test_split_is_deterministic_and_covers_each_scene_once(root: Path, adapter: LyftAdapter) -> None:
