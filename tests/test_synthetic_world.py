@@ -23,6 +23,7 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.projection import project_points_to_camera
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.datasets.synthetic.motion import Path, SpeedProfile, Trajectory, arc, straight
+from dogmflow.datasets.synthetic.terrain import Terrain
 
 CFG = SynthConfig.small()
 SEED = 7
@@ -52,6 +53,13 @@ def scenes(adapter):
 def truth(world, name):
     with open(os.path.join(world, CFG.version, "truth", f"{name}.json")) as f:
         return json.load(f)
+
+
+def ground_height(doc, x, y):
+    """Ground height (m) at global (x, y) of a scene, from its truth sidecar's terrain."""
+    params = dict(doc["terrain"])
+    ox, oy = params.pop("layout_offset")
+    return Terrain(**params).height(np.asarray(x) - ox, np.asarray(y) - oy)
 
 
 def tree_digest(root):
@@ -207,12 +215,13 @@ def _solid_signed_distance(points_xy, solid):
 
 def test_static_wall_points_stay_put_across_sweeps(world, scenes):
     scene = scenes["scene-0001"]
-    solids = truth(world, "scene-0001")["solids"]
+    doc = truth(world, "scene-0001")
+    solids = doc["solids"]
     offsets_per_sweep = []
     for frame in scene.frames[::6]:
         sweep = frame.load_lidar()
         pts = geometry.transform_points(frame.global_from_ego, sweep.points.astype(np.float64))
-        tall = pts[2] > 0.3
+        tall = pts[2] - ground_height(doc, pts[0], pts[1]) > 0.3  # the ground slopes: above it
         dist = np.stack([_solid_signed_distance(pts[:2], s) for s in solids])
         nearest = np.abs(dist).min(axis=0)
         on_wall = tall & (nearest < 0.5)

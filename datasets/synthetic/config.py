@@ -44,6 +44,13 @@ class SynthConfig:
     n_parked: tuple[int, int] = (4, 8)  # parked cars per scene, [min, max]
     n_pedestrians: tuple[int, int] = (4, 8)
     n_cyclists: tuple[int, int] = (1, 3)
+    # Ground (terrain.py), each drawn per scene from [min, max]. Real streets slope and drain:
+    road_grade: tuple[float, float] = (-0.03, 0.03)  # rise/run west and east of the crossing
+    crown_m: tuple[float, float] = (0.06, 0.12)  # main road centre line above its kerbs (2 % cross-fall)
+    curb_m: tuple[float, float] = (0.15, 0.2)  # sidewalks above the road: the kerb the LiDAR sees
+
+    # --- sensors present ------------------------------------------------------------------------
+    cameras: bool = True  # False: a LiDAR-only dataroot (no camera sensors, records or images)
 
     @property
     def n_sweeps(self) -> int:

@@ -13,6 +13,19 @@ the cross road, one turning across, a bus or truck, a car following the ego, par
 (walking, crossing, standing) and cyclists. Many start or end out of sensor range, so agents
 enter and leave view. All motion is analytic (:mod:`.motion`), timed against the moment the ego
 reaches the intersection so that no two agents are in one place at once.
+
+The cases that real streets showed a flat, open world misses (a 3-D LiDAR sees over low things)
+sit west of the crossing, where every scene's ego passes them:
+
+- a row of parked cars on the ego's side (y = -8, x = -46 .. -27) with pedestrians walking and
+  standing on the raised sidewalk right behind it;
+- a row on the far side (y = +8) with a taller car (an SUV) standing behind one of its cars;
+- a park (north-west block) behind a 1.2 m hedge and a yard (south-east block) behind a 0.9 m
+  wall, with people in them;
+- bicycles parked at the kerb;
+- sloped and crowned roads, sidewalks behind a 15-20 cm curb (:mod:`.terrain`).
+
+Agents carry a ``case`` label naming the case they belong to (in the truth sidecar).
 """
 
 from __future__ import annotations
@@ -24,6 +37,7 @@ import numpy as np
 from ..categories import AgentClass, nuscenes_agent_class
 from .config import SynthConfig
 from .motion import Path, SpeedProfile, Trajectory, arc, stationary, straight
+from .terrain import Terrain
 
 #: Annotated boxes sit this high above the ground (m), like nuScenes boxes around a real body.
 ANNOTATION_Z0 = 0.1
@@ -44,7 +58,14 @@ SIZES = {
     "truck": (2.6, 8.5, 3.6),
     "pedestrian": (0.6, 0.6, 1.75),
     "cyclist": (0.7, 1.8, 1.7),
+    "bicycle": (0.6, 1.7, 1.1),  # parked, no rider
+    "suv": (2.0, 4.9, 1.9),  # taller than a car: seen over a parked car's roof
 }
+#: Park (north side) and yard (south side) blocks kept free of buildings: (x from, x to), layout x.
+PARK_X = (-36.0, -12.0)
+YARD_X = (14.0, 34.0)
+#: The parked rows of the street cases: first car's x and the pitch between cars (m).
+ROW_SOUTH_X0, ROW_NORTH_X0, ROW_PITCH = -46.0, -34.0, 5.5
 
 
 @dataclass(frozen=True)
@@ -58,6 +79,7 @@ class Agent:
     color_bgr: tuple[int, int, int]
     attribute_moving: str = "vehicle.moving"
     attribute_still: str = "vehicle.stopped"
+    case: str = ""  # the street case it belongs to (see the module docstring), "" for the traffic
 
     @property
     def agent_class(self) -> AgentClass:
@@ -74,6 +96,7 @@ class Solid:
     height: float
     yaw: float
     color_bgr: tuple[int, int, int]
+    kind: str = "building"  # building, wall (the tall garden wall), hedge, low-wall
 
 
 @dataclass(frozen=True)
@@ -92,6 +115,7 @@ class SceneLayout:
     agents: list[Agent] = field(default_factory=list)
     solids: list[Solid] = field(default_factory=list)
     ground: list[GroundPatch] = field(default_factory=list)
+    terrain: Terrain = field(default_factory=Terrain)
 
 
 def _rect(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
@@ -135,13 +159,20 @@ def _buildings(rng: np.random.Generator, world_half: float) -> list[Solid]:
     for side in (-1, 1):  # along the main road, both sides, both directions from the crossing
         for direction in (-1, 1):
             x = 11.0 + rng.uniform(0, 3)
+            free = PARK_X if side == 1 else YARD_X  # in layout x; as distance from the crossing:
+            lo, hi = sorted((direction * free[0], direction * free[1]))
             while x < world_half:
                 length = rng.uniform(10, 25)
                 depth = rng.uniform(8, 15)
+                if x < hi and x + length > lo and lo > 0:  # the park / yard block stays open
+                    x = hi + rng.uniform(1, 3)
+                    continue
                 cx = direction * (x + length / 2)
                 if side == -1 and direction == -1 and 60 < x < 130:
                     # a long garden wall instead of houses: thin, low, continuous
-                    solids.append(Solid((cx, -13.15), length + 0.5, 0.3, 2.5, 0.0, (120, 130, 140)))
+                    solids.append(
+                        Solid((cx, -13.15), length + 0.5, 0.3, 2.5, 0.0, (120, 130, 140), kind="wall")
+                    )
                 else:
                     solids.append(
                         Solid(
@@ -278,6 +309,7 @@ def build_scene(
         (x, -8.0, 0.0) for x in np.arange(-90, -20, 7.0)
     ]
     slots += [(x, 8.0, np.pi) for x in np.arange(20, 90, 7.0)]
+    slots = [slot for slot in slots if not -53.0 < slot[0] < -12.0]  # where the parked rows stand
     for i, k in enumerate(rng.choice(len(slots), size=min(n_parked, len(slots)), replace=False)):
         x, y, yaw = slots[int(k)]
         agents.append(
@@ -348,4 +380,154 @@ def build_scene(
                 "cycle.with_rider",
             )
         )
+    agents.extend(_street_cases(rng))
+    layout.solids.extend(_low_obstacles())
+    layout.terrain = _terrain(rng, cfg)
     return layout
+
+
+def _terrain(rng: np.random.Generator, cfg: SynthConfig) -> Terrain:
+    """Grades west and east of the crossing, the main road's crown and the curb, from ``cfg``'s ranges."""
+    return Terrain(
+        grade_west=float(rng.uniform(*cfg.road_grade)),
+        grade_east=float(rng.uniform(*cfg.road_grade)),
+        crown_m=float(rng.uniform(*cfg.crown_m)),
+        curb_m=float(rng.uniform(*cfg.curb_m)),
+    )
+
+
+def _low_obstacles() -> list[Solid]:
+    """The hedge along the park and the low wall along the yard, at the sidewalks' back edge."""
+    (p0, p1), (y0, y1) = PARK_X, YARD_X
+    return [
+        Solid(((p0 + p1) / 2, 12.4), p1 - p0, 0.8, 1.2, 0.0, (60, 120, 50), kind="hedge"),
+        Solid(((y0 + y1) / 2, -12.2), y1 - y0, 0.3, 0.9, 0.0, (150, 150, 160), kind="low-wall"),
+    ]
+
+
+def _street_cases(rng: np.random.Generator) -> list[Agent]:
+    """The agents of the street cases (module docstring), all west of the crossing or beside it."""
+    out: list[Agent] = []
+    ped, car = SIZES["pedestrian"], SIZES["car"]
+    for i in range(4):  # the row on the ego's side, facing east, 0.9 m gaps
+        x = ROW_SOUTH_X0 + i * ROW_PITCH + rng.uniform(-0.2, 0.2)
+        out.append(
+            Agent(
+                f"car-row-s-{i}",
+                "vehicle.car",
+                car,
+                stationary(x, -8.0, 0.0),
+                _color(rng),
+                attribute_still="vehicle.parked",
+                case="parked-row",
+            )
+        )
+    for i in range(4):  # the far-side row, facing west
+        x = ROW_NORTH_X0 + i * ROW_PITCH + rng.uniform(-0.2, 0.2)
+        out.append(
+            Agent(
+                f"car-row-n-{i}",
+                "vehicle.car",
+                car,
+                stationary(x, 8.0, np.pi),
+                _color(rng),
+                attribute_still="vehicle.parked",
+                case="parked-row",
+            )
+        )
+    # Behind the near row, on the raised sidewalk: two walking (one each way), one standing.
+    row_end = ROW_SOUTH_X0 + 3 * ROW_PITCH
+    walkers = (
+        ("ped-behind-row-0", ROW_SOUTH_X0 - 4.0, -9.75, 0.0),
+        ("ped-behind-row-1", row_end + 2.0, -10.35, np.pi),
+    )
+    for key, x0, y0, heading in walkers:
+        out.append(
+            Agent(
+                key,
+                "human.pedestrian.adult",
+                ped,
+                _lane_drive(x0, y0, heading, rng.uniform(1.1, 1.5)),
+                _color(rng),
+                "pedestrian.moving",
+                "pedestrian.standing",
+                case="behind-parked-car",
+            )
+        )
+    out.append(
+        Agent(
+            "ped-behind-row-still",
+            "human.pedestrian.adult",
+            ped,
+            stationary(ROW_SOUTH_X0 + 2 * ROW_PITCH, -11.0, np.pi / 2),
+            _color(rng),
+            "pedestrian.moving",
+            "pedestrian.standing",
+            case="behind-parked-car",
+        )
+    )
+    # A taller car standing on the far sidewalk behind the second car of the far row.
+    out.append(
+        Agent(
+            "car-behind-row",
+            "vehicle.car",
+            SIZES["suv"],
+            stationary(ROW_NORTH_X0 + ROW_PITCH, 10.95, np.pi),
+            _color(rng),
+            attribute_still="vehicle.stopped",
+            case="behind-parked-car",
+        )
+    )
+    # People in the park behind the hedge and in the yard behind the low wall.
+    (p0, p1), q1 = PARK_X, YARD_X[1]
+    out.append(
+        Agent(
+            "ped-park-walking",
+            "human.pedestrian.adult",
+            ped,
+            _lane_drive(p0 + 2.0, 14.5, 0.0, rng.uniform(1.0, 1.4)),
+            _color(rng),
+            "pedestrian.moving",
+            "pedestrian.standing",
+            case="behind-hedge",
+        )
+    )
+    out.append(
+        Agent(
+            "ped-park-standing",
+            "human.pedestrian.adult",
+            ped,
+            stationary((p0 + p1) / 2 + rng.uniform(-3, 3), 13.6, 0.0),
+            _color(rng),
+            "pedestrian.moving",
+            "pedestrian.standing",
+            case="behind-hedge",
+        )
+    )
+    out.append(
+        Agent(
+            "ped-yard-walking",
+            "human.pedestrian.adult",
+            ped,
+            _lane_drive(q1 - 2.0, -13.5, np.pi, rng.uniform(1.0, 1.4)),
+            _color(rng),
+            "pedestrian.moving",
+            "pedestrian.standing",
+            case="behind-low-wall",
+        )
+    )
+    # Bicycles parked at the kerb, just behind the curb line, parallel to it.
+    for i, (x, y, yaw) in enumerate(((-20.0, -9.4, 0.0), (-17.6, -9.4, 0.0), (-13.0, 9.3, np.pi))):
+        out.append(
+            Agent(
+                f"bike-parked-{i}",
+                "vehicle.bicycle",
+                SIZES["bicycle"],
+                stationary(x, y, yaw),
+                _color(rng),
+                "cycle.without_rider",
+                "cycle.without_rider",
+                case="parked-bicycle",
+            )
+        )
+    return out

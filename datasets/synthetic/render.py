@@ -1,7 +1,8 @@
 """Camera images of the synthetic world, drawn with OpenCV.
 
-A painter's renderer: sky, the ground plane, ground patches (roads, sidewalks, paint), then the
-boxes (buildings, walls, agents) from the farthest to the nearest. Polygons are clipped at the
+A painter's renderer: sky, the ground (earth, then the patches: roads, sidewalks, paint, cut into
+small tiles lifted onto the terrain), then the boxes (buildings, walls, agents) from the farthest
+to the nearest. Polygons are clipped at the
 camera's near plane before projection, so geometry behind or beside the camera never folds
 into the image. Faces are shaded by their normal so that box edges read in the picture.
 """
@@ -43,7 +44,12 @@ def _fill(
     color,
     edge=None,
 ) -> None:
-    poly = _clip_near(geometry.transform_points(camera_from_layout, poly_layout))
+    _fill_camera(image, geometry.transform_points(camera_from_layout, poly_layout), K, color, edge)
+
+
+def _fill_camera(image: np.ndarray, poly_camera: np.ndarray, K: np.ndarray, color, edge=None) -> None:
+    """Fill a <3, k> camera-frame polygon (clipped at the near plane first)."""
+    poly = poly_camera if poly_camera[2].min() >= _NEAR_M else _clip_near(poly_camera)
     if poly.shape[1] < 3:
         return
     uv = (K @ poly)[:2] / poly[2]
@@ -53,26 +59,85 @@ def _fill(
         cv2.polylines(image, [pts], True, edge, 1, lineType=cv2.LINE_AA, shift=4)
 
 
+def _breaks(lo: float, hi: float, fine_half: float, fine: float, coarse: float) -> np.ndarray:
+    """Cut points of [lo, hi]: every ``fine`` m inside |v| < fine_half, every ``coarse`` m outside."""
+    inner = np.arange(-fine_half, fine_half + 1e-9, fine)
+    outer = np.concatenate(
+        [np.arange(-fine_half, lo - coarse, -coarse), np.arange(fine_half, hi + coarse, coarse)]
+    )
+    cuts = np.concatenate([[lo, hi], inner, outer])
+    return np.unique(cuts[(cuts >= lo) & (cuts <= hi)])
+
+
+def _tiles(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """<np.float64: k, 2, 4> the cells of the grid of cut points xs x ys, counter-clockwise."""
+    a, b = np.meshgrid(np.arange(len(xs) - 1), np.arange(len(ys) - 1), indexing="ij")
+    a, b = a.reshape(-1), b.reshape(-1)
+    tx = np.stack([xs[a], xs[a + 1], xs[a + 1], xs[a]], axis=1)
+    ty = np.stack([ys[b], ys[b], ys[b + 1], ys[b + 1]], axis=1)
+    return np.stack([tx, ty], axis=1)
+
+
+def _ground_tiles(layout: SceneLayout, cam_xy: np.ndarray, max_dist_m: float) -> tuple[np.ndarray, list]:
+    """The ground near the camera as flat tiles lifted onto the terrain, in drawing order: earth,
+    then the patches (sidewalks, roads, paint) in their order.
+
+    The height is linear in x outside the vertical curve and linear in y off the crowned main
+    road (:mod:`.terrain`), so tiles are fine (4 m x 3 m: the parabolas stay within a few mm of
+    a flat tile) only where the ground curves, and long elsewhere.
+
+    :return: (<np.float64: k, 3, 4> tile corners, layout frame; k BGR colours).
+    """
+    terrain = layout.terrain
+    cx, cy = float(cam_xy[0]), float(cam_xy[1])
+    lo_x, hi_x, lo_y, hi_y = cx - max_dist_m, cx + max_dist_m, cy - max_dist_m, cy + max_dist_m
+    parts = [_tiles(np.linspace(lo_x, hi_x, 7), np.linspace(lo_y, hi_y, 7))]
+    colors = [_EARTH_BGR] * len(parts[0])
+    for patch in layout.ground:
+        x0, x1 = max(patch.polygon[0].min(), lo_x), min(patch.polygon[0].max(), hi_x)
+        y0, y1 = max(patch.polygon[1].min(), lo_y), min(patch.polygon[1].max(), hi_y)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        if (x1 - x0) * (y1 - y0) < 25.0:  # paint: one tile
+            tiles = np.array([[[x0, x1, x1, x0], [y0, y0, y1, y1]]])
+        else:
+            tiles = _tiles(
+                _breaks(x0, x1, terrain.curve_half_m, 4.0, 40.0),
+                _breaks(y0, y1, terrain.main_half_m, 3.0, 1e9),
+            )
+        parts.append(tiles)
+        colors += [patch.color_bgr] * len(tiles)
+    xy = np.concatenate(parts, axis=0)
+    # Heights taken a hair inside each tile, so that a tile on the road never takes the curb's.
+    centre = xy.mean(axis=2, keepdims=True)
+    probe = centre + (xy - centre) * 0.999
+    z = terrain.height(probe[:, 0], probe[:, 1])
+    return np.concatenate([xy, z[:, None]], axis=1), colors
+
+
+_AB = ((-1, -1), (1, -1), (1, 1), (-1, 1))
+#: Corner signs (face, corner, local axis) of a box's 4 sides and top, and their outward normals.
+_FACE_SIGNS = np.array(
+    [
+        [(1, a, b) for a, b in _AB],
+        [(-1, -a, b) for a, b in _AB],
+        [(-a, 1, b) for a, b in _AB],
+        [(a, -1, b) for a, b in _AB],
+        [(a, b, 1) for a, b in _AB],
+    ],
+    dtype=np.float64,
+)
+_FACE_NORMALS = np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1)], dtype=np.float64)
+
+
 def _box_faces(cx, cy, cz, length, width, height, yaw):
     """Five faces (4 sides + top) as (<3, 4> corners, outward normal <3>), layout frame."""
     c, s = np.cos(yaw), np.sin(yaw)
-    fx, fy = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
-    center = np.array([cx, cy, cz])
-    hl, hw, hh = length / 2, width / 2, height / 2
-    faces = []
-    for normal, half, u, hu, v, hv in (
-        (fx, hl, fy, hw, np.array([0, 0, 1.0]), hh),
-        (-fx, hl, -fy, hw, np.array([0, 0, 1.0]), hh),
-        (fy, hw, -fx, hl, np.array([0, 0, 1.0]), hh),
-        (-fy, hw, fx, hl, np.array([0, 0, 1.0]), hh),
-        (np.array([0, 0, 1.0]), hh, fx, hl, fy, hw),
-    ):
-        mid = center + normal * half
-        corners = np.stack(
-            [mid + a * hu * u + b * hv * v for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1
-        )
-        faces.append((corners, normal))
-    return faces
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    local = _FACE_SIGNS * np.array([length / 2, width / 2, height / 2])  # <5, 4, 3>
+    corners = local @ rot.T + np.array([cx, cy, cz])
+    normals = _FACE_NORMALS @ rot.T
+    return [(corners[f].T, normals[f]) for f in range(5)]
 
 
 def render_camera(
@@ -100,22 +165,23 @@ def render_camera(
     camera_from_layout = geometry.invert(layout_from_camera)
     cam = layout_from_camera[:3, 3]
     r = 400.0
+    z_far = float(layout.terrain.height(cam[0], cam[1]))  # the far earth, beyond the tiles below
     earth = np.array(
         [
             [cam[0] - r, cam[0] + r, cam[0] + r, cam[0] - r],
             [cam[1] - r, cam[1] - r, cam[1] + r, cam[1] + r],
-            [0, 0, 0, 0.0],
+            [z_far] * 4,
         ]
     )
     _fill(image, earth, camera_from_layout, K, _EARTH_BGR)
-    for patch in layout.ground:
-        nearest = np.hypot(
-            np.clip(cam[0], patch.polygon[0].min(), patch.polygon[0].max()) - cam[0],
-            np.clip(cam[1], patch.polygon[1].min(), patch.polygon[1].max()) - cam[1],
-        )
-        if nearest < max_dist_m:
-            poly = np.vstack([patch.polygon, np.zeros((1, patch.polygon.shape[1]))])
-            _fill(image, poly, camera_from_layout, K, patch.color_bgr)
+    tiles, tile_colors = _ground_tiles(layout, cam[:2], max_dist_m)
+    tiles_cam = np.einsum("ij,kjl->kil", camera_from_layout[:3, :3], tiles) + camera_from_layout[:3, 3:4]
+    z = tiles_cam[:, 2]
+    u = K[0, 0] * tiles_cam[:, 0] / np.maximum(z, _NEAR_M) + K[0, 2]
+    in_front = (z >= _NEAR_M).all(axis=1)
+    aside = in_front & (((u < 0).all(axis=1)) | ((u > width).all(axis=1)))  # wholly left or right
+    for k in np.flatnonzero((z.max(axis=1) >= _NEAR_M) & ~aside):
+        _fill_camera(image, tiles_cam[k], K, tile_colors[k])
 
     # Boxes, farthest first; distance to the nearest point of each footprint.
     dist = []
@@ -129,7 +195,9 @@ def render_camera(
             continue
         base = np.asarray(colors[i], dtype=np.float64)
         for corners, normal in _box_faces(*boxes[i]):
-            if normal @ (corners.mean(axis=1) - cam) >= 0:  # back face
+            if (
+                normal @ (0.5 * (corners[:, 0] + corners[:, 2]) - cam) >= 0
+            ):  # back face (centre: mid-diagonal)
                 continue
             shade = 0.55 + 0.45 * max(0.0, float(normal @ _LIGHT))
             color = tuple(int(v) for v in np.clip(base * shade, 0, 255))

@@ -22,7 +22,16 @@ from .. import geometry
 from .config import SynthConfig
 from .layout import ANNOTATION_Z0, BODY_MARGIN, WORLD_OFFSET, SceneLayout, build_scene
 from .render import render_camera
-from .sensors import CAMERAS, boxes_at, ego_from_lidar, image_size, layout_from_ego_at, simulate_sweep
+from .sensors import (
+    CAMERAS,
+    annotation_boxes,
+    boxes_at,
+    ego_from_lidar,
+    image_size,
+    layout_from_ego_at,
+    simulate_sweep,
+    solid_boxes,
+)
 
 #: nuScenes visibility levels by the share of an agent seen (upper bounds).
 VISIBILITY_LEVELS = ((0.4, "1"), (0.6, "2"), (0.8, "3"), (1.01, "4"))
@@ -111,7 +120,8 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
         }
     )
     width, height = image_size(cfg.image_scale)
-    for cam in CAMERAS:
+    cameras = CAMERAS if cfg.cameras else ()
+    for cam in cameras:
         e_from_c = cam.ego_from_camera()
         tables["calibrated_sensor"].append(
             {
@@ -127,7 +137,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
     agent_tokens = [token(seed, name, "instance", a.key) for a in layout.agents]
     colors = [a.color_bgr for a in layout.agents] + [s.color_bgr for s in layout.solids]
     truth_sweeps, samples, annotations_by_agent = [], [], {i: [] for i in range(len(layout.agents))}
-    lidar_sd, cam_sd = [], {c.channel: [] for c in CAMERAS}
+    lidar_sd, cam_sd = [], {c.channel: [] for c in cameras}
 
     for k in range(cfg.n_sweeps):
         t = k / cfg.sweep_hz
@@ -160,6 +170,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
         )
 
         states = [a.trajectory.state(t) for a in layout.agents]
+        annotated = annotation_boxes(layout, t)  # <n_agents, 7>, layout frame
         ego = layout.ego.state(t)
         truth_sweeps.append(
             {
@@ -172,7 +183,10 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
                         **s,
                         "x": s["x"] + WORLD_OFFSET[0],
                         "y": s["y"] + WORLD_OFFSET[1],
+                        "z": float(annotated[i, 2]),
                         "lidar_hits": int(sweep.agent_hits[i]),
+                        "lidar_hits_over_obstacle": int(sweep.agent_hits_over[i]),
+                        "seen_over_obstacle": bool(sweep.agent_hits_over[i] > 0),
                         "visibility": float(sweep.agent_visibility[i]),
                     }
                     for i, s in enumerate(states)
@@ -183,7 +197,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             continue
         samples.append({"token": sample_tok, "timestamp": ts, "scene_token": scene_token})
 
-        for cam in CAMERAS:
+        for cam in cameras:
             t_cam = t + cam.offset_ms * 1e-3
             ts_cam = t0_us + int(round(t_cam * 1e6))
             layout_from_camera = layout_from_ego_at(layout, t_cam) @ cam.ego_from_camera()
@@ -227,11 +241,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
         )
         ego_xy = global_from_ego[:2, 3]
         for i, (agent, s) in enumerate(zip(layout.agents, states)):
-            center = (
-                s["x"] + WORLD_OFFSET[0],
-                s["y"] + WORLD_OFFSET[1],
-                ANNOTATION_Z0 + agent.size_wlh[2] / 2,
-            )
+            center = (s["x"] + WORLD_OFFSET[0], s["y"] + WORLD_OFFSET[1], float(annotated[i, 2]))
             if np.hypot(center[0] - ego_xy[0], center[1] - ego_xy[1]) > cfg.annotation_range_m:
                 continue
             n_pts = int(points_in_box(_devkit_box(center, agent.size_wlh, s["yaw"]), points_global).sum())
@@ -257,7 +267,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
     for rows in cam_sd.values():
         _link(rows)
     tables["sample"] = samples
-    tables["sample_data"] = lidar_sd + [r for c in CAMERAS for r in cam_sd[c.channel]]
+    tables["sample_data"] = lidar_sd + [r for c in cameras for r in cam_sd[c.channel]]
     for i, agent in enumerate(layout.agents):
         anns = annotations_by_agent[i]
         if not anns:
@@ -306,24 +316,30 @@ def _write_truth(job: SceneJob, layout: SceneLayout, agent_tokens: list[str], sw
             "annotation_z0": ANNOTATION_Z0,
             "body_margin": BODY_MARGIN,
             "color_bgr": list(a.color_bgr),
+            "case": a.case,
         }
         for tok, a in zip(agent_tokens, layout.agents)
     }
     solids = [
         {
+            "kind": s.kind,
             "center": [s.center[0] + WORLD_OFFSET[0], s.center[1] + WORLD_OFFSET[1]],
             "length": s.length,
             "width": s.width,
             "height": s.height,
             "yaw": s.yaw,
+            "z_range": [float(box[2] - box[5] / 2), float(box[2] + box[5] / 2)],
         }
-        for s in layout.solids
+        for s, box in zip(layout.solids, solid_boxes(layout))
     ]
     doc = {
         "scene": job.name,
         "seed": job.seed,
         "ego_plan": layout.ego_plan,
-        "units": "metres, m/s, rad, rad/s; global frame; agent x, y = box centre; timestamps in microseconds",
+        "units": "metres, m/s, rad, rad/s; global frame; agent x, y, z = box centre; timestamps in us",
+        "hits": "lidar_hits: returns on the agent's body; lidar_hits_over_obstacle: of them, those whose "
+        "beam passed over another box (a parked car, a hedge, a wall) first; seen_over_obstacle: any such",
+        "terrain": {**layout.terrain.to_dict(), "layout_offset": list(WORLD_OFFSET)},
         "agents": agents,
         "solids": solids,
         "sweeps": sweeps,

@@ -60,13 +60,62 @@ def image_size(scale: float) -> tuple[int, int]:
 
 
 def layout_from_ego_at(layout: SceneLayout, t: float) -> np.ndarray:
-    """<np.float64: 4, 4> ego pose in the layout frame at scene time ``t`` s (planar; ground z = 0)."""
+    """<np.float64: 4, 4> ego pose in the layout frame at scene time ``t`` s.
+
+    The origin sits on the road under the ego (its height from :mod:`.terrain`); the rig stays
+    level (yaw only), so on a grade the road ahead rises or falls in the ego frame, and the
+    crown and the curbs are never at the ego's z = 0.
+    """
     s = layout.ego.state(t)
-    return geometry.transform_from_yaw(s["yaw"], (s["x"], s["y"], 0.0))
+    z = float(layout.terrain.height(s["x"], s["y"]))
+    return geometry.transform_from_yaw(s["yaw"], (s["x"], s["y"], z))
 
 
 def ego_from_lidar(cfg: SynthConfig) -> np.ndarray:
     return geometry.transform_from_yaw(np.deg2rad(cfg.lidar_yaw_deg), cfg.lidar_translation)
+
+
+def agent_bases(layout: SceneLayout, states: list[dict]) -> np.ndarray:
+    """<np.float64: n_agents> the height an agent stands on: the highest ground under its
+    annotated footprint, so that no ground point is ever inside its box (crown, grade, curb)."""
+    if not layout.agents:
+        return np.zeros(0)
+    rects = [(s["x"], s["y"], a.size_wlh[1], a.size_wlh[0], s["yaw"]) for a, s in zip(layout.agents, states)]
+    return layout.terrain.footprint_range(np.asarray(rects))[:, 1]
+
+
+def annotation_boxes(layout: SceneLayout, t: float) -> np.ndarray:
+    """<np.float64: n_agents, 7> the annotated boxes at time ``t`` (cx, cy, cz, length, width,
+    height, yaw), layout frame: ``ANNOTATION_Z0`` above the ground each agent stands on."""
+    states = [a.trajectory.state(t) for a in layout.agents]
+    base = agent_bases(layout, states)
+    rows = [
+        (
+            s["x"],
+            s["y"],
+            z + ANNOTATION_Z0 + a.size_wlh[2] / 2,
+            a.size_wlh[1],
+            a.size_wlh[0],
+            a.size_wlh[2],
+            s["yaw"],
+        )
+        for a, s, z in zip(layout.agents, states, base)
+    ]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 7)
+
+
+def solid_boxes(layout: SceneLayout) -> np.ndarray:
+    """<np.float64: n_solids, 7> buildings and walls, from 5 cm under their lowest ground up to
+    ``height`` above it (no gap under a wall on a slope)."""
+    if not layout.solids:
+        return np.zeros((0, 7))
+    rects = [(s.center[0], s.center[1], s.length, s.width, s.yaw) for s in layout.solids]
+    low = layout.terrain.footprint_range(np.asarray(rects))[:, 0] - 0.05
+    rows = [
+        (s.center[0], s.center[1], z + (s.height + 0.05) / 2, s.length, s.width, s.height + 0.05, s.yaw)
+        for s, z in zip(layout.solids, low)
+    ]
+    return np.asarray(rows, dtype=np.float64)
 
 
 def boxes_at(layout: SceneLayout, t: float) -> np.ndarray:
@@ -75,25 +124,9 @@ def boxes_at(layout: SceneLayout, t: float) -> np.ndarray:
     :return: <np.float64: n_agents + n_solids, 7> (cx, cy, cz, length, width, height, yaw).
         Agents are their annotated box shrunk by ``BODY_MARGIN`` (see :mod:`.layout`).
     """
-    rows = []
-    m = BODY_MARGIN
-    for agent in layout.agents:
-        s = agent.trajectory.state(t)
-        w, l, h = agent.size_wlh
-        rows.append((s["x"], s["y"], ANNOTATION_Z0 + h / 2, l - 2 * m, w - 2 * m, h - 2 * m, s["yaw"]))
-    for solid in layout.solids:
-        rows.append(
-            (
-                solid.center[0],
-                solid.center[1],
-                solid.height / 2,
-                solid.length,
-                solid.width,
-                solid.height,
-                solid.yaw,
-            )
-        )
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 7)
+    agents = annotation_boxes(layout, t)
+    agents[:, 3:6] -= 2 * BODY_MARGIN
+    return np.concatenate([agents, solid_boxes(layout)], axis=0)
 
 
 @dataclass(frozen=True)
@@ -102,6 +135,9 @@ class Sweep:
     hit: np.ndarray  # <np.int64: n> what each point hit: agent index, n_agents + solid index, or -1 ground
     agent_hits: np.ndarray  # <np.int64: n_agents> points returned by each agent
     agent_visibility: np.ndarray  # <np.float64: n_agents> share of rays through the agent that see it first
+    agent_hits_over: (
+        np.ndarray
+    )  # <np.int64: n_agents> of agent_hits, the returns whose beam passed over another box
 
 
 @functools.lru_cache(maxsize=4)
@@ -123,8 +159,13 @@ def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.rand
         np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2
     )
     keep = np.flatnonzero(reach < cfg.max_range_m)
-    ranges, hit_local, crossed = cast_rays(
-        origin, np.ascontiguousarray(dirs_layout), np.ascontiguousarray(boxes[keep]), cfg.max_range_m
+    ranges, hit_local, crossed, over = cast_rays(
+        origin,
+        np.ascontiguousarray(dirs_layout),
+        np.ascontiguousarray(boxes[keep]),
+        cfg.max_range_m,
+        layout.terrain.params(),
+        int((keep < n_agents).sum()),  # agents come first in boxes, so first in keep too
     )
     hit = np.where(hit_local >= 0, keep[np.maximum(hit_local, 0)], hit_local)
 
@@ -140,12 +181,20 @@ def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.rand
     noisy = ranges + rng.normal(0.0, cfg.range_noise_m, size=len(ranges))
     valid &= (noisy > 0.5) & (noisy < cfg.max_range_m)
     xyz = dirs_lidar[valid] * noisy[valid, None]
-    hit = hit[valid]
+    hit, over = hit[valid], over[valid]
     intensity = np.where(hit == GROUND, 8.0, np.where(hit < n_agents, 60.0, 35.0)) + rng.uniform(
         0, 10, size=len(hit)
     )
     points = np.concatenate([xyz.T, intensity[None], ring[valid][None].astype(np.float64)], axis=0).astype(
         np.float32
     )
-    agent_hits = np.bincount(hit[(hit >= 0) & (hit < n_agents)], minlength=n_agents)
-    return Sweep(points=points, hit=hit, agent_hits=agent_hits, agent_visibility=agent_visibility)
+    on_agent = (hit >= 0) & (hit < n_agents)
+    agent_hits = np.bincount(hit[on_agent], minlength=n_agents)
+    agent_hits_over = np.bincount(hit[on_agent & over], minlength=n_agents)
+    return Sweep(
+        points=points,
+        hit=hit,
+        agent_hits=agent_hits,
+        agent_visibility=agent_visibility,
+        agent_hits_over=agent_hits_over,
+    )

@@ -102,7 +102,8 @@ def generate_world(
     tables["sensor"] = [
         {"token": sensor_token(seed, "LIDAR_TOP"), "channel": "LIDAR_TOP", "modality": "lidar"}
     ] + [
-        {"token": sensor_token(seed, c.channel), "channel": c.channel, "modality": "camera"} for c in CAMERAS
+        {"token": sensor_token(seed, c.channel), "channel": c.channel, "modality": "camera"}
+        for c in (CAMERAS if cfg.cameras else ())
     ]
     tables["category"] = [
         {"token": token("category", n), "name": n, "description": f"synthetic {n}", "index": i}
