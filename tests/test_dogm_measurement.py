@@ -3,12 +3,15 @@
 Three worlds: the real nuScenes sweep of the realdata slice (boxes as truth for occupied and
 free), the synthetic world (exact solids: shadows, max range), and LiDAR-like point sets on a
 tilted plane and an uneven road (ground that a fixed z threshold gets wrong). Pictures of the
-measurement grids land in runs/test-artifacts/ (R = unknown, G = occupied, B = free).
+measurement grids land in $DOGMFLOW_TEST_ARTIFACTS, default <tmp>/dogmflow-test-artifacts/
+(R = unknown, G = occupied, B = free).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -24,7 +27,9 @@ from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.ground import classify_returns, ego_box_mask, fit_ground, height_above_ground
 from dogmflow.dogm_filter.measurement import measurement_grid
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
+ARTIFACTS = (
+    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
+)
 SENSOR = np.array([0.943713, 0.0, 1.84023])  # nuScenes LIDAR_TOP in the ego frame
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,9 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.pipeline.ground_truth import backward_flow, correct_dogm, rasterise_agents
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
+ARTIFACTS = (
+    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
+)
 
 
 def iou(a, b):

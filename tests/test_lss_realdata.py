@@ -1,10 +1,12 @@
 """lss_seg on the real nuScenes keyframe (scene-0061, 1600 x 900, real calibration): every frustum
 point projects into its own camera's image through the dataset's projection; CAM_FRONT's
 footprint is the wedge ahead; a forward pass of the full-size model is finite. Draws the six
-footprints to runs/test-artifacts/lss_frustum_footprints.png."""
+footprints to $DOGMFLOW_TEST_ARTIFACTS (default <tmp>/dogmflow-test-artifacts)/lss_frustum_footprints.png."""
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -22,7 +24,11 @@ from dogmflow.lss_seg.geometry.frustum import frustum_lattice, frustum_to_ego
 from dogmflow.lss_seg.model import LiftSplatShoot
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-ARTIFACT = REPO_ROOT / "runs" / "test-artifacts" / "lss_frustum_footprints.png"
+ARTIFACT = (
+    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir())
+    / "dogmflow-test-artifacts"
+    / "lss_frustum_footprints.png"
+)
 COLOURS = {
     "CAM_FRONT": (0, 0, 255),
     "CAM_FRONT_LEFT": (0, 160, 255),

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -250,7 +252,9 @@ def test_projection_picture(
             cv2.line(image, tuple(int(x) for x in cuv[:, i]), tuple(int(x) for x in cuv[:, j]), colour, 2)
         drawn += 1
     assert drawn >= 40
-    artifacts = REPO_ROOT / "runs" / "test-artifacts"
+    artifacts = (
+        Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
+    )
     artifacts.mkdir(parents=True, exist_ok=True)
     for path in (
         tmp_path / "nuscenes_cam_front_projection.png",
