@@ -134,12 +134,15 @@ def resample_vectors(
     target: GridSpec,
     mass: np.ndarray | None = None,
     min_mass: float = 1e-6,
+    target_mass: np.ndarray | None = None,
 ) -> np.ndarray:
     """<np.float32: 2, H, W> (x, y) vector field (m/s or m): resampled, then rotated into the target frame.
 
     :param mass: <np.float32: H, W> weight of each source cell (the DOGM's occupied mass
         O_stat + O_dyn): each target cell gets sum(m * v) / sum(m) over the source it covers, and
         0 where that mass is below ``min_mass``. Without it, the plain area mean.
+    :param target_mass: <np.float32: H', W'> ``mass`` already resampled onto ``target`` the same way
+        (e.g. O_stat + O_dyn of the resampled probabilities): saves resampling it again.
     """
     if mass is None:
         moved = resample_probabilities(vectors, target_from_source, source, target)
@@ -147,10 +150,14 @@ def resample_vectors(
         mass = np.asarray(mass, np.float32)
         if mass.shape != vectors.shape[1:]:
             raise ValueError(f"mass must be {vectors.shape[1:]} like the vectors, got {mass.shape}")
-        weighted = np.concatenate([vectors * mass, mass[None]]).astype(np.float32)
-        sums = resample_probabilities(weighted, target_from_source, source, target)
-        m = sums[2]
+        if target_mass is None:
+            weighted = np.concatenate([vectors * mass, mass[None]]).astype(np.float32)
+            sums = resample_probabilities(weighted, target_from_source, source, target)
+            sums, m = sums[:2], sums[2]
+        else:
+            sums = resample_probabilities(vectors * mass, target_from_source, source, target)
+            m = target_mass
         ok = m > min_mass
-        moved = np.where(ok, sums[:2] / np.where(ok, m, 1.0), 0.0).astype(np.float32)
+        moved = np.where(ok, sums / np.where(ok, m, 1.0), 0.0).astype(np.float32)
     rotated = geometry.rotate_vectors(target_from_source, moved.reshape(2, -1))
     return rotated.reshape(moved.shape).astype(np.float32)

@@ -230,15 +230,18 @@ def build_scene_samples(
         """P and V of keyframe k as float32, read and converted once per scene."""
         if k not in cache:
             raw = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
-            cache[k] = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
+            P = raw["P"].astype(np.float32)
+            cache[k] = {"P": P, "V": raw["V"].astype(np.float32), "m_occ": P[1] + P[2]}
         return cache[k]
 
     def P_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
         return resample_probabilities(grids(k)["P"], t_from_k, dogm_grid, grid, fill=UNKNOWN_FILL)
 
-    def V_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
-        mass = grids(k)["P"][1] + grids(k)["P"][2]  # occupied: stat + dyn
-        return resample_vectors(grids(k)["V"], t_from_k, dogm_grid, grid, mass=mass)
+    def V_of(k: int, t_from_k: np.ndarray, P_k: np.ndarray) -> np.ndarray:
+        """V of keyframe k weighted by its occupied mass (stat + dyn); ``P_k`` its resampled P."""
+        return resample_vectors(
+            grids(k)["V"], t_from_k, dogm_grid, grid, mass=grids(k)["m_occ"], target_mass=P_k[1] + P_k[2]
+        )
 
     def S_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
         S = load_lss_s(frames_dir, scene, k)[None]
@@ -268,7 +271,7 @@ def build_scene_samples(
             P = sum(w * p for w, p in Ps)
             if slot < N_PAST:
                 # V weighted by occupied mass, within each keyframe (resample_vectors) and across two
-                Vs = mix(ref, t_from, V_of)
+                Vs = [(w, V_of(k, t_from[k], p)) for (w, p), k in zip(Ps, ref.keyframes)]
                 if len(Vs) == 1:
                     V = Vs[0][1]
                 else:

@@ -130,5 +130,8 @@ def test_velocity_is_mass_weighted_on_a_half_occupied_cell():
     out = resample_vectors(V, np.eye(4), fine, coarse, mass=mass)
     np.testing.assert_allclose(out[0], [[2.0, 0.0], [0.0, 0.0]], atol=1e-6)
     np.testing.assert_allclose(out[1], [[0.0, 0.0], [0.0, -1.0]], atol=1e-6)
+    given = resample_probabilities(mass[None], np.eye(4), fine, coarse)[0]  # the same mass, resampled once
+    again = resample_vectors(V, np.eye(4), fine, coarse, mass=mass, target_mass=given)
+    np.testing.assert_allclose(again, out)
     plain = resample_vectors(V, np.eye(4), fine, coarse)
     assert plain[0, 0, 0] == pytest.approx(1.0)  # the area mean halves the speed at the edge

@@ -226,3 +226,22 @@ def test_a_1km_pose_jump_resets_the_filter_and_no_window_spans_it(tmp_path):
     for t in out["meta"][:, 1]:  # every window lies wholly on one side of the jump
         assert t + 2_500_000 < resets[1] or t - 1_000_000 >= resets[1]
     assert len(out["meta"]) == expected_samples(frames_dir, "scene-0001") and len(ts) == 13
+
+
+def test_the_s_source_is_what_was_asked_for(tmp_path):
+    """``dogmflow shards --s-source``: gt is recorded as gt; lss refuses scenes without LSS output."""
+    from dogmflow.datasets.errors import DatasetError
+    from dogmflow.pipeline.cli import build_parser
+    from dogmflow.pipeline.sequences import s_source_config
+
+    mixed = {"source": "mixed", "lss_scenes": ["a"], "ground_truth_scenes": ["b"], "checkpoints": ["c"]}
+    lss = {"source": "lss", "checkpoints": ["c"], "grid": {}}
+    assert s_source_config(mixed, "gt").startswith("ground-truth vehicle raster")
+    assert s_source_config(mixed, "auto") == mixed and s_source_config(lss, "lss") == lss
+    with pytest.raises(DatasetError, match="--s-source lss.*no complete LSS output.*: b"):
+        s_source_config(mixed, "lss")
+    scene = write_frames_scene(str(tmp_path))  # no LSS output at all
+    with pytest.raises(FileNotFoundError, match="no complete LSS output"):
+        build_scene_samples(str(tmp_path), scene, s_source="lss")
+    args = build_parser().parse_args(["shards", "--frames", "F", "--out", "S", "--s-source", "gt"])
+    assert args.s_source == "gt"
