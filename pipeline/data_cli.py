@@ -129,8 +129,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     import zarr
 
-    from dogmflow.datasets.shards import open_store
-
+    from .model_stage import open_sample_store
     from .shards import verify_store
 
     expected = None
@@ -138,7 +137,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         with open(args.expected) as f:
             expected = json.load(f)
     if os.path.isdir(args.store):
-        open_store(args.store)  # an empty or foreign folder: one error line naming it
+        open_sample_store(args.store)  # an empty or foreign folder: one error line naming it
         if expected is None:  # the manifest the shards stage left in the root attributes, if any
             expected = zarr.open_group(args.store, mode="r").attrs.get("manifest")
     report = verify_store(args.store, expected)

@@ -9,7 +9,17 @@ from __future__ import annotations
 
 import os
 
+from dogmflow.datasets.errors import DatasetError
 from dogmflow.model.config import ForecastConfig
+
+
+def open_sample_store(path: str):
+    """The root group of a sample store; an empty or foreign folder is one error naming it."""
+    from dogmflow.datasets.shards import open_store
+
+    if os.path.isdir(path) and not os.path.isfile(os.path.join(path, "zarr.json")):
+        raise DatasetError("not a sample store (no zarr.json; build one with dogmflow shards)", path=path)
+    return open_store(path)
 
 
 def run_train(cfg: ForecastConfig, store: str, out: str, resume: bool = False, progress: bool = True):
@@ -18,11 +28,10 @@ def run_train(cfg: ForecastConfig, store: str, out: str, resume: bool = False, p
     :raises model.checkpoint.CheckpointError: with ``resume``, when the run's checkpoint is of
         another architecture or does not fit ``cfg`` (nothing written).
     """
-    from dogmflow.datasets.shards import open_store
     from dogmflow.model.checkpoint import check_resumable
     from dogmflow.model.train import train
 
-    open_store(store)  # an empty or foreign folder fails here, naming it, before any output
+    open_sample_store(store)  # an empty or foreign folder fails here, naming it, before any output
     if resume:
         check_resumable(out, cfg)
     return train(cfg, store, out, resume=resume, progress=progress)
@@ -38,13 +47,11 @@ def run_predict(
     samples: int = 0,
 ) -> list[str]:
     """Predicted grids, panel and GIF of one stored sample; returns the paths written."""
-    from dogmflow.datasets.errors import DatasetError
-    from dogmflow.datasets.shards import open_store
     from dogmflow.model.checkpoint import load_config
     from dogmflow.model.predict import predict
 
     load_config(checkpoint)  # a missing or unreadable checkpoint fails before any output
-    open_store(store)
+    open_sample_store(store)
     try:
         return predict(checkpoint, store, out, split=split, scene=scene, index=index, samples=samples)
     except IndexError as exc:  # a bad --index: say which store and split it was counted in
@@ -64,17 +71,17 @@ def run_evaluate(
     threads: int | None = None,
     workers: int = 0,
     progress: bool = True,
+    allow_gt_s: bool = False,
 ) -> dict:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
     ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths)."""
     import torch
 
-    from dogmflow.datasets.shards import open_store
     from dogmflow.model.checkpoint import load_config, load_weights
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model
 
-    open_store(store)
+    open_sample_store(store)
     for checkpoint in checkpoints:  # every checkpoint is checked before the first is scored
         load_weights(build_model(load_config(checkpoint)), checkpoint)
     if threads:
@@ -90,6 +97,7 @@ def run_evaluate(
         persistence=persistence,
         progress=progress,
         workers=workers,
+        allow_gt_s=allow_gt_s,
     )
     report["figures"] = []
     if figures:

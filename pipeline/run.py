@@ -56,13 +56,25 @@ def run_paths(out: str) -> dict[str, str]:
 
 
 def _evaluation_key(checkpoints: list[str], store: str, cfg: RunConfig) -> dict:
-    """What an evaluation depends on: if it is unchanged, the evaluation is not redone."""
+    """What an evaluation depends on: if it is unchanged, the evaluation is not redone. The store
+    counts by its attributes and the publish time of each scene (a rerun that skips every scene
+    rewrites the manifest, with the same content)."""
+    import zarr
+
     from dogmflow.model.checkpoint import resolve_checkpoint
 
+    root = zarr.open_group(store, mode="r")
+    scenes = {
+        f"{split}/{scene}": os.path.getmtime(os.path.join(store, split, scene))
+        for split in sorted(root.group_keys())
+        for scene in sorted(root[split].group_keys())
+        if not scene.startswith(".")
+    }
     return {
         "checkpoints": [os.path.abspath(resolve_checkpoint(c)) for c in checkpoints],
         "store": os.path.abspath(store),
-        "store_mtime": os.path.getmtime(os.path.join(store, "zarr.json")),
+        "store_attrs": json.loads(json.dumps(dict(root.attrs))),
+        "scenes": scenes,
         "settings": asdict(cfg.evaluate),
     }
 

@@ -125,3 +125,139 @@ def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "SKIPPED scene-0002" in printed and jpeg.name in printed
     assert "scene-0001" in printed.split("SKIPPED")[0]  # the other scene was summarised
+
+
+# --- validated arguments and one-line errors (issue 15, items 3, 4 and 7) ---------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (
+            ["dogm", "--dataroot", "d", "--version", "v", "--scene", "s", "--out", "o", "--resolution", "0"],
+            "--resolution",
+        ),
+        (["frames", "--dataroot", "d", "--version", "v", "--out", "o", "--particles", "-5"], "--particles"),
+        (["frames", "--dataroot", "d", "--version", "v", "--out", "o", "--particles", "0"], "--particles"),
+        (["frames", "--dataroot", "d", "--version", "v", "--out", "o", "--extent", "nan"], "--extent"),
+        (["train", "--store", "s", "--out", "o", "--batch-size", "0"], "--batch-size"),
+        (["train", "--store", "s", "--out", "o", "--batch-size", "-2"], "--batch-size"),
+        (["train", "--store", "s", "--out", "o", "--max-steps", "-1"], "--max-steps"),
+        (["train", "--store", "s", "--out", "o", "--lr", "0"], "--lr"),
+        (["train-lss", "--frames", "f", "--out", "o", "--image-size", "0x352"], "--image-size"),
+        (["shards", "--frames", "f", "--out", "o", "--workers", "0"], "--workers"),
+        (["evaluate", "r", "--store", "s", "--out", "o", "--batch-size", "0"], "--batch-size"),
+        (["predict", "r", "--store", "s", "--out", "o", "--index", "-1"], "--index"),
+        (["run", "--dataroot", "d", "--version", "v", "--out", "o", "--workers", "0"], "--workers"),
+    ],
+)
+def test_a_non_positive_size_count_or_rate_is_refused_when_parsed(argv, option, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert f"argument {option}" in capsys.readouterr().err
+
+
+TINY_PREDNET = ["--arch", "prednet", "--set", "baseline.layer_channels=[4,8,8]"]
+
+
+def _train(store, run, *extra):
+    argv = ["train", "--store", store, "--out", run, "--epochs", "1", "--max-steps", "1"]
+    return main(argv + ["--batch-size", "2", "--workers", "0", "--no-progress"] + list(extra))
+
+
+@pytest.fixture(scope="module")
+def prednet_run(forecast_store, tmp_path_factory) -> str:
+    run = str(tmp_path_factory.mktemp("runs") / "prednet")
+    assert _train(forecast_store, run, *TINY_PREDNET) == 0
+    return run
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def _snapshot(folder: str) -> dict:
+    out = {}
+    for root, _, files in os.walk(folder):
+        for name in files:
+            path = os.path.join(root, name)
+            with open(path, "rb") as f:
+                out[os.path.relpath(path, folder)] = f.read()
+    return out
+
+
+@pytest.mark.slow  # trains a tiny PredNet once (module fixture)
+def test_resume_with_another_architecture_is_one_line_and_leaves_the_run_alone(
+    prednet_run, forecast_store, capsys
+):
+    before = _snapshot(prednet_run)
+    capsys.readouterr()
+    assert _train(forecast_store, prednet_run, "--resume", "--config", "tiny") == 2
+    assert (
+        _one_error_line(capsys) == f"error: {prednet_run} was trained with --arch prednet; this is dogmflow"
+    )
+    assert _snapshot(prednet_run) == before  # config.json, checkpoints, TensorBoard: untouched
+    # Same architecture, other sizes: the weights do not fit, again before anything is written.
+    assert _train(forecast_store, prednet_run, "--resume", "--arch", "prednet") == 2
+    assert "the weights do not fit the network" in _one_error_line(capsys)
+    assert _snapshot(prednet_run) == before
+
+
+@pytest.mark.slow  # trains a tiny PredNet once (module fixture)
+def test_predict_and_evaluate_name_a_broken_checkpoint_in_one_line(
+    prednet_run, forecast_store, tmp_path, capsys
+):
+    import json
+    import shutil
+
+    run = str(tmp_path / "copy")
+    shutil.copytree(prednet_run, run)
+    ckpt = os.path.join(run, "checkpoints", open(os.path.join(run, "checkpoints", "latest")).read().strip())
+    config = os.path.join(ckpt, "config.json")
+    doc = json.load(open(config))
+    json.dump({**doc, "arch": "dogmflow"}, open(config, "w"))  # weights of a PredNet, config of ours
+    for argv in (
+        ["predict", run, "--store", forecast_store, "--out", str(tmp_path / "p"), "--index", "0"],
+        ["evaluate", run, "--store", forecast_store, "--out", str(tmp_path / "e"), "--no-progress"],
+    ):
+        assert main(argv) == 2
+        line = _one_error_line(capsys)
+        assert line.startswith(f"error: {ckpt}: the weights do not fit the network"), line
+    json.dump(doc, open(config, "w"))
+    weights = os.path.join(ckpt, "model.safetensors")
+    with open(weights, "r+b") as f:
+        f.truncate(os.path.getsize(weights) // 2)
+    for argv in (
+        ["predict", run, "--store", forecast_store, "--out", str(tmp_path / "p"), "--index", "0"],
+        ["evaluate", run, "--store", forecast_store, "--out", str(tmp_path / "e"), "--no-progress"],
+        ["train", "--store", forecast_store, "--out", run, "--resume"] + TINY_PREDNET,
+    ):
+        assert main(argv) == 2
+        assert _one_error_line(capsys).startswith(f"error: {weights}: cannot read the weights")
+    assert not os.path.exists(tmp_path / "p") and not os.path.exists(tmp_path / "e")  # nothing written
+
+
+@pytest.mark.slow  # trains a tiny PredNet once (module fixture)
+def test_a_bad_index_and_an_empty_store_are_one_line_errors(prednet_run, forecast_store, tmp_path, capsys):
+    out = str(tmp_path / "p")
+    assert main(["predict", prednet_run, "--store", forecast_store, "--out", out, "--index", "99"]) == 2
+    assert _one_error_line(capsys) == (
+        f"error: {forecast_store}: split 'val': --index 99 outside the split's 2 samples"
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for argv in (
+        ["train", "--store", str(empty), "--out", str(tmp_path / "r")],
+        ["evaluate", prednet_run, "--store", str(empty), "--out", str(tmp_path / "e")],
+        ["predict", prednet_run, "--store", str(empty), "--out", out, "--index", "0"],
+        ["verify", str(empty)],
+    ):
+        assert main(argv) == 2
+        assert (
+            _one_error_line(capsys)
+            == f"error: {empty}: not a sample store (no zarr.json; build one with dogmflow shards)"
+        )
+    assert not os.path.exists(tmp_path / "r")
