@@ -1,0 +1,195 @@
+"""The DOGM filter (as it is in the tree) on the synthetic world's street cases (issue 11).
+
+One scene of 4 s at the full LIDAR_TOP resolution (1084 azimuths) runs through
+``DogmFilter(DogmConfig())`` once per session; the truth sidecar says, per agent and sweep, how
+many returns the agent gave and whether a beam reached it over another box (a parked car, a
+hedge, a wall). The world puts people on a raised sidewalk behind a row of parked cars, a taller
+car behind a parked one, people behind a hedge and a low wall, bicycles at the kerb, on sloped,
+crowned roads. What a DOGM must get right there:
+
+- agents with >= 5 returns read occupied (P_stat + P_dyn > 0.5) within 0.2 m of their footprint,
+  >= 95 % of them, and the pedestrians seen only over a parked car are not let off;
+- moving pedestrians and cyclists seen over a parked car read dynamic within 1 s;
+- walls and parked cars stay >= 98 % static;
+- free space (P_free > 0.5) is never claimed in a cell that holds an agent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from dogmflow.datasets import geometry
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.filter import DogmFilter
+
+pytestmark = pytest.mark.slow
+#: Tests that the filter in the tree fails today (measured in the report of engineer B); engineer
+#: A's new inverse sensor model (issue 11, item 1) is to pass them: remove the mark then.
+NEEDS_NEW_ISM = pytest.mark.xfail(
+    reason="needs the inverse sensor model that keeps evidence behind a first obstacle (issue 11 item 1)",
+    strict=False,
+)
+
+CFG = SynthConfig(scene_duration_s=4.0)
+SEED = 11
+SCENE = "scene-0001"
+MIN_RETURNS = 5
+NEAR_M = 0.2
+WARM_UP_S = 1.0  # sweeps before this are not judged for static/dynamic (the filter is learning)
+DYNAMIC_WITHIN_S = 1.0
+MOVING_MPS = 0.5
+
+
+@dataclass
+class Report:
+    """What the session's filter run found, per (agent, sweep) and per class of cell."""
+
+    occupied: list[tuple[str, int, bool]] = field(default_factory=list)  # (key, sweep, read occupied?)
+    hidden_peds: list[tuple[str, int, bool]] = field(default_factory=list)  # the same, seen over a car
+    dynamic: dict[str, list[tuple[float, bool]]] = field(default_factory=dict)  # key -> (t, dynamic?)
+    seen_over: dict[str, list[float]] = field(default_factory=dict)  # key -> times seen over a box
+    static_cells: dict[str, list[int]] = field(default_factory=lambda: {"walls": [0, 0], "parked": [0, 0]})
+    free_in_agents: list[tuple[str, int, int]] = field(default_factory=list)  # (key, sweep, cells)
+    agent_cells: int = 0
+
+
+def _rect_cells(grid, ego_from_global, cx, cy, yaw, length, width):
+    """(rows, cols) of the DOGM cells whose centre lies in a yawed rectangle given globally."""
+    corners = geometry.box_corners((cx, cy), (width, length, 0.0), yaw)  # <2, 4> global
+    local = geometry.transform_points(ego_from_global, np.vstack([corners, np.zeros((1, 4))]))
+    r, c = grid.cell_from_metres(local[0], local[1])
+    r0, r1 = max(int(np.floor(r.min())), 0), min(int(np.ceil(r.max())), grid.rows - 1)
+    c0, c1 = max(int(np.floor(c.min())), 0), min(int(np.ceil(c.max())), grid.cols - 1)
+    if r0 > r1 or c0 > c1:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+    x, y = grid.metres_from_cell(rows, cols)
+    inside = np.ones(rows.shape, bool)
+    for i in range(4):  # left of every counter-clockwise edge
+        (ax, ay), (bx, by) = local[:2, i], local[:2, (i + 1) % 4]
+        inside &= (bx - ax) * (y - ay) - (by - ay) * (x - ax) >= 0
+    return rows[inside], cols[inside]
+
+
+@pytest.fixture(scope="session")
+def report(tmp_path_factory) -> Report:
+    world = str(tmp_path_factory.mktemp("world_dogm") / "world")
+    generate_world(world, n_scenes=1, seed=SEED, cfg=CFG, workers=1)
+    with open(os.path.join(world, CFG.version, "truth", f"{SCENE}.json")) as f:
+        truth = json.load(f)
+    scene = NuScenesAdapter(world, CFG.version).load_scene(SCENE)
+    cfg = DogmConfig()
+    grid, flt, out = cfg.grid, DogmFilter(cfg), Report()
+    meta = truth["agents"]
+    walls = [s for s in truth["solids"] if s["kind"] in ("wall", "hedge", "low-wall")]
+    t0 = scene.frames[0].timestamp_us
+    for k, (frame, sweep) in enumerate(zip(scene.frames, truth["sweeps"])):
+        assert sweep["sample_data_token"] == frame.token
+        dogm = flt.process(frame)
+        P = dogm.P
+        t = (frame.timestamp_us - t0) * 1e-6
+        occ = (P[1] + P[2]) > 0.5
+        ego_from_global = geometry.invert(frame.global_from_ego)
+        judged = t >= WARM_UP_S
+        for tok, state in sweep["agents"].items():
+            a = meta[tok]
+            w, l, _ = a["size_wlh"]
+            key, hits = a["key"], state["lidar_hits"]
+            # the body (the annotation less its margin) holds the agent: never free
+            m = 2 * a["body_margin"]
+            rows, cols = _rect_cells(
+                grid, ego_from_global, state["x"], state["y"], state["yaw"], l - m, w - m
+            )
+            if len(rows):
+                out.agent_cells += len(rows)
+                n_free = int((P[0][rows, cols] > 0.5).sum())
+                if n_free:
+                    out.free_in_agents.append((key, k, n_free))
+            if hits < MIN_RETURNS:
+                continue
+            rows, cols = _rect_cells(
+                grid, ego_from_global, state["x"], state["y"], state["yaw"], l + 2 * NEAR_M, w + 2 * NEAR_M
+            )
+            if len(rows) == 0:
+                continue  # outside the DOGM grid
+            read = bool(occ[rows, cols].any())
+            out.occupied.append((key, k, read))
+            if (
+                a["agent_class"] == "pedestrian"
+                and a["case"] == "behind-parked-car"
+                and state["seen_over_obstacle"]
+            ):
+                out.hidden_peds.append((key, k, read))
+            if a["agent_class"] in ("pedestrian", "cyclist") and state["speed"] > MOVING_MPS:
+                out.dynamic.setdefault(key, []).append((t, bool((P[2][rows, cols] > 0.5).any())))
+                if state["seen_over_obstacle"] and a["case"] == "behind-parked-car":
+                    out.seen_over.setdefault(key, []).append(t)
+            if judged and (key.startswith("car-parked") or a["case"] == "parked-row"):
+                rows, cols = _rect_cells(grid, ego_from_global, state["x"], state["y"], state["yaw"], l, w)
+                cells = occ[rows, cols]
+                out.static_cells["parked"][0] += int(cells.sum())
+                out.static_cells["parked"][1] += int((P[1][rows, cols] > P[2][rows, cols])[cells].sum())
+        if judged:
+            for s in walls:
+                rows, cols = _rect_cells(
+                    grid, ego_from_global, *s["center"], s["yaw"], s["length"], s["width"]
+                )
+                cells = occ[rows, cols]
+                out.static_cells["walls"][0] += int(cells.sum())
+                out.static_cells["walls"][1] += int((P[1][rows, cols] > P[2][rows, cols])[cells].sum())
+    return out
+
+
+def test_the_world_has_the_street_cases_in_view(report: Report) -> None:
+    """The cases are there and seen (else the tests below would pass on nothing)."""
+    keys = {key for key, _, _ in report.occupied}
+    assert any(k.startswith("ped-behind-row") for k in keys)
+    assert any(k.startswith("car-row") for k in keys) and any(k.startswith("bike-parked") for k in keys)
+    assert len(report.hidden_peds) >= 5 and report.seen_over
+    assert report.static_cells["walls"][0] > 100 and report.static_cells["parked"][0] > 100
+
+
+def test_agents_with_returns_read_occupied(report: Report) -> None:
+    share = np.mean([read for _, _, read in report.occupied])
+    missed = sorted({key for key, _, read in report.occupied if not read})
+    assert share >= 0.95, (round(float(share), 3), len(report.occupied), missed)
+
+
+@NEEDS_NEW_ISM
+def test_pedestrians_seen_over_a_parked_car_read_occupied(report: Report) -> None:
+    """Every hidden-behind-a-car pedestrian that the ray caster says was hit counts."""
+    share = np.mean([read for _, _, read in report.hidden_peds])
+    missed = sorted({(key, k) for key, k, read in report.hidden_peds if not read})
+    assert share >= 0.95, (round(float(share), 3), len(report.hidden_peds), missed[:10])
+
+
+def test_moving_people_seen_over_a_parked_car_read_dynamic_within_a_second(report: Report) -> None:
+    late = {}
+    for key, times in report.seen_over.items():
+        first = min(times)
+        track = [(t, dyn) for t, dyn in report.dynamic[key] if first <= t <= first + DYNAMIC_WITHIN_S + 1e-6]
+        if track[-1][0] - first < DYNAMIC_WITHIN_S - 1e-6:
+            continue  # not seen for a whole second: nothing to judge
+        if not any(dyn for _, dyn in track):
+            late[key] = first
+    judged = [k for k, ts in report.seen_over.items()]
+    assert judged and not late, (late, judged)
+
+
+@NEEDS_NEW_ISM
+def test_walls_and_parked_cars_stay_static(report: Report) -> None:
+    for what, (n, static) in report.static_cells.items():
+        assert static / n >= 0.98, (what, static, n)
+
+
+@NEEDS_NEW_ISM
+def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
+    assert report.agent_cells > 1000
+    assert not report.free_in_agents, report.free_in_agents[:10]
