@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dogmflow.datasets import frames_store
+from dogmflow.datasets.adapter import require_cameras
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import LSS_JSON, complete_scenes, lss_path, lss_scene_status
 from dogmflow.datasets.open import cached_adapter
@@ -28,12 +29,17 @@ log = logging.getLogger(__name__)
 
 
 def frame_records(
-    frames_dir: str, split: str | None = None, scenes: list[str] | None = None
+    frames_dir: str,
+    split: str | None = None,
+    scenes: list[str] | None = None,
+    cameras: tuple[str, ...] | None = None,
 ) -> tuple[dict, dict]:
     """KeyframeRecords of the complete frames scenes (of ``split`` / named ``scenes``).
 
     Camera records come from the dataset adapter named in ``frames_config.json``, matched to
-    the keyframes by token. A scene that cannot be read is reported and skipped.
+    the keyframes by token. A scene that cannot be read is reported and skipped. With
+    ``cameras``, a dataset without them (LiDAR only) is refused whole, and a scene missing one
+    of their images is skipped naming the file (``datasets.adapter.require_cameras``).
 
     :return: ({scene: [KeyframeRecord]}, {scene: error message} of the skipped ones).
     """
@@ -42,6 +48,8 @@ def frame_records(
 
     fc = frames_store.read_frames_config(frames_dir)
     adapter = cached_adapter(fc["dataset"], fc["dataroot"], fc["version"])
+    if cameras:
+        require_cameras(adapter, cameras)
     out, failed = {}, {}
     for scene, head in complete_scenes(frames_dir).items():
         if (split and head["split"] != split) or (scenes and scene not in scenes):
@@ -49,7 +57,10 @@ def frame_records(
         try:
             doc = frames_store.load_frames_scene(frames_dir, scene)
             dogm_grid = DogmConfig.from_dict(doc["dogm_config"]).grid
-            frames = {fr.token: fr for fr in adapter.load_scene(scene).keyframes}
+            loaded = adapter.load_scene(scene)
+            if cameras:
+                require_cameras(loaded, cameras, check_files=True)
+            frames = {fr.token: fr for fr in loaded.keyframes}
             recs = []
             for kf in doc["keyframes"]:
                 fr = frames.get(kf["token"])
@@ -107,12 +118,13 @@ def run_lss_train(
     from dogmflow.lss_seg.train import train
 
     cfg = resumed_lss_config(out, cfg, resume)
-    train_recs, failed = frame_records(frames_dir, split=train_split)
-    val_recs, failed_val = frame_records(frames_dir, split=val_split)
+    train_recs, failed = frame_records(frames_dir, split=train_split, cameras=cfg.cameras)
+    val_recs, failed_val = frame_records(frames_dir, split=val_split, cameras=cfg.cameras)
     train_list = [r for recs in train_recs.values() for r in recs]
     val_list = [r for recs in val_recs.values() for r in recs][:: max(1, val_stride)]
     if not train_list:
-        raise DatasetError(f"no training keyframes in split {train_split!r}", path=frames_dir)
+        why = f" ({len(failed)} scenes skipped, e.g. {next(iter(failed.values()))})" if failed else ""
+        raise DatasetError(f"no training keyframes in split {train_split!r}{why}", path=frames_dir)
     log.info(
         "train-lss: %d train keyframes (%d scenes), %d val; %s; %d steps -> %s",
         len(train_list),
@@ -205,7 +217,7 @@ def run_lss_infer(
 
     model, cfg, state = load_checkpoint(checkpoint)
     torch.set_num_threads(threads)
-    records, failed = frame_records(frames_dir, scenes=scenes)
+    records, failed = frame_records(frames_dir, scenes=scenes, cameras=cfg.cameras)
     report = InferReport("infer-lss", frames_dir, failed=dict(failed), grid=cfg.bev_grid.to_dict())
     for scene, recs in records.items():
         status = lss_scene_status(frames_dir, scene)
