@@ -23,7 +23,8 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.projection import project_points_to_camera
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.datasets.synthetic.motion import Path, SpeedProfile, Trajectory, arc, straight
-from dogmflow.datasets.synthetic.terrain import Terrain
+from dogmflow.datasets.synthetic.raycast import beam_directions, cast_rays
+from dogmflow.datasets.synthetic.terrain import Terrain, ground_ranges
 
 CFG = SynthConfig.small()
 SEED = 7
@@ -358,3 +359,84 @@ def test_a_broken_scene_is_skipped_and_the_others_load(world, tmp_path, caplog):
         0
     ].reason
     assert "scene-0001" in caplog.text
+
+
+# -- the street cases and the ground --------------------------------------------------------------
+
+
+def test_ray_ground_solves_the_terrain_exactly():
+    """Closed-form ray/ground ranges agree with a fine march, on grades, crown and curb faces."""
+    terrain = Terrain(grade_west=-0.03, grade_east=0.025, crown_m=0.12, curb_m=0.18)
+    rng = np.random.default_rng(0)
+    origin = np.array([-20.0, -1.75, float(terrain.height(-20.0, -1.75)) + 1.84])
+    el = rng.uniform(-np.deg2rad(30), np.deg2rad(3), 3000)
+    az = rng.uniform(0, 2 * np.pi, 3000)
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    got = ground_ranges(terrain, origin, dirs, 70.0)
+    steps = np.arange(0.0, 70.0, 0.005)
+    for d, r in zip(dirs[:120], got[:120]):
+        p = origin[:, None] + d[:, None] * steps
+        below = np.flatnonzero(p[2] <= terrain.height(p[0], p[1]))
+        expected = steps[below[0]] if len(below) else np.inf
+        assert r == pytest.approx(expected, abs=0.006) or (np.isinf(r) and np.isinf(expected))
+    assert np.isfinite(got).mean() > 0.8
+    # The curb is a face: some rays end on it, between the road's and the sidewalk's height.
+    hit = origin[:, None] + dirs[np.isfinite(got)].T * got[np.isfinite(got)]
+    on_kerb = np.abs(np.abs(hit[1]) - terrain.main_half_m) < 1e-6
+    assert on_kerb.sum() > 0
+    road = terrain.height(hit[0, on_kerb], np.sign(hit[1, on_kerb]) * (terrain.main_half_m - 1e-3))
+    assert np.all(hit[2, on_kerb] >= road - 1e-6) and np.all(hit[2, on_kerb] <= road + terrain.curb_m + 1e-6)
+
+
+def test_a_beam_over_a_parked_car_is_flagged_and_one_in_the_open_is_not():
+    car = (0.0, -8.0, 0.9, 4.4, 1.7, 1.4, 0.0)  # cx, cy, cz, length, width, height, yaw (body)
+    ped_behind = (0.0, -10.0, 1.0, 0.4, 0.4, 1.6, 0.0)
+    ped_open = (12.0, -10.0, 1.0, 0.4, 0.4, 1.6, 0.0)
+    boxes = np.array([ped_behind, ped_open, car])
+    dirs, _ = beam_directions(np.linspace(-30.67, 10.67, 32), 2048)
+    _, hits, _, over = cast_rays(np.array([0.0, 0.0, 1.84]), dirs, boxes, 70.0, Terrain().params(), 2)
+    assert (hits == 0).sum() > 5 and over[hits == 0].all()  # seen, and only over the car's roof
+    assert (hits == 1).sum() > 5 and not over[hits == 1].any()
+    assert not over[hits == 2].any() and not over[hits < 0].any()  # flags are for agent hits only
+
+
+def test_ground_returns_lie_on_the_sloped_crowned_ground(world, scenes):
+    doc = truth(world, "scene-0001")
+    t = doc["terrain"]
+    assert t["curb_m"] >= 0.15 and t["crown_m"] > 0.05 and abs(t["grade_west"] - t["grade_east"]) > 0
+    frame = scenes["scene-0001"].keyframes[4]
+    pts = geometry.transform_points(frame.global_from_ego, frame.load_lidar().points.astype(np.float64))
+    h = ground_height(doc, pts[0], pts[1])
+    ly = np.abs(pts[1] - t["layout_offset"][1])
+    low = (pts[2] - h < 0.08) & (np.abs(ly - t["main_half_m"]) > 0.05)  # ground returns, off the kerb
+    assert low.sum() > 3000
+    assert np.percentile(np.abs(pts[2][low] - h[low]), 99) < 0.06  # 2 cm range noise, not a flat world
+    assert np.ptp(h[low]) > 0.3  # the ground the sweep saw is not flat
+    # the ego stands on the road: its pose's z is the ground's height there
+    ego = frame.global_from_ego[:3, 3]
+    assert ego[2] == pytest.approx(float(ground_height(doc, ego[0], ego[1])), abs=1e-9)
+
+
+def test_street_cases_are_there_and_some_are_seen_only_over_an_obstacle(world):
+    for name in ("scene-0001", "scene-0002"):
+        doc = truth(world, name)
+        cases = {a["case"] for a in doc["agents"].values()}
+        assert {
+            "parked-row",
+            "behind-parked-car",
+            "behind-hedge",
+            "behind-low-wall",
+            "parked-bicycle",
+        } <= cases
+        assert {"hedge", "low-wall"} <= {s["kind"] for s in doc["solids"]}
+        over = {
+            doc["agents"][tok]["key"]
+            for s in doc["sweeps"]
+            for tok, st in s["agents"].items()
+            if st["seen_over_obstacle"]
+        }
+        assert any(k.startswith("ped-behind-row") for k in over) and "car-behind-row" in over, over
+        for s in doc["sweeps"]:
+            for st in s["agents"].values():
+                assert 0 <= st["lidar_hits_over_obstacle"] <= st["lidar_hits"]
+                assert st["seen_over_obstacle"] == (st["lidar_hits_over_obstacle"] > 0)
