@@ -364,6 +364,7 @@ def test_a_broken_scene_is_skipped_and_the_others_load(world, tmp_path, caplog):
 # -- the street cases and the ground --------------------------------------------------------------
 
 
+@pytest.mark.slow  # ~1 s alone, more on a loaded machine (a 14,000-step march per ray)
 def test_ray_ground_solves_the_terrain_exactly():
     """Closed-form ray/ground ranges agree with a fine march, on grades, crown and curb faces."""
     terrain = Terrain(grade_west=-0.03, grade_east=0.025, crown_m=0.12, curb_m=0.18)
