@@ -140,6 +140,26 @@ def _box_faces(cx, cy, cz, length, width, height, yaw):
     return [(corners[f].T, normals[f]) for f in range(5)]
 
 
+_CORNER_SIGNS = np.array([(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=np.float64)
+
+
+def _in_view(boxes: np.ndarray, camera_from_layout: np.ndarray, K: np.ndarray, width: int) -> np.ndarray:
+    """<np.bool_: n> False for a box wholly behind the camera, or wholly left or right of its view."""
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    local = _CORNER_SIGNS[None] * (boxes[:, None, 3:6] / 2)  # <n, 8, 3>
+    x = boxes[:, None, 0] + c[:, None] * local[..., 0] - s[:, None] * local[..., 1]
+    y = boxes[:, None, 1] + s[:, None] * local[..., 0] + c[:, None] * local[..., 1]
+    z = boxes[:, None, 2] + local[..., 2]
+    R, t = camera_from_layout[:3, :3], camera_from_layout[:3, 3]
+    xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+    zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+    behind = (zc < _NEAR_M).all(axis=1)
+    in_front = (zc >= _NEAR_M).all(axis=1)
+    u = K[0, 0] * xc / np.maximum(zc, _NEAR_M) + K[0, 2]
+    aside = in_front & ((u < 0).all(axis=1) | (u > width).all(axis=1))
+    return ~behind & ~aside
+
+
 def render_camera(
     layout: SceneLayout,
     boxes: np.ndarray,
@@ -184,14 +204,16 @@ def render_camera(
         _fill_camera(image, tiles_cam[k], K, tile_colors[k])
 
     # Boxes, farthest first; distance to the nearest point of each footprint.
-    dist = []
-    for b in boxes:
-        c, s = np.cos(b[6]), np.sin(b[6])
-        dx, dy = cam[0] - b[0], cam[1] - b[1]
-        lx, ly = c * dx + s * dy, -s * dx + c * dy
-        dist.append(np.hypot(lx - np.clip(lx, -b[3] / 2, b[3] / 2), ly - np.clip(ly, -b[4] / 2, b[4] / 2)))
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    dx, dy = cam[0] - boxes[:, 0], cam[1] - boxes[:, 1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    dist = np.hypot(
+        lx - np.clip(lx, -boxes[:, 3] / 2, boxes[:, 3] / 2),
+        ly - np.clip(ly, -boxes[:, 4] / 2, boxes[:, 4] / 2),
+    )
+    visible = (dist <= max_dist_m) & _in_view(boxes, camera_from_layout, K, width)
     for i in np.argsort(dist)[::-1]:
-        if dist[i] > max_dist_m:
+        if not visible[i]:
             continue
         base = np.asarray(colors[i], dtype=np.float64)
         for corners, normal in _box_faces(*boxes[i]):
