@@ -18,12 +18,13 @@ import json
 import os
 
 from .config import ABLATIONS, ForecastConfig
-from .evaluate import Table, metric
+from .evaluate import Table, check_s_source, grid_of_store, metric, s_source_label
 
 CHECK = "✓"
 #: Table III's metric columns: (header, metric name, scale).
 COLUMNS = [
     ("EPE (m) ↓", "flow/epe", 1.0),
+    ("EPE (cells) ↓", "flow/epe_cells", 1.0),
     ("MSE O^unk ×1e-2 ↓", "ogm/mse_unk", 100.0),
     ("MSE O^dyn ×1e-2 ↓", "ogm/mse_dyn", 100.0),
     ("MSE O^stat ×1e-2 ↓", "ogm/mse_stat", 100.0),
@@ -54,7 +55,11 @@ def decoder_marks(cfg: ForecastConfig) -> list[str]:
 
 def _comparable(d: dict) -> dict:
     """A config dict as saved (JSON lists, not tuples), without what train() adds."""
-    return json.loads(json.dumps({k: v for k, v in d.items() if k not in ("store", "world_size", "dataset")}))
+    return json.loads(
+        json.dumps(
+            {k: v for k, v in d.items() if k not in ("store", "world_size", "rank_batches", "dataset")}
+        )
+    )
 
 
 def _row_done(run_dir: str) -> dict | None:
@@ -69,10 +74,15 @@ def _row_done(run_dir: str) -> dict | None:
     return None
 
 
-def table_3(rows: dict[str, dict]) -> Table:
-    """Table III from ``{row: {"config": ForecastConfig dict, "result": accumulator result}}``."""
+def table_3(rows: dict[str, dict], s_source: dict | None = None, cell_m: float = 0.25) -> Table:
+    """Table III from ``{row: {"config": ForecastConfig dict, "result": accumulator result}}``.
+
+    :param s_source: the store's (:func:`model.evaluate.store_s_source`), named in the title.
+    :param cell_m: the grid's cell edge, the unit of the EPE (cells) column.
+    """
     t = Table(
-        "Table III: ablation of the decoder configuration (mean over the horizon)",
+        "Table III: ablation of the decoder configuration (mean over the horizon); "
+        + s_source_label(s_source),
         ["Row"] + DECODER + [c[0] for c in COLUMNS],
     )
     undefined = []
@@ -94,6 +104,7 @@ def table_3(rows: dict[str, dict]) -> Table:
             "Vehicles: binary (p > 0.5) P^veh; warped: binary recall of dynamic vehicles in W^veh, "
             "of dynamic pedestrians and cyclists in W^dyn."
         ),
+        f"EPE in metres and in cells of {cell_m:g} m.",
     ]
     return t
 
@@ -107,8 +118,12 @@ def ablate(
     batch_size: int = 2,
     max_batches: int | None = None,
     progress: bool = True,
+    allow_gt_s: bool = False,
 ) -> dict:
     """Train and evaluate each Table III row; write and return the table.
+
+    A store whose S is ground truth (``gt`` / ``mixed``) is refused before any training unless
+    ``allow_gt_s`` (:func:`model.evaluate.check_s_source`).
 
     :param rows: keys of :data:`ABLATIONS` (default all six, in the paper's order).
     :param batch_size, max_batches: of the evaluation (training uses ``base_cfg.train``).
@@ -123,6 +138,7 @@ def ablate(
         raise ValueError(f"unknown ablation rows {unknown}; known: {', '.join(ABLATIONS)}")
     if base_cfg.arch != "dogmflow":
         raise ValueError(f"Table III ablates the dogmflow network, not {base_cfg.arch!r}")
+    s_source = check_s_source(store, allow_gt_s)
     if base_cfg.loss.flow is None:  # resolved as train() does, so that the saved config compares equal
         base_cfg = base_cfg.with_overrides({"dataset": dataset_of_store(store)}).resolve()
     os.makedirs(out_dir, exist_ok=True)
@@ -149,6 +165,7 @@ def ablate(
                 max_batches=max_batches,
                 persistence=False,
                 progress=progress,
+                allow_gt_s=allow_gt_s,
             )
         net = next(iter(report["networks"].values()))
         done[name] = {
@@ -157,7 +174,7 @@ def ablate(
             "result": net["result"],
             "trained": trained,
         }
-    table = table_3(done)
+    table = table_3(done, s_source, grid_of_store(store).resolution)
     files = {
         "table": os.path.join(out_dir, "table_3.md"),
         "csv": os.path.join(out_dir, "table_3.csv"),
@@ -171,6 +188,7 @@ def ablate(
             {
                 "store": os.path.abspath(store),
                 "split": split,
+                "s_source": s_source,
                 "rows": {
                     k: {
                         "config": v["config"],

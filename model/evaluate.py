@@ -16,6 +16,11 @@ References (``kind: "reference"`` in metrics.json):
   ``ogm_tau = O_t`` (the input DOGM at t), ``flow_tau = 0``; the score any forecaster must beat.
 * **Ground truth**: the true vehicles and flow scored as a prediction; only its kinematic
   infeasibility is shown (how often real, annotated motion breaks the limits).
+
+**The S source.** The input channel S is the LSS vehicle segmentation in the paper. A store whose S
+is the ground-truth vehicle raster (``s_source`` ``gt``, or ``mixed`` when some scenes lacked LSS
+output) makes D^veh trivial and inflates every vehicle metric, so :func:`evaluate` refuses it
+unless ``allow_gt_s`` (``--allow-gt-s``), and every table's title names the S source.
 """
 
 from __future__ import annotations
@@ -34,6 +39,71 @@ from .metrics import MetricAccumulator, MetricConfig
 PERSISTENCE = "Persistence (reference)"
 GROUND_TRUTH = "Ground truth (reference)"
 DASH = "–"
+REFUSED_S = ("gt", "mixed")
+
+
+def store_s_source(store: str) -> dict:
+    """``{"kind": "lss" | "gt" | "mixed" | "unknown", "recorded": ...}`` from the store's config.
+
+    ``recorded`` is the store's ``config.s_source`` as written by ``dogmflow shards`` (a dict with
+    ``source`` for LSS / mixed, a text starting "ground-truth" for the vehicle raster); ``unknown``
+    when the store does not record it (hand-made stores).
+    """
+    from dogmflow.datasets.shards import open_store
+
+    recorded = (open_store(store).attrs.get("config") or {}).get("s_source")
+    if isinstance(recorded, dict) and recorded.get("source") in ("lss", "mixed"):
+        kind = recorded["source"]
+    elif isinstance(recorded, str) and recorded.lower().startswith(("ground-truth", "gt")):
+        kind = "gt"
+    elif isinstance(recorded, str) and recorded.lower().startswith("lss"):
+        kind = "lss"
+    else:
+        kind = "unknown"
+    return {"kind": kind, "recorded": recorded}
+
+
+def s_source_label(info: dict | None) -> str:
+    """'S from LSS' / 'S = ground-truth vehicles' / ... for table titles."""
+    kind = (info or {}).get("kind", "unknown")
+    return {
+        "lss": "S from LSS",
+        "gt": "S = ground-truth vehicle raster (--allow-gt-s)",
+        "mixed": "S mixed: LSS and ground-truth scenes (--allow-gt-s)",
+    }.get(kind, "S source not recorded by the store")
+
+
+def check_s_source(store: str, allow_gt_s: bool) -> dict:
+    """The store's S source (:func:`store_s_source`); raises for ``gt`` / ``mixed`` unless allowed."""
+    info = store_s_source(store)
+    if info["kind"] in REFUSED_S and not allow_gt_s:
+        raise ValueError(
+            f"{store}: the input S is {'the ground-truth raster' if info['kind'] == 'gt' else 'mixed'}"
+            f" (config s_source: {info['recorded']!r}), which makes D^veh trivial and inflates the vehicle "
+            "metrics; build the store with dogmflow shards --s-source lss, or pass --allow-gt-s to score it "
+            "anyway (the tables then say so)"
+        )
+    return info
+
+
+def grid_of_store(store: str):
+    """The store's :class:`~datasets.grid.GridSpec` (root attribute ``grid``; SAMPLE_GRID if absent)."""
+    from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+    from dogmflow.datasets.shards import open_store
+
+    grid = open_store(store).attrs.get("grid")
+    if not grid:
+        return SAMPLE_GRID
+    return GridSpec.from_dict(grid)
+
+
+def metric_config_for(store: str) -> MetricConfig:
+    """The metric settings of a store's grid (the EPE's cell unit, the kinematic tests' cells)."""
+    from dataclasses import replace
+
+    cell = grid_of_store(store).resolution
+    base = MetricConfig()
+    return replace(base, cell_m=cell, limits=replace(base.limits, resolution_m=cell))
 
 
 # -- tables ---------------------------------------------------------------------------------------
@@ -110,6 +180,7 @@ TABLE_1 = [
     ("veh/soft_recall", 1.0),
     ("veh/soft_recall_dyn", 1.0),
     ("flow/epe", 1.0),
+    ("flow/epe_cells", 1.0),
     ("ogm/mse_unk", 100.0),
     ("ogm/mse_dyn", 100.0),
     ("ogm/mse_stat", 100.0),
@@ -134,6 +205,7 @@ PER_TAU = [
     "w_veh/recall",
     "w_veh/recall_dyn",
     "flow/epe",
+    "flow/epe_cells",
     "ogm/mse_unk",
     "ogm/mse_dyn",
     "ogm/mse_stat",
@@ -142,16 +214,21 @@ PER_TAU = [
 ]
 
 
-def table_1(networks: dict) -> Table:
-    """Table I: vehicles (soft), dynamic vehicles, EPE (m) and DOGM MSE x 1e-2, horizon means."""
+def epe_cells_header(cell_m: float) -> str:
+    return f"EPE (cells of {cell_m:g} m) ↓"
+
+
+def table_1(networks: dict, s_label: str = "", cell_m: float = 0.25) -> Table:
+    """Table I: vehicles (soft), dynamic vehicles, EPE (m and cells) and DOGM MSE x 1e-2, horizon means."""
     t = Table(
-        "Table I: vehicle, flow and DOGM prediction (mean over the horizon)",
+        _titled("Table I: vehicle, flow and DOGM prediction (mean over the horizon)", s_label),
         [
             "Network",
             "soft-IoU ↑",
             "soft-recall ↑",
             "soft-recall dynamic ↑",
             "EPE (m) ↓",
+            epe_cells_header(cell_m),
             "MSE unknown ×1e-2 ↓",
             "MSE dynamic ×1e-2 ↓",
             "MSE static ×1e-2 ↓",
@@ -165,10 +242,12 @@ def table_1(networks: dict) -> Table:
     return t
 
 
-def table_2(networks: dict) -> Table:
+def table_2(networks: dict, s_label: str = "") -> Table:
     """Table II: binary IoU / recall / recall-dynamic (p > 0.5); Ours: P^veh, W^veh P^veh, W^veh."""
     t = Table(
-        "Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)",
+        _titled(
+            "Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)", s_label
+        ),
         ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"],
     )
     undefined: list[str] = []
@@ -183,10 +262,10 @@ def table_2(networks: dict) -> Table:
     return t
 
 
-def table_beyond(networks: dict) -> Table:
+def table_beyond(networks: dict, s_label: str = "") -> Table:
     """Agent-agnostic recall, kinematic infeasibility and diversity (not in the paper's tables)."""
     t = Table(
-        "Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity",
+        _titled("Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity", s_label),
         [
             "Network",
             "Ped R-dyn O^dyn ↑",
@@ -211,10 +290,20 @@ def table_beyond(networks: dict) -> Table:
     return t
 
 
-def table_per_tau(networks: dict, tau_s: list[float]) -> Table:
-    """The main metrics at each future step (MSE x 1e-2)."""
+#: the unit of each per-tau metric, printed with its name
+PER_TAU_UNITS = {"flow/epe": "m", "flow/epe_cells": "cells"}
+
+
+def _with_unit(name: str) -> str:
+    unit = "×1e-2" if name.startswith("ogm/") else PER_TAU_UNITS.get(name)
+    return f"{name} ({unit})" if unit else name
+
+
+def table_per_tau(networks: dict, tau_s: list[float], s_label: str = "") -> Table:
+    """The main metrics at each future step (MSE x 1e-2; each metric's unit beside its name)."""
     t = Table(
-        "Per future step tau (MSE ×1e-2)", ["Network", "metric"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"]
+        _titled("Per future step tau (MSE ×1e-2)", s_label),
+        ["Network", "metric (unit)"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"],
     )
     for label, net in networks.items():
         if net["kind"] != "network" and label != PERSISTENCE:
@@ -225,18 +314,24 @@ def table_per_tau(networks: dict, tau_s: list[float]) -> Table:
                 continue
             scale = 100.0 if name.startswith("ogm/") else 1.0
             values = [None if v is None else v * scale for v in entry["per_tau"]]
-            t.rows.append((label, [name] + values + [metric(net["result"], name, scale)]))
+            t.rows.append((label, [_with_unit(name)] + values + [metric(net["result"], name, scale)]))
     t.notes.append(f"{DASH}: no ground-truth cells of that kind at that tau (support 0).")
     return t
 
 
+def _titled(title: str, s_label: str) -> str:
+    return f"{title}; {s_label}" if s_label else title
+
+
 def all_tables(report: dict) -> dict[str, Table]:
     nets = report["networks"]
+    s_label = s_source_label(report.get("s_source"))
+    cell_m = float(report.get("metric_config", {}).get("cell_m", 0.25))
     return {
-        "table_1": table_1(nets),
-        "table_2": table_2(nets),
-        "beyond": table_beyond(nets),
-        "per_tau": table_per_tau(nets, report["tau_s"]),
+        "table_1": table_1(nets, s_label, cell_m),
+        "table_2": table_2(nets, s_label),
+        "beyond": table_beyond(nets, s_label),
+        "per_tau": table_per_tau(nets, report["tau_s"], s_label),
     }
 
 
@@ -289,6 +384,7 @@ def evaluate(
     workers: int = 0,
     device: str | None = None,
     seed: int = 0,
+    allow_gt_s: bool = False,
 ) -> dict:
     """Score ``checkpoints`` (run or checkpoint folders) on ``store``'s ``split``; write the report.
 
@@ -296,6 +392,8 @@ def evaluate(
         and score their diversity; 0: none.
     :param max_batches: stop after this many batches (None: the whole split).
     :param persistence: add the persistence and ground-truth references.
+    :param allow_gt_s: score a store whose S is the ground-truth raster (``gt`` / ``mixed``);
+        refused otherwise (:func:`check_s_source`).
     :return: the content of ``metrics.json``, plus ``files`` (the paths written).
     """
     from tqdm import tqdm
@@ -311,6 +409,8 @@ def evaluate(
         raise ValueError(f"--samples must be 0 or at least 2 (diversity compares draws), got {samples}")
     if batch_size < 1:
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    s_source = check_s_source(store, allow_gt_s)
+    metric_config = metric_config_for(store)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     cfgs = [load_config(c) for c in checkpoints]
     models = [load_forecaster(c, device) for c in checkpoints]
@@ -319,11 +419,11 @@ def evaluate(
     if len(data) == 0:
         raise ValueError(f"split {split!r} of {store} has no samples")
     n_future = int(data[0]["fut_veh"].shape[0])
-    accs = {lab: MetricAccumulator(MetricConfig()) for lab in labels}
+    accs = {lab: MetricAccumulator(metric_config) for lab in labels}
     if persistence:
         accs[PERSISTENCE], accs[GROUND_TRUTH] = (
-            MetricAccumulator(MetricConfig()),
-            MetricAccumulator(MetricConfig()),
+            MetricAccumulator(metric_config),
+            MetricAccumulator(metric_config),
         )
     torch.manual_seed(seed)  # the latent draws of --samples
     loader = make_loader(data, batch_size, workers)
@@ -368,6 +468,8 @@ def evaluate(
     report = {
         "store": os.path.abspath(store),
         "split": split,
+        "s_source": s_source,
+        "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
         "checkpoints": [os.path.abspath(c) for c in checkpoints],
         "batches": total,
         "samples": samples,
@@ -394,6 +496,10 @@ def write_report(report: dict, out_dir: str) -> dict[str, str]:
     tables = all_tables(report)
     head = (
         f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
+        f"**{s_source_label(report.get('s_source'))}** (store config s_source: "
+        f"{(report.get('s_source') or {}).get('recorded')!r}). "
+        f"Dynamic vehicles: {report.get('dynamic_vehicle_mask')}. "
+        "EPE in metres and in grid cells, as each column says. "
         "Horizon figures are the mean of the per-tau values over t+0.5 .. t+2.5 s.\n\n"
     )
     with open(files["tables"], "w") as f:

@@ -8,7 +8,8 @@ Written into ``OUT/figures/``:
 * ``fig6_unknown.png``: Fig. 6, the unknown state O^unk: input at t, predicted and true at
   tau = 1..T, for the sample whose true O^unk changes most between t and t + 2.5 s;
 * ``fig7_dynamic_recall.png``: Fig. 7, per-tau recall of dynamic pedestrians (and cyclists) in
-  O^dyn of every network against W^dyn of Ours;
+  O^dyn of every network against W^dyn of Ours; the W^dyn curve starts at t = 0 from D^dyn (W^dyn_0
+  is D^dyn, scored on the store's per-class dynamic masks at t, ``det_dyn_class``), as in the paper;
 * ``vehicle_recall.png``: per-tau recall and recall-dynamic of P^veh, W^veh P^veh and W^veh (the
   paper's claim "recall of W^veh above P^veh", Table II), with the baselines' P^veh.
 
@@ -47,7 +48,8 @@ def pick_samples(store: str, split: str) -> dict[str, int]:
     dyn, unk = [], []
     for k in range(len(data)):
         item = data[k]
-        dyn.append(int(dynamic_vehicle_mask({key: item[key][None] for key in ("fut_veh", "fut_flow")}).sum()))
+        keys = [k for k in ("fut_veh", "fut_veh_dyn", "fut_flow") if k in item]
+        dyn.append(int(dynamic_vehicle_mask({key: item[key][None] for key in keys}).sum()))
         unk.append(float((item["fut_ogm"][-1, 0] - item["inputs"][-1, 0]).abs().mean()))
     return {
         "dynamic": int(np.argmax(dyn)),
@@ -130,12 +132,19 @@ def _tex(label: str) -> str:
     return label
 
 
-def _curve(ax, tau_s: list[float], entry: dict | None, label: str, **style) -> bool:
-    """Plot one metric's per-tau values (gaps where undefined); False when nothing is defined."""
+def _curve(
+    ax, tau_s: list[float], entry: dict | None, label: str, at_t0: dict | None = None, **style
+) -> bool:
+    """Plot one metric's per-tau values (gaps where undefined); False when nothing is defined.
+
+    :param at_t0: a one-value metric at t = 0 (e.g. D^dyn's recall, W^dyn_0), drawn as the first point.
+    """
     if entry is None or all(v is None for v in entry["per_tau"]):
         return False
-    y = [np.nan if v is None else v for v in entry["per_tau"]]
-    ax.plot(tau_s, y, label=_tex(label), **{"marker": "o", **style})
+    x, y = list(tau_s), [np.nan if v is None else v for v in entry["per_tau"]]
+    if at_t0 is not None:
+        x, y = [0.0] + x, [np.nan if at_t0["per_tau"][0] is None else at_t0["per_tau"][0]] + y
+    ax.plot(x, y, label=_tex(label), **{"marker": "o", **style})
     return True
 
 
@@ -157,8 +166,15 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
             drawn |= _curve(
                 ax, tau, m.get(f"{agent}_dyn/recall_o_dyn"), f"{label} O^dyn", **_style(net, label)
             )
+            t0 = m.get(f"{agent}_dyn/recall_d_dyn_t0")  # W^dyn_0 = D^dyn
             drawn |= _curve(
-                ax, tau, m.get(f"{agent}_dyn/recall_w_dyn"), f"{label} W^dyn", linewidth=2.5, marker="s"
+                ax,
+                tau,
+                m.get(f"{agent}_dyn/recall_w_dyn"),
+                f"{label} W^dyn" + (" (t = 0: D^dyn)" if t0 else ""),
+                at_t0=t0,
+                linewidth=2.5,
+                marker="s",
             )
         if not drawn:
             ax.text(
@@ -187,7 +203,7 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
             xlabel="prediction horizon τ (s)",
             ylabel="recall",
             ylim=(-0.02, 1.02),
-            xticks=tau,
+            xticks=[0.0] + list(tau),
         )
         ax.grid(alpha=0.3)
     fig.suptitle(

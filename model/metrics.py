@@ -17,19 +17,26 @@ iou (binary, p > 0.5)      TP                               TP + FP + FN
 recall / recall_dyn        TP / TP on g_dyn                 positives / dynamic positives
 precision                  TP                               TP + FP
 flow/epe (metres)          sum |f - f_gt| on g_dyn          cells of g_dyn
+flow/epe_cells (cells)     the same sum / cell edge         cells of g_dyn
 ogm/mse_{unk,stat,dyn}     sum (o - o_gt)^2                 all cells
 ped_dyn, cyc_dyn recall    TP of O^dyn or W^dyn > 0.5       dynamic pedestrian / cyclist cells
+*_dyn/recall_d_dyn_t0      TP of D^dyn > 0.5 at t (one      dynamic vehicle / pedestrian / cyclist
+                           value: W^dyn at t = 0 is D^dyn)  cells at t (``det_dyn_class``)
 kinematic_*/{speed,...}    infeasible cells                 judged cells (see model.kinematics)
 diversity/*                see :meth:`MetricAccumulator.update_diversity`
 =========================  ===============================  =====================================
 
-**Dynamic vehicles** (``g_dyn``): the shards carry no per-future dynamic-vehicle mask, but their
-backward flow is the displacement of each vehicle's centroid over the step and is non-zero only on
-vehicle cells. A vehicle cell is dynamic when ``|fut_flow| > 0.25 m``: docs/design.md's 0.5 m/s
-dynamic-agent speed times the 0.5 s step, so the mask means the same as the ``*_dynamic`` rasters
-of the present. On ``runs/demo/store.zarr`` (train) 98.3 % of the cells with non-zero flow pass
-(83110 of 84559; 57 % of all vehicle cells); the rest are parked cars with annotation jitter.
-A vehicle first seen at tau has no flow at tau and counts as static there.
+**Dynamic vehicles** (``g_dyn``): the stored per-frame raster ``fut_veh_dyn`` (schema 2: a vehicle
+whose annotated speed exceeds the dynamic-agent speed, rasterised with the vehicle), restricted to
+vehicle cells, as the paper defines recall-dynamic. So a vehicle first seen at tau counts as
+dynamic there, though it has no backward flow at tau. A batch without ``fut_veh_dyn`` (hand-made
+batches; every readable store has it) falls back to ``|fut_flow| > 0.25 m`` (docs/design.md's
+0.5 m/s times the 0.5 s step), which calls such a vehicle static; the result's
+``dynamic_vehicle_mask`` says which mask was used.
+
+**EPE units**: ``flow/epe`` is in metres, ``flow/epe_cells`` in cells of the grid (``cell_m``,
+0.25 m on the paper's grid): the paper's 0.030-0.085 has no unit and is implausibly small in
+metres, so both are reported and every table names its unit.
 
 **Kinematic feasibility** (:mod:`model.kinematics`) of the predicted flow is judged on two sets of
 cells: ``kinematic_gt``, the ground-truth dynamic vehicles (one denominator for every architecture,
@@ -59,29 +66,40 @@ import torch
 
 from .kinematics import KinematicLimits, planar_norm, violations
 
-PROB_KEYS = ("veh", "ogm", "w_veh", "w_dyn")
+PROB_KEYS = ("veh", "ogm", "w_veh", "w_dyn", "det")
+TRACKED_KEYS = ("veh", "flow", "ogm", "w_veh", "w_dyn", "det")
+CLASSES_AT_T = ("veh", "ped", "cyc")  # the channels of det_dyn_class
 OGM_NAMES = ("unk", "stat", "dyn")
 
 
 @dataclass(frozen=True)
 class MetricConfig:
     threshold: float = 0.5  # binary metrics: a prediction is positive when > threshold (paper §V-C)
-    dynamic_flow_m: float = 0.25  # a GT vehicle cell is dynamic when |fut_flow| exceeds this:
-    #                               0.5 m/s (docs/design.md's dynamic agent) x 0.5 s per step
+    dynamic_flow_m: float = 0.25  # only for batches without fut_veh_dyn: a GT vehicle cell is then
+    #                               dynamic when |fut_flow| exceeds this (0.5 m/s x 0.5 s per step)
     dt_s: float = 0.5  # one future step
+    cell_m: float = 0.25  # cell edge of the grid, metres: flow/epe_cells = flow/epe / cell_m
     limits: KinematicLimits = field(default_factory=KinematicLimits)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
+DYNAMIC_FROM_RASTER = "fut_veh_dyn"
+DYNAMIC_FROM_FLOW = "|fut_flow| > dynamic_flow_m (no fut_veh_dyn in the batch)"
+
+
 def dynamic_vehicle_mask(batch: Mapping[str, torch.Tensor], dynamic_flow_m: float = 0.25) -> torch.Tensor:
     """Ground-truth dynamic-vehicle cells of the futures (see the module docstring).
 
-    :param batch: with ``fut_veh <B, T, H, W>`` and ``fut_flow <B, T, 2, H, W>`` (metres).
+    :param batch: with ``fut_veh <B, T, H, W>`` {0, 1} and ``fut_veh_dyn <B, T, H, W>`` {0, 1};
+        without ``fut_veh_dyn``, ``fut_flow <B, T, 2, H, W>`` (metres) and the flow threshold.
     :return: <torch.bool: B, T, H, W>.
     """
-    return (batch["fut_veh"] > 0.5) & (planar_norm(batch["fut_flow"], 2) > dynamic_flow_m)
+    veh = batch["fut_veh"] > 0.5
+    if DYNAMIC_FROM_RASTER in batch:
+        return veh & (batch[DYNAMIC_FROM_RASTER] > 0.5)
+    return veh & (planar_norm(batch["fut_flow"], 2) > dynamic_flow_m)
 
 
 def _ratio(num: float, den: float) -> float | None:
@@ -105,6 +123,7 @@ class MetricAccumulator:
         self._keys: frozenset[str] | None = None
         self.n_samples = 0
         self.n_diversity_batches = 0
+        self.dynamic_masks: set[str] = set()  # which dynamic-vehicle mask the batches had
 
     # -- accumulation ---------------------------------------------------------------------------
     def _add(self, name: str, num: torch.Tensor, den: torch.Tensor) -> None:
@@ -139,13 +158,14 @@ class MetricAccumulator:
         """Add one batch.
 
         :param out: the architecture's output (``model/__init__.py``): any of ``veh <B,T,H,W>``,
-            ``flow <B,T,2,H,W>`` (metres), ``ogm <B,T,3,H,W>``, ``w_veh``, ``w_dyn <B,T,H,W>``;
-            probabilities in [0, 1]. Other keys are ignored.
+            ``flow <B,T,2,H,W>`` (metres), ``ogm <B,T,3,H,W>``, ``w_veh``, ``w_dyn <B,T,H,W>``,
+            ``det <B,2,H,W>`` (D^veh, D^dyn at t); probabilities in [0, 1]. Other keys are ignored.
         :param batch: the collated batch with ``fut_veh``, ``fut_flow``, ``fut_ogm``, ``fut_ped``,
-            ``fut_cyc`` (those the outputs need).
+            ``fut_cyc`` (those the outputs need); ``fut_veh_dyn <B,T,H,W>`` and ``det_dyn_class
+            <B,3,H,W>`` when the store has them (the dynamic-vehicle mask; recall at t = 0).
         """
-        keys = frozenset(k for k in ("veh", "flow", "ogm", "w_veh", "w_dyn") if k in out)
-        if not keys:
+        keys = frozenset(k for k in TRACKED_KEYS if k in out)
+        if not keys - {"det"}:
             raise ValueError(f"out has none of veh, flow, ogm, w_veh, w_dyn (keys: {sorted(out)})")
         if self._keys is not None and keys != self._keys:
             raise ValueError(f"out keys changed between updates: {sorted(self._keys)} then {sorted(keys)}")
@@ -153,7 +173,8 @@ class MetricAccumulator:
         self._keys = keys
         cfg = self.config
         gt = batch["fut_veh"] > 0.5
-        gt_dyn = gt & (planar_norm(batch["fut_flow"], 2) > cfg.dynamic_flow_m)
+        gt_dyn = dynamic_vehicle_mask(batch, cfg.dynamic_flow_m)
+        self.dynamic_masks.add(DYNAMIC_FROM_RASTER if DYNAMIC_FROM_RASTER in batch else DYNAMIC_FROM_FLOW)
         g = gt.to(batch["fut_flow"].dtype)
         red = (0, 2, 3)
 
@@ -171,6 +192,7 @@ class MetricAccumulator:
         if "flow" in keys:
             epe = planar_norm(out["flow"] - batch["fut_flow"], 2)
             self._add("flow/epe", (epe * gt_dyn).sum(dim=red), gt_dyn.sum(dim=red))
+            self._add("flow/epe_cells", (epe * gt_dyn).sum(dim=red) / cfg.cell_m, gt_dyn.sum(dim=red))
             self._kinematic("kinematic_gt", out["flow"], gt_dyn)
             if "veh" in keys:
                 moving = (out["veh"] > cfg.threshold) & (planar_norm(out["flow"], 2) > cfg.dynamic_flow_m)
@@ -190,6 +212,12 @@ class MetricAccumulator:
                 if grid is not None:
                     hit = (grid > cfg.threshold) & dyn
                     self._add(f"{agent}_dyn/recall_{key}", hit.sum(dim=red), dyn.sum(dim=red))
+        if "det" in keys and "det_dyn_class" in batch:  # t = 0: W^dyn_0 is D^dyn (Fig. 7's first point)
+            d_dyn = out["det"][:, 1] > cfg.threshold
+            for k, agent in enumerate(CLASSES_AT_T):
+                true = batch["det_dyn_class"][:, k] > 0.5
+                hit = (d_dyn & true).sum().reshape(1)
+                self._add(f"{agent}_dyn/recall_d_dyn_t0", hit, true.sum().reshape(1))
         self.n_samples += int(gt.shape[0])
 
     def update_diversity(self, samples: list[Mapping[str, torch.Tensor]], key: str = "veh") -> None:
@@ -238,6 +266,7 @@ class MetricAccumulator:
             self._add(name, other._num[name], other._den[name])
         self.n_samples += other.n_samples
         self.n_diversity_batches += other.n_diversity_batches
+        self.dynamic_masks |= other.dynamic_masks
 
     # -- results --------------------------------------------------------------------------------
     def result(self) -> dict:
@@ -261,6 +290,7 @@ class MetricAccumulator:
             "n_diversity_batches": self.n_diversity_batches,
             "tau_s": [self.config.dt_s * (k + 1) for k in range(n_tau)],
             "config": self.config.to_dict(),
+            "dynamic_vehicle_mask": " + ".join(sorted(self.dynamic_masks)) or None,
             "metrics": metrics,
         }
 
@@ -287,10 +317,14 @@ def _checked(
     device = out[next(iter(sorted(keys)))].device
     dtype = torch.float32 if device.type == "mps" else torch.float64  # exact-enough sums everywhere else
     need = {"fut_veh": (B, T, H, W), "fut_flow": (B, T, 2, H, W)}
+    if DYNAMIC_FROM_RASTER in batch:
+        need[DYNAMIC_FROM_RASTER] = (B, T, H, W)
     if "ogm" in keys:
         need["fut_ogm"] = (B, T, 3, H, W)
     if "ogm" in keys or "w_dyn" in keys:
         need["fut_ped"] = need["fut_cyc"] = (B, T, 2, H, W)
+    if "det" in keys and "det_dyn_class" in batch:
+        need["det_dyn_class"] = (B, len(CLASSES_AT_T), H, W)
     gt = {}
     for name, shape in need.items():
         if name not in batch:
@@ -304,6 +338,7 @@ def _checked(
         "w_dyn": (B, T, H, W),
         "flow": (B, T, 2, H, W),
         "ogm": (B, T, 3, H, W),
+        "det": (B, 2, H, W),
     }
     pred = {}
     for name in keys:

@@ -1,7 +1,9 @@
 """Training (``dogmflow train``): Adam over the shards, checkpoints, TensorBoard, validation, DDP.
 
-One process on a CPU or GPU, or several under ``torchrun`` (DDP; the global batch is split over
-the processes). Run folder::
+One process on a CPU or GPU, or several under ``torchrun`` (DDP): the global batch is split over
+the processes as evenly as possible (18 on 8 GPUs: 3, 3, 2, 2, 2, 2, 2, 2) and each process's loss
+is weighted by its share (:func:`model.data.loss_weight`), so the gradient is the mean over all
+samples of the batch. Run folder::
 
     RUN/config.json        the resolved config      RUN/tb/            TensorBoard events
     RUN/checkpoints/...    see model.checkpoint     RUN/metrics.jsonl  validation per epoch
@@ -23,7 +25,7 @@ from dogmflow.datasets.shards import ShardDataset, open_store
 
 from .checkpoint import TrainerState, load_checkpoint, save_checkpoint, unwrap
 from .config import ForecastConfig
-from .data import EpochOrder, describe_batch, make_loader, to_device
+from .data import EpochBatches, describe_batch, loss_weight, make_loader, rank_share, to_device
 from .registry import build_model
 
 log = logging.getLogger("dogmflow.train")
@@ -121,13 +123,14 @@ def train(
         cfg = replace(cfg, dataset=dataset_of_store(store))
     cfg = cfg.resolve()
     tc = cfg.train
-    if tc.batch_size % world:
-        raise ValueError(f"batch size {tc.batch_size} does not split over {world} processes")
-    per_rank = tc.batch_size // world
+    per_rank = rank_share(tc.batch_size, world, rank)[1]  # raises when a process would get none
     os.makedirs(run_dir, exist_ok=True)
     if rank == 0:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({**cfg.to_dict(), "store": os.path.abspath(store), "world_size": world}, f, indent=1)
+            shares = [rank_share(tc.batch_size, world, r)[1] for r in range(world)]
+            doc = {**cfg.to_dict(), "store": os.path.abspath(store), "world_size": world}
+            doc["rank_batches"] = shares  # each process's part of the global batch
+            json.dump(doc, f, indent=1)
 
     torch.manual_seed(tc.seed)  # the same initial weights in every process
     model = build_model(cfg).to(device)
@@ -147,8 +150,10 @@ def train(
         )
     train_set = ShardDataset(store, "train")
     val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
-    per_epoch = math.ceil(len(EpochOrder(len(train_set), tc.seed, 0, per_rank, rank, world)) / per_rank)
+    per_epoch = len(EpochBatches(len(train_set), tc.seed, 0, tc.batch_size, rank, world))
     total = min(tc.max_steps or tc.epochs * per_epoch, tc.epochs * per_epoch)
+    if hasattr(unwrap(model), "set_total_steps"):  # PredRNN's curriculum follows the run's length
+        unwrap(model).set_total_steps(max(total, 1))
     writer = None
     if rank == 0:
         from torch.utils.tensorboard import SummaryWriter
@@ -165,17 +170,19 @@ def train(
     )
     model.train()
     while state.step < total and state.epoch < tc.epochs:
-        sampler = EpochOrder(
-            len(train_set), tc.seed, state.epoch, per_rank, rank, world, state.batch_in_epoch
+        batches = EpochBatches(
+            len(train_set), tc.seed, state.epoch, tc.batch_size, rank, world, state.batch_in_epoch
         )
-        for batch in make_loader(train_set, per_rank, tc.workers, sampler, seed=tc.seed + state.epoch):
+        # this process's share of the global batch (of the split, if smaller than one batch)
+        weight = loss_weight(batches.count, batches.global_batch, world) if world > 1 else 1.0
+        for batch in make_loader(train_set, per_rank, tc.workers, batches, seed=tc.seed + state.epoch):
             batch = to_device(batch, device)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
                 out = model(batch, step=state.step)
             terms = unwrap(model).loss(out, batch)  # float32, outside autocast
             _check_finite(terms, state, batch)
             optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
+            (terms["total"] * weight).backward()
             if tc.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             optimizer.step()

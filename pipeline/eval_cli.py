@@ -6,6 +6,8 @@ import argparse
 
 from .argtypes import nonnegative_int, positive_float, positive_int
 
+ALLOW_GT_S = "score a store whose S is the ground-truth vehicle raster (its s_source gt or mixed)"
+
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dogmflow.model.evaluate import all_tables
@@ -25,6 +27,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         threads=args.threads,
         workers=args.workers,
         progress=not args.no_progress,
+        allow_gt_s=args.allow_gt_s,
     )
     for table in all_tables(report).values():
         print(table.markdown())
@@ -52,6 +55,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         batch_size=args.eval_batch_size,
         max_batches=args.max_batches,
         progress=not args.no_progress,
+        allow_gt_s=args.allow_gt_s,
     )
     print(result["table"].markdown())
     skipped = [k for k, v in result["rows"].items() if not v["trained"]]
@@ -89,6 +93,7 @@ def add_commands(sub) -> None:
     )
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--allow-gt-s", action="store_true", help=ALLOW_GT_S)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("ablate", help="train and evaluate the decoder configurations of Table III")
@@ -108,4 +113,5 @@ def add_commands(sub) -> None:
     p.add_argument("--max-batches", type=positive_int, help="evaluation batches per row")
     p.add_argument("--threads", type=positive_int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--allow-gt-s", action="store_true", help=ALLOW_GT_S)
     p.set_defaults(func=cmd_ablate)

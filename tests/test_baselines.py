@@ -177,3 +177,43 @@ def test_default_sizes_are_the_paper_era_ones():
         build_predrnn(channels=5)
     with pytest.raises(ValueError, match="multiple of"):
         build_predrnn(TINY_PREDRNN)({"inputs": torch.zeros(1, 3, 6, 15, 15)})
+
+
+def test_the_curriculum_scales_to_the_run_and_ends_with_predicted_futures():
+    """A 40-step run: the reference's 25 k / 50 k of 80 k iterations become steps 12.5 / 25."""
+    cfg = PredRNNConfig()
+    assert sampling_probabilities(12, cfg, total_steps=40) == (0.5, 0.5)
+    r, e = sampling_probabilities(15, cfg, total_steps=40)  # alpha = 5 k * 40 / 80 k = 2.5 steps
+    assert r == pytest.approx(1 - 0.5 * math.exp(-1)) and e == pytest.approx(0.5 - 0.5 * 2.5 / 12.5)
+    assert sampling_probabilities(39, cfg, total_steps=40) == (1.0, 0.0)  # the last step: all predicted
+    assert sampling_probabilities(39, cfg) == (0.5, 0.5)  # unscaled, the run would never leave phase 1
+    model = build_predrnn(PredRNNConfig(hidden=4, layers=1))
+    with pytest.raises(ValueError, match="total_steps"):
+        model.set_total_steps(0)
+    model.set_total_steps(40)
+    assert model.total_steps == 40
+
+
+def test_train_sets_the_predrnn_run_length(forecast_store, tmp_path):
+    import json
+
+    from dogmflow.model.config import ForecastConfig
+    from dogmflow.model.train import train
+
+    cfg = ForecastConfig(arch="predrnn", baseline={"hidden": 4, "layers": 1}).with_overrides(
+        {"train.max_steps": 2, "train.batch_size": 2, "train.workers": 0, "train.val_every_epoch": False}
+    )
+    seen = []
+    original = PredRNN.forward
+
+    def spy(self, batch, step=None):
+        seen.append((step, self.total_steps))
+        return original(self, batch, step)
+
+    PredRNN.forward = spy
+    try:
+        train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
+    finally:
+        PredRNN.forward = original
+    assert [s for s in seen if s[0] is not None] == [(0, 2), (1, 2)]
+    assert json.load(open(tmp_path / "run" / "config.json"))["train"]["max_steps"] == 2

@@ -85,7 +85,8 @@ def test_persistence_matches_the_hand_computed_moving_car(forecast_store, tmp_pa
     assert m["ped_dyn/recall_o_dyn"]["mean"] is None and m["ped_dyn/recall_o_dyn"]["n_tau_undefined"] == 5
     _, rows = _csv(os.path.join(tmp_path, "table_1.csv"))
     assert _num(rows[PERSISTENCE][0]) == pytest.approx(np.mean(overlap / union))
-    assert _num(rows[PERSISTENCE][5]) == pytest.approx(100 * expected.mean())
+    assert _num(rows[PERSISTENCE][6]) == pytest.approx(100 * expected.mean())
+    assert _num(rows[PERSISTENCE][4]) == pytest.approx(1.0 / 0.25)  # EPE 1 m = 4 cells of 0.25 m
     # the ground truth's own flow is kinematically feasible (constant 2 m/s straight ahead)
     gt = report["networks"][GROUND_TRUTH]["result"]["metrics"]
     assert gt["kinematic_gt/any"]["mean"] == 0.0
@@ -133,6 +134,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         "soft-recall ↑",
         "soft-recall dynamic ↑",
         "EPE (m) ↓",
+        "EPE (cells of 0.25 m) ↓",
         "MSE unknown ×1e-2 ↓",
         "MSE dynamic ×1e-2 ↓",
         "MSE static ×1e-2 ↓",
@@ -143,6 +145,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         ("veh/soft_recall", 1),
         ("veh/soft_recall_dyn", 1),
         ("flow/epe", 1),
+        ("flow/epe_cells", 1),
         ("ogm/mse_unk", 100),
         ("ogm/mse_dyn", 100),
         ("ogm/mse_stat", 100),
@@ -150,7 +153,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     for label in ("Ours", PERSISTENCE):
         for cell, (name, scale) in zip(rows[label], names):
             assert _num(cell) == pytest.approx(scale * mean(label, name), rel=1e-12)
-    assert rows["PredRNN (4 ch)"][3] == ""  # a 4-channel PredRNN predicts no flow: no EPE
+    assert rows["PredRNN (4 ch)"][3] == rows["PredRNN (4 ch)"][4] == ""  # 4 channels: no flow, no EPE
     assert _num(rows["PredRNN (4 ch)"][0]) == pytest.approx(mean("PredRNN (4 ch)", "veh/soft_iou"))
 
     header, rows = _csv(os.path.join(folder, "table_2.csv"))
@@ -164,6 +167,9 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         md = f.read()
     for title in ("Table I", "Table II", "Beyond the paper", "Per future step"):
         assert title in md
+        title_line = next(line for line in md.splitlines() if line.startswith(f"### {title}"))
+        assert title_line.endswith("S source not recorded by the store")  # the test store says nothing
+    assert "flow/epe (m)" in md and "flow/epe_cells (cells)" in md
     ours_beyond = next(line for line in md.splitlines() if line.startswith("| Ours |") and "–" in line)
     assert "–" in ours_beyond  # no pedestrians in the store
     assert "undefined because the split has no ground-truth cells" in md and "ped_dyn/recall_w_dyn" in md
@@ -189,6 +195,7 @@ def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_pa
     assert header[:8] == ["Row", "D^veh", "D^dyn", "P^veh", "P^flow", "Z^ogm", "W^veh loss", "W^dyn loss"]
     assert header[8:] == [
         "EPE (m) ↓",
+        "EPE (cells) ↓",
         "MSE O^unk ×1e-2 ↓",
         "MSE O^dyn ×1e-2 ↓",
         "MSE O^stat ×1e-2 ↓",
@@ -201,12 +208,13 @@ def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_pa
     ]
     assert rows["P"][:7] == ["", "", "✓", "✓", "", "", ""]
     assert rows["full"][:7] == ["✓"] * 7
-    assert rows["P"][8:11] == ["", "", ""] and rows["P"][14] == ""  # no Z^ogm, no W^veh
+    assert rows["P"][9:12] == ["", "", ""] and rows["P"][15] == ""  # no Z^ogm, no W^veh
     with open(os.path.join(out, "full", "eval", "metrics.json")) as f:
         m = json.load(f)["networks"]["Ours"]["result"]["metrics"]
     assert _num(rows["full"][7]) == pytest.approx(m["flow/epe"]["mean"])
-    assert _num(rows["full"][9]) == pytest.approx(100 * m["ogm/mse_dyn"]["mean"])
-    assert _num(rows["full"][14]) == pytest.approx(m["w_veh/recall_dyn"]["mean"])
+    assert _num(rows["full"][8]) == pytest.approx(m["flow/epe_cells"]["mean"])
+    assert _num(rows["full"][10]) == pytest.approx(100 * m["ogm/mse_dyn"]["mean"])
+    assert _num(rows["full"][15]) == pytest.approx(m["w_veh/recall_dyn"]["mean"])
     assert os.path.isfile(os.path.join(out, "table_3.md"))
 
     def no_training(*a, **k):
@@ -247,3 +255,64 @@ def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store
         assert image.std() > 5, f"{name} is blank"
         assert f"figure: {os.path.join(figures, name)}" in printed
     assert os.path.getsize(os.path.join(figures, "fig5_panel.gif")) > 0
+
+
+# -- the S source ---------------------------------------------------------------------------------
+def _store_with_s(tmp_path, s_source) -> str:
+    from conftest import moving_car_samples
+
+    from dogmflow.pipeline.shards import create_store, write_scene
+
+    path = str(tmp_path / "store.zarr")
+    create_store(
+        path, dataset="synthetic", config={"s_source": s_source}, manifest={"train/a": 2, "val/b": 2}
+    )
+    write_scene(path, "train", "a", moving_car_samples(2, seed=0))
+    write_scene(path, "val", "b", moving_car_samples(2, seed=1))
+    return path
+
+
+@pytest.mark.parametrize(
+    "s_source, kind",
+    [
+        ("ground-truth vehicle raster (--s-source gt)", "gt"),
+        ({"source": "mixed", "lss_scenes": ["a"], "ground_truth_scenes": ["b"], "checkpoints": []}, "mixed"),
+    ],
+)
+def test_evaluate_and_ablate_refuse_a_store_whose_s_is_ground_truth(tmp_path, s_source, kind):
+    from dogmflow.model.ablate import ablate
+    from dogmflow.model.evaluate import store_s_source
+
+    store = _store_with_s(tmp_path, s_source)
+    assert store_s_source(store)["kind"] == kind
+    with pytest.raises(ValueError, match="--allow-gt-s"):
+        evaluate([], store, str(tmp_path / "eval"), progress=False)
+    assert not os.path.exists(tmp_path / "eval")  # refused before anything is written
+    with pytest.raises(ValueError, match="--allow-gt-s"):
+        ablate(store, str(tmp_path / "abl"), STEPS, rows=["P"], progress=False)
+    assert not os.path.exists(tmp_path / "abl" / "P")  # refused before any training
+    report = evaluate([], store, str(tmp_path / "eval"), progress=False, allow_gt_s=True)
+    assert report["s_source"]["kind"] == kind
+    with open(report["files"]["tables"]) as f:
+        md = f.read()
+    assert "### Table I" in md and "(--allow-gt-s)" in md.split("### Table I")[1].splitlines()[0]
+
+
+def test_an_lss_store_is_scored_and_named_in_the_tables(tmp_path):
+    store = _store_with_s(tmp_path, {"source": "lss", "checkpoints": ["lss/step_1"], "grid": {}})
+    report = evaluate([], store, str(tmp_path / "eval"), progress=False)
+    with open(report["files"]["tables"]) as f:
+        md = f.read()
+    assert all(line.endswith("S from LSS") for line in md.splitlines() if line.startswith("### "))
+    assert report["dynamic_vehicle_mask"] == "fut_veh_dyn"
+
+
+def test_the_command_line_refuses_a_gt_store_unless_allowed(runs, tmp_path, capsys):
+    from dogmflow.pipeline.cli import main
+
+    store = _store_with_s(tmp_path, "ground-truth vehicle raster (--s-source gt)")
+    args = ["evaluate", runs["ours"], "--store", store, "--out", str(tmp_path / "eval"), "--no-progress"]
+    assert main(args + ["--no-figures"]) != 0
+    assert "--allow-gt-s" in capsys.readouterr().err
+    assert main(args + ["--no-figures", "--allow-gt-s"]) == 0
+    assert "S = ground-truth vehicle raster" in capsys.readouterr().out

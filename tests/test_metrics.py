@@ -292,3 +292,59 @@ def test_diversity_by_hand():
     assert nothing["diversity/veh_1_minus_iou"]["per_tau"] == [None]
     with pytest.raises(ValueError, match="at least 2"):
         diversity([a])
+
+
+def test_a_vehicle_that_appears_at_tau_counts_in_recall_dynamic_through_fut_veh_dyn():
+    """A moving car enters the grid at tau = 2: no backward flow there (its origin is off the grid),
+    but the stored raster calls it dynamic, so recall-dynamic and the EPE score it."""
+    batch = empty_batch(T=2)
+    batch["fut_veh"][0, 1, 0, :2] = 1  # appears at tau = 2, 2 cells
+    batch["fut_veh_dyn"] = batch["fut_veh"].clone()
+    out = {"veh": torch.zeros(1, 2, 4, 4), "flow": torch.zeros(1, 2, 2, 4, 4)}
+    out["veh"][0, 1, 0, 0] = 0.9  # one of the two found
+    out["flow"][0, 1, 0, 0, :2] = 0.5  # 0.5 m error on both cells (the true flow is 0)
+    acc = MetricAccumulator()
+    acc.update(out, batch)
+    res = acc.result()
+    m = res["metrics"]
+    assert res["dynamic_vehicle_mask"] == "fut_veh_dyn"
+    assert m["veh/recall_dyn"]["per_tau"] == [None, 0.5]
+    assert m["veh/recall_dyn"]["support"] == [0.0, 2.0]
+    assert m["flow/epe"]["per_tau"][1] == pytest.approx(0.5)
+    # the flow-threshold mask of stores without the raster misses it entirely
+    del batch["fut_veh_dyn"]
+    old = MetricAccumulator()
+    old.update(out, batch)
+    assert old.result()["metrics"]["veh/recall_dyn"]["support"] == [0.0, 0.0]
+    assert "no fut_veh_dyn" in old.result()["dynamic_vehicle_mask"]
+
+
+def test_epe_is_reported_in_metres_and_in_cells_of_the_grid():
+    from dogmflow.model.metrics import MetricConfig
+
+    out, batch = vehicle_case()
+    batch["fut_veh_dyn"] = dynamic_vehicle_mask(batch).float()
+    for cell in (0.25, 0.5):
+        acc = MetricAccumulator(MetricConfig(cell_m=cell))
+        acc.update(out, batch)
+        m = acc.result()["metrics"]
+        metres = (0.3 + math.sqrt(0.73)) / 2
+        assert m["flow/epe"]["per_tau"][0] == pytest.approx(metres)
+        assert m["flow/epe_cells"]["per_tau"][0] == pytest.approx(metres / cell)
+
+
+def test_d_dyn_recall_at_t0_per_class_from_det_dyn_class():
+    batch = empty_batch(T=2)
+    batch["fut_veh"][0, 0, 0, 0] = 1
+    det_dyn_class = torch.zeros(1, 3, 4, 4)
+    det_dyn_class[0, 1, 2, :] = 1  # 4 dynamic pedestrian cells at t
+    det_dyn_class[0, 2, 3, 0] = 1  # 1 dynamic cyclist cell
+    batch["det_dyn_class"] = det_dyn_class
+    det = torch.zeros(1, 2, 4, 4)
+    det[0, 1, 2, :3] = 0.8  # D^dyn finds 3 of the 4 pedestrian cells, not the cyclist
+    acc = MetricAccumulator()
+    acc.update({"veh": torch.zeros(1, 2, 4, 4), "det": det}, batch)
+    m = acc.result()["metrics"]
+    assert m["ped_dyn/recall_d_dyn_t0"]["per_tau"] == [0.75]
+    assert m["cyc_dyn/recall_d_dyn_t0"]["per_tau"] == [0.0]
+    assert m["veh_dyn/recall_d_dyn_t0"]["per_tau"] == [None]  # no dynamic vehicle at t

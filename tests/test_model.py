@@ -424,11 +424,13 @@ def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
-    """torchrun --nproc_per_node 2 (gloo): the global batch splits over the processes, rank 0 saves."""
+def test_ddp_under_torchrun_on_three_cpu_processes_with_batch_4(forecast_store, tmp_path):
+    """torchrun --nproc_per_node 3 (gloo, a free port): batch 4 splits 2 + 1 + 1, rank 0 saves."""
     import json
     import subprocess
     import sys
+
+    from test_model_ddp import free_port
 
     run = str(tmp_path / "ddp")
     tiny = [
@@ -452,9 +454,9 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
         "-m",
         "torch.distributed.run",
         "--nproc_per_node",
-        "2",
+        "3",
         "--master_port",
-        "29517",
+        str(free_port()),
         "-m",
         "dogmflow.pipeline.cli",
         "train",
@@ -465,7 +467,7 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
         "--epochs",
         "1",
         "--batch-size",
-        "2",
+        "4",
         "--workers",
         "0",
         "--no-progress",
@@ -473,7 +475,8 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert json.load(open(os.path.join(run, "config.json")))["world_size"] == 2
+    config = json.load(open(os.path.join(run, "config.json")))
+    assert config["world_size"] == 3 and config["rank_batches"] == [2, 1, 1]
     state = json.load(
         open(
             os.path.join(
@@ -484,7 +487,7 @@ def test_ddp_under_torchrun_on_two_cpu_processes(forecast_store, tmp_path):
             )
         )
     )
-    assert state["step"] == 2  # 4 samples, 1 per process per step
+    assert state["step"] == 1  # 4 samples, one global batch of 4
 
 
 def test_the_fast_upsampling_is_the_transposed_convolution():

@@ -14,6 +14,11 @@ spatiotemporal predictive learning").
   and each future input frame the true one with probability ``eta`` (falling 0.5 -> 0 linearly);
   otherwise the model's own prediction. Outside training, or with ``step=None``, observed frames
   are true and futures always predicted, so ``forward`` never reads a future array.
+  The reference's points (start 25 k, end 50 k, time constant 5 k iterations) belong to its
+  80 k-iteration runs; a 20-epoch run here is far shorter and would never leave the first phase.
+  So ``train`` tells the model its run length (:meth:`PredRNN.set_total_steps`) and every point
+  is scaled by ``total_steps / rss_reference_steps``: the schedule starts at 31.25 % of the run,
+  reaches true context and predicted futures at 62.5 %, with the same shape as the reference's.
 
 Frames, the 6-channel velocity-in / flow-out mapping and the MSE follow :mod:`model.baselines.frames`.
 LPIPS, which the reference trainer reports with a downloaded network, is left out.
@@ -44,6 +49,8 @@ class PredRNNConfig:
     rss_start: int = 25000  # reverse scheduled sampling: iteration where the schedule starts moving
     rss_end: int = 50000  # ... and where it ends (r_eta = 1, eta = 0 from here on)
     rss_alpha: float = 5000.0  # time constant (iterations) of r_eta's exponential rise
+    rss_reference_steps: int = 80000  # the run length the three points above belong to (the
+    #                          reference's max_iterations); a run of N steps scales them by N / this
     n_past: int = 3  # observed frames t-1, t-0.5, t
     n_future: int = 5  # predicted frames t+0.5 .. t+2.5
     dt_s: float = 0.5  # frame step
@@ -54,29 +61,39 @@ class PredRNNConfig:
             raise ValueError(f"frame_channels must be 4 or 6, got {self.frame_channels}")
         if self.hidden < 1 or self.layers < 1 or self.patch < 1 or self.kernel % 2 == 0:
             raise ValueError(f"need hidden, layers, patch >= 1 and an odd kernel, got {self}")
-        if not 0 <= self.rss_start <= self.rss_end or self.rss_alpha <= 0:
-            raise ValueError(f"need 0 <= rss_start <= rss_end and rss_alpha > 0, got {self}")
+        if not 0 <= self.rss_start <= self.rss_end or self.rss_alpha <= 0 or self.rss_reference_steps < 1:
+            raise ValueError(
+                f"need 0 <= rss_start <= rss_end, rss_alpha > 0 and rss_reference_steps >= 1, got {self}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def sampling_probabilities(step: int, cfg: PredRNNConfig) -> tuple[float, float]:
+def sampling_probabilities(
+    step: int, cfg: PredRNNConfig, total_steps: int | None = None
+) -> tuple[float, float]:
     """Reverse scheduled sampling at training iteration ``step``: ``(r_eta, eta)``.
 
     ``r_eta``: probability that an observed input frame (after the first) is the true frame;
-    0.5 before ``rss_start``, ``1 - 0.5 exp(-(step - rss_start) / rss_alpha)`` until ``rss_end``,
-    then 1. ``eta``: probability that a future input frame is the true one; 0.5 before
-    ``rss_start``, linear to 0 at ``rss_end``, then 0. Early on the encoder learns from its own
-    (bad) predictions, which forces it to use long-term context; late in training it sees exactly
-    what it sees at test time, true context and predicted futures.
+    0.5 before ``start``, ``1 - 0.5 exp(-(step - start) / alpha)`` until ``end``, then 1.
+    ``eta``: probability that a future input frame is the true one; 0.5 before ``start``, linear
+    to 0 at ``end``, then 0. Early on the encoder learns from its own (bad) predictions, which
+    forces it to use long-term context; late in training it sees exactly what it sees at test
+    time, true context and predicted futures.
+
+    :param total_steps: the run's optimizer steps. Given, ``start, end, alpha`` are
+        ``rss_start, rss_end, rss_alpha`` times ``total_steps / rss_reference_steps`` (the
+        reference's schedule shrunk or stretched to this run); None: the unscaled iterations.
     """
-    if step < cfg.rss_start:
+    scale = 1.0 if total_steps is None else total_steps / cfg.rss_reference_steps
+    start, end, alpha = cfg.rss_start * scale, cfg.rss_end * scale, cfg.rss_alpha * scale
+    if step < start:
         return 0.5, 0.5
-    if step >= cfg.rss_end:
+    if step >= end:
         return 1.0, 0.0
-    r_eta = 1.0 - 0.5 * math.exp(-(step - cfg.rss_start) / cfg.rss_alpha)
-    eta = 0.5 - 0.5 * (step - cfg.rss_start) / (cfg.rss_end - cfg.rss_start)
+    r_eta = 1.0 - 0.5 * math.exp(-(step - start) / alpha)
+    eta = 0.5 - 0.5 * (step - start) / (end - start)
     return r_eta, eta
 
 
@@ -123,6 +140,13 @@ class PredRNN(nn.Module):
         )
         self.to_frame = nn.Conv2d(cfg.hidden, patch_channels, 1)
         self.adapter = nn.Conv2d(cfg.hidden, cfg.hidden, 1, bias=False)  # shared by C and M increments
+        self.total_steps: int | None = None  # the run's length, set by train (schedule scaling)
+
+    def set_total_steps(self, total_steps: int) -> None:
+        """Scale the reverse-scheduled-sampling points to a run of ``total_steps`` optimizer steps."""
+        if total_steps < 1:
+            raise ValueError(f"total_steps must be >= 1, got {total_steps}")
+        self.total_steps = int(total_steps)
 
     def forward(self, batch: Mapping[str, torch.Tensor], step: int | None = None) -> dict[str, torch.Tensor]:
         """Next-frame predictions of frames 1..7 (frames 3..7 are t+0.5 .. t+2.5).
@@ -137,7 +161,8 @@ class PredRNN(nn.Module):
         B, H, W = check_batch(batch, cfg.n_past, cfg.patch)
         device = next(self.parameters()).device
         observed = past_frames(batch, cfg.frame_channels, cfg.dt_s, cfg.flow_scale_m).to(device)
-        r_eta, eta = sampling_probabilities(step, cfg) if (self.training and step is not None) else (1.0, 0.0)
+        training = self.training and step is not None
+        r_eta, eta = sampling_probabilities(step, cfg, self.total_steps) if training else (1.0, 0.0)
         truth_future = (
             future_frames(batch, cfg.frame_channels, cfg.flow_scale_m).to(device) if eta > 0 else None
         )
