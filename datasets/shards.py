@@ -110,7 +110,7 @@ def store_completeness(root) -> list[str]:
         if scene in failed:
             continue
         if split not in root or scene not in root[split]:
-            problems.append(f"{key}: in the manifest ({n} samples) but not in the store")
+            problems.append(f"{key}: in the manifest ({n} samples) but missing from the store")
             continue
         have = int(root[split][scene].attrs.get("n_samples", -1))
         if have != int(n):

@@ -158,7 +158,7 @@ def test_a_run_killed_after_one_of_two_scenes_is_incomplete(tmp_path):
     create_store(path, dataset="synthetic", config={}, manifest={"train/a": 2, "val/b": 2})
     write_scene(path, "train", "a", valid_samples(2))  # ... and the run dies here
     report = verify_store(path)
-    assert not report.ok and any("val/b" in p and "not in the store" in p for p in report.problems)
+    assert not report.ok and any("val/b" in p and "missing from the store" in p for p in report.problems)
     assert main(["verify", path]) == 1
     with pytest.raises(DatasetError, match="incomplete.*val/b"):
         ShardDataset(path, "train")
