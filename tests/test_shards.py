@@ -212,6 +212,7 @@ def test_an_old_schema_store_gives_a_clear_error(store):
     assert any("schema version 1" in p for p in verify_store(store).problems)
 
 
+@pytest.mark.slow  # synth + frames + shards of 3 scenes: about 25 s
 def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     import signal
     import subprocess
@@ -280,6 +281,7 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
 
 
+@pytest.mark.slow  # starts Ray
 def test_the_ray_backend_on_a_local_instance(tmp_path):
     """frames + shards through Ray tasks on a local Ray instance this test starts."""
     world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
