@@ -57,6 +57,8 @@ def test_the_wheel_has_one_top_level_package_and_every_subpackage(wheel: Path) -
     assert {n.split("/")[0] for n in names} == {"dogmflow", wheel.name.split("-py3")[0] + ".dist-info"}
     in_wheel = {os.path.dirname(n).replace("/", ".") for n in names if n.endswith("/__init__.py")}
     assert _source_packages() == in_wheel, "pyproject.toml's package list and the source folders differ"
+    configs = {n.split("/")[-1] for n in names if n.startswith("dogmflow/configs/")}
+    assert configs == {p.name for p in (REPO_ROOT / "configs").glob("*.json")}
     entry_points = zipfile.ZipFile(wheel).read(wheel.name.split("-py3")[0] + ".dist-info/entry_points.txt")
     assert b"dogmflow = dogmflow.pipeline.cli:main" in entry_points
 
@@ -66,10 +68,14 @@ def test_the_installed_wheel_runs_outside_the_source_tree(wheel: Path, tmp_path:
     target = tmp_path / "site"
     cmd = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)]
     subprocess.run(cmd, check=True, capture_output=True)
-    code = "import dogmflow.pipeline.cli as c; print(c.__file__); c.main(['--help'])"
+    code = (
+        "import dogmflow.pipeline.cli as c; from dogmflow.datasets.settings import config_path; "
+        "print(c.__file__); print(config_path('paper')); c.main(['--help'])"
+    )
     env = dict(os.environ, PYTHONPATH=str(target))
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=False
     )
-    assert out.stdout.splitlines()[0].startswith(str(target)), out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith(str(target)) and lines[1].startswith(str(target)), out.stdout + out.stderr
     assert "usage: dogmflow" in out.stdout
