@@ -1,0 +1,312 @@
+"""Online mode (pipeline.online): the online inputs and forecast equal the offline pipeline's,
+memory stays flat, and bad input (a sweep out of order, a 1 s gap, a missing camera, no cameras at
+all) is a warning and a skip or reset, never a crash.
+
+The offline reference is built on one synthetic 20 s scene with the tiny configs and a few
+training steps (the point is equality, not quality). Its frames store and S files hold the
+filter's and the LSS's float32 arrays (the stages' own float16 casts are bypassed by wrapping
+their writers), so that the shards stage's float32 inputs, taken before the store's float16
+rounding (``array_specs`` widened), can be compared with the online ones to 1e-5. The forecast
+is compared with ``dogmflow predict`` on the float16 store: the online loop rounds its input to
+float16 as the store does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+WINDOW_KEYS = ("P", "V")
+
+
+def _float32_frames(monkeypatch) -> None:
+    """The frames stage writes the filter's float32 P and V instead of its float16 copies."""
+    from dogmflow.pipeline import frames as frames_mod
+
+    last = {}
+
+    class Remembering(frames_mod.DogmFilter):
+        def process(self, frame, sweep=None):
+            last["dogm"] = super().process(frame, sweep)
+            return last["dogm"]
+
+    real_save = frames_mod.save_npz
+
+    def save(path, **arrays):
+        arrays.update(P=last["dogm"].P, V=last["dogm"].V)  # float32, as the filter made them
+        real_save(path, **arrays)
+
+    monkeypatch.setattr(frames_mod, "DogmFilter", Remembering)
+    monkeypatch.setattr(frames_mod, "save_npz", save)
+
+
+def _float32_lss(monkeypatch) -> None:
+    """infer-lss writes the network's float32 S instead of its float16 copy."""
+    import dogmflow.dogm_filter.run as run_mod
+    import dogmflow.lss_seg.infer as infer_mod
+
+    last = {}
+    real_predict, real_save = infer_mod.predict_keyframe, run_mod.save_npz
+
+    def predict(model, record, cache):
+        last["S"] = real_predict(model, record, cache)
+        return last["S"]
+
+    def save(path, **arrays):
+        if set(arrays) == {"S"}:
+            arrays = {"S": last["S"]}
+        real_save(path, **arrays)
+
+    monkeypatch.setattr(infer_mod, "predict_keyframe", predict)
+    monkeypatch.setattr(run_mod, "save_npz", save)
+
+
+def build_offline(world: str, version: str, out: Path, monkeypatch) -> dict:
+    """The offline pipeline on ``world`` (train split only) with the tiny configs, into ``out``."""
+    import torch
+
+    from dogmflow.pipeline.lss_stage import run_lss_infer, run_lss_train
+    from dogmflow.pipeline.model_stage import run_train
+    from dogmflow.pipeline.run_config import RunConfig
+    from dogmflow.pipeline.stages import run_frames, run_shards
+
+    torch.manual_seed(0)
+    cfg = RunConfig.load("tiny")
+    frames, store = str(out / "frames"), str(out / "store.zarr")
+    with monkeypatch.context() as m:
+        _float32_frames(m)
+        _float32_lss(m)
+        assert run_frames("nuscenes", world, version, frames, cfg.dogm, workers=1).ok
+        run_lss_train(frames, str(out / "lss"), cfg.lss, val_split="train", progress=False)
+        assert run_lss_infer(str(out / "lss"), frames, threads=2, progress=False).ok
+    assert run_shards(frames, store, workers=1, s_source="lss").ok
+    net = cfg.networks["dogmflow"]
+    net = dataclasses.replace(net, train=dataclasses.replace(net.train, val_every_epoch=False))
+    trained = run_train(net, store, str(out / "model"), progress=False)
+    return {
+        "world": world,
+        "version": version,
+        "frames": frames,
+        "store": store,
+        "lss": str(out / "lss"),
+        "model": str(out / "model"),
+        "checkpoint": trained.checkpoint,
+        "dogm": cfg.dogm,
+    }
+
+
+@pytest.fixture(scope="module")
+def offline(tmp_path_factory):
+    from dogmflow.datasets.synthetic import SynthConfig, generate_world
+
+    base = tmp_path_factory.mktemp("online")
+    synth = SynthConfig.small(scene_duration_s=20.0)
+    generate_world(str(base / "world"), n_scenes=1, seed=3, cfg=synth, workers=1)
+    with pytest.MonkeyPatch.context() as mp:
+        return build_offline(str(base / "world"), synth.version, base, mp)
+
+
+def _scene(offline):
+    from dogmflow.datasets.open import open_adapter
+
+    adapter = open_adapter("nuscenes", offline["world"], offline["version"])
+    return adapter.load_scene(adapter.scene_names("train")[0])
+
+
+def _forecaster(offline):
+    from dogmflow.pipeline.online import OnlineForecaster
+
+    return OnlineForecaster(offline["dogm"], offline["lss"], offline["model"], device="cpu")
+
+
+@pytest.mark.slow
+def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path, monkeypatch) -> None:
+    import dogmflow.pipeline.sequences as seq
+    from dogmflow.datasets.shards import array_specs
+    from dogmflow.pipeline.model_stage import run_predict
+
+    scene = _scene(offline)
+    online = {}
+    fc = _forecaster(offline)
+    for frame in scene.at_rate(10.0).frames:
+        res = fc.step(frame)
+        assert not res.events, res.events
+        if res.forecast is not None:
+            online[res.timestamp_us] = res.forecast
+    # the shards stage's float32 inputs, before the store's float16 rounding
+    wide = {**array_specs(), "inputs": (array_specs()["inputs"][0], "float32")}
+    monkeypatch.setattr(seq, "array_specs", lambda grid=None: wide)
+    offline_samples = seq.build_scene_samples(offline["frames"], scene.name, s_source="lss")
+    times = offline_samples["meta"][:, 1]
+    assert len(times) >= 20 and set(times) <= set(online)  # every offline sample has its online twin
+    worst = max(float(np.abs(online[t].inputs - x).max()) for t, x in zip(times, offline_samples["inputs"]))
+    assert worst <= 1e-5, f"online inputs differ from the shards stage's by {worst}"
+    assert np.abs(offline_samples["inputs"][:, :, 5]).max() > 0  # S is there (from the LSS)
+    # the forecast against dogmflow predict on the stored (float16) sample, at three samples
+    for i in (0, len(times) // 2, len(times) - 1):
+        out = tmp_path / f"predict{i}"
+        written = run_predict(
+            offline["model"], offline["store"], str(out), split="train", scene=scene.name, index=i
+        )
+        with np.load(written[0]) as z:
+            pred = {k: z[k] for k in z.files}
+        got = online[times[i]].outputs
+        assert set(pred) <= set(got)
+        for key, want in pred.items():
+            diff = float(np.abs(got[key] - want).max())
+            assert diff <= 1e-5, f"sample {i}: online {key} differs from dogmflow predict by {diff}"
+
+
+MEMORY_PROBE = """
+import json, resource, sys
+from dogmflow.datasets.open import open_adapter
+from dogmflow.pipeline.online import OnlineForecaster
+from dogmflow.pipeline.run_config import RunConfig
+world, version, lss, model = sys.argv[1:5]
+adapter = open_adapter("nuscenes", world, version)
+frames = adapter.load_scene(adapter.scene_names("train")[0]).at_rate(10.0).frames
+fc = OnlineForecaster(RunConfig.load("tiny").dogm, lss, model)
+peaks, forecasts, t0 = {}, 0, frames[0].timestamp_us
+for frame in frames:
+    forecasts += fc.step(frame).forecast is not None
+    if (frame.timestamp_us - t0) * 1e-6 >= 5.0 and "5" not in peaks:
+        peaks["5"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+peaks["20"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+seconds = (frames[-1].timestamp_us - t0) * 1e-6
+print(json.dumps({"peaks_mb": peaks, "forecasts": forecasts, "seconds": seconds}))
+"""
+
+
+@pytest.mark.slow
+def test_memory_stays_flat_over_a_20_s_scene(offline) -> None:
+    """Peak RSS after 5 s of the scene equals that after 20 s within 5 %, in a fresh process (this
+    one's peak is the fixture's training). The buffers are allocated once and latency is kept in
+    fixed histograms; by 5 s the loop has made its first forecasts, so every allocation has
+    happened once. A forecast's copy of the input kept per step would add 4 MB each (> 5 %)."""
+    import json
+    import subprocess
+    import sys
+
+    args = [offline["world"], offline["version"], offline["lss"], offline["model"]]
+    done = subprocess.run(
+        [sys.executable, "-c", MEMORY_PROBE, *args], capture_output=True, text=True, check=True
+    )
+    doc = json.loads(done.stdout.strip().splitlines()[-1])
+    peaks = doc["peaks_mb"]
+    assert doc["seconds"] >= 19.0 and doc["forecasts"] >= 30
+    assert peaks["20"] <= 1.05 * peaks["5"], f"peak RSS grew from {peaks['5']:.0f} MB to {peaks['20']:.0f} MB"
+
+
+@pytest.mark.slow
+def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
+    from dogmflow.datasets.records import Camera
+
+    frames = list(_scene(offline).at_rate(10.0).frames)
+    fc = _forecaster(offline)
+    keyframes = [i for i, f in enumerate(frames) if f.is_keyframe]
+    broken_kf = keyframes[6]  # 3.0 s: a camera image that is not on disk
+    name = next(iter(frames[broken_kf].cameras))
+    cam = frames[broken_kf].cameras[name]
+    bad_cam = dataclasses.replace(cam, image_path=cam.image_path + ".missing")
+    assert isinstance(bad_cam, Camera)
+    frames[broken_kf] = dataclasses.replace(
+        frames[broken_kf], cameras={**frames[broken_kf].cameras, name: bad_cam}
+    )
+    no_cam_kf = keyframes[12]  # 6.0 s: a keyframe without one camera's record
+    frames[no_cam_kf] = dataclasses.replace(
+        frames[no_cam_kf], cameras={k: v for k, v in frames[no_cam_kf].cameras.items() if k != name}
+    )
+    out_of_order = 95  # sweep 95 comes again after sweep 96
+    gap = range(130, 140)  # 1 s of sweeps missing
+    order = [i for i in range(len(frames)) if i not in gap]
+    order.insert(order.index(out_of_order + 1) + 1, out_of_order)
+    results = []
+    with caplog.at_level(logging.WARNING, logger="dogmflow.pipeline.online.forecaster"):
+        for i in order:
+            results.append((i, fc.step(frames[i])))
+    by_index = {}
+    for i, res in results:
+        by_index.setdefault(i, []).append(res)
+    forecast_times = [r.timestamp_us for _, r in results if r.forecast is not None]
+
+    # the missing image: a warning, no S, so no forecast at that keyframe nor the next two
+    assert any("camera image" in e for e in by_index[broken_kf][0].events)
+    assert by_index[broken_kf][0].forecast is None
+    assert by_index[keyframes[7]][0].forecast is None and by_index[keyframes[8]][0].forecast is None
+    assert by_index[keyframes[9]][0].forecast is not None  # three good keyframes again
+    # the missing camera record
+    assert any(f"no camera {name}" in e for e in by_index[no_cam_kf][0].events)
+    assert by_index[no_cam_kf][0].forecast is None
+    # out of order: skipped, the filter state kept (no reset)
+    second = by_index[out_of_order][1]
+    assert second.skipped and "before the previous one" in second.events[0]
+    assert not by_index[out_of_order + 2][0].reset
+    # the gap: a reset, then the history warms up again (1 s) before the next forecast
+    after = by_index[gap.stop][0]
+    assert after.reset and any("no sweep for 1.1" in e for e in after.events)
+    first_after = min(t for t in forecast_times if t > frames[gap.stop].timestamp_us)
+    assert (first_after - frames[gap.stop].timestamp_us) * 1e-6 >= 1.0 - 0.05
+    assert forecast_times[-1] >= frames[-1].timestamp_us - 600_000  # the loop ran to the end
+    assert len(caplog.records) >= 4
+
+
+@pytest.mark.slow
+def test_a_log_without_cameras_stops_at_once_with_one_line(tmp_path, capsys) -> None:
+    """``dogmflow online`` on a log without cameras: one ``error:`` line, exit 2, no output folder."""
+    from dogmflow.datasets.synthetic import SynthConfig, generate_world
+    from dogmflow.pipeline.cli import main
+
+    synth = SynthConfig.small(scene_duration_s=1.0, cameras=False, n_azimuth=90)
+    generate_world(str(tmp_path / "world"), n_scenes=1, seed=1, cfg=synth, workers=1)
+    capsys.readouterr()  # the generator's progress bar
+    out = tmp_path / "out"
+    lss = model = str(tmp_path / "no-such-run")  # the check comes first: no run is even opened
+    code = main(
+        [
+            "online",
+            "--dataroot",
+            str(tmp_path / "world"),
+            "--version",
+            synth.version,
+            "--scene",
+            "scene-0001",
+            "--lss",
+            lss,
+            "--model",
+            model,
+            "--out",
+            str(out),
+            "--config",
+            "tiny",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and "no camera images" in err[0] and "scene-0001" in err[0], err
+    assert not out.exists()
+
+
+def test_latency_histogram_percentiles_and_fixed_size() -> None:
+    """p50 / p90 within the 0.5 % bin width of the exact nearest-rank percentiles; max exact;
+    misses counted over 100 ms; the counts never grow."""
+    from dogmflow.pipeline.online.latency import LatencyLog, StageClock
+
+    x = np.random.default_rng(0).lognormal(3.0, 1.0, 2001)
+    clock = StageClock()
+    size = clock.counts.nbytes
+    for v in x:
+        clock.add(float(v))
+    for q in (50, 90):
+        exact = float(np.percentile(x, q, method="inverted_cdf"))
+        assert exact <= clock.percentile(q) <= exact * 1.005 + 0.05
+    assert clock.max_ms == float(x.max()) and clock.summary()["misses_10hz"] == int((x > 100).sum())
+    assert clock.counts.nbytes == size
+    log = LatencyLog()
+    log.add({"dogm": 5.0, "total": 250.0})
+    report = log.report()
+    assert set(report) == {"dogm", "total"} and report["total"]["misses_10hz"] == 1
+    assert report["dogm"]["p50_ms"] == 5.0
