@@ -13,7 +13,13 @@ Figures (the last line is one JSON object):
 On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torch.compile`` and
 ``--channels-last`` switches the memory format, so that each can be reported against the plain run.
 
-Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last]``.
+``--grid 120`` runs the same network on a 120 x 120 grid of 0.5 m cells (the same 60 m; every
+convolution then covers a quarter of the cells, so about a quarter of the work): a CPU-sized
+variant, reported under its own ``grid``; the paper's 240 x 240 at 0.25 m is the default.
+``flops_*`` count the multiply-adds x 2 of one forward at batch 1 and one training step
+(torch.utils.flop_counter), so that a time can be read against the machine's peak.
+
+Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last] [--grid N]``.
 """
 
 from __future__ import annotations
@@ -30,32 +36,47 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec  # noqa: E402
 from dogmflow.model.config import ForecastConfig  # noqa: E402
 from dogmflow.model.network import DogmFlowNet  # noqa: E402
 from dogmflow.model.registry import count_parameters  # noqa: E402
 
 
-def random_batch(B: int, device: torch.device) -> dict:
+def random_batch(B: int, device: torch.device, n: int = 240) -> dict:
     g = torch.Generator().manual_seed(0)
-    P = torch.rand(B, 3, 4, 240, 240, generator=g)
+    P = torch.rand(B, 3, 4, n, n, generator=g)
     P = P / P.sum(2, keepdim=True)
-    fut = (torch.rand(B, 5, 240, 240, generator=g) > 0.98).float()
-    ogm = torch.rand(B, 5, 4, 240, 240, generator=g)
+    fut = (torch.rand(B, 5, n, n, generator=g) > 0.98).float()
+    ogm = torch.rand(B, 5, 4, n, n, generator=g)
     batch = {
         "inputs": torch.cat(
             [
                 P[:, :, [3, 1, 2]],
-                torch.randn(B, 3, 2, 240, 240, generator=g),
-                torch.rand(B, 3, 1, 240, 240, generator=g),
+                torch.randn(B, 3, 2, n, n, generator=g),
+                torch.rand(B, 3, 1, n, n, generator=g),
             ],
             2,
         ),
-        "det": (torch.rand(B, 2, 240, 240, generator=g) > 0.98).float(),
+        "det": (torch.rand(B, 2, n, n, generator=g) > 0.98).float(),
         "fut_veh": fut,
-        "fut_flow": torch.randn(B, 5, 2, 240, 240, generator=g) * fut[:, :, None],
+        "fut_flow": torch.randn(B, 5, 2, n, n, generator=g) * fut[:, :, None],
         "fut_ogm": (ogm / ogm.sum(2, keepdim=True))[:, :, :3],
     }
     return {k: v.to(device) for k, v in batch.items()}
+
+
+def count_flops(net: torch.nn.Module, batch: dict, backward: bool = False) -> int:
+    """FLOPs (2 per multiply-add) of one forward, or one forward + backward, of ``net``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        if backward:
+            net.loss(net(batch), batch)["total"].backward()
+            net.zero_grad(set_to_none=True)
+        else:
+            with torch.no_grad():
+                net(batch)
+    return counter.get_total_flops()
 
 
 def timed(fn, reps: int, device: torch.device) -> list[float]:
@@ -77,12 +98,15 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the model")
     ap.add_argument("--channels-last", action="store_true", help="channels-last memory format")
+    ap.add_argument("--grid", type=int, default=240, help="cells per side over the same 60 m (240: paper)")
     args = ap.parse_args()
     device = torch.device(args.device)
     gpu = device.type == "cuda"
     reps, warm = (3, 1) if args.quick else (10, 2)
     torch.manual_seed(0)
-    net = DogmFlowNet(ForecastConfig()).to(device)
+    n = args.grid
+    grid = GridSpec(n, n, SAMPLE_GRID.extent_m[0] / n)
+    net = DogmFlowNet(ForecastConfig(), grid).to(device)
     params = count_parameters(net)["total"]
     if args.channels_last:
         net = net.to(memory_format=torch.channels_last)
@@ -94,8 +118,11 @@ def main() -> None:
         "device": torch.cuda.get_device_name(device) if gpu else f"cpu ({torch.get_num_threads()} threads)",
         "compile": args.compile,
         "channels_last": args.channels_last,
+        "grid": f"{n}x{n} @ {grid.resolution:g} m",
+        "threads": torch.get_num_threads(),
     }
-    b1 = random_batch(1, device)
+    b1 = random_batch(1, device, n)
+    figures["flops_forward_b1_g"] = round(count_flops(net.eval(), b1) / 1e9, 1)
     net.eval()
     with torch.inference_mode(), autocast:
         for _ in range(warm):
@@ -114,8 +141,9 @@ def main() -> None:
             figures[name] = round(1e3 * statistics.median(timed(fn, reps, device)), 1)
 
     B = 18 if gpu else 2
-    batch = random_batch(B, device)
+    batch = random_batch(B, device, n)
     net.train()
+    figures["flops_train_step_g"] = round(count_flops(net, batch, backward=True) / 1e9, 1)
     optimizer = torch.optim.Adam(net.parameters(), lr=3e-4, weight_decay=3e-7)
 
     def step() -> None:
@@ -134,6 +162,9 @@ def main() -> None:
     figures["train_batch"] = B
     figures["train_step_s"] = round(step_s, 3)
     figures["train_samples_per_s"] = round(B / step_s, 2)
+    figures["train_gflop_per_s"] = round(figures["flops_train_step_g"] / step_s, 1)
+    forward_s = figures["forward_ms_b1"] / 1e3
+    figures["forward_gflop_per_s"] = round(figures["flops_forward_b1_g"] / forward_s, 1)
     if gpu:
         figures["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
     figures["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
