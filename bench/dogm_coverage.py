@@ -44,6 +44,11 @@ from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
 from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box  # noqa: E402
 from dogmflow.pipeline.sequences import FUTURE_S, windows  # noqa: E402
 
+try:  # windows that never span a filter reset (engineer D); older trees have no resets
+    from dogmflow.pipeline.sequences import scene_resets  # noqa: E402
+except ImportError:  # pragma: no cover - older tree
+    scene_resets = None
+
 try:  # the frames store's reader moved into datasets/ (engineer C); older trees keep it in pipeline/
     from dogmflow.datasets.frames_store import load_frames_scene  # noqa: E402
 except ImportError:  # pragma: no cover - older tree
@@ -124,6 +129,32 @@ def near_cells(points_t: np.ndarray, grid: GridSpec, radius_m: float = NEAR_M) -
     return out
 
 
+def _keyframe(ref) -> int:
+    """The keyframe index of a window slot: an int, or a FrameRef (a, b, w) taken at its nearer end."""
+    if isinstance(ref, int | np.integer):
+        return int(ref)
+    return int(ref.a if ref.w <= 0.5 else ref.b)
+
+
+def reopen(workdir: str) -> dict:
+    """The paths of a workdir that an earlier run built (``--measure-only``)."""
+    world = os.path.join(workdir, "world")
+    with open(os.path.join(world, "synth_config.json")) as f:
+        version = json.load(f)["config"]["version"]
+    adapter = NuScenesAdapter(world, version)
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(world) for f in fs)
+    return {
+        "adapter": adapter,
+        "frames": os.path.join(workdir, "frames"),
+        "store": os.path.join(workdir, "store.zarr"),
+        "val_scenes": adapter.scene_names("val"),
+        "world_mb": round(size / 1e6, 1),
+        "synth_s": None,
+        "frames_s": None,
+        "shards_s": None,
+    }
+
+
 def measure(built: dict) -> dict:
     """The coverage figures of the store's val split (see the module docstring)."""
     root = open_store(built["store"])
@@ -136,7 +167,11 @@ def measure(built: dict) -> dict:
         group = root["val"][scene]
         doc = load_frames_scene(built["frames"], scene)
         keyframes, threshold = doc["keyframes"], float(doc["dynamic_speed_mps"])
-        picks = windows([kf["timestamp_us"] for kf in keyframes])
+        times = [kf["timestamp_us"] for kf in keyframes]
+        picks = [
+            [_keyframe(ref) for ref in pick]
+            for pick in (windows(times, scene_resets(doc)) if scene_resets else windows(times))
+        ]
         lidar = {f.token: f for f in built["adapter"].load_scene(scene).keyframes}
         points: dict[int, np.ndarray] = {}  # keyframe index -> sweep in the global frame
         meta = np.asarray(group["meta"][:])
@@ -207,6 +242,9 @@ def main() -> None:
     parser.add_argument(
         "--workdir", help="keep the world, frames and store here (default: a temporary folder)"
     )
+    parser.add_argument(
+        "--measure-only", action="store_true", help="measure the store an earlier run left in --workdir"
+    )
     args = parser.parse_args()
     n_scenes = args.scenes or (2 if args.quick else 4)
     if n_scenes < 2:
@@ -216,7 +254,12 @@ def main() -> None:
         workdir = args.workdir or tmp
         os.makedirs(workdir, exist_ok=True)
         start = time.perf_counter()
-        built = build(workdir, n_scenes, args.seed, cfg, args.workers)
+        if args.measure_only:
+            if not args.workdir:
+                parser.error("--measure-only needs --workdir")
+            built = reopen(workdir)
+        else:
+            built = build(workdir, n_scenes, args.seed, cfg, args.workers)
         figures = measure(built)
         figures["world"] = {
             "scenes": n_scenes,
