@@ -92,7 +92,8 @@ class LidarSweep:
     :param points: <np.float32: 3, n> x, y, z in the ego frame, metres.
     :param intensity: <np.float32: n>.
     :param origin: <np.float64: 3> the sensor origin in the ego frame (where beams start).
-    :param n_dropped: points dropped because they held NaN or inf.
+    :param n_dropped: points dropped because they held NaN or inf or lay beyond
+        ``sensor_io.MAX_POINT_RANGE_M`` from the sensor.
     """
 
     points: np.ndarray

@@ -20,19 +20,37 @@ log = logging.getLogger(__name__)
 POINT_DIMS = 5
 
 
-def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop") -> tuple[np.ndarray, int]:
+#: Points farther than this from the sensor (metres) are no measurement: dropped and counted.
+#: A real LiDAR reaches a few hundred metres; 1e37 m values come from corrupt files.
+MAX_POINT_RANGE_M = 1e4
+
+#: A sweep whose every point lies this close to the sensor (metres) is logged as degenerate.
+ORIGIN_ATOL_M = 1e-3
+
+
+def read_lidar_bin(
+    path: str,
+    scene: str | None = None,
+    nonfinite: str = "drop",
+    max_range_m: float = MAX_POINT_RANGE_M,
+) -> tuple[np.ndarray, int]:
     """Read a LiDAR sweep.
 
     :param path: the ``.pcd.bin`` / ``.bin`` file.
     :param scene: scene name, for error messages.
     :param nonfinite: what to do with points holding NaN or inf: ``"drop"`` them (counted and
         logged) or ``"raise"`` a :class:`DatasetError`.
-    :return: (points <np.float32: 5, n> in the LiDAR frame (a transposed view of the file's rows),
-        number of non-finite points dropped).
-        An empty file is a valid empty sweep (n = 0).
+    :param max_range_m: points farther than this from the sensor (Euclidean, metres) are
+        dropped, counted and logged whatever ``nonfinite`` says: no kernel downstream then sees
+        a coordinate that overflows an index.
+    :return: (points <np.float32: 5, n> in the LiDAR frame, number of points dropped: non-finite
+        or beyond ``max_range_m``). A 0-byte file is a valid empty sweep (n = 0), and a sweep
+        whose points all sit at the sensor is kept; both are logged as a warning naming the file.
     """
     if nonfinite not in ("drop", "raise"):
         raise ValueError(f"nonfinite must be 'drop' or 'raise', got {nonfinite!r}")
+    if not max_range_m > 0:
+        raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
     if not os.path.isfile(path):
         raise DatasetError("LiDAR file is missing", path=path, scene=scene)
     size = os.path.getsize(path)
@@ -45,22 +63,46 @@ def read_lidar_bin(path: str, scene: str | None = None, nonfinite: str = "drop")
             scene=scene,
         )
     points = np.fromfile(path, dtype=np.float32).reshape(-1, POINT_DIMS).T
+    n_read = points.shape[1]
+    if n_read == 0:
+        log.warning("scene %r: %s: the LiDAR file is empty (0 bytes): an empty sweep", scene, path)
+        return points, 0
     finite = np.isfinite(points).all(axis=0)
-    n_bad = int(points.shape[1] - finite.sum())
+    n_bad = int(n_read - finite.sum())
     if n_bad:
         if nonfinite == "raise":
-            raise DatasetError(
-                f"{n_bad} of {points.shape[1]} LiDAR points hold NaN or inf", path=path, scene=scene
-            )
+            raise DatasetError(f"{n_bad} of {n_read} LiDAR points hold NaN or inf", path=path, scene=scene)
         log.warning(
-            "scene %r: %s: dropped %d of %d LiDAR points holding NaN or inf",
+            "scene %r: %s: dropped %d of %d LiDAR points holding NaN or inf", scene, path, n_bad, n_read
+        )
+    # float64: the squares of float32 coordinates near 3e38 overflow float32
+    xyz = points[:3].astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        dist = np.sqrt((xyz * xyz).sum(axis=0))
+    near = finite & (dist <= max_range_m)
+    n_far = int(finite.sum() - near.sum())
+    if n_far:
+        log.warning(
+            "scene %r: %s: dropped %d of %d LiDAR points farther than %g m from the sensor",
             scene,
             path,
-            n_bad,
-            points.shape[1],
+            n_far,
+            n_read,
+            max_range_m,
         )
-        points = points[:, finite]
-    return points, n_bad
+    if n_bad or n_far:
+        points = points[:, near]
+    if points.shape[1] == 0:
+        log.warning("scene %r: %s: no LiDAR point of %d is left: an empty sweep", scene, path, n_read)
+    elif float(dist[near].max()) <= ORIGIN_ATOL_M:
+        log.warning(
+            "scene %r: %s: all %d LiDAR points lie at the sensor origin (within %g m): a degenerate sweep",
+            scene,
+            path,
+            points.shape[1],
+            ORIGIN_ATOL_M,
+        )
+    return points, n_bad + n_far
 
 
 def read_image_rgb(path: str, scene: str | None = None) -> np.ndarray:

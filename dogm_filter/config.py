@@ -75,9 +75,21 @@ class DogmConfig:
     ground_search_m: float = 8.0  # a sector's ground line is fitted to its ground this far inward ...
     ground_search_frac: float = 0.5  # ... or this fraction of the range, if farther (rings spread out)
     ground_outlier_m: float = 0.35  # accepted ground this far off the neighbouring sectors' is dropped
-    ground_seed_z_m: float = 0.0  # ground height under the ego, ego frame (nuScenes/Lyft: origin on the road)
+    ground_seed_z_m: float | None = None  # ground height under the sensor, ego frame (m); None: estimated
+    #                                      from the sweep (ground.estimate_seed_z), any mounting
+    ground_seed_range_m: tuple[float, float] = (2.0, 12.0)  # ranges about the sensor the estimate reads
     ground_band_m: float = 0.2  # |height above ground| up to this: a ground return (it proves free space)
-    obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle also get occupied mass
+    obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle: its depth, occupied
+    top_surface_depth_m: float = 5.0  # farther behind it, up to this, a lone return (no other at its range
+    #                                   0.1 m higher or lower: a ring stripe on a roof or a bonnet, which
+    #                                   moves with the sensor) gets no mass; a vertical surface does, and
+    #                                   everything farther does (measurement.py)
+    surface_chain_frac: float = 0.05  # obstacle returns nearer each other in range than this share of it,
+    #                                   in one beam or its spread ones, are one surface: occupied between
+    #                                   (a wall seen at >= ~10 deg incidence, sampled every 0.33 deg)
+    ground_free_max_m: float = 5.0  # a ground return behind an obstacle proves at most this stretch of the
+    #                                 beam before it free (measurement.py: a concave road may hide a low
+    #                                 obstacle from a grazing ray farther back)
     return_spread_deg: float = 0.25  # a return counts for every beam within +- this angle (about half
     #                                  the sensor's azimuth step: HDL-32E ~0.33 deg > beam_angle_deg)
 

@@ -70,22 +70,30 @@ def _polar_coords(x, y, ox, oy, n_sec):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
-def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol):  # pragma: no cover - compiled
-    """Ground candidate per (sector, range bin).
+def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):  # pragma: no cover
+    """Ground candidate per (sector, range bin), and whether it is the foot of a vertical face.
 
     :param points: <np.float32: 3, n> ego frame, metres; ``fsec``, ``rng`` <np.float64: n> their
         polar coordinates (:func:`_polar_coords`); ``use`` <np.bool_: n> points that may be ground.
-    :return: (r <np.float64: n_sec, n_bins>, z <same>): range and height of the mean of the lowest
-        supported band of each bin, NaN where a bin has no candidate.
+        Points past the last bin offer no ground (their index is never formed: any finite input
+        is safe).
+    :param h_face: height (m) that points must stand above (below) a candidate, at its range, to
+        make it a face's foot (a ledge on top of one).
+    :return: (r <np.float64: n_sec, n_bins>, z <same>, face <np.bool_: n_sec, n_bins>): range and
+        height of the mean of the lowest supported band of each bin, NaN where a bin has no
+        candidate; ``face`` where the band has >= 3 points above it at no greater range (a car's
+        lower body, a wall's foot: no road in front of them in the bin) or >= 2 points below it
+        within 0.3 m of its range (a torso whose legs were too few to count as a band).
     """
     n = points.shape[1]
     cell = np.full(n, -1, dtype=np.int64)
     counts = np.zeros(n_sec * n_bins + 1, dtype=np.int64)
+    r_end = n_bins * cell_m
     for i in range(n):
-        if not use[i]:
+        if not use[i] or not (rng[i] < r_end) or not (0.0 <= fsec[i] < n_sec):  # NaN fails too
             continue
-        k = min(int(rng[i] / cell_m), n_bins - 1)  # far points join the last bin
-        cell[i] = int(fsec[i]) * n_bins + k
+        k = min(int(rng[i] / cell_m), n_bins - 1)
+        cell[i] = min(int(fsec[i]), n_sec - 1) * n_bins + k
         counts[cell[i] + 1] += 1
     # group points by bin (counting sort: O(n))
     for k in range(n_sec * n_bins):
@@ -99,6 +107,7 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol):  # prag
 
     cand_r = np.full((n_sec, n_bins), np.nan)
     cand_z = np.full((n_sec, n_bins), np.nan)
+    face = np.zeros((n_sec, n_bins), dtype=np.bool_)
     for b in range(n_sec * n_bins):
         lo, hi = counts[b], counts[b + 1]
         m = hi - lo
@@ -122,11 +131,20 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol):  # prag
                     sr += rng[order[q]]
                     cnt += 1
             if cnt >= need:
-                cand_r[b // n_bins, b % n_bins] = sr / cnt
-                cand_z[b // n_bins, b % n_bins] = sz / cnt
+                zc, rc = sz / cnt, sr / cnt
+                cand_r[b // n_bins, b % n_bins] = rc
+                cand_z[b // n_bins, b % n_bins] = zc
+                above = below = 0
+                for q in range(lo, hi):
+                    z, r = points[2, order[q]], rng[order[q]]
+                    if z > zc + h_face and r <= rc + 0.1:
+                        above += 1
+                    elif z < zc - h_face and abs(r - rc) <= 0.3:
+                        below += 1
+                face[b // n_bins, b % n_bins] = above >= 3 or below >= 2
                 break
             floor = zmin  # unsupported: an outlier below the road; drop it and look higher
-    return cand_r, cand_z
+    return cand_r, cand_z, face
 
 
 @nb.njit(cache=True)
@@ -306,6 +324,10 @@ class GroundModel:
     :param accepted: <np.bool_: n_sec, n_bins> bins whose ground was measured (the rest interpolated).
     :param bin_r, bin_z: <np.float64: n_sec, n_bins> range and height of each bin's candidate (NaN: none).
     :param origin: <np.float64: 2> (x, y) the sectors are centred on (the sensor), ego frame.
+    :param step: profile sample spacing, metres.
+    :param seed_z: the ground height under the sensor the sectors grew from (ego z, metres):
+        ``cfg.ground_seed_z_m`` or :func:`estimate_seed_z`.
+    :param face: <np.bool_: n_sec, n_bins> bins whose candidate is a face's foot (never ground).
     """
 
     profile: np.ndarray
@@ -314,6 +336,8 @@ class GroundModel:
     bin_z: np.ndarray
     origin: np.ndarray
     step: float
+    seed_z: float = 0.0
+    face: np.ndarray | None = None
 
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground height <np.float32: n> (ego z, metres) at ego-frame points x, y <n>."""
@@ -352,6 +376,57 @@ def fit_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = 
     return _fit(_as_points(points), cfg, origin)[0]
 
 
+#: An ego frame's origin lies within this (m) of the road under it (nuScenes, Lyft: on the road;
+#: rear-axle or IMU origins 0.3-0.5 m above it): farther candidates cannot be that road.
+SEED_MAX_ABS_M = 3.0
+
+
+def estimate_seed_z(
+    cand_r: np.ndarray, cand_z: np.ndarray, face: np.ndarray, cfg: DogmConfig
+) -> float | None:
+    """The ground height under the sensor, read off the sweep's own ground candidates.
+
+    The candidates (lowest supported band per bin, :func:`_bin_candidates`) that are no face's
+    foot, lie ``cfg.ground_seed_range_m`` from the sensor (nearer, the ego's body hides the
+    road; farther, the ground may have turned) and within ``SEED_MAX_ABS_M`` of the ego
+    origin. Their lowest dense band (the lowest 0.3 m window holding at least half as many
+    candidates as the fullest one: the road, not a car roof or a raised verge, which sit
+    higher; not a lone pit) starts a robust plane fit (three rounds of
+    least squares, keeping candidates within 0.3, 0.2, 0.15 m), evaluated under the sensor. A
+    plane steeper than ``ground_max_slope`` falls back to the band's median: the sweep then
+    does not show one road plane near the ego.
+
+    :param cand_r, cand_z: <np.float64: n_sec, n_bins> range and height (ego z, m) per bin, NaN: none.
+    :param face: <np.bool_: n_sec, n_bins>.
+    :return: metres, ego frame; None where fewer than 8 candidates qualify.
+    """
+    n_sec = cand_r.shape[0]
+    lo, hi = cfg.ground_seed_range_m
+    sel = np.isfinite(cand_r) & ~face & (cand_r >= lo) & (cand_r <= hi) & (np.abs(cand_z) <= SEED_MAX_ABS_M)
+    if sel.sum() < 8:
+        return None
+    s = np.nonzero(sel)[0]
+    theta = (s + 0.5) * (2.0 * np.pi / n_sec)
+    r, z = cand_r[sel], cand_z[sel]
+    x, y = r * np.cos(theta), r * np.sin(theta)
+    zs = np.sort(z)
+    counts = np.searchsorted(zs, zs + 0.3, side="right") - np.arange(zs.size)
+    first = int(np.argmax(counts >= 0.5 * counts.max()))
+    band = zs[first : first + counts[first]]
+    z0 = float(np.median(band))
+    keep = np.abs(z - z0) < 0.3
+    coef = np.array([z0, 0.0, 0.0])
+    A = np.stack([np.ones_like(x), x, y], axis=1)
+    for tol in (0.3, 0.2, 0.15):
+        if keep.sum() < 3:
+            break
+        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        keep = np.abs(A @ coef - z) < tol
+    if np.hypot(coef[1], coef[2]) > cfg.ground_max_slope:
+        return z0
+    return float(coef[0])
+
+
 def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.ndarray, np.ndarray]:
     """:func:`fit_ground`, also returning the points' polar coordinates for reuse."""
     o = np.zeros(2) if origin is None else np.asarray(origin, dtype=np.float64)[:2]
@@ -360,11 +435,25 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     n_bins = int(np.ceil(cfg.max_range_m / cell_m)) + 1
     fsec, rng = _polar_coords(points[0].astype(np.float64), points[1].astype(np.float64), o[0], o[1], n_sec)
     use = np.isfinite(points).all(axis=0) & ~ego_box_mask(points, cfg)
-    cand_r, cand_z = _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, float(cfg.ground_tol_m))
+    cand_r, cand_z, face = _bin_candidates(
+        points,
+        fsec,
+        rng,
+        use,
+        n_sec,
+        n_bins,
+        cell_m,
+        float(cfg.ground_tol_m),
+        float(cfg.obstacle_min_height_m),
+    )
     step = cell_m / 4.0
     n_prof = int(np.ceil(n_bins * cell_m / step)) + 2
-    seed = float(cfg.ground_seed_z_m)
-    banned = np.zeros(cand_r.shape, dtype=bool)
+    if cfg.ground_seed_z_m is not None:
+        seed = float(cfg.ground_seed_z_m)
+    else:
+        estimate = estimate_seed_z(cand_r, cand_z, face, cfg)
+        seed = 0.0 if estimate is None else estimate  # too little ground near the ego: the ego origin's z
+    banned = face.copy()  # ground never grows onto a car body or a wall's foot
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
     args = (
         seed,
@@ -382,11 +471,17 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
         banned |= out
         accepted = _grow(cand_r, cand_z, banned, *args)
         prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
-    return (
-        GroundModel(profile=prof, accepted=accepted, bin_r=cand_r, bin_z=cand_z, origin=o, step=step),
-        fsec,
-        rng,
+    model = GroundModel(
+        profile=prof,
+        accepted=accepted,
+        bin_r=cand_r,
+        bin_z=cand_z,
+        origin=o,
+        step=step,
+        seed_z=seed,
+        face=face,
     )
+    return model, fsec, rng
 
 
 def height_above_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = None) -> np.ndarray:

@@ -6,15 +6,38 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
    ``obstacle_min_height_m`` and ``obstacle_max_height_m`` above the local ground) and ground
    returns; the ego's own returns are neither.
 2. A polar scan centred on the *sensor* origin (x, y), ``beam_angle_deg`` x ``range_bin_m`` up
-   to ``max_range_m``. Per beam: the first obstacle ``r0`` is the nearest obstacle return; free
-   mass ``p_free`` runs from the sensor to ``r0 - 2 range_sigma_m`` (sub-bin exact at its end);
-   occupied mass is a Gaussian in range (``range_sigma_m``, peak ``p_occupied``) around every
-   obstacle return within ``obstacle_depth_m`` behind ``r0``, so an object's depth shows;
-   behind that it is unknown. A beam without obstacles is free up to its farthest ground return
-   (the road seen there proves the beam clear) and unknown beyond. The sensor fires at its own
-   azimuth step (HDL-32E ~0.33 deg), coarser than the 0.25 deg beams, so a beam may hold no
-   return or only some rings': each return counts for every beam within
-   ``return_spread_deg`` of its own (set it to about half the sensor's azimuth step). Obstacles
+   to ``max_range_m``, that keeps every piece of evidence a 3-D LiDAR gives:
+
+   - *Occupied*: a Gaussian in range (``range_sigma_m``, peak ``p_occupied``) at every obstacle
+     return, the first of its beam or behind it: a LiDAR mounted at 1.8 m sees over car roofs,
+     hedges, low walls and barriers, and what it hits there is there. One exception: between
+     ``obstacle_depth_m`` and ``top_surface_depth_m`` behind the first obstacle on its own line
+     of sight, a *lone* return (no other obstacle return within 0.25 m of its range, 0.1 m
+     higher or lower, in its beam or the spread ones) is a ring crossing that obstacle's top
+     (a car roof, a bonnet, a wall's coping) and gets no mass: its place on the top is fixed
+     by the sensor's height and range, so it slides along with the ego and would read as
+     motion. A vertical surface (a person, a car's face, a wall) is crossed by two rings or
+     more at one range; everything farther behind counts whatever it is. Returns nearer each
+     other in range than ``surface_chain_frac`` of it (in one beam or the spread ones) are one
+     surface seen at a slant: the occupied mass runs between them, so a wall seen at a grazing
+     angle is a line, not a row of dashes that would each move with the sampling.
+   - *Free*, only where a beam proves the space clear: ``p_free`` from the sensor to
+     ``r0 - 2 range_sigma_m`` (``r0`` the beam's first obstacle, sub-bin exact at its end); a
+     beam without obstacles is free up to its farthest ground return. Behind the first
+     obstacle, a ground return at planar range ``r`` and height ``z`` was reached by a ray that
+     ran less than ``obstacle_min_height_m`` (``h``) above the road for its last
+     ``h * r / (z_sensor - z)`` metres (flat road between): nothing an obstacle could be stood
+     there, so that stretch, capped at ``ground_free_max_m`` (a concave road would let a low
+     obstacle hide from a grazing ray farther back), is free. Right behind a low wall that is
+     nothing (its shadow); 4 m behind it, where the first rays land, 1-2 m before each ground
+     ring. A return speaks for a spread beam only up to where that beam sees road behind its
+     own first obstacle, so the spread fills gaps between azimuth samples, never a shadow.
+   - Occupied mass wins where both fall: a return's own bins are never claimed free.
+   - What lies behind an obstacle with no evidence stays unknown.
+
+   The sensor fires at its own azimuth step (HDL-32E ~0.33 deg), coarser than the 0.25 deg
+   beams, so a beam may hold no return or only some rings': each return counts for every beam
+   within ``return_spread_deg`` of its own (about half the sensor's azimuth step). Obstacles
    widen by that angle (4 mm per metre of range at 0.25 deg), never narrow.
 3. Polar -> Cartesian by bilinear interpolation in (angle, range) at every cell centre, not by
    nearest point, which aliases at long range. The taps and weights of every cell are cached per
@@ -27,7 +50,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
    measured free. Masses are clamped to ``[mass_eps, 1 - mass_eps]`` with
    ``m_occ + m_free <= 1 - mass_eps``, so that the filter's conflict K never reaches 1.
 
-Unknown is ``1 - m_occ - m_free`` (both at ``mass_eps``: "nothing measured").
+Unknown is ``1 - m_occ - m_free`` (both at ``mass_eps``: "nothing measured"). Any finite or
+non-finite point is safe: floats are range-checked before they become indices.
 """
 
 from __future__ import annotations
@@ -49,18 +73,118 @@ from .ground import classify_returns
 # ---------------------------------------------------------------------------------------------
 @nb.njit(cache=True)
 def _beam_of(x, y, ox, oy, n_beams, dtheta):  # pragma: no cover - compiled
-    """(beam index, planar range from the sensor) of one point. (Its twin ground.polar_of is not
-    imported: Numba's cache would not notice an edit to it from this file.)"""
+    """(beam index, planar range from the sensor) of one finite point. (Its twin ground.polar_of
+    is not imported: Numba's cache would not notice an edit to it from this file.) The float is
+    clamped before it becomes an index, so that no input reaches ``int`` out of range."""
     dx, dy = x - ox, y - oy
     theta = np.arctan2(dy, dx)
     if theta < 0.0:
         theta += 2.0 * np.pi
-    return min(int(theta / dtheta), n_beams - 1), np.sqrt(dx * dx + dy * dy)
+    f = theta / dtheta
+    j = n_beams - 1 if not (f < n_beams - 1) else max(int(f), 0)
+    return j, np.sqrt(dx * dx + dy * dy)
+
+
+#: A return's vertical partner lies within this range (m) of it, in its beam or the spread ones ...
+PAIR_RANGE_M = 0.25
+#: ... and at least this much higher or lower (m): two rings on one vertical surface.
+PAIR_HEIGHT_M = 0.1
+#: Partner candidates looked at per return: bounds the work where many returns share a range.
+PAIR_MAX_LOOKS = 64
+
+
+@nb.njit(parallel=True, cache=True)
+def _obstacles_by_beam(points, obstacle, beam, rng, n_beams):  # pragma: no cover - compiled
+    """Obstacle returns grouped by beam (counting sort), each beam's sorted by range.
+
+    :return: (first <np.int64: n_beams + 1>, ob_r <np.float64: m>, ob_i <np.int64: m>): beam j's
+        returns are ``ob_i[first[j]:first[j + 1]]`` at ranges ``ob_r[...]``, ascending.
+    """
+    n = beam.shape[0]
+    first = np.zeros(n_beams + 1, dtype=np.int64)
+    for i in range(n):
+        if beam[i] >= 0 and obstacle[i]:
+            first[beam[i] + 1] += 1
+    for j in range(n_beams):
+        first[j + 1] += first[j]
+    fill = first[:-1].copy()
+    ob_i = np.empty(first[-1], dtype=np.int64)
+    for i in range(n):
+        if beam[i] >= 0 and obstacle[i]:
+            ob_i[fill[beam[i]]] = i
+            fill[beam[i]] += 1
+    ob_r = np.empty(first[-1])
+    for j in nb.prange(n_beams):
+        lo, hi = first[j], first[j + 1]
+        if hi - lo == 0:
+            continue
+        seg = ob_i[lo:hi].copy()
+        rs = rng[seg]
+        o = np.argsort(rs, kind="mergesort")  # stable: the same order whatever the threads
+        ob_i[lo:hi] = seg[o]
+        ob_r[lo:hi] = rs[o]
+    return first, ob_r, ob_i
+
+
+@nb.njit(cache=True)
+def _has_vertical_partner(i, points, rng, j, spread, n_beams, first, ob_r, ob_i):  # pragma: no cover
+    """Whether another obstacle return within PAIR_RANGE_M of return ``i``'s range, in beams
+    j - spread .. j + spread, stands PAIR_HEIGHT_M higher or lower: a vertical surface."""
+    r, z = rng[i], points[2, i]
+    for dj in range(-spread, spread + 1):
+        jj = (j + dj) % n_beams
+        lo, hi = first[jj], first[jj + 1]
+        q = lo + np.searchsorted(ob_r[lo:hi], r - PAIR_RANGE_M)
+        looks = 0
+        while q < hi and ob_r[q] <= r + PAIR_RANGE_M and looks < PAIR_MAX_LOOKS:
+            if abs(points[2, ob_i[q]] - z) >= PAIR_HEIGHT_M:
+                return True
+            q += 1
+            looks += 1
+    return False
+
+
+@nb.njit(cache=True)
+def _surface_before(i, rng, j, spread, n_beams, first, ob_r, ob_i, kept, gap):  # pragma: no cover
+    """Range of the farthest kept obstacle return nearer than return ``i`` by at most ``gap`` (m),
+    in beams j - spread .. j + spread; ``rng[i]`` itself if there is none."""
+    r = rng[i]
+    best = r
+    for dj in range(-spread, spread + 1):
+        jj = (j + dj) % n_beams
+        lo, hi = first[jj], first[jj + 1]
+        q = lo + np.searchsorted(ob_r[lo:hi], r) - 1  # the last one in front of r
+        looks = 0
+        while q >= lo and ob_r[q] >= r - gap and looks < PAIR_MAX_LOOKS:
+            if kept[ob_i[q]] and ob_r[q] < r:
+                if best == r or ob_r[q] > best:
+                    best = ob_r[q]
+                break
+            q -= 1
+            looks += 1
+    return best
 
 
 @nb.njit(parallel=True, cache=True)
 def _fill_scan(
-    scan, points, obstacle, ground, ox, oy, dr, max_range, sigma, depth, p_occ, p_free, spread
+    scan,
+    points,
+    obstacle,
+    ground,
+    ox,
+    oy,
+    oz,
+    dr,
+    max_range,
+    sigma,
+    p_occ,
+    p_free,
+    spread,
+    h_min,
+    reach_max,
+    depth,
+    top_depth,
+    chain,
 ):  # pragma: no cover - compiled
     """Write the polar measurement image into ``scan`` (zeros on entry, see :func:`polar_scan`).
 
@@ -68,7 +192,13 @@ def _fill_scan(
         column 1 + k range bin k; rows 0 and n_beams + 1 repeat the last and the first beam (the
         angle wraps), columns 0 and n_range + 1 stay 0 (unknown at the sensor and past max range).
     :param points: <np.float32: 3, n> ego frame; ``obstacle``, ``ground`` <np.bool_: n>.
+    :param ox, oy, oz: the sensor origin, ego frame (m).
     :param spread: a return counts for the beams j - spread .. j + spread around its own.
+    :param h_min: ``obstacle_min_height_m``: a ray this low over the ground proves it clear of obstacles.
+    :param reach_max: ``ground_free_max_m``, the longest free stretch one ground return proves.
+    :param depth, top_depth: ``obstacle_depth_m``, ``top_surface_depth_m``: between them behind a
+        beam's first obstacle, a return without a vertical partner gets no mass (module doc).
+    :param chain: ``surface_chain_frac``: returns closer in range than this share of it are one surface.
     :return: <np.int32: n_beams + 2> per row the last column holding mass (-1: none), which
         lets the Cartesian lookup skip the unknown majority of cells without reading the scan.
     """
@@ -78,24 +208,31 @@ def _fill_scan(
     n = points.shape[1]
     beam = np.full(n, -1, dtype=np.int64)
     rng = np.zeros(n)
-    r_first = np.full(n_beams, np.inf)  # nearest obstacle return per beam
+    r_first = np.full(n_beams, np.inf)  # nearest obstacle return per beam, spread ones included
+    r_own = np.full(n_beams, np.inf)  # nearest obstacle return of the beam's own azimuths
     r_ground = np.full(n_beams, -1.0)  # farthest ground return per beam
+    r_far = np.full(n_beams, -1.0)  # farthest range holding mass per beam
     for i in range(n):
         if not (obstacle[i] or ground[i]):
             continue
-        j, r = _beam_of(points[0, i], points[1, i], ox, oy, n_beams, dtheta)
-        if not (r < max_range):  # also drops NaN
+        x, y = np.float64(points[0, i]), np.float64(points[1, i])
+        if not (abs(x - ox) < max_range and abs(y - oy) < max_range):  # also drops NaN
+            continue
+        j, r = _beam_of(x, y, ox, oy, n_beams, dtheta)
+        if not (r < max_range):
             continue
         beam[i], rng[i] = j, r
+        if obstacle[i]:
+            r_own[j] = min(r_own[j], r)
         for dj in range(-spread, spread + 1):
             jj = (j + dj) % n_beams
             if obstacle[i]:
                 r_first[jj] = min(r_first[jj], r)
+                r_far[jj] = max(r_far[jj], r + 3.0 * sigma)
             else:
                 r_ground[jj] = max(r_ground[jj], r)
 
-    # free mass, beams independent -> parallel; the end of the free run is sub-bin exact
-    free_end = np.full(n_beams, -1.0)
+    # 1. free mass up to the first obstacle; beams independent -> parallel; sub-bin exact end
     for j in nb.prange(n_beams):
         if r_first[j] < np.inf:
             end = r_first[j] - 2.0 * sigma  # up to the first obstacle
@@ -104,38 +241,81 @@ def _fill_scan(
         else:
             continue  # no return: unknown
         end = min(end, max_range)
-        free_end[j] = end
+        r_far[j] = max(r_far[j], end)
         for k in range(n_range):
             cover = (end - k * dr) / dr  # share of bin k in front of the free end
             if cover <= 0.0:
                 break
             scan[j + 1, k + 1, 1] = p_free * min(cover, 1.0)
 
-    # occupied mass: a Gaussian in range at every obstacle return near its beam's first one
-    reach = int(np.ceil(3.0 * sigma / dr))
-    inv2s2 = 0.5 / (sigma * sigma)
+    # 2. free mass behind the first obstacle, where a ground return shows the road: its ray ran
+    #    within h_min of the ground for the last h_min * r / (oz - z) metres (module doc). A
+    #    return speaks for a neighbouring beam only up to where that beam sees road behind its
+    #    own first obstacle: the spread fills gaps between azimuth samples, never a shadow.
+    r_behind = np.full(n_beams, -1.0)  # farthest own ground return behind the first obstacle
     for i in range(n):
-        if beam[i] < 0 or not obstacle[i]:
+        if beam[i] >= 0 and ground[i] and rng[i] > r_first[beam[i]] + 2.0 * sigma:
+            r_behind[beam[i]] = max(r_behind[beam[i]], rng[i])
+    for i in range(n):
+        if beam[i] < 0 or not ground[i]:
             continue
-        kc = int(rng[i] / dr)
+        r = rng[i]
+        drop = max(oz - np.float64(points[2, i]), h_min)
+        reach = min(h_min * r / drop, reach_max)
         for dj in range(-spread, spread + 1):
             j = (beam[i] + dj) % n_beams
-            if rng[i] > r_first[j] + depth:
+            start = max(r - reach, r_first[j] + 2.0 * sigma)
+            if not (start < r):  # in front of the first obstacle (step 1 has it) or too short
                 continue
-            for k in range(max(kc - reach, 0), min(kc + reach + 1, n_range)):
+            if dj != 0 and not (r_behind[j] >= start):
+                continue
+            r_far[j] = max(r_far[j], r)
+            for k in range(int(start / dr), min(int(r / dr) + 1, n_range)):
+                cover = (min(r, (k + 1) * dr) - max(start, k * dr)) / dr  # share of bin k covered
+                if cover > 0.0:
+                    v = p_free * min(cover, 1.0)
+                    if v > scan[j + 1, k + 1, 1]:
+                        scan[j + 1, k + 1, 1] = v
+
+    # 3. occupied mass: a Gaussian in range at every obstacle return, first or not, except the
+    #    lone returns of a top surface (module doc); it wins over free mass where both fall (a
+    #    return's own bins are never claimed free). A return whose nearest kept neighbour in
+    #    front, in its beam or the spread ones, lies within chain * range is the same surface
+    #    seen at a slant: the mass runs between them, so a grazing wall is a line, not dashes.
+    first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
+    kept = np.zeros(n, dtype=np.bool_)
+    for i in nb.prange(n):
+        if beam[i] < 0 or not obstacle[i]:
+            continue
+        behind = rng[i] - r_own[beam[i]]  # behind an obstacle on its own line of sight
+        kept[i] = not (
+            depth < behind <= top_depth
+            and not _has_vertical_partner(i, points, rng, beam[i], spread, n_beams, first, ob_r, ob_i)
+        )
+    reach_bins = int(np.ceil(3.0 * sigma / dr))
+    inv2s2 = 0.5 / (sigma * sigma)
+    for i in range(n):
+        if not kept[i]:
+            continue
+        kc = int(rng[i] / dr)
+        r_prev = _surface_before(i, rng, beam[i], spread, n_beams, first, ob_r, ob_i, kept, chain * rng[i])
+        k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
+        for dj in range(-spread, spread + 1):
+            j = (beam[i] + dj) % n_beams
+            for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
                 d = (k + 0.5) * dr - rng[i]
-                v = p_occ * np.exp(-d * d * inv2s2)
+                v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
                 if v > scan[j + 1, k + 1, 0]:
                     scan[j + 1, k + 1, 0] = v
+                f = p_free * (1.0 - v / p_occ)
+                if f < scan[j + 1, k + 1, 1]:
+                    scan[j + 1, k + 1, 1] = f
 
-    # last column with mass per row: free ends at `free_end`, occupied mass 3 sigma past the returns
+    # last column with mass per row
     last = np.full(n_beams + 2, -1, dtype=np.int32)
     for j in range(n_beams):
-        far = free_end[j]
-        if r_first[j] < np.inf:
-            far = max(far, r_first[j] + depth + 3.0 * sigma)
-        if far >= 0.0:
-            last[j + 1] = min(int(far / dr) + 2, n_range + 1)
+        if r_far[j] >= 0.0:
+            last[j + 1] = min(int(min(r_far[j], max_range) / dr) + 2, n_range + 1)
     # wrap-around padding
     scan[0] = scan[n_beams]
     scan[n_beams + 1] = scan[1]
@@ -255,13 +435,18 @@ def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarr
         ground,
         float(origin[0]),
         float(origin[1]),
+        float(origin[2]),
         float(cfg.range_bin_m),
         float(cfg.max_range_m),
         float(cfg.range_sigma_m),
-        float(cfg.obstacle_depth_m),
         float(cfg.p_occupied),
         float(cfg.p_free),
         spread,
+        float(cfg.obstacle_min_height_m),
+        float(cfg.ground_free_max_m),
+        float(cfg.obstacle_depth_m),
+        float(cfg.top_surface_depth_m),
+        float(cfg.surface_chain_frac),
     )
     return scan, last
 

@@ -4,7 +4,10 @@ Layout: particles are structure-of-arrays, state ``px, py`` (m) and ``vx, vy`` (
 <np.float32: n> in the ego frame of the current sweep, weights ``w`` <np.float64: n> (0 = dead).
 Cells are flattened ``r * W + c`` on the :class:`~datasets.grid.GridSpec`; kernels take the
 grid as (x0, y0, res, H, W) where (x0, y0) is the metric centre of cell (0, 0), both read off
-``GridSpec.metres_from_cell(0, 0)``, so that x = x0 - r * res, y = y0 - c * res.
+``GridSpec.metres_from_cell(0, 0)``, so that x = x0 - r * res, y = y0 - c * res, and a point's
+cell is floor(H / 2 - 0.5 - x / res + 0.5), ``GridSpec.cell_index``'s arithmetic to the last bit
+(tests/test_dogm_kernels.py checks both on random points and cell borders). A float becomes an
+index only after a range check, so any finite or non-finite input is safe.
 
 Every kernel is deterministic whatever the thread count: parallel loops write disjoint
 outputs, reductions run in a fixed order, and draws come from :mod:`dogm_filter.rng`.
@@ -99,14 +102,17 @@ def predict(
         py[i] = ny
         vx[i] = c00 * ax + c01 * ay
         vy[i] = c10 * ax + c11 * ay
-        r = np.int64(np.floor((x0 - nx) / res + 0.5))
-        c = np.int64(np.floor((y0 - ny) / res + 0.5))
-        if r < 0 or r >= H or c < 0 or c >= W:
+        # GridSpec.cell_index's own arithmetic on the stored float32 position, so that a point on
+        # a cell border falls the same way. The float is range-checked before it becomes an
+        # integer: int() of a huge or NaN float is undefined (INT64_MIN on x86).
+        rf = (H / 2.0 - 0.5 - np.float64(px[i]) / res) + 0.5
+        cf = (W / 2.0 - 0.5 - np.float64(py[i]) / res) + 0.5
+        if not (rf >= 0.0 and rf < H and cf >= 0.0 and cf < W):  # NaN fails too
             w[i] = 0.0
             cell[i] = -1
         else:
             w[i] *= p_survival
-            cell[i] = r * W + c
+            cell[i] = np.int64(rf) * W + np.int64(cf)  # floor: rf, cf >= 0
             if age[i] < 255:
                 age[i] += 1
     return cell
@@ -353,6 +359,8 @@ def warp_grid(src, old_from_new, x0, y0, res, H, W):  # pragma: no cover
             ys = a10 * x + a11 * y + t1
             rf = (x0 - xs) / res
             cf = (y0 - ys) / res
+            if not (rf > -1.0 and rf < H and cf > -1.0 and cf < W):  # no tap inside (or NaN)
+                continue
             r0 = np.int64(np.floor(rf))
             c0 = np.int64(np.floor(cf))
             fr, fc = rf - r0, cf - c0

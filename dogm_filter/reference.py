@@ -46,9 +46,14 @@ def predict(
     R, t = new_from_old[:2, :2], new_from_old[:2, 2]
     nx, ny = R[0, 0] * bx + R[0, 1] * by + t[0], R[1, 0] * bx + R[1, 1] * by + t[1]
     nvx, nvy = R[0, 0] * ax + R[0, 1] * ay, R[1, 0] * ax + R[1, 1] * ay
-    r = np.floor((x0 - nx) / res + 0.5).astype(np.int64)
-    c = np.floor((y0 - ny) / res + 0.5).astype(np.int64)
-    inside = alive & (r >= 0) & (r < H) & (c >= 0) & (c < W)
+    # the cell of the stored float32 position in GridSpec.cell_index's arithmetic, range-checked
+    # before the cast, as in the kernel (a huge or NaN float has no int64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        nx32, ny32 = nx.astype(np.float32).astype(np.float64), ny.astype(np.float32).astype(np.float64)
+    rf, cf = (H / 2.0 - 0.5 - nx32 / res) + 0.5, (W / 2.0 - 0.5 - ny32 / res) + 0.5
+    inside = alive & (rf >= 0) & (rf < H) & (cf >= 0) & (cf < W)
+    r = np.where(inside, rf, 0.0).astype(np.int64)
+    c = np.where(inside, cf, 0.0).astype(np.int64)
     px[alive], py[alive] = nx[alive], ny[alive]
     vx[alive], vy[alive] = nvx[alive], nvy[alive]
     w[:] = np.where(inside, w * p_survival, 0.0)
@@ -210,6 +215,8 @@ def warp_grid(src, old_from_new, x0, y0, res, H, W):
     xs = old_from_new[0, 0] * x + old_from_new[0, 1] * y + old_from_new[0, 2]
     ys = old_from_new[1, 0] * x + old_from_new[1, 1] * y + old_from_new[1, 2]
     rf, cf = (x0 - xs) / res, (y0 - ys) / res
+    some = (rf > -1.0) & (rf < H) & (cf > -1.0) & (cf < W)  # as the kernel: cast only in range
+    rf, cf = np.where(some, rf, -2.0), np.where(some, cf, -2.0)
     r0, c0 = np.floor(rf).astype(np.int64), np.floor(cf).astype(np.int64)
     fr, fc = rf - r0, cf - c0
     out = np.zeros((H, W))

@@ -110,7 +110,7 @@ def run_scene(
                 "rate_hz": rate_hz,
                 "frames": len(scene.frames),
                 "written": written,
-                "nonfinite_points_dropped": dropped,
+                "points_dropped": dropped,  # non-finite or beyond sensor_io.MAX_POINT_RANGE_M
                 "seconds": round(seconds, 2),
                 "step_seconds": {k: round(v, 3) for k, v in flt.timings.items()},
                 "config": cfg.to_dict(),

@@ -1,0 +1,153 @@
+"""The Numba kernels' metres <-> cell rule is GridSpec's, on random points, for both backends.
+
+The kernels take the grid as (x0, y0, res, H, W) and restate ``x = x0 - r * res`` (cell centres)
+and ``r = floor((x0 - x) / res + 0.5)`` (the cell of a point) instead of calling
+:class:`~datasets.grid.GridSpec`: these tests pin them to ``GridSpec.cell_index`` /
+``metres_from_cell`` on points all over and around the grid, odd sizes and resolutions included.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.records import LidarSweep
+from dogmflow.dogm_filter import particles, reference
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.measurement import measurement_grid
+
+GRIDS = [GridSpec(200, 200, 0.1), GridSpec(121, 87, 0.25), GridSpec(64, 300, 0.3)]
+BACKENDS = [particles, reference]
+KEYS = np.arange(4, dtype=np.uint64)
+
+
+def _args(grid: GridSpec):
+    x0, y0 = grid.metres_from_cell(0, 0)
+    return float(x0), float(y0), float(grid.resolution)
+
+
+def _random_points(grid: GridSpec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 points over the grid and 20 % beyond each edge, and some exactly on cell borders."""
+    rng = np.random.default_rng(seed)
+    (xlo, xhi), (ylo, yhi) = grid.x_range, grid.y_range
+    x = rng.uniform(1.2 * xlo, 1.2 * xhi, n)
+    y = rng.uniform(1.2 * ylo, 1.2 * yhi, n)
+    # a tenth on a cell border, where a restated rule would round the other way
+    border = rng.random(n) < 0.1
+    r = rng.integers(0, grid.rows, n)
+    x[border] = grid.metres_from_cell(r[border] - 0.5, 0)[0]
+    return x.astype(np.float32), y.astype(np.float32)
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=lambda g: f"{g.rows}x{g.cols}@{g.resolution}")
+@pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
+def test_predict_puts_a_particle_in_gridspecs_cell(grid, k):
+    n = 50_000
+    px, py = _random_points(grid, n, seed=grid.rows)
+    vx, vy = np.zeros(n, np.float32), np.zeros(n, np.float32)
+    w = np.ones(n)
+    age = np.zeros(n, np.uint8)
+    # dt = 0, no noise, the identity motion: the particle stays where it is
+    cell = k.predict(
+        px, py, vx, vy, w, age, np.eye(3), 0.0, 0.0, 0.0, 1.0, 30.0, KEYS, *_args(grid), *grid.shape
+    )
+    r, c, inside = grid.cell_index(px.astype(np.float64), py.astype(np.float64))
+    expected = np.where(inside, r * grid.cols + c, -1)
+    assert inside.mean() > 0.5 and (~inside).sum() > 1000  # both sides of the edge are exercised
+    np.testing.assert_array_equal(cell, expected)
+    assert np.all((w > 0) == inside)  # a particle that left the grid dies
+
+
+@pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
+def test_predict_survives_huge_and_nan_positions(k):
+    grid = GRIDS[1]
+    big = np.float32(3.0e38)
+    px = np.array([big, -big, np.nan, 1e20, 0.0, np.inf], np.float32)
+    py = np.array([0.0, big, 0.0, -1e20, np.nan, 0.0], np.float32)
+    n = px.size
+    w = np.ones(n)
+    cell = k.predict(
+        px,
+        py,
+        np.zeros(n, np.float32),
+        np.zeros(n, np.float32),
+        w,
+        np.zeros(n, np.uint8),
+        np.eye(3),
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        30.0,
+        KEYS,
+        *_args(grid),
+        *grid.shape,
+    )
+    np.testing.assert_array_equal(cell, -1)
+    assert np.all(w == 0)
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=lambda g: f"{g.rows}x{g.cols}@{g.resolution}")
+@pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
+def test_births_land_inside_their_cell(grid, k):
+    rng = np.random.default_rng(7)
+    rho_b = np.zeros(grid.rows * grid.cols)
+    chosen = rng.choice(rho_b.size, 300, replace=False)
+    rho_b[chosen] = rng.uniform(0.1, 1.0, chosen.size)
+    bx, by, _, _, bw = k.births(rho_b, 20_000, KEYS, 0.5, 6.0, 30.0, *_args(grid), grid.cols)
+    r, c, inside = grid.cell_index(bx.astype(np.float64), by.astype(np.float64))
+    assert inside.all()
+    born_in = r * grid.cols + c
+    assert set(born_in) <= set(chosen)
+    # every newborn of a cell carries that cell's mass, shared: the weights sum back to rho_b
+    np.testing.assert_allclose(np.bincount(born_in, weights=bw, minlength=rho_b.size), rho_b, atol=1e-9)
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=lambda g: f"{g.rows}x{g.cols}@{g.resolution}")
+@pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
+def test_warp_grid_samples_where_gridspec_says(grid, k):
+    rng = np.random.default_rng(11)
+    src = rng.random(grid.shape).astype(np.float32)
+    x0, y0, res = _args(grid)
+    # the identity moves nothing
+    np.testing.assert_allclose(k.warp_grid(src, np.eye(3), x0, y0, res, *grid.shape), src, atol=1e-6)
+    # a rotation + sub-cell translation: out[r, c] = src bilinear at old_from_new @ centre(r, c)
+    a = 0.3
+    old_from_new = np.array([[np.cos(a), -np.sin(a), 0.37], [np.sin(a), np.cos(a), -1.21], [0, 0, 1.0]])
+    out = k.warp_grid(src, old_from_new, x0, y0, res, *grid.shape)
+    x, y = grid.cell_centres()
+    xs = old_from_new[0, 0] * x + old_from_new[0, 1] * y + old_from_new[0, 2]
+    ys = old_from_new[1, 0] * x + old_from_new[1, 1] * y + old_from_new[1, 2]
+    rf, cf = grid.cell_from_metres(xs, ys)
+    expected = np.zeros(grid.shape)
+    r0, c0 = np.floor(rf).astype(int), np.floor(cf).astype(int)
+    for dr in (0, 1):
+        for dc in (0, 1):
+            rr, cc = r0 + dr, c0 + dc
+            wgt = (rf - r0 if dr else 1 - (rf - r0)) * (cf - c0 if dc else 1 - (cf - c0))
+            ok = (rr >= 0) & (rr < grid.rows) & (cc >= 0) & (cc < grid.cols)
+            expected[ok] += wgt[ok] * src[rr[ok], cc[ok]]
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("grid", GRIDS[:2], ids=lambda g: f"{g.rows}x{g.cols}@{g.resolution}")
+def test_measurement_marks_the_cell_gridspec_names(grid):
+    """A lone pole (returns stacked 0.5-1.5 m above flat ground) occupies GridSpec's cell of it."""
+    cfg = DogmConfig(rows=grid.rows, cols=grid.cols, resolution=grid.resolution)
+    rng = np.random.default_rng(5)
+    origin = np.array([0.94, 0.0, 1.84])
+    hits = 0
+    for _ in range(12):
+        r, c = rng.integers(5, grid.rows - 5), rng.integers(5, grid.cols - 5)
+        x, y = (float(v) for v in grid.metres_from_cell(r, c))
+        if np.hypot(x - origin[0], y - origin[1]) < 4.0:
+            continue
+        pole = np.stack([np.full(11, x), np.full(11, y), np.linspace(0.5, 1.5, 11)])
+        sweep = LidarSweep(points=pole.astype(np.float32), intensity=np.zeros(11, np.float32), origin=origin)
+        m_occ, _ = measurement_grid(sweep, cfg)
+        ri, ci, inside = grid.cell_index(np.array([x]), np.array([y]))
+        assert inside[0] and (ri[0], ci[0]) == (r, c)
+        assert m_occ[r, c] > 0.5 and m_occ[r, c] == m_occ.max()
+        hits += 1
+    assert hits >= 8

@@ -1,0 +1,162 @@
+"""dogm_filter.states on its own: the static / dynamic decision from hand-made particle statistics.
+
+Each case paints occupied cells with the velocity statistics the filter's particles would give
+them (mean, covariance, the share that moves) and checks the four states: a wall and an L-shaped
+building whose particles slide along their own edges (the aperture problem) stay static, a
+parked car stays static, a walking pedestrian and a turning car read dynamic with their velocity.
+The first checks of each static case show that a per-cell test would have called it moving.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.states import four_states
+
+CFG = DogmConfig(rows=160, cols=160, resolution=0.1)  # 16 x 16 m around the ego
+VAR = 0.05  # (m/s)^2: the spread of a cell's resampled particles
+
+
+class Cells:
+    """The per-cell inputs of :func:`four_states` (flat <np.float64: H * W>) for a painted scene."""
+
+    def __init__(self, cfg: DogmConfig = CFG) -> None:
+        self.cfg = cfg
+        n = cfg.rows * cfg.cols
+        self.m_occ = np.full(n, 1e-5)
+        self.m_free = np.full(n, 0.6)
+        self.rho_p = np.zeros(n)
+        self.mvx, self.mvy = np.zeros(n), np.zeros(n)
+        self.cxx, self.cxy, self.cyy = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.fast, self.aged = np.zeros(n), np.zeros(n)
+
+    def polyline(self, points_m, width_m: float = 0.1) -> np.ndarray:
+        """Flat indices of the cells under a polyline of metric (x, y) vertices."""
+        mask = np.zeros(self.cfg.grid.shape, np.uint8)
+        px = np.round(self.cfg.grid.pixel_from_metres(np.asarray(points_m, float).T)).astype(np.int32)
+        thickness = max(1, int(round(width_m / self.cfg.resolution)))
+        cv2.polylines(mask, [px], False, 1, thickness)
+        return np.flatnonzero(mask.reshape(-1))
+
+    def square(self, centre_m, side_m: float) -> np.ndarray:
+        x, y = self.cfg.grid.cell_centres()
+        inside = (np.abs(x - centre_m[0]) <= side_m / 2) & (np.abs(y - centre_m[1]) <= side_m / 2)
+        return np.flatnonzero(inside.reshape(-1))
+
+    def paint(self, idx: np.ndarray, velocity, mass: float = 0.9, min_speed: float = 0.5) -> None:
+        """Occupied cells whose aged particles move at ``velocity(x, y) -> (vx, vy)`` (m/s)."""
+        x, y = self.cfg.grid.metres_from_cell(idx // self.cfg.cols, idx % self.cfg.cols)
+        vx, vy = velocity(x, y)
+        self.m_occ[idx] = mass
+        self.m_free[idx] = 0.05
+        self.rho_p[idx] = mass
+        self.mvx[idx], self.mvy[idx] = vx, vy
+        self.cxx[idx], self.cxy[idx], self.cyy[idx] = VAR, 0.0, VAR
+        self.fast[idx] = np.where(np.hypot(vx, vy) > min_speed, 1.0, 0.0)
+        self.aged[idx] = 1.0
+
+    def states(self):
+        moments = (self.mvx, self.mvy, self.cxx, self.cxy, self.cyy, self.fast, self.aged)
+        P, V, cov = four_states(self.m_occ, self.m_free, self.rho_p, moments, self.cfg)
+        np.testing.assert_allclose(P.sum(axis=0), 1.0, atol=1e-6)
+        assert P.min() >= 0.0
+        return P.reshape(4, -1), V.reshape(2, -1), cov
+
+    def per_cell_test_says_moving(self, idx: np.ndarray) -> float:
+        """Share of the cells that Nuss et al.'s per-cell test (mu^T Sigma^-1 mu >= 4, the
+        velocity variance floored as states.py does) would call dynamic."""
+        var = VAR + self.cfg.velocity_var_floor
+        d2 = (self.mvx[idx] ** 2 + self.mvy[idx] ** 2) / var
+        return float((d2 >= 4.0).mean())
+
+
+def const(vx: float, vy: float):
+    return lambda x, y: (np.full_like(x, vx), np.full_like(y, vy))
+
+
+def test_a_wall_whose_particles_slide_along_it_is_static():
+    cells = Cells()
+    wall = cells.polyline([(-6.0, 4.0), (6.0, 4.0)])  # 12 m along x, at y = 4 m
+    cells.paint(wall, const(1.5, 0.0))  # the aperture problem: drift along the wall
+    assert cells.per_cell_test_says_moving(wall) == 1.0  # the test means something
+    P, V, _ = cells.states()
+    assert P[2][wall].max() == 0.0
+    np.testing.assert_allclose(P[1][wall], 0.9, atol=1e-6)
+
+
+def test_a_parked_car_is_static():
+    rng = np.random.default_rng(0)
+    cells = Cells()
+    # the two faces the LiDAR sees of a 4.5 x 1.8 m car parked ahead-right: rear and left side
+    car = cells.polyline([(3.0, -2.0), (3.0, -3.8), (7.5, -3.8)])
+    cells.paint(car, lambda x, y: (rng.normal(0, 0.25, x.shape), rng.normal(0, 0.25, x.shape)))
+    P, _, _ = cells.states()
+    assert (P[1][car] > P[2][car]).mean() >= 0.98
+
+
+def test_an_l_shaped_building_with_edge_drift_is_static():
+    cells = Cells()
+    leg_x = cells.polyline([(-5.0, 5.0), (0.0, 5.0)])  # along x
+    leg_y = cells.polyline([(0.0, 4.9), (0.0, 0.5)])  # along y, from the corner
+    cells.paint(leg_x, const(1.2, 0.0))  # each leg drifts along itself
+    cells.paint(leg_y, const(0.0, -1.2))
+    both = np.union1d(leg_x, leg_y)
+    assert cells.per_cell_test_says_moving(both) == 1.0
+    # a plain mass-weighted mean of the segment's velocities would move too
+    assert np.hypot(cells.mvx[both].mean(), cells.mvy[both].mean()) > cells.cfg.dynamic_min_speed_mps
+    P, _, _ = cells.states()
+    assert P[2][both].max() == 0.0
+
+
+def test_a_walking_pedestrian_is_dynamic_with_its_velocity():
+    cells = Cells()
+    person = cells.square((5.0, 2.0), 0.5)  # a 0.5 m blob: too short for any edge projection
+    cells.paint(person, const(0.3, 1.3))
+    P, V, _ = cells.states()
+    assert (P[2][person] > P[1][person]).all()
+    np.testing.assert_allclose(V[0][person], 0.3, atol=0.02)
+    np.testing.assert_allclose(V[1][person], 1.3, atol=0.02)
+
+
+def test_a_pedestrian_beside_a_wall_moves_the_wall_stays():
+    cells = Cells()
+    wall = cells.polyline([(-6.0, 4.0), (6.0, 4.0)])
+    person = cells.square((0.0, 1.5), 0.5)  # 2 m from the wall: a segment of its own
+    cells.paint(wall, const(-1.0, 0.0))
+    cells.paint(person, const(1.4, 0.0))  # walking along the wall
+    P, _, _ = cells.states()
+    assert P[2][wall].max() == 0.0
+    assert (P[2][person] > P[1][person]).all()
+
+
+@pytest.mark.parametrize("omega", [0.0, 0.6])
+def test_a_turning_car_is_dynamic(omega):
+    """A car driving at 6 m/s along +x while yawing at omega rad/s: each visible cell moves
+    with the rigid body, v + omega x (p - centre)."""
+    cells = Cells()
+    centre = np.array([2.25, -4.9])
+    car = cells.polyline([(0.0, -4.0), (0.0, -5.8), (4.5, -5.8)])  # rear face + right side
+
+    def rigid(x, y):
+        return 6.0 - omega * (y - centre[1]), 0.0 + omega * (x - centre[0])
+
+    cells.paint(car, rigid)
+    P, V, _ = cells.states()
+    assert (P[2][car] > P[1][car]).mean() >= 0.98
+    speed = np.hypot(V[0][car], V[1][car])
+    assert np.all(np.abs(speed - 6.0) < 1.0), speed.min()
+    assert np.all(V[0][car] > 5.0)
+
+
+def test_newborn_mass_stays_static_in_a_moving_segment():
+    cells = Cells()
+    person = cells.square((5.0, 2.0), 0.5)
+    cells.paint(person, const(0.0, 1.4))
+    half = person[: person.size // 2]
+    cells.fast[half] = 0.5  # half of these cells' persistent mass is newborn or slow
+    P, _, _ = cells.states()
+    np.testing.assert_allclose(P[2][half], 0.45, atol=1e-6)
+    np.testing.assert_allclose(P[1][half], 0.45, atol=1e-6)
