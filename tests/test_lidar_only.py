@@ -63,6 +63,13 @@ def test_lidar_only_world_runs_the_dogm_stages_and_the_lss_stages_refuse_it(tmp_
     assert "this dataset has no camera" in err and "LiDAR only" in err, err
     assert all(c in err for c in SURROUND_CAMERAS)
     assert not os.path.isdir(tmp_path / "lss" / "checkpoints")
+    # infer-lss reads its keyframes through the same door (frame_records with the model's cameras)
+    from dogmflow.datasets.errors import DatasetError
+    from dogmflow.pipeline.lss_stage import frame_records
+
+    with pytest.raises(DatasetError, match="no camera CAM_BACK"):
+        frame_records(frames, cameras=("CAM_BACK",))
+    assert set(frame_records(frames)[0]) == {"scene-0001", "scene-0002"}  # without cameras: readable
 
 
 @pytest.mark.slow
