@@ -8,7 +8,6 @@ deadline misses). The Python API is :class:`pipeline.online.OnlineForecaster`.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 from .config_args import add_config_args, stage_config
@@ -118,7 +117,9 @@ def add_commands(sub) -> None:
     p = sub.add_parser(
         "online",
         help="replay a scene through the online forecaster: a DOGM per sweep, a forecast per keyframe",
-        description=json.dumps(__doc__.splitlines()[0])[1:-1],
+        description="Replay one scene sweep by sweep through the online forecaster: a DOGM per sweep, "
+        "S and a forecast per keyframe; panels, a GIF and latency.json in --out. Give the DOGM settings "
+        "the frames stage ran with (--config, e.g. the run config): the network was trained on them.",
     )
     p.add_argument("--dataroot", required=True)
     p.add_argument("--version", required=True)
@@ -130,5 +131,5 @@ def add_commands(sub) -> None:
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--realtime", action="store_true", help="pace sweeps at their timestamps, count misses")
     p.add_argument("--threads", type=positive_int, help="torch threads")
-    add_config_args(p, "dogm", "DOGM filter (use the frames stage's: the network was trained on it)")
+    add_config_args(p, "dogm", "DOGM filter")
     p.set_defaults(func=cmd_online)
