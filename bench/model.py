@@ -17,7 +17,10 @@ On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torc
 convolution then covers a quarter of the cells, so about a quarter of the work): a CPU-sized
 variant, reported under its own ``grid``; the paper's 240 x 240 at 0.25 m is the default.
 ``flops_*`` count the multiply-adds x 2 of one forward at batch 1 and one training step
-(torch.utils.flop_counter), so that a time can be read against the machine's peak.
+(torch.utils.flop_counter), so that a time can be read against the machine's peak: on the project's
+2-core AVX2 CPU (fp32 peak about 2 cores x 2 FMA x 8 lanes x 2 x clock, 160-220 GFLOP/s) the
+paper-size network is FLOP-bound (85 GFLOP forward at batch 1 before the ConvLSTM's zero-state
+skip, 80.7 after; 520 -> 495 GFLOP per training step at batch 2).
 
 Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last] [--grid N]``.
 """

@@ -45,11 +45,30 @@ class ConvLSTMCell(nn.Module):
         self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:param x: <B, cin, h, w>; :param state: (h, c) <B, hidden, h, w> each, or None (zeros)."""
+        return self.step(self.input_gates(x), state)
+
+    def input_gates(self, x: torch.Tensor) -> torch.Tensor:
+        """The input's share of the gate pre-activations (bias included): <N, 4 hidden, h, w>.
+
+        The gate convolution over ``[x, h]`` is the sum of a convolution over x and one over h, so
+        the x part of a whole sequence can be computed in one batched call, ahead of the recurrence.
+        """
+        cin = self.gates.in_channels - self.hidden
+        return F.conv2d(x, self.gates.weight[:, :cin], self.gates.bias, padding=1)
+
+    def step(
+        self, x_gates: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step from :meth:`input_gates`; with ``state`` None (h = c = 0) the convolution over
+        h, which would add exactly 0, is skipped."""
         if state is None:
-            zeros = x.new_zeros(x.shape[0], self.hidden, *x.shape[-2:])
-            state = (zeros, zeros)
+            i, f, o, g = x_gates.chunk(4, dim=1)
+            c = torch.sigmoid(i) * torch.tanh(g)  # f * c vanishes with c = 0
+            return torch.sigmoid(o) * torch.tanh(c), c
         h, c = state
-        i, f, o, g = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
+        cin = self.gates.in_channels - self.hidden
+        gates = x_gates + F.conv2d(h, self.gates.weight[:, cin:], padding=1)
+        i, f, o, g = gates.chunk(4, dim=1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         return torch.sigmoid(o) * torch.tanh(c), c
 

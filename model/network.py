@@ -132,15 +132,19 @@ class DogmFlowNet(nn.Module):
         """:param inputs: <B, 3, 6, H, W> -> h_t <B, hidden, H/8, W/8>, skips of frame t (fine to coarse)."""
         B, N = inputs.shape[:2]
         feats = self.encoder(self._scaled_inputs(inputs).flatten(0, 1))
-        core = feats[-1].unflatten(0, (B, N))
-        states: list = [None] * len(self.lstms)
-        for i in range(N):
-            x = core[:, i]
-            for k, cell in enumerate(self.lstms):
-                states[k] = cell(x, states[k])
-                x = states[k][0]
+        sequence = feats[-1]  # <B N, C, h, w>: layer k's input at every time step
+        # Layer by layer, not step by step: layer k at step i needs only layer k - 1 at step i and
+        # itself at i - 1, so this is the same recurrence, and each layer's input convolution runs
+        # once over all N steps (one batched call) instead of N times.
+        for cell in self.lstms:
+            x_gates = cell.input_gates(sequence).unflatten(0, (B, N))
+            state, hidden = None, []
+            for i in range(N):
+                state = cell.step(x_gates[:, i], state)
+                hidden.append(state[0])
+            sequence = torch.stack(hidden, dim=1).flatten(0, 1)
         skips = [f.unflatten(0, (B, N))[:, -1] for f in feats[:-1]]
-        return x, skips
+        return sequence.unflatten(0, (B, N))[:, -1], skips
 
     def future_distribution(self, h: torch.Tensor, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         y = torch.cat([batch["fut_veh"], batch["fut_flow"].flatten(1, 2) / self.n.flow_scale_m], dim=1)
