@@ -194,6 +194,7 @@ def test_the_curriculum_scales_to_the_run_and_ends_with_predicted_futures():
     assert model.total_steps == 40
 
 
+@pytest.mark.slow
 def test_train_sets_the_predrnn_run_length(forecast_store, tmp_path):
     import json
 

@@ -307,6 +307,7 @@ def test_an_lss_store_is_scored_and_named_in_the_tables(tmp_path):
     assert report["dynamic_vehicle_mask"] == "fut_veh_dyn"
 
 
+@pytest.mark.slow
 def test_the_command_line_refuses_a_gt_store_unless_allowed(runs, tmp_path, capsys):
     from dogmflow.pipeline.cli import main
 
