@@ -81,8 +81,9 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
         make it a face's foot (a ledge on top of one).
     :return: (r <np.float64: n_sec, n_bins>, z <same>, face <np.bool_: n_sec, n_bins>): range and
         height of the mean of the lowest supported band of each bin, NaN where a bin has no
-        candidate; ``face`` where the band has >= 3 points above it at no greater range (a car's
-        lower body, a wall's foot: no road in front of them in the bin) or >= 2 points below it
+        candidate; ``face`` where the band has >= 3 points above it no farther than its nearest
+        point (+ 0.1 m: a car's lower body, a wall's foot, with no road in front of them in the
+        bin; road in front of a car in the same bin is not one) or >= 2 points below it
         within 0.3 m of its range (a torso whose legs were too few to count as a band).
     """
     n = points.shape[1]
@@ -124,12 +125,14 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
             if zmin == np.inf:
                 break
             sz, sr, cnt = 0.0, 0.0, 0
+            r_near = np.inf  # the band's nearest point
             for q in range(lo, hi):
                 z = points[2, order[q]]
                 if zmin <= z <= zmin + tol:
                     sz += z
                     sr += rng[order[q]]
                     cnt += 1
+                    r_near = min(r_near, rng[order[q]])
             if cnt >= need:
                 zc, rc = sz / cnt, sr / cnt
                 cand_r[b // n_bins, b % n_bins] = rc
@@ -137,7 +140,7 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
                 above = below = 0
                 for q in range(lo, hi):
                     z, r = points[2, order[q]], rng[order[q]]
-                    if z > zc + h_face and r <= rc + 0.1:
+                    if z > zc + h_face and r <= r_near + 0.1:
                         above += 1
                     elif z < zc - h_face and abs(r - rc) <= 0.3:
                         below += 1
@@ -453,7 +456,10 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     else:
         estimate = estimate_seed_z(cand_r, cand_z, face, cfg)
         seed = 0.0 if estimate is None else estimate  # too little ground near the ego: the ego origin's z
-    banned = face.copy()  # ground never grows onto a car body or a wall's foot
+    # ground never grows onto a car body or a wall's foot; but a foot level with the seed, near
+    # the ego, is the road in front of a face that stands in the same bin
+    level = (cand_r <= cfg.ground_seed_range_m[1]) & (np.abs(cand_z - seed) <= cfg.ground_tol_m)
+    banned = face & ~level
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
     args = (
         seed,

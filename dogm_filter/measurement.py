@@ -32,6 +32,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      nothing (its shadow); 4 m behind it, where the first rays land, 1-2 m before each ground
      ring. A return speaks for a spread beam only up to where that beam sees road behind its
      own first obstacle, so the spread fills gaps between azimuth samples, never a shadow.
+   - A ground return whose ray ran under an obstacle return (up to ``top_surface_depth_m`` in
+     front of it) was seen under an overhang, a car's body over its ground clearance: no free.
    - Occupied mass wins where both fall: a return's own bins are never claimed free.
    - What lies behind an obstacle with no evidence stays unknown.
 
@@ -165,6 +167,26 @@ def _surface_before(i, rng, j, spread, n_beams, first, ob_r, ob_i, kept, gap):  
     return best
 
 
+@nb.njit(cache=True)
+def _passed_under(i, points, rng, oz, j, spread, n_beams, first, ob_r, ob_i, reach):  # pragma: no cover
+    """Whether the ray to ground return ``i`` ran under an obstacle return up to ``reach`` (m) in
+    front of it, in beams j - spread .. j + spread: the return lies under an overhang (a car's
+    body over its ground clearance), which proves no free space."""
+    r, z = rng[i], np.float64(points[2, i])
+    for dj in range(-spread, spread + 1):
+        jj = (j + dj) % n_beams
+        lo, hi = first[jj], first[jj + 1]
+        q = lo + np.searchsorted(ob_r[lo:hi], r) - 1
+        looks = 0
+        while q >= lo and ob_r[q] >= r - reach and looks < PAIR_MAX_LOOKS:
+            ray_z = oz + (z - oz) * ob_r[q] / r  # the ray's height where it passed that return
+            if np.float64(points[2, ob_i[q]]) > ray_z + PAIR_HEIGHT_M:
+                return True
+            q -= 1
+            looks += 1
+    return False
+
+
 @nb.njit(parallel=True, cache=True)
 def _fill_scan(
     scan,
@@ -256,10 +278,15 @@ def _fill_scan(
     for i in range(n):
         if beam[i] >= 0 and ground[i] and rng[i] > r_first[beam[i]] + 2.0 * sigma:
             r_behind[beam[i]] = max(r_behind[beam[i]], rng[i])
+    first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
     for i in range(n):
         if beam[i] < 0 or not ground[i]:
             continue
         r = rng[i]
+        if r > r_first[beam[i]] and _passed_under(
+            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, top_depth
+        ):
+            continue  # road seen under a car's body: the body is still there
         drop = max(oz - np.float64(points[2, i]), h_min)
         reach = min(h_min * r / drop, reach_max)
         for dj in range(-spread, spread + 1):
@@ -282,7 +309,6 @@ def _fill_scan(
     #    return's own bins are never claimed free). A return whose nearest kept neighbour in
     #    front, in its beam or the spread ones, lies within chain * range is the same surface
     #    seen at a slant: the mass runs between them, so a grazing wall is a line, not dashes.
-    first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
     kept = np.zeros(n, dtype=np.bool_)
     for i in nb.prange(n):
         if beam[i] < 0 or not obstacle[i]:

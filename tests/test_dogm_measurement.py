@@ -308,9 +308,14 @@ def test_synth_ground_free_and_beyond_range_unknown(synth):
     frame, sweep, truth, sweep_truth, cfg, m_occ, m_free = synth
     check_masses(m_occ, m_free, cfg)
     grid = cfg.grid
-    # ground points are ground: the world's road is z = 0
+    # ground points are ground: within 5 cm of the world's terrain (sloped, crowned, curbs)
+    from dogmflow.datasets.synthetic.terrain import Terrain
+
     obstacle, ground, height = classify_returns(sweep, cfg)
-    road = np.abs(sweep.points[2]) < 0.05
+    t = dict(truth["terrain"])
+    offset = np.asarray(t.pop("layout_offset"), float)
+    glob = geometry.transform_points(frame.global_from_ego, sweep.points.astype(np.float64))
+    road = np.abs(glob[2] - Terrain(**t).height(glob[0] - offset[0], glob[1] - offset[1])) < 0.05
     assert road.sum() > 3000 and ground[road].mean() > 0.99 and not obstacle[road].any()
     # cells 4-15 m away with a clear line of sight (no solid or agent footprint on it) are free
     blocked = np.zeros(grid.shape, bool)
@@ -462,3 +467,81 @@ def test_uneven_road_ramp_bump_camber():
     # a crest point is not an obstacle even though it stands 0.4 m above the ego's road
     crest = on_road & (np.abs(pts[0] + 15.0) < 2.0) & (np.abs(pts[1]) < 3.0)
     assert crest.sum() > 20 and pts[2][crest].max() > cfg.obstacle_min_height_m and not obstacle[crest].any()
+
+
+# ---------------------------------------------------------------------------------------------
+# evidence behind a first obstacle, and other mountings
+# ---------------------------------------------------------------------------------------------
+def test_a_person_behind_a_low_wall_is_occupied_and_road_beyond_is_free():
+    """A 0.8 m wall 10 m ahead, a 1.75 m person 3 m behind it, flat road: the LiDAR sees the
+    person over the wall (occupied), the road far beyond it (free), and nothing in the wall's
+    shadow right behind it (unknown); the person's own cells are never free."""
+    cfg = DogmConfig(rows=800, cols=800)
+
+    def flat(x, y):
+        return 0.0 * x
+
+    wall = (10.0, 10.3, -6.0, 6.0, 0.8)
+    person = (13.2, 13.6, -0.3, 0.3, 1.75)
+    pts, label = _cast(flat, [wall, person])
+    assert (label == 1).sum() >= 20  # the person is seen over the wall: the test means something
+    sweep = _sweep(pts)
+    obstacle, _, _ = classify_returns(sweep, cfg)
+    assert obstacle[label == 1].mean() > 0.9
+    m_occ, m_free = measurement_grid(sweep, cfg)
+    check_masses(m_occ, m_free, cfg)
+    grid = cfg.grid
+    body = footprint_mask(grid, (13.4, 0.0), (0.6, 0.4), 0.0)
+    near = footprint_mask(grid, (13.4, 0.0), (0.6, 0.4), 0.0, grow_m=0.2)
+    assert m_occ[near].max() > 0.5
+    assert m_free[body].max() < 0.5
+    # the shadow right behind the wall: no ray came within 0.25 m of the ground there
+    x, y = grid.cell_centres()
+    shadow = (x > 10.6) & (x < 12.0) & (np.abs(y) < 4.0)
+    assert m_occ[shadow].max() < 0.05 and m_free[shadow].max() < 0.05
+    # rays over the wall land on the road from ~14.8 m on: free there, beside the person
+    beyond = (x > 17.0) & (x < 19.0) & (np.abs(y) > 1.0) & (np.abs(y) < 4.0)
+    assert (m_free[beyond] > 0.5).mean() > 0.3
+    assert m_occ[beyond].max() < 0.05
+
+
+def test_a_roof_is_not_a_moving_stripe_but_a_car_behind_it_is_seen():
+    """A parked car (1.5 m) 6 m to the side and a taller van (2.0 m) 2.5 m behind it: the ring
+    that lands on the car's roof gets no mass (it moves with the sensor), the van's face does."""
+    cfg = DogmConfig(rows=800, cols=800)
+
+    def flat(x, y):
+        return 0.0 * x
+
+    car = (-2.0, 2.5, 6.0, 7.8, 1.5)
+    van = (-2.5, 2.5, 10.3, 12.3, 2.0)
+    pts, label = _cast(flat, [car, van])
+    roof = (label == 0) & (pts[2] > 1.45)
+    assert roof.sum() >= 10 and (label == 1).sum() >= 20
+    m_occ, _ = measurement_grid(_sweep(pts), cfg)
+    grid = cfg.grid
+    r, c, inside = grid.cell_index(pts[0, roof], pts[1, roof])
+    deep = pts[1, roof] > 6.0 + cfg.obstacle_depth_m + 0.3  # roof returns well behind the face
+    assert deep.sum() >= 5 and m_occ[r[deep], c[deep]].max() < 0.5
+    van_face = footprint_mask(grid, (0.0, 10.3), (0.4, 5.0), 0.0)
+    assert m_occ[van_face].max() > 0.5
+
+
+def test_ground_seed_follows_a_lower_ego_origin():
+    """The same street seen from an ego frame whose origin is 0.35 m above the road."""
+    cfg = DogmConfig(rows=800, cols=800)
+
+    def road(x, y):
+        return -0.35 + 0.0 * x
+
+    boxes = [(6.0, 10.5, -3.9, -2.1, 1.5), (14.0, 18.5, 2.1, 3.9, 1.5)]
+    pts, label = _cast(road, boxes)
+    sweep = _sweep(pts)
+    model = fit_ground(pts, cfg, sweep.origin)
+    assert abs(model.seed_z + 0.35) < 0.03
+    obstacle, ground, height = classify_returns(sweep, cfg)
+    on_road = label == -1
+    assert ground[on_road].mean() > 0.99 and obstacle[on_road].mean() < 0.005
+    for b in range(len(boxes)):
+        body = (label == b) & (pts[2] > -0.35 + 0.3)
+        assert body.sum() > 20 and obstacle[body].mean() > 0.95 and not ground[body].any()
