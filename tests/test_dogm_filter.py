@@ -76,6 +76,29 @@ def agent_cells(truth, frame, dogm, grid, keep):
     return out
 
 
+def _last_sweeps(truth, frame, n_sweeps):
+    end = next(i for i, s in enumerate(truth["sweeps"]) if s["sample_data_token"] == frame.token)
+    return truth["sweeps"][max(0, end - n_sweeps + 1) : end + 1]
+
+
+def speed_history(truth, frame, n_sweeps):
+    """{agent key: its true speeds (m/s) over the last ``n_sweeps`` sweeps up to ``frame``}."""
+    out: dict[str, list[float]] = {}
+    for sweep in _last_sweeps(truth, frame, n_sweeps):
+        for tok, state in sweep["agents"].items():
+            out.setdefault(truth["agents"][tok]["key"], []).append(round(float(state["speed"]), 2))
+    return out
+
+
+def seen_in_every_sweep(truth, frame, n_sweeps):
+    """Keys of the agents with at least one LiDAR hit in each of the last ``n_sweeps`` sweeps."""
+    sweeps = _last_sweeps(truth, frame, n_sweeps)
+    keys = [
+        {truth["agents"][t]["key"] for t, st in s["agents"].items() if st["lidar_hits"] > 0} for s in sweeps
+    ]
+    return set.intersection(*keys)
+
+
 @pytest.fixture(scope="module")
 def straight_after_1s(world):
     _, scenes, truth = world
@@ -101,22 +124,33 @@ def test_moving_cars_are_dynamic_with_the_true_velocity(straight_after_1s):
         k: v for k, v in agent_cells(truth, frame, dogm, CFG.grid, moving).items() if k in seen_from_start
     }
     assert len(cars) >= 2, cars.keys()
+    speeds = speed_history(truth, frame, n_sweeps=6)  # the last 0.5 s of each car's true speed
     report = {}
     for key, (cells, v) in cars.items():
         dynamic = (dogm.P[2][cells] > dogm.P[1][cells]).mean()
         error = np.median(np.hypot(dogm.V[0][cells] - v[0], dogm.V[1][cells] - v[1]))
-        report[key] = (round(float(dynamic), 3), round(float(error), 3))
-    print("moving cars after 1 s (dynamic share, median velocity error m/s):", report)
-    for key, (dynamic, error) in report.items():
+        speed = float(np.median(np.hypot(dogm.V[0][cells], dogm.V[1][cells])))
+        report[key] = (round(float(dynamic), 3), round(float(error), 3), round(speed, 2), speeds[key])
+    print("moving cars after 1 s (dynamic share, velocity error m/s, speed, true speeds):", report)
+    for key, (dynamic, error, speed, history) in report.items():
         assert dynamic >= 0.9, (key, report)
-        assert error <= 0.5, (key, report)
+        if max(history) - min(history) <= 0.5:  # steady: the constant-velocity model reads it
+            assert error <= 0.5, (key, report)
+        else:  # braking or accelerating: the estimate follows the change, with a CV model's lag
+            followed = (history[0] - speed) / (history[0] - history[-1])
+            assert min(history) - 0.3 <= speed <= max(history) + 0.3 and followed >= 0.25, (key, report)
 
 
 def test_walls_and_parked_cars_are_static(world, straight_after_1s):
     truth, out = straight_after_1s
     frame, dogm = out[-1]
     occupied = dogm.m_occ > 0.5
-    parked = agent_cells(truth, frame, dogm, CFG.grid, lambda m, s: m["key"].startswith("car-parked"))
+    # A parked car the LiDAR sees in every sweep of the second: one hidden behind a passing truck
+    # for most of it has had no evidence, and its state there is the filter's prediction only.
+    seen = seen_in_every_sweep(truth, frame, n_sweeps=11)
+    parked = agent_cells(
+        truth, frame, dogm, CFG.grid, lambda m, s: m["key"].startswith("car-parked") and m["key"] in seen
+    )
     assert parked
     for key, (cells, _) in parked.items():
         assert (dogm.P[1][cells] > dogm.P[2][cells]).mean() >= 0.95, key
