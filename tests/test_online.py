@@ -14,6 +14,7 @@ float16 as the store does.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from pathlib import Path
 
@@ -252,6 +253,31 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
     assert (first_after - frames[gap.stop].timestamp_us) * 1e-6 >= 1.0 - 0.05
     assert forecast_times[-1] >= frames[-1].timestamp_us - 600_000  # the loop ran to the end
     assert len(caplog.records) >= 4
+
+
+@pytest.mark.slow
+def test_online_command_writes_panels_gif_and_latency(offline, tmp_path, capsys) -> None:
+    from PIL import Image
+
+    from dogmflow.pipeline.cli import main
+
+    out = tmp_path / "online"
+    argv = ["online", "--dataroot", offline["world"], "--version", offline["version"]]
+    argv += ["--scene", _scene(offline).name, "--lss", offline["lss"], "--model", offline["model"]]
+    assert main(argv + ["--out", str(out), "--config", "tiny"]) == 0
+    doc = json.loads((out / "latency.json").read_text())
+    stages = doc["stages_ms"]
+    assert doc["sweeps"] == stages["total"]["n"] == stages["dogm"]["n"] >= 199
+    assert doc["forecasts"] == stages["predictor"]["n"] == stages["forecast"]["n"] >= 36
+    assert stages["lss"]["n"] == 41  # every keyframe, 2 Hz over 20 s
+    for name in ("dogm", "lss", "assembly", "predictor", "forecast", "total"):
+        s = stages[name]
+        assert 0 < s["p50_ms"] <= s["p90_ms"] <= s["max_ms"] and 0 <= s["misses_10hz"] <= s["n"], name
+    panels = sorted((out / "panels").glob("*.png"))
+    assert len(panels) == doc["forecasts"] == doc["panels"]
+    with Image.open(doc["gif"]) as gif:
+        assert gif.n_frames == len(panels)
+    assert "GIF" in capsys.readouterr().out
 
 
 @pytest.mark.slow
