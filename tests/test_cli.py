@@ -117,13 +117,15 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
 def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
     world = tmp_path / "world"
     assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1"]) == 0
-    jpeg = sorted((world / "samples" / "CAM_BACK").glob("*scene-0002*"))[0]
-    jpeg.unlink()  # scene-0002 loses one image
+    # scene-0002 loses one LiDAR sweep (a missing camera image fails only the camera stages: it
+    # is not a reason to skip the scene here, see tests/test_lidar_only.py)
+    sweep = sorted((world / "samples" / "LIDAR_TOP").glob("*scene-0002*"))[0]
+    sweep.unlink()
     (world / "v1.0-synthetic" / "splits.json").write_text('{"all": ["scene-0001", "scene-0002"]}')
     capsys.readouterr()
     assert main(["inspect", "--dataroot", str(world), "--version", "v1.0-synthetic"]) == 1
     printed = capsys.readouterr().out
-    assert "SKIPPED scene-0002" in printed and jpeg.name in printed
+    assert "SKIPPED scene-0002" in printed and sweep.name in printed
     assert "scene-0001" in printed.split("SKIPPED")[0]  # the other scene was summarised
 
 

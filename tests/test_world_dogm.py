@@ -30,12 +30,12 @@ from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 
 pytestmark = pytest.mark.slow
-#: Tests that the filter in the tree fails today (measured in the report of engineer B); engineer
-#: A's new inverse sensor model (issue 11, item 1) is to pass them: remove the mark then.
-NEEDS_NEW_ISM = pytest.mark.xfail(
-    reason="needs the inverse sensor model that keeps evidence behind a first obstacle (issue 11 item 1)",
-    strict=False,
-)
+#: Known shortfalls of the filter on the street cases (issue 11, still open), measured with the
+#: inverse sensor model that keeps evidence behind a first obstacle: walls 96.7 % static (goal 98 %),
+#: and free cells inside two vehicles (a parked car 45 m away on the downhill grade, whose lower
+#: returns are taken for road, and road seen under the oncoming car's body). Strict: the mark
+#: must go when the filter passes.
+KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
 SEED = 11
@@ -162,7 +162,6 @@ def test_agents_with_returns_read_occupied(report: Report) -> None:
     assert share >= 0.95, (round(float(share), 3), len(report.occupied), missed)
 
 
-@NEEDS_NEW_ISM
 def test_pedestrians_seen_over_a_parked_car_read_occupied(report: Report) -> None:
     """Every hidden-behind-a-car pedestrian that the ray caster says was hit counts."""
     share = np.mean([read for _, _, read in report.hidden_peds])
@@ -183,13 +182,13 @@ def test_moving_people_seen_over_a_parked_car_read_dynamic_within_a_second(repor
     assert judged and not late, (late, judged)
 
 
-@NEEDS_NEW_ISM
+@KNOWN_SHORTFALL
 def test_walls_and_parked_cars_stay_static(report: Report) -> None:
     for what, (n, static) in report.static_cells.items():
         assert static / n >= 0.98, (what, static, n)
 
 
-@NEEDS_NEW_ISM
+@KNOWN_SHORTFALL
 def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
     assert report.agent_cells > 1000
     assert not report.free_in_agents, report.free_in_agents[:10]
