@@ -38,6 +38,7 @@ def solid_raster(solid, ego_from_global, grid):
     return mask
 
 
+@pytest.mark.slow
 def test_a_static_wall_occupies_the_same_cells_in_all_8_frames(world):
     scene, truth = world
     keyframes = scene.keyframes[2:10]  # t-1.0 .. t+2.5 around keyframe 4 (t)
@@ -71,6 +72,7 @@ def test_a_static_wall_occupies_the_same_cells_in_all_8_frames(world):
         assert iou(grid_tau, frames[2]) >= 0.93
 
 
+@pytest.mark.slow
 def test_the_ego_moves_across_the_grid_as_its_pose_says(world):
     scene, _ = world
     keyframes = scene.keyframes[2:10]

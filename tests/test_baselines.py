@@ -124,6 +124,7 @@ def test_evaluation_never_reads_the_future(name):
             assert not torch.isfinite(early["frames"]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_overfits_one_tiny_batch(name):
     torch.manual_seed(0)

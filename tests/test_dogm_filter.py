@@ -23,6 +23,9 @@ from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.measurement import measurement_grid
 
+# Every test here shares a 2-scene full-resolution world and the default filter: the slow tier.
+pytestmark = pytest.mark.slow
+
 SYNTH = SynthConfig(scene_duration_s=6.0)
 SEED = 35  # scene-0001 straight, scene-0002 left turn
 CFG = DogmConfig()

@@ -275,6 +275,7 @@ def _ray_entry(o, d, centre, size_wl, yaw) -> float:
     return t0 if t0 <= t1 and t0 > 0 else np.inf
 
 
+@pytest.mark.slow
 def test_synth_wall_face_occupied_shadow_unknown_front_free(synth):
     frame, sweep, truth, sweep_truth, cfg, m_occ, m_free = synth
     grid = cfg.grid
@@ -304,6 +305,7 @@ def test_synth_wall_face_occupied_shadow_unknown_front_free(synth):
     assert checked >= 10
 
 
+@pytest.mark.slow
 def test_synth_ground_free_and_beyond_range_unknown(synth):
     frame, sweep, truth, sweep_truth, cfg, m_occ, m_free = synth
     check_masses(m_occ, m_free, cfg)

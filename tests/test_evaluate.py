@@ -100,6 +100,7 @@ def test_networks_are_labelled_like_the_paper():
     assert network_label(ForecastConfig(arch="predrnn", baseline={"frame_channels": 6})) == "PredRNN (6 ch)"
 
 
+@pytest.mark.slow
 def test_two_checkpoints_with_one_label_get_their_run_folder(runs, tmp_path):
     other = str(tmp_path / "ours-b")
     train(STEPS, runs_store(runs), other, progress=False)
@@ -116,6 +117,7 @@ def runs_store(runs: dict) -> str:
 
 
 # -- tables ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     folder = os.path.dirname(report["files"]["metrics"])
     with open(report["files"]["metrics"]) as f:
@@ -176,6 +178,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     assert f"| {mean('Ours', 'diversity/veh_std_occupied'):.3f} |" in ours_beyond
 
 
+@pytest.mark.slow
 def test_diversity_is_scored_over_the_k_draws_for_ours_only(report):
     nets = report["networks"]
     assert nets["Ours"]["result"]["n_diversity_batches"] == 1  # 2 val samples, batch 2, one batch
@@ -184,6 +187,7 @@ def test_diversity_is_scored_over_the_k_draws_for_ours_only(report):
 
 
 # -- ablation -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_path, monkeypatch):
     import dogmflow.model.train as train_module
     from dogmflow.model.ablate import ablate
@@ -229,6 +233,7 @@ def test_ablation_writes_table_3_and_skips_a_finished_row(forecast_store, tmp_pa
 
 
 # -- command line ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store, tmp_path, capsys):
     from dogmflow.pipeline.cli import main
 

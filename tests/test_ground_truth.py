@@ -61,6 +61,7 @@ def _inside_grid(box, target, grid):
     return bool(grid.cell_index(corners[0], corners[1])[2].all())
 
 
+@pytest.mark.slow
 def test_warping_the_vehicle_grid_with_backward_flow_reproduces_the_next(synth):
     """Per moving car: IoU of the warped tau-1 raster and the tau raster, on the car's cells at tau.
 
@@ -104,6 +105,7 @@ def test_warping_the_vehicle_grid_with_backward_flow_reproduces_the_next(synth):
     assert np.mean(turning["centroid"]) < np.mean(turning["rigid"])  # the centroid flow misses the rotation
 
 
+@pytest.mark.slow
 def test_flow_is_zero_off_agents_and_static_agents_do_not_flow(synth):
     before, now = synth.keyframes[3], synth.keyframes[4]
     target = geometry.invert(now.global_from_ego)

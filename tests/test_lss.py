@@ -183,6 +183,7 @@ def tiny_batch(cfg: LssConfig, b: int = 2, n: int = 2, seed: int = 0) -> tuple:
     ), target
 
 
+@pytest.mark.slow
 def test_tiny_fused_model_overfits_one_batch() -> None:
     torch.manual_seed(0)
     cfg = tiny_config()

@@ -261,6 +261,7 @@ def car_batch(grid: GridSpec, B: int = 2) -> dict:
     return batch
 
 
+@pytest.mark.slow
 def test_a_small_batch_is_overfitted():
     torch.manual_seed(0)
     net = DogmFlowNet(tiny_config(), SMALL).train()
@@ -287,6 +288,7 @@ def _weights(run_dir):
     return load_file(os.path.join(resolve_checkpoint(run_dir), "model.safetensors"))
 
 
+@pytest.mark.slow
 def test_resume_is_exact_2n_steps_equal_n_then_resume_then_n(forecast_store, tmp_path):
     """4 steps straight == 2 steps, a fresh process state, resume, 2 more (across an epoch edge)."""
     from dogmflow.model.train import train
@@ -312,6 +314,7 @@ def test_resume_is_exact_2n_steps_equal_n_then_resume_then_n(forecast_store, tmp
     assert straight.last_terms == resumed.last_terms
 
 
+@pytest.mark.slow
 def test_checkpoints_hold_weights_optimizer_rng_state_and_config_and_load_without_pickle(
     forecast_store, tmp_path
 ):
@@ -357,6 +360,7 @@ def test_a_non_finite_loss_stops_the_run_and_names_the_batch(forecast_store, tmp
         train_module.train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
 
 
+@pytest.mark.slow
 def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
     """The CLI end to end on a tiny network: train 2 steps, a panel and its GIF, the summary."""
     import cv2

@@ -77,6 +77,7 @@ def tree_digest(root):
 # -- format ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_official_devkit_loads_the_world(world):
     nusc = NuScenes(version=CFG.version, dataroot=world, verbose=False)
     assert len(nusc.scene) == 2
@@ -103,6 +104,7 @@ def test_official_devkit_loads_the_world(world):
     assert len(tables - {"splits"}) == 13
 
 
+@pytest.mark.slow
 def test_adapter_reads_it_with_no_special_case(adapter, scenes):
     assert adapter.scene_names("train") == ["scene-0001"] and adapter.scene_names("val") == ["scene-0002"]
     for scene in scenes.values():
@@ -116,6 +118,7 @@ def test_adapter_reads_it_with_no_special_case(adapter, scenes):
         np.testing.assert_allclose(kf.sensor_origin, CFG.lidar_translation)
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_bytes(world, tmp_path):
     again = tmp_path / "again"
     generate_world(str(again), n_scenes=2, seed=SEED, cfg=CFG, workers=1)  # another pool size too
@@ -128,6 +131,7 @@ def test_same_seed_same_bytes_other_seed_other_bytes(world, tmp_path):
 # -- content -------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_scene_contents_cover_the_cases(world):
     for name in ("scene-0001", "scene-0002"):
         t = truth(world, name)
@@ -153,6 +157,7 @@ def test_scene_contents_cover_the_cases(world):
     assert max(turning) > 0.3
 
 
+@pytest.mark.slow
 def test_agents_enter_and_leave_the_annotated_range(world):
     nusc = NuScenes(version=CFG.version, dataroot=world, verbose=False)
     n_keyframes = (CFG.n_sweeps - 1) // CFG.keyframe_every + 1
@@ -164,6 +169,7 @@ def test_agents_enter_and_leave_the_annotated_range(world):
     assert len(first) > 2  # first annotated at different keyframes: they enter
 
 
+@pytest.mark.slow
 def test_truth_velocity_is_the_derivative_of_truth_position(world):
     t = truth(world, "scene-0001")
     for tok in t["agents"]:
@@ -174,6 +180,7 @@ def test_truth_velocity_is_the_derivative_of_truth_position(world):
         np.testing.assert_allclose(central, v[1:-1], atol=0.2)
 
 
+@pytest.mark.slow
 def test_devkit_box_velocity_agrees_with_truth_for_straight_constant_motion(world, adapter):
     nusc = adapter.nusc
     t = truth(world, "scene-0001")
@@ -192,6 +199,7 @@ def test_devkit_box_velocity_agrees_with_truth_for_straight_constant_motion(worl
     assert checked >= 2
 
 
+@pytest.mark.slow
 def test_ego_turning_scene_turns(world):
     for name in ("scene-0001", "scene-0002"):
         t = truth(world, name)
@@ -214,6 +222,7 @@ def _solid_signed_distance(points_xy, solid):
     return np.where((lx > 0) | (ly > 0), outside, np.maximum(lx, ly))
 
 
+@pytest.mark.slow
 def test_static_wall_points_stay_put_across_sweeps(world, scenes):
     scene = scenes["scene-0001"]
     doc = truth(world, "scene-0001")
@@ -241,6 +250,7 @@ def _devkit_box(box):
     return DevkitBox(box.center, box.size_wlh, Quaternion(box.rotation))
 
 
+@pytest.mark.slow
 def test_box_point_counts_match_the_truth(world, scenes):
     compared, exact = 0, 0
     for name, scene in scenes.items():
@@ -294,6 +304,7 @@ def camera_agreement(world, scenes, project=project_points_to_camera):
     return results
 
 
+@pytest.mark.slow
 def test_points_project_where_each_camera_sees_them(world, scenes):
     """LiDAR returns, projected into each camera, never land on sky and land on their agent's colour."""
     results = camera_agreement(world, scenes)
@@ -332,6 +343,7 @@ def test_path_arc_ends_where_geometry_says():
     assert s["yaw_rate"] == pytest.approx(1.0) and s["speed"] == pytest.approx(5.0)
 
 
+@pytest.mark.slow
 def test_a_broken_scene_is_skipped_and_the_others_load(world, tmp_path, caplog):
     import shutil
 
@@ -401,6 +413,7 @@ def test_a_beam_over_a_parked_car_is_flagged_and_one_in_the_open_is_not():
     assert not over[hits == 2].any() and not over[hits < 0].any()  # flags are for agent hits only
 
 
+@pytest.mark.slow
 def test_ground_returns_lie_on_the_sloped_crowned_ground(world, scenes):
     doc = truth(world, "scene-0001")
     t = doc["terrain"]
@@ -418,6 +431,7 @@ def test_ground_returns_lie_on_the_sloped_crowned_ground(world, scenes):
     assert ego[2] == pytest.approx(float(ground_height(doc, ego[0], ego[1])), abs=1e-9)
 
 
+@pytest.mark.slow
 def test_street_cases_are_there_and_some_are_seen_only_over_an_obstacle(world):
     for name in ("scene-0001", "scene-0002"):
         doc = truth(world, name)
