@@ -336,3 +336,38 @@ def test_latency_histogram_percentiles_and_fixed_size() -> None:
     report = log.report()
     assert set(report) == {"dogm", "total"} and report["total"]["misses_10hz"] == 1
     assert report["dogm"]["p50_ms"] == 5.0
+
+
+def test_realtime_paces_the_sweeps_and_counts_the_late_ones(monkeypatch) -> None:
+    """``--realtime`` on a fake clock (no wall-clock assertion): sweeps every 100 ms, each step
+    taking 20 ms but the third 150 ms. The replay sleeps until each sweep is due, and exactly the
+    third sweep is not done before the next one arrives (50 ms late)."""
+    from types import SimpleNamespace
+
+    from dogmflow.pipeline.online import replay as replay_module
+    from dogmflow.pipeline.online.forecaster import StepResult
+
+    clock = {"now": 0.0, "slept": 0.0}
+
+    def sleep(seconds: float) -> None:
+        clock["now"] += seconds
+        clock["slept"] += seconds
+
+    monkeypatch.setattr(replay_module.time, "perf_counter", lambda: clock["now"])
+    monkeypatch.setattr(replay_module.time, "sleep", sleep)
+    durations_s = [0.02, 0.02, 0.15, 0.02, 0.02, 0.02]
+    frames = [SimpleNamespace(timestamp_us=100_000 * i, is_keyframe=False) for i in range(len(durations_s))]
+
+    class FakeForecaster:
+        latency = SimpleNamespace(report=lambda: {})
+
+        def step(self, frame, sweep=None):
+            clock["now"] += durations_s[frames.index(frame)]
+            return StepResult(timestamp_us=frame.timestamp_us, is_keyframe=False)
+
+    report = replay_module.replay(FakeForecaster(), frames, realtime=True)
+    assert report.sweeps == 6 and report.deadline_misses == 1
+    assert report.max_lag_ms == pytest.approx(50.0, abs=1e-6)
+    # paced: sweeps 1, 2 and 5 waited 80 ms each and sweep 4 waited 30 ms (sweep 3 started late)
+    assert clock["slept"] == pytest.approx(0.08 * 3 + 0.03, abs=1e-9)
+    assert replay_module.replay(FakeForecaster(), frames, realtime=False).deadline_misses is None
