@@ -20,6 +20,22 @@ from dogmflow.model.warp import FlowWarp
 SMALL = GridSpec(32, 32, 0.25)
 
 
+#: ``--set`` arguments for a tiny network (seconds per step on a CPU), for the CLI tests.
+TINY_NETWORK_SETS = [
+    arg
+    for setting in (
+        "network.encoder_channels=[8,8,8,16]",
+        "network.hidden=16",
+        "network.lstm_layers=1",
+        "network.gru_layers=1",
+        "network.head_channels=[8,8,8]",
+        "network.latent_dim=4",
+        "network.future_encoder_channels=[4,4,8,8]",
+    )
+    for arg in ("--set", setting)
+]
+
+
 def tiny_config(**train) -> ForecastConfig:
     net = NetworkConfig(
         encoder_channels=(8, 8, 8, 16),
@@ -368,22 +384,7 @@ def test_train_predict_and_summary_commands(forecast_store, tmp_path, capsys):
     from dogmflow.pipeline.cli import main
 
     run = str(tmp_path / "run")
-    tiny = [
-        "--set",
-        "network.encoder_channels=[8,8,8,16]",
-        "--set",
-        "network.hidden=16",
-        "--set",
-        "network.lstm_layers=1",
-        "--set",
-        "network.gru_layers=1",
-        "--set",
-        "network.head_channels=[8,8,8]",
-        "--set",
-        "network.latent_dim=4",
-        "--set",
-        "network.future_encoder_channels=[4,4,8,8]",
-    ]
+    tiny = list(TINY_NETWORK_SETS)
     assert (
         main(
             [
@@ -437,22 +438,7 @@ def test_ddp_under_torchrun_on_three_cpu_processes_with_batch_4(forecast_store, 
     from test_model_ddp import free_port
 
     run = str(tmp_path / "ddp")
-    tiny = [
-        "--set",
-        "network.encoder_channels=[8,8,8,16]",
-        "--set",
-        "network.hidden=16",
-        "--set",
-        "network.lstm_layers=1",
-        "--set",
-        "network.gru_layers=1",
-        "--set",
-        "network.head_channels=[8,8,8]",
-        "--set",
-        "network.latent_dim=4",
-        "--set",
-        "network.future_encoder_channels=[4,4,8,8]",
-    ]
+    tiny = list(TINY_NETWORK_SETS)
     cmd = [
         sys.executable,
         "-m",

@@ -28,6 +28,7 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
 #: Known shortfalls of the filter on the street cases (issue 11, still open), measured with the
@@ -64,18 +65,7 @@ def _rect_cells(grid, ego_from_global, cx, cy, yaw, length, width):
     """(rows, cols) of the DOGM cells whose centre lies in a yawed rectangle given globally."""
     corners = geometry.box_corners((cx, cy), (width, length, 0.0), yaw)  # <2, 4> global
     local = geometry.transform_points(ego_from_global, np.vstack([corners, np.zeros((1, 4))]))
-    r, c = grid.cell_from_metres(local[0], local[1])
-    r0, r1 = max(int(np.floor(r.min())), 0), min(int(np.ceil(r.max())), grid.rows - 1)
-    c0, c1 = max(int(np.floor(c.min())), 0), min(int(np.ceil(c.max())), grid.cols - 1)
-    if r0 > r1 or c0 > c1:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
-    x, y = grid.metres_from_cell(rows, cols)
-    inside = np.ones(rows.shape, bool)
-    for i in range(4):  # left of every counter-clockwise edge
-        (ax, ay), (bx, by) = local[:2, i], local[:2, (i + 1) % 4]
-        inside &= (bx - ax) * (y - ay) - (by - ay) * (x - ax) >= 0
-    return rows[inside], cols[inside]
+    return polygon_cells(local[:2], grid)
 
 
 @pytest.fixture(scope="session")
