@@ -25,6 +25,7 @@ import numpy as np
 
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.publish import publish_folder
 from dogmflow.datasets.shards import (
     INPUT_CHANNELS,
     OGM_CHANNELS,
@@ -223,11 +224,8 @@ def write_scene(
             )
             array[:] = data.astype(dtype)
     group.attrs.update({"scene": scene, "n_samples": int(count), **(attrs or {})})
-    final = os.path.join(split_dir, scene)
-    if os.path.isdir(final):
-        shutil.rmtree(final)  # --rebuild, or a rerun of a scene that did complete
-    os.replace(tmp, final)
-    return final
+    # --rebuild, or a rerun of a scene that did complete, replaces the old group
+    return publish_folder(tmp, os.path.join(split_dir, scene))
 
 
 @dataclass

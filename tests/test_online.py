@@ -177,8 +177,8 @@ for frame in frames:
     if (frame.timestamp_us - t0) * 1e-6 >= 5.0 and "5" not in peaks:
         peaks["5"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 peaks["20"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-seconds = (frames[-1].timestamp_us - t0) * 1e-6
-print(json.dumps({"peaks_mb": peaks, "forecasts": forecasts, "seconds": seconds}))
+log_span_s = (frames[-1].timestamp_us - t0) * 1e-6  # of the log's timestamps, not the wall clock
+print(json.dumps({"peaks_mb": peaks, "forecasts": forecasts, "log_span_s": log_span_s}))
 """
 
 
@@ -198,7 +198,7 @@ def test_memory_stays_flat_over_a_20_s_scene(offline) -> None:
     )
     doc = json.loads(done.stdout.strip().splitlines()[-1])
     peaks = doc["peaks_mb"]
-    assert doc["seconds"] >= 19.0 and doc["forecasts"] >= 30
+    assert doc["log_span_s"] >= 19.0 and doc["forecasts"] >= 30  # the whole 20 s scene was replayed
     assert peaks["20"] <= 1.05 * peaks["5"], f"peak RSS grew from {peaks['5']:.0f} MB to {peaks['20']:.0f} MB"
 
 

@@ -37,7 +37,7 @@ def test_run_goes_from_raw_tables_to_metrics_and_a_rerun_skips_what_is_complete(
     assert json.loads((out / "lss" / "config.json").read_text())["steps"] == 4
     assert "lss" in str(json.loads((out / "store.zarr" / "zarr.json").read_text())["attributes"]["config"])
     report = json.loads((out / "run_report.json").read_text())
-    assert list(report["seconds"]) == ["frames", "lss_train", "lss_infer", "shards", "train", "evaluate"]
+    assert list(report["stages"]) == ["frames", "lss_train", "lss_infer", "shards", "train", "evaluate"]
     assert report["failed"] == {}
 
     # The rerun skips every complete scene, finished training and the unchanged evaluation.
