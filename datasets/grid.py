@@ -132,3 +132,5 @@ class GridSpec:
 DOGM_GRID = GridSpec(rows=1000, cols=1000, resolution=0.1)
 #: One training sample's grid: 60 x 60 m around ego(t) at 0.25 m.
 SAMPLE_GRID = GridSpec(rows=240, cols=240, resolution=0.25)
+#: The CPU preset (``configs/learning.json``): the same 60 m at 0.5 m, a quarter of the cells.
+COARSE_SAMPLE_GRID = GridSpec(rows=120, cols=120, resolution=0.5)

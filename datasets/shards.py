@@ -93,6 +93,15 @@ def open_store(path: str):
     return root
 
 
+def store_grid(root) -> GridSpec:
+    """The sample grid of a store (its root group, or a path): root attribute ``grid``, which
+    every store records (:data:`~datasets.grid.SAMPLE_GRID` for a store without one)."""
+    if isinstance(root, str):
+        root = open_store(root)
+    grid = root.attrs.get("grid")
+    return GridSpec.from_dict(grid) if grid else SAMPLE_GRID
+
+
 def store_completeness(root) -> list[str]:
     """Why the store is not complete (empty when it is): its manifest, written before the first
     scene, against the scene groups present and their sample counts. Scenes the run recorded as
@@ -153,6 +162,7 @@ class ShardDataset:
                 path=store,
             )
         self.attrs = dict(root.attrs)
+        self.grid = store_grid(root)
         self._index = [
             _Index(scene, i)
             for scene in complete_scenes(root, split)
@@ -175,7 +185,7 @@ class ShardDataset:
             name: torch.from_numpy(
                 np.asarray(group[name][entry.i]).astype(np.float32 if name != "meta" else np.int64)
             )
-            for name in array_specs()
+            for name in array_specs(self.grid)
         }
         out["scene"] = entry.scene
         return out

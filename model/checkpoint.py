@@ -43,6 +43,7 @@ class TrainerState:
     epoch: int = 0  # the epoch in progress
     batch_in_epoch: int = 0  # batches of that epoch already consumed
     metrics: dict | None = None  # the last validation figures
+    seconds: float = 0.0  # wall time spent in training (and validation) so far, across resumes
 
 
 def save_checkpoint(

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from dogmflow.datasets import settings
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,8 @@ class TrainConfig:
     weight_decay: float = 3e-7  # Adam weight decay (§V-B)
     epochs: int = 20  # passes over the training split (§V-B)
     max_steps: int | None = None  # stop after this many optimizer steps (None: all epochs)
+    max_minutes: float | None = None  # stop after this much wall time of training and validation,
+    #                          counted across resumes (None: no limit): equal budgets for a fair race
     batch_size: int = 18  # per step, across all processes (§V-B: 18 on 8 V100s)
     workers: int = 2  # DataLoader worker processes per training process
     seed: int = 0  # seeds model init, data order and latent draws: same seed = same run on CPU
@@ -85,6 +88,13 @@ class ForecastConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     baseline: dict[str, Any] = field(default_factory=dict)  # the baseline's own settings
+    grid: dict[str, Any] | None = None  # the sample grid {rows, cols, resolution}; `train` takes the
+    #                          store's (None: datasets.grid.SAMPLE_GRID, the paper's 240 x 240 at 0.25 m)
+
+    @property
+    def sample_grid(self) -> GridSpec:
+        """The grid the network is built for."""
+        return GridSpec.from_dict(self.grid) if self.grid else SAMPLE_GRID
 
     def resolve(self) -> ForecastConfig:
         """Fill what depends on the dataset (lambda_flow) so that the saved config is explicit."""
@@ -115,6 +125,7 @@ class ForecastConfig:
             arch=d.get("arch", "dogmflow"),
             dataset=d.get("dataset", "nuscenes"),
             baseline=dict(baseline),
+            grid=d.get("grid"),
             **{
                 name: settings.from_dict(kind, d.get(name, {}), f"section {name!r} of {where}")
                 for name, kind in sections.items()

@@ -87,14 +87,10 @@ def check_s_source(store: str, allow_gt_s: bool) -> dict:
 
 
 def grid_of_store(store: str):
-    """The store's :class:`~datasets.grid.GridSpec` (root attribute ``grid``; SAMPLE_GRID if absent)."""
-    from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
-    from dogmflow.datasets.shards import open_store
+    """The store's :class:`~datasets.grid.GridSpec` (:func:`datasets.shards.store_grid`)."""
+    from dogmflow.datasets.shards import store_grid
 
-    grid = open_store(store).attrs.get("grid")
-    if not grid:
-        return SAMPLE_GRID
-    return GridSpec.from_dict(grid)
+    return store_grid(store)
 
 
 def metric_config_for(store: str) -> MetricConfig:
@@ -323,16 +319,40 @@ def _titled(title: str, s_label: str) -> str:
     return f"{title}; {s_label}" if s_label else title
 
 
+def grid_label(grid: dict | None) -> str:
+    """'grid 120 x 120 at 0.5 m (60 m)' for table titles: a preset's figures are not the paper's."""
+    from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+
+    g = GridSpec.from_dict(grid) if grid else SAMPLE_GRID
+    preset = "" if g == SAMPLE_GRID else ", not the paper's 240 x 240 at 0.25 m"
+    return f"grid {g.rows} x {g.cols} at {g.resolution:g} m ({g.rows * g.resolution:g} m{preset})"
+
+
 def all_tables(report: dict) -> dict[str, Table]:
     nets = report["networks"]
-    s_label = s_source_label(report.get("s_source"))
+    s_label = s_source_label(report.get("s_source")) + "; " + grid_label(report.get("grid"))
     cell_m = float(report.get("metric_config", {}).get("cell_m", 0.25))
     return {
         "table_1": table_1(nets, s_label, cell_m),
         "table_2": table_2(nets, s_label),
         "beyond": table_beyond(nets, s_label),
         "per_tau": table_per_tau(nets, report["tau_s"], s_label),
+        "training": table_training(nets, s_label),
     }
+
+
+def table_training(networks: dict, s_label: str = "") -> Table:
+    """What each network's checkpoint trained: optimizer steps, epochs and wall minutes."""
+    t = Table(
+        _titled("Training of each evaluated checkpoint", s_label),
+        ["Network", "steps", "epochs", "wall time (min)"],
+    )
+    for label, net in networks.items():
+        if net["kind"] == "network":
+            trained = net.get("trained") or {}
+            t.rows.append((label, [trained.get("steps"), trained.get("epoch"), trained.get("minutes")]))
+    t.notes.append("Minutes of training and validation, counted across resumes (trainer_state.json).")
+    return t
 
 
 # -- networks and references ----------------------------------------------------------------------
@@ -356,6 +376,22 @@ def _unique_labels(checkpoints: list[str], cfgs: list[ForecastConfig]) -> list[s
     return [
         f"{lab} #{k + 1}" if out.count(lab) > 1 else lab for k, lab in enumerate(out)
     ]  # one checkpoint twice
+
+
+def _trained(folder: str) -> dict:
+    """How long a checkpoint trained: ``{"steps", "epoch", "minutes"}`` from its trainer state."""
+    from dogmflow.datasets.publish import TRAINER_STATE
+
+    try:
+        with open(os.path.join(folder, TRAINER_STATE)) as f:
+            state = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return {
+        "steps": state.get("step"),
+        "epoch": state.get("epoch"),
+        "minutes": round(float(state.get("seconds", 0.0)) / 60.0, 2),
+    }
 
 
 def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
@@ -444,10 +480,12 @@ def evaluate(
 
     networks: dict[str, dict] = {}
     for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
+        folder = resolve_checkpoint(ckpt)
         networks[lab] = {
             "kind": "network",
             "arch": cfg.arch,
-            "checkpoint": os.path.abspath(resolve_checkpoint(ckpt)),
+            "checkpoint": os.path.abspath(folder),
+            "trained": _trained(folder),
             "config": cfg.to_dict(),
             "result": accs[lab].result(),
         }
@@ -469,6 +507,7 @@ def evaluate(
         "store": os.path.abspath(store),
         "split": split,
         "s_source": s_source,
+        "grid": grid_of_store(store).to_dict(),
         "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
         "checkpoints": [os.path.abspath(c) for c in checkpoints],
         "batches": total,
@@ -496,7 +535,8 @@ def write_report(report: dict, out_dir: str) -> dict[str, str]:
     tables = all_tables(report)
     head = (
         f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
-        f"**{s_source_label(report.get('s_source'))}** (store config s_source: "
+        f"**{s_source_label(report.get('s_source'))}; {grid_label(report.get('grid'))}** "
+        "(store config s_source: "
         f"{(report.get('s_source') or {}).get('recorded')!r}). "
         f"Dynamic vehicles: {report.get('dynamic_vehicle_mask')}. "
         "EPE in metres and in grid cells, as each column says. "

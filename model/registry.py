@@ -16,7 +16,7 @@ def build_model(cfg: ForecastConfig) -> torch.nn.Module:
     if cfg.arch == "dogmflow":
         from .network import DogmFlowNet
 
-        return DogmFlowNet(cfg)
+        return DogmFlowNet(cfg, cfg.sample_grid)
     if cfg.arch == "prednet":
         from .baselines.prednet import PredNetConfig, build_prednet
 

@@ -21,11 +21,12 @@ from dataclasses import dataclass, replace
 import torch
 import torch.distributed as dist
 
-from dogmflow.datasets.shards import ShardDataset, open_store
+from dogmflow.datasets.shards import ShardDataset, open_store, store_grid
 
 from .checkpoint import TrainerState, load_checkpoint, save_checkpoint, unwrap
 from .config import ForecastConfig
 from .data import EpochBatches, describe_batch, loss_weight, make_loader, rank_share, to_device
+from .evaluate import metric_config_for
 from .registry import build_model
 
 log = logging.getLogger("dogmflow.train")
@@ -76,15 +77,18 @@ def _check_finite(terms: dict, state: TrainerState, batch: dict) -> None:
 
 
 @torch.no_grad()
-def validate(model: torch.nn.Module, loader, device: torch.device, max_batches: int | None = None) -> dict:
-    """Mean loss terms (without KL: no posterior in evaluation) and the paper's metrics."""
+def validate(
+    model: torch.nn.Module, loader, device: torch.device, max_batches: int | None = None, metric_config=None
+) -> dict:
+    """Mean loss terms (without KL: no posterior in evaluation) and the paper's metrics
+    (``metric_config``: :func:`model.evaluate.metric_config_for` the store; None: the defaults)."""
     from .metrics import MetricAccumulator
 
     net = unwrap(model)
     was_training = net.training
     net.eval()
     sums: dict[str, float] = {}
-    acc, n = MetricAccumulator(), 0
+    acc, n = MetricAccumulator(metric_config), 0
     for k, batch in enumerate(loader):
         if max_batches is not None and k >= max_batches:
             break
@@ -121,7 +125,10 @@ def train(
     rank, world, device = _distributed()
     if cfg.loss.flow is None:
         cfg = replace(cfg, dataset=dataset_of_store(store))
-    cfg = cfg.resolve()
+    grid = store_grid(store)
+    if cfg.grid is not None and cfg.sample_grid != grid:
+        raise ValueError(f"the config's grid {cfg.grid} is not the store's {grid.to_dict()} ({store})")
+    cfg = replace(cfg, grid=grid.to_dict()).resolve()
     tc = cfg.train
     per_rank = rank_share(tc.batch_size, world, rank)[1]  # raises when a process would get none
     os.makedirs(run_dir, exist_ok=True)
@@ -161,6 +168,10 @@ def train(
         writer = SummaryWriter(os.path.join(run_dir, "tb"))
     use_bf16 = device.type == "cuda" and tc.bf16
     start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
+    spent_before = state.seconds  # wall time of earlier sessions of this run (resume)
+    budget_s = tc.max_minutes * 60.0 if tc.max_minutes else None
+    out_of_time = False
+    metric_config = metric_config_for(store)
     bar = tqdm(
         total=total,
         initial=state.step,
@@ -169,7 +180,7 @@ def train(
         disable=not progress or rank != 0,
     )
     model.train()
-    while state.step < total and state.epoch < tc.epochs:
+    while state.step < total and state.epoch < tc.epochs and not out_of_time:
         batches = EpochBatches(
             len(train_set), tc.seed, state.epoch, tc.batch_size, rank, world, state.batch_in_epoch
         )
@@ -188,6 +199,12 @@ def train(
             optimizer.step()
             state.step += 1
             state.batch_in_epoch += 1
+            state.seconds = spent_before + time.perf_counter() - start
+            if budget_s is not None:
+                out_of_time = state.seconds >= budget_s
+                if hasattr(unwrap(model), "set_total_steps"):  # the curriculum follows the projected length
+                    projected = round(state.step * budget_s / max(state.seconds, 1e-9))
+                    unwrap(model).set_total_steps(max(1, min(total, projected)))
             bar.update(1)
             bar.set_postfix(loss=f"{terms['total'].item():.4f}")
             if writer is not None and state.step % tc.log_every == 0:
@@ -202,14 +219,16 @@ def train(
                 and state.step < total
             ):
                 last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
-            if state.step >= total:
+            if state.step >= total or out_of_time:
                 break
-        if state.step >= total and state.batch_in_epoch < per_epoch:
-            break  # stopped mid-epoch by max_steps: the checkpoint below resumes inside it
+        if (state.step >= total or out_of_time) and state.batch_in_epoch < per_epoch:
+            break  # stopped mid-epoch by max_steps or max_minutes: the checkpoint below resumes inside it
         state.epoch, state.batch_in_epoch = state.epoch + 1, 0
         if val_set is not None and rank == 0:
-            val = validate(model, make_loader(val_set, per_rank, tc.workers), device, tc.val_max_batches)
+            loader = make_loader(val_set, per_rank, tc.workers)
+            val = validate(model, loader, device, tc.val_max_batches, metric_config)
             state.metrics = val
+            state.seconds = spent_before + time.perf_counter() - start
             with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                 f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
             for name, value in val["loss"].items():

@@ -10,6 +10,8 @@ import argparse
 import json
 import os
 
+from dogmflow.datasets.grid import GridSpec
+
 from .argtypes import nonnegative_int, positive_float, positive_int
 from .config_args import add_config_args, stage_config
 
@@ -116,6 +118,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
         backend=args.backend,
         address=args.address,
         s_source=args.s_source,
+        grid=GridSpec(args.cells, args.cells, args.cell_m),
     )
     print(
         f"shards: {len(report.done)} scenes written, {len(report.skipped)} already complete, "
@@ -239,6 +242,13 @@ def add_commands(sub) -> None:
         default="auto",
         help="the S channel: the LSS output (every scene must have it), the ground-truth vehicle "
         "raster (a trivial D^veh: for ablations only), or auto (LSS where a scene has it, else gt)",
+    )
+    p.add_argument("--cells", type=positive_int, default=240, help="sample grid side, cells (paper: 240)")
+    p.add_argument(
+        "--cell-m",
+        type=positive_float,
+        default=0.25,
+        help="cell edge, m (paper: 0.25 = 60 m; the CPU preset is --cells 120 --cell-m 0.5)",
     )
     backend_args(p)
     p.set_defaults(func=cmd_shards)

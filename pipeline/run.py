@@ -141,7 +141,7 @@ def run_pipeline(
 
     s = cfg.shards
     say(f"[shards] windows of keyframes -> samples (S from the LSS output) -> {paths['store']}")
-    rebuild = shards_need_rebuild(paths["frames"], paths["store"], s.flow)
+    rebuild = shards_need_rebuild(paths["frames"], paths["store"], s.flow, s.grid)
     shards = run_shards(
         paths["frames"],
         paths["store"],
@@ -150,6 +150,7 @@ def run_pipeline(
         rebuild=rebuild,
         backend=s.backend,
         address=s.address,
+        grid=s.grid,
     )
     say(f"{_counts(shards)}; {shards.samples} samples; verify {'OK' if not shards.problems else 'FAILED'}")
     for problem in shards.problems:

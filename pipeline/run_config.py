@@ -2,7 +2,7 @@
 
     {"dogm": {DogmConfig keys}, "frames": {workers, backend, address},
      "lss": {LssConfig keys}, "lss_infer": {threads},
-     "shards": {flow, workers, backend, address},
+     "shards": {flow, cells, cell_m, workers, backend, address},
      "model": {ForecastConfig, nested: network / loss / train / ...},
      "networks": {run name: ForecastConfig keys over "model", e.g. {"arch": "prednet", ...}},
      "evaluate": {samples, batch_size, max_batches, threads, figures},
@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from dogmflow.datasets import settings
+from dogmflow.datasets.grid import GridSpec
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.lss_seg.config import LssConfig
 from dogmflow.model.config import ForecastConfig
@@ -35,6 +36,13 @@ class WorkerSettings:
 @dataclass(frozen=True)
 class ShardsSettings(WorkerSettings):
     flow: str = "centroid"  # backward flow of the boxes: 'centroid' (paper) or 'rigid'
+    cells: int = 240  # sample grid side, cells (paper: 240 x 240)
+    cell_m: float = 0.25  # its cell edge, m (paper: 0.25, i.e. 60 m; the CPU preset: 120 x 0.5 m)
+
+    @property
+    def grid(self) -> GridSpec:
+        """The sample grid, centred on ego(t) as every sample grid."""
+        return GridSpec(self.cells, self.cells, self.cell_m)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from dogmflow.datasets.shards import (
     array_specs,
     open_store,
     store_completeness,
+    store_grid,
 )
 
 log = logging.getLogger(__name__)
@@ -169,7 +170,7 @@ def clean_dead_partials(path: str) -> list[str]:
     return removed
 
 
-def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source")) -> set[str]:
+def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source", "grid")) -> set[str]:
     """Settings among ``keys`` whose value in the existing store at ``path`` differs from ``config``
     (empty when the store does not exist yet): its scenes were made another way."""
     import json
@@ -178,7 +179,10 @@ def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source")
 
     if not os.path.isdir(path):
         return set()
-    old = zarr.open_group(path, mode="r").attrs.get("config", {})
+    root = zarr.open_group(path, mode="r")
+    # configs and stores from before the grid key hold the paper's grid
+    old = {"grid": root.attrs.get("grid", SAMPLE_GRID.to_dict()), **root.attrs.get("config", {})}
+    config = {"grid": SAMPLE_GRID.to_dict(), **config}
     canonical = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731 (attrs come back from JSON)
     return {k for k in keys if canonical(old.get(k)) != canonical(config.get(k))}
 
@@ -194,7 +198,7 @@ def write_scene(
     import zarr
     from zarr.codecs import Crc32cCodec, ZstdCodec
 
-    specs = array_specs()
+    specs = array_specs(store_grid(path))
     n = {name: len(samples[name]) for name in specs if name in samples}
     missing = sorted(set(specs) - set(n))
     if missing or len(set(n.values())) != 1:
@@ -255,7 +259,7 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
     except DatasetError as exc:
         report.problems.append(str(exc))
         return report
-    specs = array_specs()
+    specs = array_specs(store_grid(root))
     cells: dict[str, int] = {}
     for split in sorted(root.group_keys()):
         split_dir = os.path.join(path, split)

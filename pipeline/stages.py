@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import complete_scenes, describe_s_source
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import write_json
 from dogmflow.dogm_filter.config import DogmConfig
@@ -126,35 +127,47 @@ def run_frames(
 
 
 def shards_job(
-    frames_dir: str, store: str, scene: str, split: str, flow_mode: str, s_source: str = "auto"
+    frames_dir: str,
+    store: str,
+    scene: str,
+    split: str,
+    flow_mode: str,
+    s_source: str = "auto",
+    grid: GridSpec = SAMPLE_GRID,
 ) -> int:
     from .sequences import build_scene_samples
     from .shards import write_scene
 
     skipped: dict = {}  # windows across a filter reset, kept in the scene's attributes
-    samples = build_scene_samples(frames_dir, scene, flow_mode=flow_mode, s_source=s_source, report=skipped)
+    samples = build_scene_samples(
+        frames_dir, scene, flow_mode=flow_mode, grid=grid, s_source=s_source, report=skipped
+    )
     write_scene(store, split, scene, samples, attrs=skipped)
     return len(samples["meta"])
 
 
-def shards_config(frames_dir: str, scenes: dict, flow_mode: str) -> dict:
+def shards_config(frames_dir: str, scenes: dict, flow_mode: str, grid: GridSpec = SAMPLE_GRID) -> dict:
     """The config a sample store built from ``frames_dir`` records (root attribute ``config``)."""
     first = next(iter(scenes.values()))
     return {
         "flow_mode": flow_mode,
+        "grid": grid.to_dict(),
         "s_source": describe_s_source(frames_dir, list(scenes)),
         "dogm_config": first["dogm_config"],
         "frames": os.path.abspath(frames_dir),
     }
 
 
-def shards_need_rebuild(frames_dir: str, store: str, flow_mode: str = "centroid") -> bool:
-    """Whether ``store`` was built from another S source or flow than ``frames_dir`` gives now
-    (e.g. the LSS output arrived after the store was built)."""
+def shards_need_rebuild(
+    frames_dir: str, store: str, flow_mode: str = "centroid", grid: GridSpec = SAMPLE_GRID
+) -> bool:
+    """Whether ``store`` was built from another S source, flow or grid than ``frames_dir`` and the
+    settings give now (e.g. the LSS output arrived after the store was built)."""
     from .shards import store_config_changes
 
     scenes = complete_scenes(frames_dir)
-    return bool(scenes) and bool(store_config_changes(store, shards_config(frames_dir, scenes, flow_mode)))
+    config = shards_config(frames_dir, scenes, flow_mode, grid) if scenes else {}
+    return bool(scenes) and bool(store_config_changes(store, config))
 
 
 def run_shards(
@@ -167,14 +180,18 @@ def run_shards(
     address: str | None = None,
     on_result: Callable[[UnitResult], None] | None = None,
     s_source: str = "auto",
+    grid: GridSpec = SAMPLE_GRID,
 ) -> StageReport:
     """Windows of the complete frames scenes -> the Zarr v3 sample store ``out``, then verify.
+
+    ``grid``: the sample grid, by default the paper's 240 x 240 cells of 0.25 m (60 m). A store
+    holds one grid (root attribute ``grid``); another grid than the store's needs ``rebuild``.
 
     ``s_source``: the S channel from the LSS output (``"lss"``: every scene must have it), the
     ground-truth vehicle raster (``"gt"``), or the LSS output where a scene has it (``"auto"``).
 
     Scenes already in the store are skipped unless ``rebuild``. A store built with another S
-    source or flow is refused (:class:`DatasetError`) unless ``rebuild``. The store's root
+    source, flow or grid is refused (:class:`DatasetError`) unless ``rebuild``. The store's root
     attributes get the ``manifest`` (samples expected per ``split/scene``) and this run's ``failures``.
     """
     import zarr
@@ -186,7 +203,7 @@ def run_shards(
     if not scenes:
         raise DatasetError("no complete scenes in the frames store (run dogmflow frames)", path=frames_dir)
     first = next(iter(scenes.values()))
-    config = shards_config(frames_dir, scenes, flow)
+    config = shards_config(frames_dir, scenes, flow, grid)
     config["s_source"] = s_source_config(config["s_source"], s_source)
     changed = store_config_changes(out, config)
     if changed and not rebuild:
@@ -198,9 +215,9 @@ def run_shards(
     # the manifest goes in before the first scene (a killed run's store is visibly incomplete), and
     # create_store removes the temporary folders of dead writers
     manifest = {f"{h['split']}/{s}": expected_samples(frames_dir, s) for s, h in scenes.items()}
-    create_store(out, dataset=first["dataset"], config=config, manifest=manifest)
+    create_store(out, dataset=first["dataset"], config=config, grid=grid, manifest=manifest)
     if changed:
-        zarr.open_group(out, mode="r+").attrs["config"] = config
+        zarr.open_group(out, mode="r+").attrs.update({"config": config, "grid": grid.to_dict()})
     root = zarr.open_group(out, mode="r")
     report = StageReport("shards", out)
     units = []
@@ -208,7 +225,7 @@ def run_shards(
         if not rebuild and head["split"] in root and scene in root[head["split"]]:
             report.skipped.append(scene)
             continue
-        units.append((scene, (frames_dir, out, scene, head["split"], flow, s_source)))
+        units.append((scene, (frames_dir, out, scene, head["split"], flow, s_source, grid)))
     results = run_units(
         shards_job,
         units,

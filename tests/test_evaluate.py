@@ -308,7 +308,8 @@ def test_an_lss_store_is_scored_and_named_in_the_tables(tmp_path):
     report = evaluate([], store, str(tmp_path / "eval"), progress=False)
     with open(report["files"]["tables"]) as f:
         md = f.read()
-    assert all(line.endswith("S from LSS") for line in md.splitlines() if line.startswith("### "))
+    titles = [line for line in md.splitlines() if line.startswith("### ")]
+    assert titles and all(line.endswith("S from LSS; grid 240 x 240 at 0.25 m (60 m)") for line in titles)
     assert report["dynamic_vehicle_mask"] == "fut_veh_dyn"
 
 
