@@ -23,7 +23,7 @@ import torch.distributed as dist
 
 from dogmflow.datasets.shards import ShardDataset, open_store, store_grid
 
-from .checkpoint import TrainerState, load_checkpoint, save_checkpoint, unwrap
+from .checkpoint import TrainerState, load_checkpoint, resolve_checkpoint, save_checkpoint, unwrap
 from .config import ForecastConfig
 from .data import EpochBatches, describe_batch, loss_weight, make_loader, rank_share, to_device
 from .evaluate import metric_config_for
@@ -168,9 +168,9 @@ def train(
         writer = SummaryWriter(os.path.join(run_dir, "tb"))
     use_bf16 = device.type == "cuda" and tc.bf16
     start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
-    spent_before = state.seconds  # wall time of earlier sessions of this run (resume)
+    spent_before, first_step = state.seconds, state.step  # earlier sessions of this run (resume)
     budget_s = tc.max_minutes * 60.0 if tc.max_minutes else None
-    out_of_time = False
+    out_of_time = budget_s is not None and state.seconds >= budget_s  # a rerun of a finished race
     metric_config = metric_config_for(store)
     bar = tqdm(
         total=total,
@@ -239,7 +239,8 @@ def train(
             last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
         if world > 1:
             dist.barrier()
-    if rank == 0 and (last_ckpt is None or not last_ckpt.endswith(f"{state.step:08d}")):
+    resumed_done = state.step == first_step and os.path.isfile(os.path.join(ckpt_root, "latest"))
+    if rank == 0 and not resumed_done and (last_ckpt is None or not last_ckpt.endswith(f"{state.step:08d}")):
         last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
     bar.close()
     if writer is not None:
@@ -253,7 +254,7 @@ def train(
         time.perf_counter() - start,
         {k: v.item() for k, v in terms.items()},
         val,
-        last_ckpt,
+        last_ckpt or resolve_checkpoint(ckpt_root),
     )
 
 

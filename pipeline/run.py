@@ -161,6 +161,8 @@ def run_pipeline(
     for name, net in cfg.networks.items():
         run_dir = os.path.join(paths["runs"], name)
         length = f"{net.train.max_steps} steps" if net.train.max_steps else f"{net.train.epochs} epochs"
+        if net.train.max_minutes:
+            length += f" or {net.train.max_minutes:g} min"
         say(f"[train] {name} ({net.arch}, up to {length}) -> {run_dir}")
         trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress)
         say(f"         {trained.steps} steps; checkpoint {trained.checkpoint}")

@@ -81,6 +81,10 @@ def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budg
     with open(os.path.join(run, "checkpoints", open(latest).read().strip(), "trainer_state.json")) as f:
         assert json.load(f)["seconds"] > first["seconds"]
 
+    # a rerun of a run whose budget is spent trains nothing and keeps its checkpoint
+    spent = train(tiny_config(max_minutes=1e-6, batch_size=2, epochs=9), coarse_store, run, resume=True)
+    assert spent.steps == 4 and spent.checkpoint.endswith("step_00000004")
+
     # a config for another grid than the store's is refused, naming both
     with pytest.raises(ValueError, match="not the store's"):
         train(
