@@ -57,7 +57,11 @@ def _comparable(d: dict) -> dict:
     """A config dict as saved (JSON lists, not tuples), without what train() adds."""
     return json.loads(
         json.dumps(
-            {k: v for k, v in d.items() if k not in ("store", "world_size", "rank_batches", "dataset")}
+            {
+                k: v
+                for k, v in d.items()
+                if k not in ("store", "world_size", "rank_batches", "dataset", "grid")
+            }
         )
     )
 

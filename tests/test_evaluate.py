@@ -170,7 +170,8 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
     for title in ("Table I", "Table II", "Beyond the paper", "Per future step"):
         assert title in md
         title_line = next(line for line in md.splitlines() if line.startswith(f"### {title}"))
-        assert title_line.endswith("S source not recorded by the store")  # the test store says nothing
+        # the test store says nothing of its S; its grid is the paper's
+        assert title_line.endswith("S source not recorded by the store; grid 240 x 240 at 0.25 m (60 m)")
     assert "flow/epe (m)" in md and "flow/epe_cells (cells)" in md
     ours_beyond = next(line for line in md.splitlines() if line.startswith("| Ours |") and "–" in line)
     assert "–" in ours_beyond  # no pedestrians in the store
