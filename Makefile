@@ -20,12 +20,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/dogmflow demo --out $(DEMO)
 
+# Two test processes, a test file each at a time (pytest-xdist); PARALLEL= runs them in one.
+PARALLEL ?= -n 2 --dist loadfile
+
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PARALLEL)
 
 # The edit-test loop: everything but the end-to-end tests marked slow (under 60 s).
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" $(PARALLEL)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

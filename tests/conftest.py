@@ -7,9 +7,32 @@ licence (CC BY-NC-SA 4.0): a bare clone runs every test.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs two test processes on the machine's two cores (pytest-xdist): one thread
+    # each, or torch's and Numba's thread pools oversubscribe the cores. Set before either is imported.
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+#: Test files that take longest (seconds on the 2-core machine, one process each), started first
+#: so that two xdist workers (`--dist loadfile`) finish together; the rest keep their order.
+LONG_FILES = {
+    "test_online.py": 120,
+    "test_shards.py": 80,
+    "test_model.py": 60,
+    "test_run_command.py": 60,
+    "test_dogm_filter.py": 35,
+    "test_baselines.py": 30,
+}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    items.sort(key=lambda item: -LONG_FILES.get(item.path.name, 0))
+
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REALDATA = REPO_ROOT / "tests" / "data" / "realdata"

@@ -1,4 +1,5 @@
-"""The dogmflow command line: help, synth, inspect and the demo, run in-process."""
+"""The dogmflow command line: help, synth, inspect, dogm and the model commands, run in-process (the
+demo and ``run``: tests/test_run_command.py)."""
 
 import os
 import subprocess
@@ -16,35 +17,6 @@ def test_help_lists_the_subcommands():
     ).stdout
     for command in ("synth", "inspect", "dogm", "demo"):
         assert command in out
-
-
-@pytest.mark.slow
-def test_demo_generates_loads_summarises_and_draws(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--scenes", "2", "--small", "--workers", "1"]) == 0
-    printed = capsys.readouterr().out
-    assert "nuscenes-devkit" in printed and "scene-0001" in printed and "scene-0002" in printed
-    for name in ("scene-0001", "scene-0002"):
-        picture = cv2.imread(str(out / "pictures" / f"overview_{name}.png"))
-        assert picture is not None and picture.shape[0] == 800 and picture.shape[1] > 800
-        assert picture.std() > 20  # not a blank canvas
-    # ... and runs the whole pipeline: S from the LSS run, trained networks, tables and figures.
-    import zarr
-
-    assert (
-        "lss" in str(zarr.open_group(str(out / "store.zarr"), mode="r").attrs["config"]["s_source"]).lower()
-    )
-    tables = (out / "evaluation" / "tables.md").read_text()
-    for row in ("Ours", "PredNet (4 ch)", "PredRNN (4 ch)", "PredRNN (6 ch)", "Persistence"):
-        assert row in tables, row
-    for name in ("fig5_panel.png", "fig6_unknown.png", "fig7_dynamic_recall.png", "vehicle_recall.png"):
-        assert cv2.imread(str(out / "evaluation" / "figures" / name)) is not None, name
-    assert "demo done in" in printed and (out / "demo_timing.json").is_file()
-    # A second run reuses the world instead of regenerating it.
-    mtime = os.path.getmtime(out / "world" / "v1.0-synthetic" / "scene.json")
-    assert main(["demo", "--out", str(out), "--scenes", "2", "--small", "--workers", "1"]) == 0
-    assert "reusing" in capsys.readouterr().out
-    assert os.path.getmtime(out / "world" / "v1.0-synthetic" / "scene.json") == mtime
 
 
 def test_inspect_reports_a_missing_dataroot_cleanly(tmp_path, capsys):

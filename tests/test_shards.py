@@ -291,15 +291,23 @@ def test_the_ray_backend_on_a_local_instance(tmp_path):
     )
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "40000", "--births", "4000"]
     ray_args = ["--backend", "ray", "--workers", "2"]
-    assert (
-        main(
-            ["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)]
-            + small
-            + ray_args
+    import ray
+
+    # one local instance for both stages (the runner uses one that is running, and leaves it running)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert (
+            main(
+                ["frames", "--dataroot", str(world), "--version", "v1.0-synthetic", "--out", str(frames)]
+                + small
+                + ray_args
+            )
+            == 0
         )
-        == 0
-    )
-    assert main(["shards", "--frames", str(frames), "--out", str(store)] + ray_args) == 0
+        assert ray.is_initialized()
+        assert main(["shards", "--frames", str(frames), "--out", str(store)] + ray_args) == 0
+    finally:
+        ray.shutdown()
     report = verify_store(str(store))
     assert report.ok and sum(report.counts.values()) == 12
 
