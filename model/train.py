@@ -210,6 +210,7 @@ def train(
             if writer is not None and state.step % tc.log_every == 0:
                 for name, value in terms.items():
                     writer.add_scalar(f"loss/{name}", value.item(), state.step)
+                writer.add_scalar("time/minutes", state.seconds / 60.0, state.step)  # across resumes
             if writer is not None and tc.image_every and state.step % tc.image_every == 0:
                 _log_images(writer, unwrap(model), batch, state.step)
             if (
@@ -231,9 +232,10 @@ def train(
             state.seconds = spent_before + time.perf_counter() - start
             with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                 f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
+            writer.add_scalar("time/minutes", state.seconds / 60.0, state.step)
             for name, value in val["loss"].items():
                 writer.add_scalar(f"val_loss/{name}", value, state.step)
-            for name, value in _flat_numbers(val["metrics"]).items():
+            for name, value in _flat_numbers(val["metrics"]["metrics"]).items():  # not its config
                 writer.add_scalar(f"val/{name}", value, state.step)
         if rank == 0:
             last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)

@@ -1,4 +1,5 @@
-"""``dogmflow evaluate`` and ``dogmflow ablate``: the paper's tables and figures."""
+"""``dogmflow evaluate``, ``dogmflow ablate`` and ``dogmflow curves``: the paper's tables and figures,
+and training curves."""
 
 from __future__ import annotations
 
@@ -7,6 +8,19 @@ import argparse
 from .argtypes import nonnegative_int, positive_float, positive_int
 
 ALLOW_GT_S = "score a store whose S is the ground-truth vehicle raster (its s_source gt or mixed)"
+
+
+def cmd_curves(args: argparse.Namespace) -> int:
+    from dogmflow.model.curves import plot_curves
+
+    runs = {}
+    for item in args.run:
+        label, sep, run_dir = item.partition("=")
+        if not sep or not label or not run_dir:
+            raise ValueError(f"--run wants LABEL=RUN_DIR, got {item!r}")
+        runs[label] = run_dir
+    print(f"curves: {plot_curves(runs, args.out, args.title)}")
+    return 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -115,3 +129,9 @@ def add_commands(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--allow-gt-s", action="store_true", help=ALLOW_GT_S)
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("curves", help="training curves of runs (their TensorBoard scalars) in one PNG")
+    p.add_argument("--run", action="append", required=True, metavar="LABEL=RUN_DIR", help="repeatable")
+    p.add_argument("--out", required=True, help="the PNG")
+    p.add_argument("--title", default="")
+    p.set_defaults(func=cmd_curves)

@@ -31,7 +31,6 @@ def run_online(
     returns the ``latency.json`` document."""
     import torch
 
-    from dogmflow.datasets.grid import SAMPLE_GRID
     from dogmflow.datasets.open import open_adapter
     from dogmflow.datasets.publish import write_json
 
@@ -45,7 +44,7 @@ def run_online(
     require_cameras(scene)  # at once: before any model is loaded or any output written
     forecaster = OnlineForecaster(dogm_cfg, lss, model, device=device)
     os.makedirs(out, exist_ok=True)
-    panels = PanelWriter(out, scene.name, SAMPLE_GRID, dogm_cfg)
+    panels = PanelWriter(out, scene.name, forecaster.grid, dogm_cfg)
     rep = replay(forecaster, scene.at_rate(rate_hz).frames, realtime=realtime, panels=panels)
     doc = {
         "scene": scene.name,
@@ -75,6 +74,7 @@ def run_online(
         "events": rep.events,
         "gif": rep.gif,
         "panels": len(rep.panels),
+        "peak_rss_mb_by_log_s": rep.peak_rss_mb,
     }
     write_json(os.path.join(out, "latency.json"), doc)
     return doc

@@ -91,6 +91,20 @@ def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budg
             replace(more, grid=SAMPLE_GRID.to_dict()), coarse_store, str(tmp_path / "other"), progress=False
         )
 
+    # the curves: time/minutes grows across the resume, and every panel is drawn against it
+    from dogmflow.model.curves import plot_curves, read_scalars
+
+    scalars = read_scalars(run)
+    steps, minutes = scalars["time/minutes"]
+    assert list(steps) == [1, 2, 3, 4] and np.all(np.diff(minutes) > 0)
+    assert "val/veh/soft_iou/mean" in scalars and not any(t.startswith("val/config") for t in scalars)
+    png = plot_curves({"Ours": run}, str(tmp_path / "curves.png"), "a test run")
+    import cv2
+
+    picture = cv2.imread(png)
+    assert picture is not None and picture.shape[1] > 4 * picture.shape[0] / 2  # 4 panels side by side
+    assert (picture < 200).any(axis=2).mean() > 0.02  # lines and text, not a blank canvas
+
     report = evaluate([run], coarse_store, str(tmp_path / "eval"), progress=False)
     assert report["grid"] == COARSE_SAMPLE_GRID.to_dict()
     assert report["metric_config"]["cell_m"] == 0.5  # EPE in cells of the store's grid

@@ -162,46 +162,6 @@ def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path
             assert diff <= 1e-5, f"sample {i}: online {key} differs from dogmflow predict by {diff}"
 
 
-MEMORY_PROBE = """
-import json, resource, sys
-from dogmflow.datasets.open import open_adapter
-from dogmflow.pipeline.online import OnlineForecaster
-from dogmflow.pipeline.run_config import RunConfig
-world, version, lss, model = sys.argv[1:5]
-adapter = open_adapter("nuscenes", world, version)
-frames = adapter.load_scene(adapter.scene_names("train")[0]).at_rate(10.0).frames
-fc = OnlineForecaster(RunConfig.load("tiny").dogm, lss, model)
-peaks, forecasts, t0 = {}, 0, frames[0].timestamp_us
-for frame in frames:
-    forecasts += fc.step(frame).forecast is not None
-    if (frame.timestamp_us - t0) * 1e-6 >= 5.0 and "5" not in peaks:
-        peaks["5"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-peaks["20"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-log_span_s = (frames[-1].timestamp_us - t0) * 1e-6  # of the log's timestamps, not the wall clock
-print(json.dumps({"peaks_mb": peaks, "forecasts": forecasts, "log_span_s": log_span_s}))
-"""
-
-
-@pytest.mark.slow
-def test_memory_stays_flat_over_a_20_s_scene(offline) -> None:
-    """Peak RSS after 5 s of the scene equals that after 20 s within 5 %, in a fresh process (this
-    one's peak is the fixture's training). The buffers are allocated once and latency is kept in
-    fixed histograms; by 5 s the loop has made its first forecasts, so every allocation has
-    happened once. A forecast's copy of the input kept per step would add 4 MB each (> 5 %)."""
-    import json
-    import subprocess
-    import sys
-
-    args = [offline["world"], offline["version"], offline["lss"], offline["model"]]
-    done = subprocess.run(
-        [sys.executable, "-c", MEMORY_PROBE, *args], capture_output=True, text=True, check=True
-    )
-    doc = json.loads(done.stdout.strip().splitlines()[-1])
-    peaks = doc["peaks_mb"]
-    assert doc["log_span_s"] >= 19.0 and doc["forecasts"] >= 30  # the whole 20 s scene was replayed
-    assert peaks["20"] <= 1.05 * peaks["5"], f"peak RSS grew from {peaks['5']:.0f} MB to {peaks['20']:.0f} MB"
-
-
 @pytest.mark.slow
 def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
     from dogmflow.datasets.records import Camera
@@ -256,15 +216,25 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
 
 
 @pytest.mark.slow
-def test_online_command_writes_panels_gif_and_latency(offline, tmp_path, capsys) -> None:
-    from PIL import Image
+def test_online_command_writes_panels_gif_and_latency_and_its_memory_stays_flat(offline, tmp_path) -> None:
+    """``dogmflow online`` in a fresh process over the 20 s scene. Its peak RSS after 5 s of the log
+    equals that at the end within 5 % (this test process's peak is the fixture's training): the
+    buffers are allocated once and latency is kept in fixed histograms; by 5 s the loop has made
+    its first forecasts, so every allocation has happened once. A forecast's copy of the input kept
+    per step would add 4 MB each (> 5 %)."""
+    import subprocess
+    import sys
 
-    from dogmflow.pipeline.cli import main
+    from PIL import Image
 
     out = tmp_path / "online"
     argv = ["online", "--dataroot", offline["world"], "--version", offline["version"]]
     argv += ["--scene", _scene(offline).name, "--lss", offline["lss"], "--model", offline["model"]]
-    assert main(argv + ["--out", str(out), "--config", "tiny"]) == 0
+    argv += ["--out", str(out), "--config", "tiny"]
+    done = subprocess.run(
+        [sys.executable, "-m", "dogmflow.pipeline.cli", *argv], capture_output=True, text=True, check=True
+    )
+    assert "GIF" in done.stdout
     doc = json.loads((out / "latency.json").read_text())
     stages = doc["stages_ms"]
     assert doc["sweeps"] == stages["total"]["n"] == stages["dogm"]["n"] >= 199
@@ -277,7 +247,11 @@ def test_online_command_writes_panels_gif_and_latency(offline, tmp_path, capsys)
     assert len(panels) == doc["forecasts"] == doc["panels"]
     with Image.open(doc["gif"]) as gif:
         assert gif.n_frames == len(panels)
-    assert "GIF" in capsys.readouterr().out
+    peaks = doc["peak_rss_mb_by_log_s"]
+    assert {"5", "10", "15", "end"} <= set(peaks)  # the whole 20 s scene was replayed
+    assert peaks["end"] <= 1.05 * peaks["5"], (
+        f"peak RSS grew from {peaks['5']:.0f} MB to {peaks['end']:.0f} MB"
+    )
 
 
 @pytest.mark.slow

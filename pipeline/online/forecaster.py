@@ -128,6 +128,7 @@ class OnlineForecaster:
     :param lss_run: an LSS run or checkpoint folder (or a LiftSplatShoot module).
     :param model_run: a forecaster run or checkpoint folder (or a network module).
     :param device: ``'cpu'`` or ``'cuda'``.
+    :param grid: the sample grid of the inputs (None: the one the network was trained on).
     :param max_gap_s: a longer silence between sweeps resets the filter and the history.
     :param history_slots: keyframes kept (6 covers 1 s of keyframes at up to 5 Hz).
     """
@@ -138,17 +139,19 @@ class OnlineForecaster:
         lss_run,
         model_run,
         device: str = "cpu",
-        grid: GridSpec = SAMPLE_GRID,
+        grid: GridSpec | None = None,
         max_gap_s: float = 0.5,
         history_slots: int = 6,
     ) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda, but torch sees no CUDA device")
-        self.cfg, self.grid, self.max_gap_s = dogm_cfg, grid, max_gap_s
+        self.cfg, self.max_gap_s = dogm_cfg, max_gap_s
         self.filter = DogmFilter(dogm_cfg)
         self.lss, self.lss_cfg = load_lss(lss_run, self.device)
         self.model = self._load_model(model_run)
+        model_cfg = getattr(self.model, "cfg", None)  # the grid the network was trained on
+        self.grid = grid = grid or (model_cfg.sample_grid if model_cfg is not None else SAMPLE_GRID)
         self.history = KeyframeHistory(history_slots, dogm_cfg.grid, self.lss_cfg.bev_grid)
         self.inputs = np.zeros((len(PAST_S), 6) + grid.shape, np.float32)
         self._stored = torch.zeros((1, len(PAST_S), 6) + grid.shape, dtype=torch.float32, device=self.device)

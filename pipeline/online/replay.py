@@ -106,6 +106,9 @@ class ReplayReport:
     max_lag_ms: float | None = None
     panels: list[str] = field(default_factory=list)
     gif: str | None = None
+    #: the process's peak RSS (MB) after every 5 s of the log's time, and at its end ("end"): flat
+    #: when the loop allocates nothing per step (its buffers are made once, latency is histograms)
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)
 
 
 class PanelWriter:
@@ -168,6 +171,16 @@ class PanelWriter:
         return gif
 
 
+RSS_EVERY_S = 5.0  # log seconds between the peak-RSS records of a replay
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set so far, MB (Linux reports ``ru_maxrss`` in KB)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
 def replay(
     forecaster: OnlineForecaster,
     frames: list[Frame] | tuple[Frame, ...],
@@ -184,6 +197,7 @@ def replay(
     """
     rep = ReplayReport(latency={})
     wall0 = ts0 = None
+    log0_us, next_mark_s = (frames[0].timestamp_us if frames else 0), RSS_EVERY_S
     misses, max_lag_ms = 0, float("-inf")  # counters, not a list: a long log costs nothing more
     for i, frame in enumerate(frames):
         if realtime:
@@ -216,6 +230,10 @@ def replay(
             panels.keyframe(frame)
         if on_step is not None:
             on_step(res)
+        if (frame.timestamp_us - log0_us) * 1e-6 >= next_mark_s:
+            rep.peak_rss_mb[f"{next_mark_s:g}"] = peak_rss_mb()
+            next_mark_s += RSS_EVERY_S
+    rep.peak_rss_mb["end"] = peak_rss_mb()
     if realtime:
         rep.deadline_misses = int(misses)
         rep.max_lag_ms = round(max_lag_ms, 1) if np.isfinite(max_lag_ms) else 0.0
