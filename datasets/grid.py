@@ -134,3 +134,9 @@ DOGM_GRID = GridSpec(rows=1000, cols=1000, resolution=0.1)
 SAMPLE_GRID = GridSpec(rows=240, cols=240, resolution=0.25)
 #: The CPU preset (``configs/learning.json``): the same 60 m at 0.5 m, a quarter of the cells.
 COARSE_SAMPLE_GRID = GridSpec(rows=120, cols=120, resolution=0.5)
+
+
+def sample_grid_from(d: dict[str, Any] | None) -> GridSpec:
+    """A recorded sample grid (a store's ``grid`` attribute, a config's ``grid``); None or empty:
+    :data:`SAMPLE_GRID`, which is what everything recorded before grids were recorded used."""
+    return GridSpec.from_dict(d) if d else SAMPLE_GRID

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DatasetError
-from .grid import SAMPLE_GRID, GridSpec
+from .grid import SAMPLE_GRID, GridSpec, sample_grid_from
 
 SCHEMA_VERSION = 2
 #: What changed since each older schema: said when a reader refuses an old store.
@@ -98,8 +98,7 @@ def store_grid(root) -> GridSpec:
     every store records (:data:`~datasets.grid.SAMPLE_GRID` for a store without one)."""
     if isinstance(root, str):
         root = open_store(root)
-    grid = root.attrs.get("grid")
-    return GridSpec.from_dict(grid) if grid else SAMPLE_GRID
+    return sample_grid_from(root.attrs.get("grid"))
 
 
 def store_completeness(root) -> list[str]:

@@ -14,11 +14,15 @@ folder trained with other settings is an error (mixing them would make the table
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
+from dogmflow.datasets.grid import sample_grid_from
+from dogmflow.datasets.shards import store_grid
+
 from .config import ABLATIONS, ForecastConfig
-from .evaluate import Table, check_s_source, grid_of_store, metric, s_source_label
+from .evaluate import Table, check_s_source, grid_label, metric, s_source_label
 
 CHECK = "✓"
 #: Table III's metric columns: (header, metric name, scale).
@@ -57,11 +61,7 @@ def _comparable(d: dict) -> dict:
     """A config dict as saved (JSON lists, not tuples), without what train() adds."""
     return json.loads(
         json.dumps(
-            {
-                k: v
-                for k, v in d.items()
-                if k not in ("store", "world_size", "rank_batches", "dataset", "grid")
-            }
+            {k: v for k, v in d.items() if k not in ("store", "world_size", "rank_batches", "dataset")}
         )
     )
 
@@ -78,15 +78,19 @@ def _row_done(run_dir: str) -> dict | None:
     return None
 
 
-def table_3(rows: dict[str, dict], s_source: dict | None = None, cell_m: float = 0.25) -> Table:
+def table_3(rows: dict[str, dict], s_source: dict | None = None, grid: dict | None = None) -> Table:
     """Table III from ``{row: {"config": ForecastConfig dict, "result": accumulator result}}``.
 
     :param s_source: the store's (:func:`model.evaluate.store_s_source`), named in the title.
-    :param cell_m: the grid's cell edge, the unit of the EPE (cells) column.
+    :param grid: the store's sample grid (None: the paper's), named in the title; its cell edge
+        is the unit of the EPE (cells) column.
     """
+    cell_m = sample_grid_from(grid).resolution
     t = Table(
         "Table III: ablation of the decoder configuration (mean over the horizon); "
-        + s_source_label(s_source),
+        + s_source_label(s_source)
+        + "; "
+        + grid_label(grid),
         ["Row"] + DECODER + [c[0] for c in COLUMNS],
     )
     undefined = []
@@ -145,6 +149,8 @@ def ablate(
     s_source = check_s_source(store, allow_gt_s)
     if base_cfg.loss.flow is None:  # resolved as train() does, so that the saved config compares equal
         base_cfg = base_cfg.with_overrides({"dataset": dataset_of_store(store)}).resolve()
+    # the store's grid, as train() records it: a row trained on another grid is not reused
+    base_cfg = dataclasses.replace(base_cfg, grid=store_grid(store).to_dict())
     os.makedirs(out_dir, exist_ok=True)
     done: dict[str, dict] = {}
     for name in rows:
@@ -178,7 +184,7 @@ def ablate(
             "result": net["result"],
             "trained": trained,
         }
-    table = table_3(done, s_source, grid_of_store(store).resolution)
+    table = table_3(done, s_source, store_grid(store).to_dict())
     files = {
         "table": os.path.join(out_dir, "table_3.md"),
         "csv": os.path.join(out_dir, "table_3.csv"),

@@ -139,6 +139,20 @@ def load_checkpoint(
     return state
 
 
+def check_trained_grid(checkpoint: str, grid) -> None:
+    """Refuse a network trained on another sample grid than ``grid`` (a store's): convolutions
+    load on any grid, so nothing else would notice.
+
+    :raises CheckpointError: naming both grids.
+    """
+    trained = load_config(checkpoint).sample_grid
+    if trained != grid:
+        said = lambda g: f"{g.rows} x {g.cols} at {g.resolution:g} m"  # noqa: E731
+        raise CheckpointError(
+            f"{checkpoint} was trained on the grid {said(trained)}; the store's is {said(grid)}"
+        )
+
+
 def check_resumable(run_dir: str, cfg: ForecastConfig) -> str | None:
     """Before a resumed run writes anything: its latest checkpoint, checked to fit ``cfg``.
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from dogmflow.datasets import settings
-from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.grid import GridSpec, sample_grid_from
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ class ForecastConfig:
     @property
     def sample_grid(self) -> GridSpec:
         """The grid the network is built for."""
-        return GridSpec.from_dict(self.grid) if self.grid else SAMPLE_GRID
+        return sample_grid_from(self.grid)
 
     def resolve(self) -> ForecastConfig:
         """Fill what depends on the dataset (lambda_flow) so that the saved config is explicit."""

@@ -1,7 +1,7 @@
 """Training curves of one or more runs, from their TensorBoard scalars, drawn into one PNG.
 
-``train`` logs ``loss/*`` every ``log_every`` steps, ``val_loss/*`` and ``val/<metric>/{mean,
-pooled}`` (the paper's metrics on the val split, :mod:`model.metrics`) after each epoch, and
+``train`` logs ``loss/*`` every ``log_every`` steps, ``val_loss/*`` and ``val/<metric>/mean``,
+``.../pooled`` (the paper's metrics on the val split, :mod:`model.metrics`) after each epoch, and
 ``time/minutes`` (training wall time, counted across resumes) with both. The curves are drawn
 against those minutes, so that runs that raced for the same wall-time budget
 (``train.max_minutes``) share one x axis; their steps differ.

@@ -32,7 +32,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .checkpoint import load_config, resolve_checkpoint
+from dogmflow.datasets.shards import store_grid
+
+from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
 from .config import ForecastConfig
 from .metrics import MetricAccumulator, MetricConfig
 
@@ -86,18 +88,11 @@ def check_s_source(store: str, allow_gt_s: bool) -> dict:
     return info
 
 
-def grid_of_store(store: str):
-    """The store's :class:`~datasets.grid.GridSpec` (:func:`datasets.shards.store_grid`)."""
-    from dogmflow.datasets.shards import store_grid
-
-    return store_grid(store)
-
-
 def metric_config_for(store: str) -> MetricConfig:
     """The metric settings of a store's grid (the EPE's cell unit, the kinematic tests' cells)."""
     from dataclasses import replace
 
-    cell = grid_of_store(store).resolution
+    cell = store_grid(store).resolution
     base = MetricConfig()
     return replace(base, cell_m=cell, limits=replace(base.limits, resolution_m=cell))
 
@@ -321,9 +316,9 @@ def _titled(title: str, s_label: str) -> str:
 
 def grid_label(grid: dict | None) -> str:
     """'grid 120 x 120 at 0.5 m (60 m)' for table titles: a preset's figures are not the paper's."""
-    from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+    from dogmflow.datasets.grid import SAMPLE_GRID, sample_grid_from
 
-    g = GridSpec.from_dict(grid) if grid else SAMPLE_GRID
+    g = sample_grid_from(grid)
     preset = "" if g == SAMPLE_GRID else ", not the paper's 240 x 240 at 0.25 m"
     return f"grid {g.rows} x {g.cols} at {g.resolution:g} m ({g.rows * g.resolution:g} m{preset})"
 
@@ -390,7 +385,8 @@ def _trained(folder: str) -> dict:
     return {
         "steps": state.get("step"),
         "epoch": state.get("epoch"),
-        "minutes": round(float(state.get("seconds", 0.0)) / 60.0, 2),
+        # checkpoints from before the wall-time count have none
+        "minutes": round(float(state["seconds"]) / 60.0, 2) if "seconds" in state else None,
     }
 
 
@@ -448,6 +444,8 @@ def evaluate(
     s_source = check_s_source(store, allow_gt_s)
     metric_config = metric_config_for(store)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    for c in checkpoints:
+        check_trained_grid(c, store_grid(store))
     cfgs = [load_config(c) for c in checkpoints]
     models = [load_forecaster(c, device) for c in checkpoints]
     labels = _unique_labels(checkpoints, cfgs)
@@ -507,7 +505,7 @@ def evaluate(
         "store": os.path.abspath(store),
         "split": split,
         "s_source": s_source,
-        "grid": grid_of_store(store).to_dict(),
+        "grid": store_grid(store).to_dict(),
         "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
         "checkpoints": [os.path.abspath(c) for c in checkpoints],
         "batches": total,

@@ -8,9 +8,9 @@ import os
 import numpy as np
 import torch
 
-from dogmflow.datasets.shards import ShardDataset
+from dogmflow.datasets.shards import ShardDataset, store_grid
 
-from .checkpoint import load_config, load_weights, resolve_checkpoint
+from .checkpoint import check_trained_grid, load_config, load_weights, resolve_checkpoint
 from .panels import write_panel
 from .registry import build_model
 
@@ -55,6 +55,7 @@ def predict(
 
     :return: the paths written.
     """
+    check_trained_grid(checkpoint, store_grid(store))
     model = load_forecaster(checkpoint)
     arch = getattr(model, "arch", load_config(checkpoint).arch)
     data = ShardDataset(store, split)

@@ -23,7 +23,14 @@ import torch.distributed as dist
 
 from dogmflow.datasets.shards import ShardDataset, open_store, store_grid
 
-from .checkpoint import TrainerState, load_checkpoint, resolve_checkpoint, save_checkpoint, unwrap
+from .checkpoint import (
+    TrainerState,
+    check_trained_grid,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+    unwrap,
+)
 from .config import ForecastConfig
 from .data import EpochBatches, describe_batch, loss_weight, make_loader, rank_share, to_device
 from .evaluate import metric_config_for
@@ -145,6 +152,7 @@ def train(
     state = TrainerState()
     ckpt_root = os.path.join(run_dir, "checkpoints")
     if resume and os.path.isfile(os.path.join(ckpt_root, "latest")):
+        check_trained_grid(ckpt_root, grid)
         state = load_checkpoint(ckpt_root, model, optimizer)
         log.info("resumed from step %d (epoch %d, batch %d)", state.step, state.epoch, state.batch_in_epoch)
     if world > 1:  # each process draws its own latents (exact resume is promised for one process)
@@ -159,7 +167,8 @@ def train(
     val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
     per_epoch = len(EpochBatches(len(train_set), tc.seed, 0, tc.batch_size, rank, world))
     total = min(tc.max_steps or tc.epochs * per_epoch, tc.epochs * per_epoch)
-    if hasattr(unwrap(model), "set_total_steps"):  # PredRNN's curriculum follows the run's length
+    curriculum = hasattr(unwrap(model), "set_total_steps")  # PredRNN's follows the run's length
+    if curriculum:
         unwrap(model).set_total_steps(max(total, 1))
     writer = None
     if rank == 0:
@@ -170,7 +179,25 @@ def train(
     start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
     spent_before, first_step = state.seconds, state.step  # earlier sessions of this run (resume)
     budget_s = tc.max_minutes * 60.0 if tc.max_minutes else None
-    out_of_time = budget_s is not None and state.seconds >= budget_s  # a rerun of a finished race
+    projected = 0  # with a budget, PredRNN's run length: projected from the steps per second
+
+    def spend() -> bool:
+        """Count the wall time into ``state.seconds``; True when the budget is spent (the same
+        answer in every process: rank 0's clock decides, or DDP would wait on a stopped process)."""
+        nonlocal projected
+        state.seconds = spent_before + time.perf_counter() - start
+        if budget_s is None:
+            return False
+        spent = torch.tensor([state.seconds >= budget_s], dtype=torch.float32, device=device)
+        if world > 1:
+            dist.broadcast(spent, 0)
+        if curriculum and state.step > first_step:  # the rate of this session, never shrinking
+            rate = (state.step - first_step) / max(state.seconds - spent_before, 1e-9)
+            projected = max(projected, state.step + round(rate * max(budget_s - state.seconds, 0.0)))
+            unwrap(model).set_total_steps(max(1, min(total, projected)))
+        return bool(spent.item())
+
+    out_of_time = spend()  # True on a rerun of a finished race
     metric_config = metric_config_for(store)
     bar = tqdm(
         total=total,
@@ -199,12 +226,7 @@ def train(
             optimizer.step()
             state.step += 1
             state.batch_in_epoch += 1
-            state.seconds = spent_before + time.perf_counter() - start
-            if budget_s is not None:
-                out_of_time = state.seconds >= budget_s
-                if hasattr(unwrap(model), "set_total_steps"):  # the curriculum follows the projected length
-                    projected = round(state.step * budget_s / max(state.seconds, 1e-9))
-                    unwrap(model).set_total_steps(max(1, min(total, projected)))
+            out_of_time = spend()
             bar.update(1)
             bar.set_postfix(loss=f"{terms['total'].item():.4f}")
             if writer is not None and state.step % tc.log_every == 0:
@@ -229,14 +251,15 @@ def train(
             loader = make_loader(val_set, per_rank, tc.workers)
             val = validate(model, loader, device, tc.val_max_batches, metric_config)
             state.metrics = val
-            state.seconds = spent_before + time.perf_counter() - start
             with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                 f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
-            writer.add_scalar("time/minutes", state.seconds / 60.0, state.step)
             for name, value in val["loss"].items():
                 writer.add_scalar(f"val_loss/{name}", value, state.step)
             for name, value in _flat_numbers(val["metrics"]["metrics"]).items():  # not its config
                 writer.add_scalar(f"val/{name}", value, state.step)
+        out_of_time = spend()  # validation counts too
+        if writer is not None:
+            writer.add_scalar("time/minutes", state.seconds / 60.0, state.step)
         if rank == 0:
             last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
         if world > 1:

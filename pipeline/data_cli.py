@@ -10,7 +10,8 @@ import argparse
 import json
 import os
 
-from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.shards import store_grid
 
 from .argtypes import nonnegative_int, positive_float, positive_int
 from .config_args import add_config_args, stage_config
@@ -106,6 +107,15 @@ def cmd_frames(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def _shards_grid(args: argparse.Namespace) -> GridSpec:
+    """--cells / --cell-m; neither given: the existing store's grid, else the paper's."""
+    if args.cells is None and args.cell_m is None:
+        return store_grid(args.out) if os.path.isdir(args.out) else SAMPLE_GRID
+    return GridSpec(
+        args.cells or SAMPLE_GRID.rows, args.cells or SAMPLE_GRID.cols, args.cell_m or SAMPLE_GRID.resolution
+    )
+
+
 def cmd_shards(args: argparse.Namespace) -> int:
     from .stages import run_shards
 
@@ -118,7 +128,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
         backend=args.backend,
         address=args.address,
         s_source=args.s_source,
-        grid=GridSpec(args.cells, args.cells, args.cell_m),
+        grid=_shards_grid(args),
     )
     print(
         f"shards: {len(report.done)} scenes written, {len(report.skipped)} already complete, "
@@ -243,12 +253,12 @@ def add_commands(sub) -> None:
         help="the S channel: the LSS output (every scene must have it), the ground-truth vehicle "
         "raster (a trivial D^veh: for ablations only), or auto (LSS where a scene has it, else gt)",
     )
-    p.add_argument("--cells", type=positive_int, default=240, help="sample grid side, cells (paper: 240)")
+    p.add_argument("--cells", type=positive_int, help="sample grid side, cells (paper: 240)")
     p.add_argument(
         "--cell-m",
         type=positive_float,
-        default=0.25,
-        help="cell edge, m (paper: 0.25 = 60 m; the CPU preset is --cells 120 --cell-m 0.5)",
+        help="cell edge, m (paper: 0.25 = 60 m; the CPU preset is --cells 120 --cell-m 0.5); "
+        "neither given: the existing store's grid, else the paper's",
     )
     backend_args(p)
     p.set_defaults(func=cmd_shards)

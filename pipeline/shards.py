@@ -180,8 +180,8 @@ def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source",
     if not os.path.isdir(path):
         return set()
     root = zarr.open_group(path, mode="r")
-    # configs and stores from before the grid key hold the paper's grid
-    old = {"grid": root.attrs.get("grid", SAMPLE_GRID.to_dict()), **root.attrs.get("config", {})}
+    # the store's grid is its root attribute; a config without one means the paper's grid
+    old = {**root.attrs.get("config", {}), "grid": store_grid(root).to_dict()}
     config = {"grid": SAMPLE_GRID.to_dict(), **config}
     canonical = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731 (attrs come back from JSON)
     return {k for k in keys if canonical(old.get(k)) != canonical(config.get(k))}

@@ -27,6 +27,7 @@ LONG_FILES = {
     "test_run_command.py": 60,
     "test_dogm_filter.py": 35,
     "test_baselines.py": 30,
+    "test_coarse_grid.py": 15,
 }
 
 

@@ -102,7 +102,7 @@ def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budg
     import cv2
 
     picture = cv2.imread(png)
-    assert picture is not None and picture.shape[1] > 4 * picture.shape[0] / 2  # 4 panels side by side
+    assert picture is not None and picture.shape[1] > 4.5 * picture.shape[0]  # 4 panels side by side
     assert (picture < 200).any(axis=2).mean() > 0.02  # lines and text, not a blank canvas
 
     report = evaluate([run], coarse_store, str(tmp_path / "eval"), progress=False)

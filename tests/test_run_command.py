@@ -62,7 +62,9 @@ def test_demo_generates_loads_summarises_and_draws(demo, capsys):
 
 
 @pytest.mark.slow
-def test_run_goes_from_raw_tables_to_metrics_and_a_rerun_skips_what_is_complete(demo, capsys):
+def test_run_went_from_raw_tables_to_metrics_and_run_on_the_world_as_a_users_redoes_nothing(
+    demo, tmp_path, capsys
+):
     out, code, printed = demo
     assert code == 0
     assert "2 scenes done, 0 already complete, 0 failed" in printed  # frames (and infer-lss), from raw
@@ -79,12 +81,16 @@ def test_run_goes_from_raw_tables_to_metrics_and_a_rerun_skips_what_is_complete(
     assert list(report["stages"]) == ["frames", "lss_train", "lss_infer", "shards", "train", "evaluate"]
     assert report["failed"] == {}
 
-    # `dogmflow run` on the same world and settings, given as the user's dataroot: every complete
-    # scene, finished training and the unchanged evaluation are skipped.
+    # `dogmflow run` on the same world and settings, given as the user's dataroot and the user's
+    # own config file with --set: every complete scene, finished training and the unchanged
+    # evaluation are skipped.
     mtime = (out / "evaluation" / "metrics.json").stat().st_mtime
+    config = tmp_path / "my-config.json"
+    config.write_text(open("configs/tiny.json").read())
     argv = ["run", "--dataroot", str(out / "world"), "--version", "v1.0-synthetic", "--out", str(out)]
+    argv += ["--config", str(config), "--set", "frames.workers=1", "--set", "shards.workers=1"]
     capsys.readouterr()
-    assert main(argv + ["--config", "tiny", "--workers", "1", "--no-progress"]) == 0
+    assert main(argv + ["--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert printed.count("0 scenes done, 2 already complete, 0 failed") == 3  # frames, infer-lss, shards
     assert "unchanged checkpoints, store and settings" in printed

@@ -51,7 +51,7 @@ EXACT_S = 0.025  # a past keyframe within 25 ms of t - 0.5 s / t - 1.0 s (plan_w
 
 @dataclass
 class Forecast:
-    """The forecast at keyframe t, in ego(t)'s frame on the sample grid (240 x 240 at 0.25 m).
+    """The forecast at keyframe t, in ego(t)'s frame on the sample grid the network was trained on.
 
     :param inputs: <np.float32: 3, 6, H, W> X at t-1.0, t-0.5, t (before the float16 rounding).
     :param outputs: the predictor's outputs without the batch axis: ``veh`` <T, H, W> P^veh,
@@ -150,8 +150,7 @@ class OnlineForecaster:
         self.filter = DogmFilter(dogm_cfg)
         self.lss, self.lss_cfg = load_lss(lss_run, self.device)
         self.model = self._load_model(model_run)
-        model_cfg = getattr(self.model, "cfg", None)  # the grid the network was trained on
-        self.grid = grid = grid or (model_cfg.sample_grid if model_cfg is not None else SAMPLE_GRID)
+        self.grid = grid = grid or self._trained_grid(model_run)
         self.history = KeyframeHistory(history_slots, dogm_cfg.grid, self.lss_cfg.bev_grid)
         self.inputs = np.zeros((len(PAST_S), 6) + grid.shape, np.float32)
         self._stored = torch.zeros((1, len(PAST_S), 6) + grid.shape, dtype=torch.float32, device=self.device)
@@ -164,6 +163,15 @@ class OnlineForecaster:
         from dogmflow.model.predict import load_forecaster
 
         return load_forecaster(model_run, self.device)
+
+    @staticmethod
+    def _trained_grid(model_run) -> GridSpec:
+        """The sample grid the network was trained on (its run's config; a module: the paper's)."""
+        if isinstance(model_run, torch.nn.Module):
+            return SAMPLE_GRID
+        from dogmflow.model.checkpoint import load_config
+
+        return load_config(model_run).sample_grid
 
     def reset(self) -> None:
         """Forget the filter state and the history (the next sweep starts afresh)."""

@@ -230,7 +230,7 @@ def replay(
             panels.keyframe(frame)
         if on_step is not None:
             on_step(res)
-        if (frame.timestamp_us - log0_us) * 1e-6 >= next_mark_s:
+        while (frame.timestamp_us - log0_us) * 1e-6 >= next_mark_s:  # a gap in the log passes marks
             rep.peak_rss_mb[f"{next_mark_s:g}"] = peak_rss_mb()
             next_mark_s += RSS_EVERY_S
     rep.peak_rss_mb["end"] = peak_rss_mb()
