@@ -340,7 +340,7 @@ def table_training(networks: dict, s_label: str = "") -> Table:
     """What each network's checkpoint trained: optimizer steps, epochs and wall minutes."""
     t = Table(
         _titled("Training of each evaluated checkpoint", s_label),
-        ["Network", "steps", "epochs", "wall time (min)"],
+        ["Network", "steps", "epochs done", "wall time (min)"],
     )
     for label, net in networks.items():
         if net["kind"] == "network":
