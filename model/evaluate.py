@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from dogmflow.datasets.grid import SAMPLE_GRID, sample_grid_from
 from dogmflow.datasets.shards import store_grid
 
 from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
@@ -316,8 +317,6 @@ def _titled(title: str, s_label: str) -> str:
 
 def grid_label(grid: dict | None) -> str:
     """'grid 120 x 120 at 0.5 m (60 m)' for table titles: a preset's figures are not the paper's."""
-    from dogmflow.datasets.grid import SAMPLE_GRID, sample_grid_from
-
     g = sample_grid_from(grid)
     preset = "" if g == SAMPLE_GRID else ", not the paper's 240 x 240 at 0.25 m"
     return f"grid {g.rows} x {g.cols} at {g.resolution:g} m ({g.rows * g.resolution:g} m{preset})"
@@ -444,8 +443,9 @@ def evaluate(
     s_source = check_s_source(store, allow_gt_s)
     metric_config = metric_config_for(store)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    grid = store_grid(store)
     for c in checkpoints:
-        check_trained_grid(c, store_grid(store))
+        check_trained_grid(c, grid)
     cfgs = [load_config(c) for c in checkpoints]
     models = [load_forecaster(c, device) for c in checkpoints]
     labels = _unique_labels(checkpoints, cfgs)
@@ -505,7 +505,7 @@ def evaluate(
         "store": os.path.abspath(store),
         "split": split,
         "s_source": s_source,
-        "grid": store_grid(store).to_dict(),
+        "grid": grid.to_dict(),
         "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
         "checkpoints": [os.path.abspath(c) for c in checkpoints],
         "batches": total,

@@ -38,7 +38,7 @@ class ConvLSTMCell(nn.Module):
 
     def __init__(self, cin: int, hidden: int) -> None:
         super().__init__()
-        self.hidden = hidden
+        self.hidden, self.cin = hidden, cin
         self.gates = nn.Conv2d(cin + hidden, 4 * hidden, 3, 1, 1)
 
     def forward(
@@ -53,8 +53,7 @@ class ConvLSTMCell(nn.Module):
         The gate convolution over ``[x, h]`` is the sum of a convolution over x and one over h, so
         the x part of a whole sequence can be computed in one batched call, ahead of the recurrence.
         """
-        cin = self.gates.in_channels - self.hidden
-        return F.conv2d(x, self.gates.weight[:, :cin], self.gates.bias, padding=1)
+        return F.conv2d(x, self.gates.weight[:, : self.cin], self.gates.bias, padding=self.gates.padding)
 
     def step(
         self, x_gates: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
@@ -66,8 +65,7 @@ class ConvLSTMCell(nn.Module):
             c = torch.sigmoid(i) * torch.tanh(g)  # f * c vanishes with c = 0
             return torch.sigmoid(o) * torch.tanh(c), c
         h, c = state
-        cin = self.gates.in_channels - self.hidden
-        gates = x_gates + F.conv2d(h, self.gates.weight[:, cin:], padding=1)
+        gates = x_gates + F.conv2d(h, self.gates.weight[:, self.cin :], padding=self.gates.padding)
         i, f, o, g = gates.chunk(4, dim=1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         return torch.sigmoid(o) * torch.tanh(c), c
