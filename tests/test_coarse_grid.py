@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -59,27 +60,35 @@ def test_a_store_keeps_its_grid_and_refuses_samples_of_another(coarse_store, tmp
 
 
 @pytest.mark.slow
-def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budget(coarse_store, tmp_path):
+def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budget(
+    coarse_store, tmp_path, monkeypatch
+):
+    import dogmflow.model.train as train_module
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.train import train
 
+    # train's clock is a fake one that moves 10 s at every reading: the budget logic is tested
+    # on counted time, never on how fast this machine is
+    readings = iter(range(0, 10**6, 10))
+    monkeypatch.setattr(train_module, "time", SimpleNamespace(perf_counter=lambda: float(next(readings))))
+
     run = str(tmp_path / "run")
-    # a budget of ~0: the first step spends it; the run checkpoints and stops mid-epoch
-    result = train(tiny_config(max_minutes=1e-6, batch_size=2), coarse_store, run, progress=False)
+    # a budget of 15 s: the first step spends it; the run checkpoints and stops mid-epoch
+    result = train(tiny_config(max_minutes=0.25, batch_size=2), coarse_store, run, progress=False)
     assert result.steps == 1
     with open(os.path.join(run, "config.json")) as f:
         assert json.load(f)["grid"] == COARSE_SAMPLE_GRID.to_dict()
     latest = os.path.join(run, "checkpoints", "latest")
     with open(os.path.join(run, "checkpoints", open(latest).read().strip(), "trainer_state.json")) as f:
         first = json.load(f)
-    assert first["step"] == 1 and first["seconds"] > 0
+    assert first["step"] == 1 and first["seconds"] >= 15.0  # the budget is what stopped it
 
     # resumed with more budget, it goes on from the time already spent: 2 epochs of 2 steps each
     more = tiny_config(max_minutes=60.0, batch_size=2, epochs=2)
     result = train(more, coarse_store, run, resume=True, progress=False)
     assert result.steps == 4
     with open(os.path.join(run, "checkpoints", open(latest).read().strip(), "trainer_state.json")) as f:
-        assert json.load(f)["seconds"] > first["seconds"]
+        assert json.load(f)["seconds"] > first["seconds"]  # counted on from the saved time
 
     # a rerun of a run whose budget is spent trains nothing and keeps its checkpoint
     spent = train(tiny_config(max_minutes=1e-6, batch_size=2, epochs=9), coarse_store, run, resume=True)
