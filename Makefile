@@ -20,8 +20,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/dogmflow demo --out $(DEMO)
 
-# Two test processes, a test file each at a time (pytest-xdist); PARALLEL= runs them in one.
-PARALLEL ?= -n 2 --dist loadfile
+# Two test processes, a test file each at a time (pytest-xdist), in the order tests/conftest.py
+# gives (FIRST_FILES); PARALLEL= runs them in one.
+PARALLEL ?= -n 2 --dist loadfile --no-loadscope-reorder
 
 test: $(STAMP) lint
 	$(PY) -m pytest -q $(PARALLEL)

@@ -8,7 +8,11 @@ Figures (the last line is one JSON object):
 - ``train_samples_per_s``: samples per second of full training steps (forward with the
   posterior, all loss terms, backward, Adam) at batch 2 on CPU, 18 on a GPU (goal >= 60 there);
 - ``peak_rss_mb`` (process), ``peak_gpu_mb`` (GPU only), ``device``;
-- per-stage forward times (encoder + ConvLSTMs, sGRU rollout, heads + warps) to see where it goes.
+- per-stage forward times (encoder + ConvLSTMs, sGRU rollout, heads + warps) to see where it goes;
+- ``peak_matmul_gflop_per_s``, ``peak_conv_gflop_per_s``: the same torch on a 2048^2 matmul and a
+  large 3x3 convolution, in the same run, and ``train_share_of_conv_peak``: the training step's
+  GFLOP/s against the latter. This host's speed changes from day to day (a shared VM: the same
+  forward took 525 ms one day and 1457 ms another), so compare figures of one run, or ratios.
 
 On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torch.compile`` and
 ``--channels-last`` switches the memory format, so that each can be reported against the plain run.
@@ -18,9 +22,9 @@ convolution then covers a quarter of the cells, so about a quarter of the work):
 variant, reported under its own ``grid``; the paper's 240 x 240 at 0.25 m is the default.
 ``flops_*`` count the multiply-adds x 2 of one forward at batch 1 and one training step
 (torch.utils.flop_counter), so that a time can be read against the machine's peak: on the project's
-2-core AVX2 CPU (fp32 peak about 2 cores x 2 FMA x 8 lanes x 2 x clock, 160-220 GFLOP/s) the
-paper-size network is FLOP-bound (85 GFLOP forward at batch 1 before the ConvLSTM's zero-state
-skip, 80.7 after; 520 -> 495 GFLOP per training step at batch 2).
+2-core AVX2 VM the paper-size network is FLOP-bound (80.7 GFLOP forward at batch 1, 495 GFLOP per
+training step at batch 2), and its training step runs at about 0.7 of ``peak_conv_gflop_per_s``
+(docs/results/model-throughput/).
 
 Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last] [--grid N]``.
 """
@@ -93,6 +97,27 @@ def timed(fn, reps: int, device: torch.device) -> list[float]:
             torch.cuda.synchronize()
         out.append(time.perf_counter() - start)
     return out
+
+
+def machine_peak_gflop_per_s(device: torch.device, reps: int) -> dict:
+    """What this machine's torch reaches on work that suits it best, in the same run: a 2048^2
+    fp32 matmul, and a 3x3 convolution of 128 -> 128 channels on 2 x 60 x 60 (a shape of the
+    network's middle levels, big enough for oneDNN's best kernels). The network's GFLOP/s read
+    against these say how much a rewrite that computes the same could still gain."""
+    a = torch.randn(2048, 2048, device=device)
+    conv = torch.nn.Conv2d(128, 128, 3, padding=1).to(device)
+    x = torch.randn(2, 128, 60, 60, device=device)
+    conv_flop = 2 * 128 * 128 * 9 * 2 * 60 * 60
+    with torch.inference_mode():
+        for _ in range(2):
+            a @ a
+            conv(x)
+        mm = statistics.median(timed(lambda: a @ a, reps, device))
+        cv = statistics.median(timed(lambda: conv(x), reps, device))
+    return {
+        "peak_matmul_gflop_per_s": round(2 * 2048**3 / mm / 1e9, 1),
+        "peak_conv_gflop_per_s": round(conv_flop / cv / 1e9, 1),
+    }
 
 
 def main() -> None:
@@ -168,6 +193,10 @@ def main() -> None:
     figures["train_gflop_per_s"] = round(figures["flops_train_step_g"] / step_s, 1)
     forward_s = figures["forward_ms_b1"] / 1e3
     figures["forward_gflop_per_s"] = round(figures["flops_forward_b1_g"] / forward_s, 1)
+    figures.update(machine_peak_gflop_per_s(device, max(reps, 5)))
+    figures["train_share_of_conv_peak"] = round(
+        figures["train_gflop_per_s"] / figures["peak_conv_gflop_per_s"], 2
+    )
     if gpu:
         figures["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
     figures["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)

@@ -342,9 +342,12 @@ def _fill_scan(
     for j in range(n_beams):
         if r_far[j] >= 0.0:
             last[j + 1] = min(int(min(r_far[j], max_range) / dr) + 2, n_range + 1)
-    # wrap-around padding
-    scan[0] = scan[n_beams]
-    scan[n_beams + 1] = scan[1]
+    # wrap-around padding, element by element: a slice assignment compiles Numba's shape-checking
+    # error path (about 4 s on first use) for nothing
+    for k in range(n_range + 2):
+        for c in range(2):
+            scan[0, k, c] = scan[n_beams, k, c]
+            scan[n_beams + 1, k, c] = scan[1, k, c]
     last[0] = last[n_beams]
     last[n_beams + 1] = last[1]
     return last

@@ -24,6 +24,7 @@ import torch
 
 from dogmflow.datasets import publish
 from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.threads import torch_threads
 
 from .config import LssConfig
 from .data import KeyframeDataset, to_model_args
@@ -159,16 +160,21 @@ def train(
     resume: bool = False,
     progress: bool = True,
 ) -> dict:
-    """Train for ``cfg.steps`` optimiser steps (from the latest checkpoint with ``resume``).
+    """Train for ``cfg.steps`` optimiser steps (from the latest checkpoint with ``resume``), on
+    ``cfg.threads`` torch threads (the caller's count is restored after).
 
     :return: summary: steps, seconds, train loss (first/last), validation IoU history, checkpoint.
     """
+    if len(train_ds) == 0:
+        raise ValueError("no training keyframes")
+    with torch_threads(cfg.threads):
+        return _train(cfg, train_ds, val_ds, run_dir, resume, progress)
+
+
+def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) -> dict:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    if len(train_ds) == 0:
-        raise ValueError("no training keyframes")
-    torch.set_num_threads(cfg.threads)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)

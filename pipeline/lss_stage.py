@@ -22,6 +22,7 @@ from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import LSS_JSON, complete_scenes, lss_path, lss_scene_status
 from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import publish_file, write_json
+from dogmflow.datasets.threads import torch_threads
 
 from .stages import StageReport
 
@@ -211,12 +212,9 @@ def run_lss_infer(
     """S for every keyframe of the complete frames scenes (or ``scenes``), from an LSS checkpoint
     (a ``step_*`` folder or a run folder: its latest). A scene already complete with this
     checkpoint is skipped unless ``rebuild``."""
-    import torch
-
     from dogmflow.lss_seg.train import load_checkpoint
 
     model, cfg, state = load_checkpoint(checkpoint)
-    torch.set_num_threads(threads)
     records, failed = frame_records(frames_dir, scenes=scenes, cameras=cfg.cameras)
     report = InferReport("infer-lss", frames_dir, failed=dict(failed), grid=cfg.bev_grid.to_dict())
     for scene, recs in records.items():
@@ -225,9 +223,10 @@ def run_lss_infer(
             report.skipped.append(scene)
             continue
         try:
-            report.written[scene] = infer_scene(
-                model, recs, frames_dir, scene, state["path"], rebuild=rebuild, progress=progress
-            )
+            with torch_threads(threads):
+                report.written[scene] = infer_scene(
+                    model, recs, frames_dir, scene, state["path"], rebuild=rebuild, progress=progress
+                )
             report.done.append(scene)
         except (DatasetError, OSError, FloatingPointError) as exc:
             report.failed[scene] = str(exc)

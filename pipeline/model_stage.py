@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 
 from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.threads import torch_threads
 from dogmflow.model.config import ForecastConfig
 
 
@@ -75,8 +76,6 @@ def run_evaluate(
 ) -> dict:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
     ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths)."""
-    import torch
-
     from dogmflow.model.checkpoint import load_config, load_weights
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model
@@ -84,21 +83,20 @@ def run_evaluate(
     open_sample_store(store)
     for checkpoint in checkpoints:  # every checkpoint is checked before the first is scored
         load_weights(build_model(load_config(checkpoint)), checkpoint)
-    if threads:
-        torch.set_num_threads(threads)
-    report = evaluate(
-        checkpoints,
-        store,
-        out,
-        split=split,
-        batch_size=batch_size,
-        samples=samples,
-        max_batches=max_batches,
-        persistence=persistence,
-        progress=progress,
-        workers=workers,
-        allow_gt_s=allow_gt_s,
-    )
+    with torch_threads(threads):
+        report = evaluate(
+            checkpoints,
+            store,
+            out,
+            split=split,
+            batch_size=batch_size,
+            samples=samples,
+            max_batches=max_batches,
+            persistence=persistence,
+            progress=progress,
+            workers=workers,
+            allow_gt_s=allow_gt_s,
+        )
     report["figures"] = []
     if figures:
         from dogmflow.model.figures import draw_figures

@@ -18,21 +18,28 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
-#: Test files that take longest (seconds on the 2-core machine, one process each), started first
-#: so that two xdist workers (`--dist loadfile`) finish together; the rest keep their order.
-LONG_FILES = {
-    "test_online.py": 120,
-    "test_shards.py": 80,
-    "test_model.py": 60,
-    "test_run_command.py": 60,
-    "test_dogm_filter.py": 35,
-    "test_baselines.py": 30,
-    "test_coarse_grid.py": 15,
-}
+#: The files started first, in this order (`make test` passes --no-loadscope-reorder, so that
+#: pytest-xdist keeps it): the longest ones (seconds of one worker on the 2-core machine, warm),
+#: so that two workers (`--dist loadfile`) finish together. Those that need the Numba kernels (N)
+#: go to one worker and those that need only torch (T) to the other at first: on a fresh clone the
+#: first worker compiles the kernels (about 80 s, then cached on disk for every later process)
+#: while the second trains. The rest keep their order.
+FIRST_FILES = [
+    "test_online.py",  # N 90
+    "test_model.py",  # T 63
+    "test_baselines.py",  # T 32
+    "test_evaluate.py",  # T 26
+    "test_shards.py",  # N 85
+    "test_run_command.py",  # N 40
+    "test_dogm_filter.py",  # N 30
+    "test_synthetic_world.py",  # N 23
+    "test_model_gpu_check.py",  # T 21
+]
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    items.sort(key=lambda item: -LONG_FILES.get(item.path.name, 0))
+    rank = {name: i for i, name in enumerate(FIRST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

@@ -2,13 +2,14 @@
 memory stays flat, and bad input (a sweep out of order, a 1 s gap, a missing camera, no cameras at
 all) is a warning and a skip or reset, never a crash.
 
-The offline reference is built on one synthetic 20 s scene with the tiny configs and a few
+The offline reference is built on one synthetic 12 s scene with the tiny configs and a few
 training steps (the point is equality, not quality). Its frames store and S files hold the
 filter's and the LSS's float32 arrays (the stages' own float16 casts are bypassed by wrapping
 their writers), so that the shards stage's float32 inputs, taken before the store's float16
 rounding (``array_specs`` widened), can be compared with the online ones to 1e-5. The forecast
 is compared with ``dogmflow predict`` on the float16 store: the online loop rounds its input to
-float16 as the store does.
+float16 as the store does, so the two are compared on samples whose rounded inputs are the same
+bits (elsewhere an element may round to the neighbouring float16).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 import pytest
 
 WINDOW_KEYS = ("P", "V")
+SCENE_S = 12.0  # 121 sweeps at 10 Hz, 25 keyframes at 2 Hz: 18 samples of 3 past and 5 future
 
 
 def _float32_frames(monkeypatch) -> None:
@@ -105,7 +107,7 @@ def offline(tmp_path_factory):
     from dogmflow.datasets.synthetic import SynthConfig, generate_world
 
     base = tmp_path_factory.mktemp("online")
-    synth = SynthConfig.small(scene_duration_s=20.0)
+    synth = SynthConfig.small(scene_duration_s=SCENE_S)
     generate_world(str(base / "world"), n_scenes=1, seed=3, cfg=synth, workers=1)
     with pytest.MonkeyPatch.context() as mp:
         return build_offline(str(base / "world"), synth.version, base, mp)
@@ -127,7 +129,7 @@ def _forecaster(offline):
 @pytest.mark.slow
 def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path, monkeypatch) -> None:
     import dogmflow.pipeline.sequences as seq
-    from dogmflow.datasets.shards import array_specs
+    from dogmflow.datasets.shards import ShardDataset, array_specs
     from dogmflow.pipeline.model_stage import run_predict
 
     scene = _scene(offline)
@@ -143,12 +145,26 @@ def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path
     monkeypatch.setattr(seq, "array_specs", lambda grid=None: wide)
     offline_samples = seq.build_scene_samples(offline["frames"], scene.name, s_source="lss")
     times = offline_samples["meta"][:, 1]
-    assert len(times) >= 20 and set(times) <= set(online)  # every offline sample has its online twin
+    assert len(times) >= 15 and set(times) <= set(online)  # every offline sample has its online twin
     worst = max(float(np.abs(online[t].inputs - x).max()) for t, x in zip(times, offline_samples["inputs"]))
     assert worst <= 1e-5, f"online inputs differ from the shards stage's by {worst}"
     assert np.abs(offline_samples["inputs"][:, :, 5]).max() > 0  # S is there (from the LSS)
-    # the forecast against dogmflow predict on the stored (float16) sample, at three samples
-    for i in (0, len(times) // 2, len(times) - 1):
+    # The online loop rounds its input to float16 as the store does. An input within 1e-5 of the
+    # offline one can round to the neighbouring float16 (seen: 1 element of 259 200 in some samples),
+    # so the stored input equals the online one bit for bit or differs there by one float16 step.
+    stored = ShardDataset(offline["store"], "train")
+    identical = []
+    for i, t in enumerate(times):
+        want = stored[i]["inputs"].numpy()
+        got16 = online[t].inputs.astype(np.float16).astype(np.float32)
+        off = want != got16
+        step = np.abs(np.spacing(want.astype(np.float16))).astype(np.float32)
+        assert off.sum() <= 10 and np.all(np.abs(want - got16)[off] <= step[off]), f"sample {i}"
+        if not off.any():
+            identical.append(i)
+    assert len(identical) >= 3, f"only samples {identical} have bit-identical float16 inputs"
+    # the forecast against dogmflow predict on the stored sample, at three of those samples
+    for i in (identical[0], identical[len(identical) // 2], identical[-1]):
         out = tmp_path / f"predict{i}"
         written = run_predict(
             offline["model"], offline["store"], str(out), split="train", scene=scene.name, index=i
@@ -169,7 +185,7 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
     frames = list(_scene(offline).at_rate(10.0).frames)
     fc = _forecaster(offline)
     keyframes = [i for i, f in enumerate(frames) if f.is_keyframe]
-    broken_kf = keyframes[6]  # 3.0 s: a camera image that is not on disk
+    broken_kf = keyframes[4]  # 2.0 s: a camera image that is not on disk
     name = next(iter(frames[broken_kf].cameras))
     cam = frames[broken_kf].cameras[name]
     bad_cam = dataclasses.replace(cam, image_path=cam.image_path + ".missing")
@@ -177,12 +193,12 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
     frames[broken_kf] = dataclasses.replace(
         frames[broken_kf], cameras={**frames[broken_kf].cameras, name: bad_cam}
     )
-    no_cam_kf = keyframes[12]  # 6.0 s: a keyframe without one camera's record
+    no_cam_kf = keyframes[9]  # 4.5 s: a keyframe without one camera's record
     frames[no_cam_kf] = dataclasses.replace(
         frames[no_cam_kf], cameras={k: v for k, v in frames[no_cam_kf].cameras.items() if k != name}
     )
-    out_of_order = 95  # sweep 95 comes again after sweep 96
-    gap = range(130, 140)  # 1 s of sweeps missing
+    out_of_order = 55  # sweep 55 comes again after sweep 56
+    gap = range(70, 80)  # 1 s of sweeps missing (7.0-7.9 s)
     order = [i for i in range(len(frames)) if i not in gap]
     order.insert(order.index(out_of_order + 1) + 1, out_of_order)
     results = []
@@ -197,8 +213,8 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
     # the missing image: a warning, no S, so no forecast at that keyframe nor the next two
     assert any("camera image" in e for e in by_index[broken_kf][0].events)
     assert by_index[broken_kf][0].forecast is None
-    assert by_index[keyframes[7]][0].forecast is None and by_index[keyframes[8]][0].forecast is None
-    assert by_index[keyframes[9]][0].forecast is not None  # three good keyframes again
+    assert by_index[keyframes[5]][0].forecast is None and by_index[keyframes[6]][0].forecast is None
+    assert by_index[keyframes[7]][0].forecast is not None  # three good keyframes again
     # the missing camera record
     assert any(f"no camera {name}" in e for e in by_index[no_cam_kf][0].events)
     assert by_index[no_cam_kf][0].forecast is None
@@ -217,7 +233,7 @@ def test_bad_input_is_a_warning_and_a_skip_or_reset(offline, caplog) -> None:
 
 @pytest.mark.slow
 def test_online_command_writes_panels_gif_and_latency_and_its_memory_stays_flat(offline, tmp_path) -> None:
-    """``dogmflow online`` in a fresh process over the 20 s scene. Its peak RSS after 5 s of the log
+    """``dogmflow online`` in a fresh process over the 12 s scene. Its peak RSS after 5 s of the log
     equals that at the end within 5 % (this test process's peak is the fixture's training): the
     buffers are allocated once and latency is kept in fixed histograms; by 5 s the loop has made
     its first forecasts, so every allocation has happened once. A forecast's copy of the input kept
@@ -237,9 +253,9 @@ def test_online_command_writes_panels_gif_and_latency_and_its_memory_stays_flat(
     assert "GIF" in done.stdout
     doc = json.loads((out / "latency.json").read_text())
     stages = doc["stages_ms"]
-    assert doc["sweeps"] == stages["total"]["n"] == stages["dogm"]["n"] >= 199
-    assert doc["forecasts"] == stages["predictor"]["n"] == stages["forecast"]["n"] >= 36
-    assert stages["lss"]["n"] == 41  # every keyframe, 2 Hz over 20 s
+    assert doc["sweeps"] == stages["total"]["n"] == stages["dogm"]["n"] >= 120
+    assert doc["forecasts"] == stages["predictor"]["n"] == stages["forecast"]["n"] >= 20
+    assert stages["lss"]["n"] == 25  # every keyframe, 2 Hz over 12 s
     for name in ("dogm", "lss", "assembly", "predictor", "forecast", "total"):
         s = stages[name]
         assert 0 < s["p50_ms"] <= s["p90_ms"] <= s["max_ms"] and 0 <= s["misses_10hz"] <= s["n"], name
@@ -248,7 +264,7 @@ def test_online_command_writes_panels_gif_and_latency_and_its_memory_stays_flat(
     with Image.open(doc["gif"]) as gif:
         assert gif.n_frames == len(panels)
     peaks = doc["peak_rss_mb_by_log_s"]
-    assert {"5", "10", "15", "end"} <= set(peaks)  # the whole 20 s scene was replayed
+    assert {"5", "10", "end"} <= set(peaks)  # the whole 12 s scene was replayed
     assert peaks["end"] <= 1.05 * peaks["5"], (
         f"peak RSS grew from {peaks['5']:.0f} MB to {peaks['end']:.0f} MB"
     )

@@ -150,7 +150,7 @@ def simulate_sweep(layout: SceneLayout, t: float, cfg: SynthConfig, rng: np.rand
     """Cast one LIDAR_TOP sweep at scene time ``t`` with range noise and drop-outs."""
     dirs_lidar, ring = _beams(cfg.beam_elevations_deg, cfg.n_azimuth)
     layout_from_lidar = layout_from_ego_at(layout, t) @ ego_from_lidar(cfg)
-    origin = layout_from_lidar[:3, 3]
+    origin = np.ascontiguousarray(layout_from_lidar[:3, 3])  # one kernel signature for every caller
     dirs_layout = dirs_lidar @ layout_from_lidar[:3, :3].T
     boxes = boxes_at(layout, t)
     n_agents = len(layout.agents)

@@ -93,7 +93,7 @@ class Terrain:
         }
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _coefficients(x, y, p):  # pragma: no cover - compiled
     """(h0, h1, h2, e0, e2) of the quadratic piece that holds (x, y):
     height = h0 + h1 x + h2 x^2 + e0 + e2 y^2."""
@@ -130,7 +130,7 @@ def _height_many(x, y, p):  # pragma: no cover - compiled
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def ray_ground(ox, oy, oz, dx, dy, dz, p, t_max):  # pragma: no cover - compiled
     """Range of the first ground hit of the ray o + t d (|d| = 1), or ``inf`` if none before ``t_max``.
 
@@ -172,7 +172,7 @@ def ray_ground(ox, oy, oz, dx, dy, dz, p, t_max):  # pragma: no cover - compiled
     return np.inf
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _cut(line, o, d, t_max):  # pragma: no cover - compiled
     """Range at which the ray crosses the line ``o + t d = line`` (inf if not in (0, t_max))."""
     if abs(d) > 1e-12:
@@ -182,7 +182,7 @@ def _cut(line, o, d, t_max):  # pragma: no cover - compiled
     return np.inf
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _first_root(a, b, k, t0, t1):  # pragma: no cover - compiled
     """Smallest root of a t^2 + b t + k in (t0, t1], inf if none."""
     if abs(a) < 1e-14:
