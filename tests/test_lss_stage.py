@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from safetensors.torch import load_file
 
 from dogmflow.datasets.frames_store import describe_s_source, lss_path, lss_scene_status
@@ -99,9 +100,9 @@ def frames(realdata_dir: Path, tmp_path_factory) -> str:
     return str(out)
 
 
-def _train(frames: str, out: Path, steps: int, resume: bool = False) -> int:
+def _train(frames: str, out: Path, steps: int, resume: bool = False, threads: int = 1) -> int:
     cfg = out.parent / "tiny.json"
-    cfg.write_text(json.dumps(TINY))
+    cfg.write_text(json.dumps({**TINY, "threads": threads}))
     argv = [
         "train-lss",
         "--frames",
@@ -170,6 +171,30 @@ def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: 
     assert np.allclose(lss.astype(np.float32).sum(axis=(2, 3)) * 0.25**2, 1.0, atol=0.02)
     gt = build_scene_samples(frames, SCENE, s_source="gt")["inputs"][:, :, 5]
     assert gt.max() == 0  # the raster comes from the boxes, and this scene has none
+
+    # Both stages ran on their own thread count and gave the caller's back.
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert _train(frames, tmp_path / "threads", 1, threads=2) == 0
+        assert (
+            main(
+                [
+                    "infer-lss",
+                    str(tmp_path / "threads"),
+                    "--frames",
+                    frames,
+                    "--rebuild",
+                    "--threads",
+                    "2",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path, capsys) -> None:
