@@ -1,0 +1,117 @@
+"""The package's import graph has no circles, and nothing names the folder beside the repository.
+
+The graph is read from the source (``ast``), with imports inside functions counted too: a lazy
+import that closes a circle is the same design knot, only hidden until run time.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+from pathlib import Path
+
+from conftest import REPO_ROOT
+
+#: The sub-packages of ``dogmflow`` and the folders that hold them (pyproject's package-dir).
+PACKAGES = ("datasets", "dogm_filter", "lss_seg", "pipeline", "model", "configs")
+
+
+def module_files() -> dict[str, Path]:
+    """``dogmflow.<dotted name>`` -> its source file, for every module of the package."""
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((REPO_ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(REPO_ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(["dogmflow", *parts])] = path
+    return out
+
+
+def imported_modules(name: str, path: Path, known: set[str]) -> set[str]:
+    """The package's own modules that ``name`` imports anywhere in its file. ``from X import a``
+    counts as an import of ``X.a`` when that is a module, else of ``X``."""
+    is_package = path.name == "__init__.py"
+    deps = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            deps.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".") if is_package else name.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                deps.add(sub if sub in known else target)
+    return (deps & known) - {name}
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_finder_sees_a_circle_when_there_is_one() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert circles(graph) == [["a", "b", "c"]]
+    assert circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_package_has_no_import_circles() -> None:
+    files = module_files()
+    known = set(files)
+    graph = {name: imported_modules(name, path, known) for name, path in files.items()}
+    assert len(graph) > 80 and sum(map(len, graph.values())) > 150  # the scan does see the imports
+    assert graph["dogmflow.pipeline.cli"] >= {"dogmflow.pipeline.run_cli"}
+    assert circles(graph) == []
+
+
+def test_nothing_names_the_folder_beside_the_repository() -> None:
+    """A clone stands alone: no code, test, config or README reads ``../shared``."""
+    skip = {".venv", "build", "runs", ".git", "__pycache__", "dogmflow.egg-info"}
+    offenders = []
+    for folder, subfolders, names in os.walk(REPO_ROOT):
+        subfolders[:] = [d for d in subfolders if d not in skip]
+        for file_name in names:
+            path = Path(folder) / file_name
+            if path.suffix not in {".py", ".md", ".json", ".toml", ".sh", ".txt", ".cfg", ""}:
+                continue
+            if path == Path(__file__):
+                continue
+            text = path.read_text(errors="replace")
+            if "../shared" in text or "DOGMFLOW_SHARED" in text:
+                offenders.append(str(path.relative_to(REPO_ROOT)))
+    assert not offenders, offenders
