@@ -105,8 +105,8 @@ def random_batch(B: int) -> dict:
 
 
 def timed_ms(fn) -> float:
-    fn()
-    fn()  # warm-up: allocations, cudnn autotuning, compiled graphs
+    for _ in range(1 if quick else 2):  # warm-up: allocations, cudnn autotuning, compiled graphs
+        fn()
     times = []
     for _ in range(reps):
         sync()

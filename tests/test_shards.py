@@ -222,7 +222,7 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
 
     world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
     assert (
-        main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "2", "--seed", "11"])
+        main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "1", "--seed", "11"])
         == 0
     )
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]

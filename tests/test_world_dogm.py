@@ -32,10 +32,13 @@ from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
 #: Known shortfalls of the filter on the street cases (issue 11, still open), measured with the
-#: inverse sensor model that keeps evidence behind a first obstacle: walls 96.7 % static (goal 98 %),
-#: and free cells inside two vehicles (a parked car 45 m away on the downhill grade, whose lower
-#: returns are taken for road, and road seen under the oncoming car's body). Strict: the mark
-#: must go when the filter passes.
+#: inverse sensor model that keeps evidence behind a first obstacle: walls 97.6 % static (6720 of
+#: 6886 occupied cells; goal 98 %), and P_free > 0.5 in 100 592 of 603 363 (agent, sweep) body
+#: cells. Most of those are the filter's memory, not the sweep: inside moving vehicles the
+#: measurement grid claims almost none (the bus 796, the following car 0) but the DOGM keeps the
+#: free mass of road that a vehicle then drives over while its body hides it (the bus 42 103, the
+#: following car 13 213). Inside parked cars the measurement itself claims some (car-parked-1: 1335
+#: of 5236 cells on the downhill grade). Strict: the mark must go when the filter passes.
 KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
