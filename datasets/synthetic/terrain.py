@@ -130,6 +130,8 @@ def _height_many(x, y, p):  # pragma: no cover - compiled
     return out
 
 
+# Not inline="always": inlined at the Numba-IR level into cast_rays' parallel loop it doubled that
+# kernel's compile time (22 s against 13 s) for a 4 % faster cast; LLVM still inlines what pays.
 @nb.njit(cache=True)
 def ray_ground(ox, oy, oz, dx, dy, dz, p, t_max):  # pragma: no cover - compiled
     """Range of the first ground hit of the ray o + t d (|d| = 1), or ``inf`` if none before ``t_max``.
