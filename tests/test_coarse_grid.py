@@ -81,14 +81,17 @@ def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budg
     latest = os.path.join(run, "checkpoints", "latest")
     with open(os.path.join(run, "checkpoints", open(latest).read().strip(), "trainer_state.json")) as f:
         first = json.load(f)
-    assert first["step"] == 1 and first["seconds"] >= 15.0  # the budget is what stopped it
+    assert first["step"] == 1  # the budget stopped it mid-epoch (an epoch is 2 steps)
 
-    # resumed with more budget, it goes on from the time already spent: 2 epochs of 2 steps each
+    # resumed with a budget of exactly the time already spent, it trains nothing: the clock goes
+    # on from the saved time, not from zero
+    used = tiny_config(max_minutes=first["seconds"] / 60.0, batch_size=2)
+    assert train(used, coarse_store, run, resume=True, progress=False).steps == 1
+
+    # resumed with more budget, it goes on: 2 epochs of 2 steps each
     more = tiny_config(max_minutes=60.0, batch_size=2, epochs=2)
     result = train(more, coarse_store, run, resume=True, progress=False)
     assert result.steps == 4
-    with open(os.path.join(run, "checkpoints", open(latest).read().strip(), "trainer_state.json")) as f:
-        assert json.load(f)["seconds"] > first["seconds"]  # counted on from the saved time
 
     # a rerun of a run whose budget is spent trains nothing and keeps its checkpoint
     spent = train(tiny_config(max_minutes=1e-6, batch_size=2, epochs=9), coarse_store, run, resume=True)

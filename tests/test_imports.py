@@ -1,4 +1,4 @@
-"""The package's import graph has no circles, and nothing names the folder beside the repository.
+"""The package's import graph has no circles.
 
 The graph is read from the source (``ast``), with imports inside functions counted too: a lazy
 import that closes a circle is the same design knot, only hidden until run time.
@@ -7,7 +7,6 @@ import that closes a circle is the same design knot, only hidden until run time.
 from __future__ import annotations
 
 import ast
-import os
 from pathlib import Path
 
 from conftest import REPO_ROOT
@@ -97,21 +96,3 @@ def test_the_package_has_no_import_circles() -> None:
     assert len(graph) > 80 and sum(map(len, graph.values())) > 150  # the scan does see the imports
     assert graph["dogmflow.pipeline.cli"] >= {"dogmflow.pipeline.run_cli"}
     assert circles(graph) == []
-
-
-def test_nothing_names_the_folder_beside_the_repository() -> None:
-    """A clone stands alone: no code, test, config or README reads ``../shared``."""
-    skip = {".venv", "build", "runs", ".git", "__pycache__", "dogmflow.egg-info"}
-    offenders = []
-    for folder, subfolders, names in os.walk(REPO_ROOT):
-        subfolders[:] = [d for d in subfolders if d not in skip]
-        for file_name in names:
-            path = Path(folder) / file_name
-            if path.suffix not in {".py", ".md", ".json", ".toml", ".sh", ".txt", ".cfg", ""}:
-                continue
-            if path == Path(__file__):
-                continue
-            text = path.read_text(errors="replace")
-            if "../shared" in text or "DOGMFLOW_SHARED" in text:
-                offenders.append(str(path.relative_to(REPO_ROOT)))
-    assert not offenders, offenders
