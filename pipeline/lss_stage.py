@@ -217,17 +217,17 @@ def run_lss_infer(
     model, cfg, state = load_checkpoint(checkpoint)
     records, failed = frame_records(frames_dir, scenes=scenes, cameras=cfg.cameras)
     report = InferReport("infer-lss", frames_dir, failed=dict(failed), grid=cfg.bev_grid.to_dict())
-    for scene, recs in records.items():
-        status = lss_scene_status(frames_dir, scene)
-        if status and status["checkpoint"] == state["path"] and not rebuild:
-            report.skipped.append(scene)
-            continue
-        try:
-            with torch_threads(threads):
+    with torch_threads(threads):
+        for scene, recs in records.items():
+            status = lss_scene_status(frames_dir, scene)
+            if status and status["checkpoint"] == state["path"] and not rebuild:
+                report.skipped.append(scene)
+                continue
+            try:
                 report.written[scene] = infer_scene(
                     model, recs, frames_dir, scene, state["path"], rebuild=rebuild, progress=progress
                 )
-            report.done.append(scene)
-        except (DatasetError, OSError, FloatingPointError) as exc:
-            report.failed[scene] = str(exc)
+                report.done.append(scene)
+            except (DatasetError, OSError, FloatingPointError) as exc:
+                report.failed[scene] = str(exc)
     return report
