@@ -37,6 +37,9 @@ class DogmConfig:
     free_decay_per_s: float = 0.6  # free mass kept after 1 s without a measurement (delta^dt)
     unobserved_decay_per_s: float = 0.1  # predicted occupied mass kept after 1 s unobserved
     #                                       (0.79 per 0.1 s sweep): see particles.update_cells
+    unseen_free_decay_per_s: float = 1e-3  # and free mass kept after 1 s in cells the sweep does
+    #                                       not see free (0.5 per 0.1 s sweep): a vehicle drives
+    #                                       onto road that its own body then hides (update_cells)
     unobserved_mass: float = 0.1  # a cell whose z_occ + z_free is below this was not observed
     mass_eps: float = 1e-5  # clamp of measurement masses away from 0 and 1, so that K < 1
 

@@ -193,6 +193,7 @@ class DogmFilter:
                 np.ascontiguousarray(z_free, np.float32).reshape(-1),
                 cfg.free_decay_per_s**dt,
                 cfg.unobserved_decay_per_s**dt,
+                cfg.unseen_free_decay_per_s**dt,
                 cfg.unobserved_mass,
                 cfg.p_birth,
                 cfg.max_cell_mass,

@@ -252,8 +252,9 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
 @nb.njit(cache=True)
 def _outliers(cand_r, cand_z, accepted, prof, step, cell_m, thr):  # pragma: no cover - compiled
     """Accepted bins more than ``thr`` off the median ground of sectors s-2 .. s+2 at their range,
-    counting only sectors with accepted ground of their own within max(2 bins, range / 4) (a
-    profile extrapolated past its last bin is no evidence). Needs two such sectors."""
+    counting only sectors whose own accepted ground lies on both sides of that range or within
+    2 bins of it: past its last bin a profile is borrowed from other sectors (often from the bin
+    under test itself), which is no evidence. Needs two such sectors."""
     n_sec, n_bins = cand_r.shape
     n_prof = prof.shape[1]
     out = np.zeros((n_sec, n_bins), dtype=np.bool_)
@@ -267,7 +268,6 @@ def _outliers(cand_r, cand_z, accepted, prof, step, cell_m, thr):  # pragma: no 
             if not accepted[s, k]:
                 continue
             r = cand_r[s, k]
-            near = max(2, int(np.ceil(0.25 * r / cell_m)))
             f = min(r / step, n_prof - 1.0)
             j = min(int(f), n_prof - 2)
             t = f - j
@@ -276,7 +276,8 @@ def _outliers(cand_r, cand_z, accepted, prof, step, cell_m, thr):  # pragma: no 
                 if off == 0:
                     continue
                 ss = (s + off) % n_sec
-                if count[ss, min(k + near + 1, n_bins)] > count[ss, max(k - near, 0)]:
+                before, after = count[ss, k], count[ss, n_bins] - count[ss, k + 1]
+                if (before > 0 and after > 0) or count[ss, min(k + 3, n_bins)] > count[ss, max(k - 2, 0)]:
                     vals[q] = (1.0 - t) * prof[ss, j] + t * prof[ss, j + 1]
                     q += 1
             if q < 2:

@@ -33,7 +33,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      ring. A return speaks for a spread beam only up to where that beam sees road behind its
      own first obstacle, so the spread fills gaps between azimuth samples, never a shadow.
    - A ground return whose ray ran under an obstacle return (up to ``top_surface_depth_m`` in
-     front of it) was seen under an overhang, a car's body over its ground clearance: no free.
+     front of the stretch it would prove free) was seen under an overhang, a car's body over
+     its ground clearance: no free.
    - Occupied mass wins where both fall: a return's own bins are never claimed free.
    - What lies behind an obstacle with no evidence stays unknown.
 
@@ -283,12 +284,12 @@ def _fill_scan(
         if beam[i] < 0 or not ground[i]:
             continue
         r = rng[i]
-        if r > r_first[beam[i]] and _passed_under(
-            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, top_depth
-        ):
-            continue  # road seen under a car's body: the body is still there
         drop = max(oz - np.float64(points[2, i]), h_min)
         reach = min(h_min * r / drop, reach_max)
+        if r > r_first[beam[i]] and _passed_under(
+            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, reach + top_depth
+        ):
+            continue  # road seen under a body that may overhang the stretch: the body is still there
         for dj in range(-spread, spread + 1):
             j = (beam[i] + dj) % n_beams
             start = max(r - reach, r_first[j] + 2.0 * sigma)

@@ -167,6 +167,7 @@ def update_cells(
     z_free,
     free_decay,
     unobserved_decay,
+    unseen_free_decay,
     unobserved_mass,
     p_birth,
     max_cell_mass,
@@ -178,9 +179,12 @@ def update_cells(
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
     :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
-        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded or unseen
-        space
-        fade instead of being kept there uncontradicted.
+        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded
+        or unseen space fade instead of being kept there uncontradicted.
+    :param unseen_free_decay: factor on the predicted free mass of cells the sweep does not see
+        free (z_free below ``unobserved_mass``: hidden, occupied, or in an occupied Gaussian's
+        tail). A road cell seen free one sweep ago may hold the vehicle that drove onto it and
+        now hides it; kept, that memory reads free inside the vehicle's body.
     :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
         a few sweeps of landing on occupied cells have yet to confirm, and counting it biases
         the mean toward zero at the edges where new occupancy appears.
@@ -210,7 +214,10 @@ def update_cells(
         mo_p = min(w_sum, max_cell_mass)
         if zo + zf < unobserved_mass:
             mo_p *= unobserved_decay
-        mf_p = min(free_decay * free_prev[c], 1.0 - mo_p)
+        mf_p = free_decay * free_prev[c]
+        if zf < unobserved_mass:
+            mf_p *= unseen_free_decay
+        mf_p = min(mf_p, 1.0 - mo_p)
         mu_p = 1.0 - mo_p - mf_p
         zu = 1.0 - zo - zf
         k = mf_p * zo + mo_p * zf

@@ -86,6 +86,7 @@ def update_cells(
     z_free,
     free_decay,
     unobserved_decay,
+    unseen_free_decay,
     unobserved_mass,
     p_birth,
     max_cell_mass,
@@ -102,6 +103,7 @@ def update_cells(
         z_free,
         free_decay,
         unobserved_decay,
+        unseen_free_decay,
         unobserved_mass,
         p_birth,
         max_cell_mass,
@@ -119,6 +121,7 @@ def _masses(
     z_free,
     free_decay,
     unobserved_decay,
+    unseen_free_decay,
     unobserved_mass,
     p_birth,
     max_cell_mass,
@@ -128,7 +131,8 @@ def _masses(
     zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
     mo_p = np.minimum(w_sum, max_cell_mass)
     mo_p = np.where(zo + zf < unobserved_mass, mo_p * unobserved_decay, mo_p)
-    mf_p = np.minimum(free_decay * free_prev.astype(np.float64), 1.0 - mo_p)
+    mf_p = free_decay * free_prev.astype(np.float64)
+    mf_p = np.minimum(np.where(zf < unobserved_mass, mf_p * unseen_free_decay, mf_p), 1.0 - mo_p)
     mu_p = 1.0 - mo_p - mf_p
     zu = 1.0 - zo - zf
     k = mf_p * zo + mo_p * zf

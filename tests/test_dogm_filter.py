@@ -19,6 +19,7 @@ from dogmflow.datasets import geometry
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.records import LidarSweep
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter import particles, reference
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.measurement import measurement_grid
@@ -262,6 +263,42 @@ def test_empty_sweep_keeps_the_prediction_and_drifts_to_unknown(world):
     seen_free = before.P[0] > 0.5
     assert (after.P[0][seen_free] < before.P[0][seen_free]).mean() > 0.9  # free mass decays ...
     assert after.P[3][seen_free].mean() > before.P[3][seen_free].mean()  # ... toward unknown
+
+
+@pytest.mark.parametrize("k", [particles, reference], ids=["numba", "numpy"])
+def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
+    """Four cells remembered free (0.95), no particles. Seen free again: they stay free. Not
+    seen at all, or seen only by an occupied Gaussian's tail (z_occ 0.12: a car's face in the
+    neighbouring cell): under 0.5 after one 0.1 s sweep, since a vehicle may have driven onto
+    that road and hidden it with its own body. A strong hit: occupied."""
+    cfg, dt = DogmConfig(), 0.1
+    z_occ = np.array([1e-5, 1e-5, 0.12, 0.9], np.float32)
+    z_free = np.array([0.7, 1e-5, 1e-5, 1e-5], np.float32)
+    starts, order = np.zeros(5, np.int64), np.zeros(0, np.int64)
+    empty = np.zeros(0, np.float32)
+    m_occ, m_free, *_ = k.update_cells(
+        starts,
+        order,
+        np.zeros(0),
+        empty,
+        empty,
+        np.zeros(0, np.uint8),
+        np.full(4, 0.95, np.float32),
+        z_occ,
+        z_free,
+        cfg.free_decay_per_s**dt,
+        cfg.unobserved_decay_per_s**dt,
+        cfg.unseen_free_decay_per_s**dt,
+        cfg.unobserved_mass,
+        cfg.p_birth,
+        cfg.max_cell_mass,
+        cfg.dynamic_min_speed_mps,
+        cfg.velocity_min_age,
+    )
+    assert m_free[0] > 0.95  # seen free again
+    assert m_free[1] < 0.5 and m_free[2] < 0.5  # hidden, or a face's tail: no longer free
+    assert m_occ[3] > 0.8 and m_free[3] < 0.1
+    assert np.all(m_occ + m_free <= 1 + 1e-9)
 
 
 def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):

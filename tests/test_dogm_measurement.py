@@ -363,7 +363,9 @@ def _hdl32_rays(n_azimuth: int = 1084) -> np.ndarray:
 def _cast(surface, boxes, max_range: float = 70.0, noise: float = 0.02, seed: int = 0):
     """Ray-cast an HDL-32E at SENSOR against a height field z = surface(x, y) and upright boxes.
 
-    :param boxes: [(xmin, xmax, ymin, ymax, height)], each standing on the surface at its centre.
+    :param boxes: [(xmin, xmax, ymin, ymax, height)] or [(..., height, clearance)], each standing
+        on the surface at its centre; with a clearance its body starts that high (a car's), else
+        it reaches 1 m below the surface.
     :return: (points <float32: 3, n>, label <int: n>: -1 ground, i box i).
     """
     d = _hdl32_rays()
@@ -385,9 +387,10 @@ def _cast(surface, boxes, max_range: float = 70.0, noise: float = 0.02, seed: in
             above = q[2] > surface(q[0], q[1])
             lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
         best[idx], label[idx] = hi, -1
-    for b, (x0, x1, y0, y1, hgt) in enumerate(boxes):
+    for b, (x0, x1, y0, y1, hgt, *clearance) in enumerate(boxes):
         base = float(surface(np.array((x0 + x1) / 2), np.array((y0 + y1) / 2)))
-        lo3, hi3 = np.array([x0, y0, base - 1.0]), np.array([x1, y1, base + hgt])
+        bottom = base + clearance[0] if clearance else base - 1.0
+        lo3, hi3 = np.array([x0, y0, bottom]), np.array([x1, y1, base + hgt])
         with np.errstate(divide="ignore", invalid="ignore"):
             ta = (lo3[:, None] - o) / d
             tb = (hi3[:, None] - o) / d
@@ -527,6 +530,28 @@ def test_a_roof_is_not_a_moving_stripe_but_a_car_behind_it_is_seen():
     assert deep.sum() >= 5 and m_occ[r[deep], c[deep]].max() < 0.5
     van_face = footprint_mask(grid, (0.0, 10.3), (0.4, 5.0), 0.0)
     assert m_occ[van_face].max() > 0.5
+
+
+def test_road_seen_under_a_far_car_proves_no_free_space_in_it():
+    """A car 33-37.5 m ahead with 0.4 m of ground clearance, on flat road. A ring passes under
+    its body and lands on the road 2 m behind it, and that ray ran within 0.25 m of the road
+    for its last 5 m: the stretch that, behind a low wall, proves free space. Here it runs under the
+    body, so it proves nothing: the car's cells stay unfree (they were claimed free up to the
+    face's 0.2 m when the under-body check looked only 5 m in front of the ground return)."""
+    cfg = DogmConfig(rows=1200, cols=1200)
+
+    def flat(x, y):
+        return 0.0 * x
+
+    car = (33.0, 37.5, -0.95, 0.95, 1.5, 0.4)
+    pts, label = _cast(flat, [car], noise=0.0)
+    r = np.hypot(pts[0] - SENSOR[0], pts[1] - SENSOR[1])
+    under = (label == -1) & (pts[0] > 0) & (np.abs(pts[1]) < 0.8) & (r > 37.5) & (r < 42.0)
+    assert under.sum() >= 5 and (label == 0).sum() >= 10  # the case is there: rays under the body
+    m_occ, m_free = measurement_grid(_sweep(pts), cfg)
+    body = footprint_mask(cfg.grid, (35.25, 0.0), (1.7, 4.3), 0.0)
+    assert m_occ[footprint_mask(cfg.grid, (35.25, 0.0), (1.9, 4.5), 0.0, grow_m=0.2)].max() > 0.5
+    assert m_free[body].max() < 0.5, int((m_free[body] > 0.5).sum())
 
 
 def test_ground_seed_follows_a_lower_ego_origin():

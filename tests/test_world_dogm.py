@@ -31,14 +31,12 @@ from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
-#: Known shortfalls of the filter on the street cases (issue 11, still open), measured with the
-#: inverse sensor model that keeps evidence behind a first obstacle: walls 97.6 % static (6720 of
-#: 6886 occupied cells; goal 98 %), and P_free > 0.5 in 100 592 of 603 363 (agent, sweep) body
-#: cells. Most of those are the filter's memory, not the sweep: inside moving vehicles the
-#: measurement grid claims almost none (the bus 796, the following car 0) but the DOGM keeps the
-#: free mass of road that a vehicle then drives over while its body hides it (the bus 42 103, the
-#: following car 13 213). Inside parked cars the measurement itself claims some (car-parked-1: 1335
-#: of 5236 cells on the downhill grade). Strict: the mark must go when the filter passes.
+#: The known shortfall of the filter on the street cases (issue 11, still open): P_free > 0.5 in
+#: 1188 of 603 363 (agent, sweep) body cells (it was 100 592 before free mass faded in cells the
+#: sweep does not see free). Nearly all (1124) are the sweep's own claim, inside two cars parked 45-52 m
+#: away on the downhill grade: car-parked-1 (540) and car-parked-5 (584). One ring hits their
+#: lower face some 0.6 m above the road, 8-10 m past the last road ring, and that band passes the
+#: ground model's slope tests as road. Strict: the mark must go when the filter passes.
 KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
@@ -175,10 +173,17 @@ def test_moving_people_seen_over_a_parked_car_read_dynamic_within_a_second(repor
     assert judged and not late, (late, judged)
 
 
-@KNOWN_SHORTFALL
 def test_walls_and_parked_cars_stay_static(report: Report) -> None:
     for what, (n, static) in report.static_cells.items():
         assert static / n >= 0.98, (what, static, n)
+
+
+def test_free_space_is_claimed_in_few_agent_cells(report: Report) -> None:
+    """At most one body cell in 500: what the filter achieves today (one in 508), against one in six
+    when free mass outlived the sweep that saw it (a vehicle drives onto road its body then hides)."""
+    n_free = sum(n for _, _, n in report.free_in_agents)
+    assert report.agent_cells > 1000
+    assert n_free <= report.agent_cells / 500, (n_free, report.agent_cells)
 
 
 @KNOWN_SHORTFALL
