@@ -28,6 +28,10 @@ from .config import DogmConfig
 
 log = logging.getLogger(__name__)
 
+#: Sweeps a cell must have been inside the grid before its particles' velocity counts: one more
+#: than ``velocity_min_age``'s default, so that a particle can have come in from inside.
+NEW_CELL_SWEEPS = 3
+
 
 @dataclass(frozen=True)
 class Dogm:
@@ -108,6 +112,7 @@ class DogmFilter:
         self.m_free = np.zeros(self.cfg.grid.shape, np.float32)
         self.global_from_ego: np.ndarray | None = None
         self.timestamp_us: int | None = None
+        self._now_from_past: list[np.ndarray] = []  # <3, 3> planar, newest first (states.four_states)
 
     def _motion(self, global_from_ego: np.ndarray, timestamp_us: int) -> tuple[float, np.ndarray, bool]:
         """(dt s, ego_new_from_ego_old <3, 3>, reset?) against the previous sweep."""
@@ -220,7 +225,11 @@ class DogmFilter:
                 W,
             )
         with timer("states"):
-            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg)
+            if not reset:  # the ego frames of the last NEW_CELL_SWEEPS sweeps, seen from this one
+                now_from_past = [new_from_old] + [new_from_old @ m for m in self._now_from_past]
+                self._now_from_past = now_from_past[:NEW_CELL_SWEEPS]
+            past_from_now = [np.linalg.inv(m) for m in self._now_from_past]
+            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg, past_from_now)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
                 self.px,

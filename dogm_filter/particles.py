@@ -45,11 +45,12 @@ def normal_pair_nb(key_a, key_b, index):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, inline="always")
 def near_normal_nb(key, index):  # pragma: no cover - compiled
-    base = np.uint64(4) * np.uint64(index)
+    """rng.near_normal_np: the four 16-bit lanes of one splitmix64 draw, summed."""
+    z = _splitmix_nb(key + np.uint64(index))
     total = 0.0
     for j in range(4):
-        total += uniform_nb(key, base + np.uint64(j))
-    return (total - 2.0) * 1.7320508075688772
+        total += np.float64((z >> np.uint64(16 * j)) & np.uint64(0xFFFF))
+    return ((total + 2.0) * (1.0 / 65536.0) - 2.0) * 1.7320508075688772
 
 
 @nb.njit(parallel=True, cache=True)

@@ -115,13 +115,36 @@ def _edge_tangents(
     return -np.sin(normal_angle), np.cos(normal_angle), coherence
 
 
+def _new_to_grid(grid, rows: np.ndarray, cols: np.ndarray, past_from_now: list[np.ndarray]) -> np.ndarray:
+    """<np.bool_: n> cells whose centre lay outside the grid in any of the past ego frames."""
+    x, y = grid.metres_from_cell(rows, cols)
+    (xlo, xhi), (ylo, yhi) = grid.x_range, grid.y_range
+    new = np.zeros(rows.shape[0], dtype=bool)
+    for m in past_from_now:
+        px = m[0, 0] * x + m[0, 1] * y + m[0, 2]
+        py = m[1, 0] * x + m[1, 1] * y + m[1, 2]
+        new |= (px < xlo) | (px > xhi) | (py < ylo) | (py > yhi)
+    return new
+
+
 def four_states(
-    m_occ: np.ndarray, m_free: np.ndarray, rho_p: np.ndarray, moments: tuple, cfg: DogmConfig
+    m_occ: np.ndarray,
+    m_free: np.ndarray,
+    rho_p: np.ndarray,
+    moments: tuple,
+    cfg: DogmConfig,
+    past_from_now: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """States from the filter's per-cell outputs (all flat <np.float64: C>), with the thresholds of ``cfg``.
 
     :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share, aged_share), see
         :func:`dogm_filter.particles.update_cells`.
+    :param past_from_now: <np.float64: 3, 3> planar transforms from this sweep's ego frame to
+        those of the last few sweeps. A cell whose centre lay outside the grid in any of them has
+        only just come in at the grid's edge: no particle can have reached it from inside, except
+        one that moves with the ego, and those find the static world flowing in there sweep after
+        sweep. So its particles' velocity carries no information (a parked car entering the grid
+        ahead read as moving at the ego's speed).
     :return: (P <np.float32: 4, H, W> [free, stat, dyn, unk], V <np.float32: 2, H, W>,
         V_cov <np.float32: 3, H, W>).
     """
@@ -152,6 +175,8 @@ def four_states(
     m00, m01 = qxx * ia + qxy * ib, qxx * ib + qxy * id_
     m10, m11 = qxy * ia + qyy * ib, qxy * ib + qyy * id_
     w = rho_p[idx] * aged[idx]  # only mass that carries a velocity estimate has information
+    if past_from_now:
+        w = np.where(_new_to_grid(grid, idx // W, idx % W, past_from_now), 0.0, w)
     i00 = w * (m00 * qxx + m01 * qxy)
     i01 = w * (m00 * qxy + m01 * qyy)
     i11 = w * (m10 * qxy + m11 * qyy)

@@ -58,9 +58,9 @@ class Cells:
         self.fast[idx] = np.where(np.hypot(vx, vy) > min_speed, 1.0, 0.0)
         self.aged[idx] = 1.0
 
-    def states(self):
+    def states(self, past_from_now=None):
         moments = (self.mvx, self.mvy, self.cxx, self.cxy, self.cyy, self.fast, self.aged)
-        P, V, cov = four_states(self.m_occ, self.m_free, self.rho_p, moments, self.cfg)
+        P, V, cov = four_states(self.m_occ, self.m_free, self.rho_p, moments, self.cfg, past_from_now)
         np.testing.assert_allclose(P.sum(axis=0), 1.0, atol=1e-6)
         assert P.min() >= 0.0
         return P.reshape(4, -1), V.reshape(2, -1), cov
@@ -160,3 +160,22 @@ def test_newborn_mass_stays_static_in_a_moving_segment():
     P, _, _ = cells.states()
     np.testing.assert_allclose(P[2][half], 0.45, atol=1e-6)
     np.testing.assert_allclose(P[1][half], 0.45, atol=1e-6)
+
+
+def test_a_parked_car_coming_in_at_the_grid_edge_is_static():
+    """The ego drives ahead at 8.5 m/s; a parked car ahead-right reaches past the grid's leading
+    edge (x = 8 m), and the LiDAR sees its side and, at the edge, the face of a cabin. The only
+    particles that can be in the cells that just came into the grid are those that move with
+    the ego: the car flows in under them sweep after sweep. Without the ego's past frames their
+    velocity moves the whole car; with them, those cells carry no velocity information."""
+    cells = Cells()
+    car = cells.polyline([(3.0, -3.0), (7.9, -3.0), (7.9, -4.8)])
+    x, _ = cells.cfg.grid.metres_from_cell(car // cells.cfg.cols, car % cells.cfg.cols)
+    cells.paint(car[x <= 6.0], const(0.0, 0.0))
+    cells.paint(car[x > 6.0], const(8.5, 0.0))  # riding with the ego at the edge
+    P, V, _ = cells.states()
+    assert (P[2][car] > P[1][car]).mean() > 0.5  # the test means something
+    step = np.array([[1.0, 0.0, 0.85], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # 0.85 m ahead per sweep
+    past_from_now = [np.linalg.matrix_power(step, k) for k in (1, 2, 3)]
+    P, V, _ = cells.states(past_from_now)
+    assert P[2][car].max() == 0.0

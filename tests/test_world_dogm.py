@@ -32,11 +32,14 @@ from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
 #: The known shortfall of the filter on the street cases (issue 11, still open): P_free > 0.5 in
-#: 1188 of 603 363 (agent, sweep) body cells (it was 100 592 before free mass faded in cells the
-#: sweep does not see free). Nearly all (1124) are the sweep's own claim, inside two cars parked 45-52 m
-#: away on the downhill grade: car-parked-1 (540) and car-parked-5 (584). One ring hits their
-#: lower face some 0.6 m above the road, 8-10 m past the last road ring, and that band passes the
-#: ground model's slope tests as road. Strict: the mark must go when the filter passes.
+#: 1175 of 603 363 (agent, sweep) body cells (it was 100 592 before free mass faded in cells the
+#: sweep does not see free). Nearly all (1117) are the sweep's own claim, inside two cars parked
+#: 45-52 m away on the downhill grade: car-parked-5 (576) and car-parked-1 (541). One ring hits
+#: their lower face some 0.6 m above the road, 8-10 m past the last road ring, and that band passes
+#: the ground model's slope tests as road. Strict: the mark must go when the filter passes.
+#: Static shares with the filter's seed 0 (the tests'): walls 98.5 %, parked cars 99.7 %; over
+#: seeds 0-4 walls read 97.7-99.2 % (a wall's visible piece ends where a parked car's shadow
+#: starts, and that end slides along the wall as the ego drives), parked cars 99.7 % each.
 KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
@@ -179,7 +182,7 @@ def test_walls_and_parked_cars_stay_static(report: Report) -> None:
 
 
 def test_free_space_is_claimed_in_few_agent_cells(report: Report) -> None:
-    """At most one body cell in 500: what the filter achieves today (one in 508), against one in six
+    """At most one body cell in 500: what the filter achieves today (one in 513), against one in six
     when free mass outlived the sweep that saw it (a vehicle drives onto road its body then hides)."""
     n_free = sum(n for _, _, n in report.free_in_agents)
     assert report.agent_cells > 1000
