@@ -18,8 +18,8 @@ How, and why that way:
      edge is projected out in proportion to how line-like the occupancy is there (structure
      tensor coherence): an edge only tells the motion across it. Short segments (under 1-2 m,
      a pedestrian) are exempt: their ends pin the motion along them;
-  2. the information of every cell of one connected occupied segment (gaps up to 0.3 m
-     bridged: a wall seen in dashes is one segment) is summed (a car's rear
+  2. the information of every cell of one connected occupied segment (gaps up to ``BRIDGE_M``
+     = 0.4 m bridged: a wall seen in dashes is one segment) is summed (a car's rear
      face pins the velocity along the car, its side the velocity across it), giving the
      segment's fused velocity ``v`` and its information per unit mass ``I``;
   3. the segment moves if ``v^T I v > dynamic_mahalanobis2`` and ``|v| > dynamic_min_speed_mps``,
@@ -48,6 +48,10 @@ from .config import DogmConfig
 
 #: Structure-tensor window, cells (0.5 m at 0.1 m).
 _TENSOR_WINDOW = 5
+#: Segments bridge gaps up to this (m; a closing of radius half of it): a low wall or a hedge is
+#: seen in dashes whose ends slide with the sensor, and one by one each dash is short and keeps
+#: that motion.
+BRIDGE_M = 0.4
 
 
 @nb.njit(parallel=True, cache=True)
@@ -153,9 +157,8 @@ def four_states(
     mvx, mvy, cxx, cxy, cyy, fast, aged = moments
     m_occ2 = m_occ.reshape(H, W)
     occupied = m_occ2 > cfg.segment_occupancy
-    # Segments bridge gaps up to 0.3 m (a 5 x 5 closing): a low wall or hedge is seen in dashes
-    # whose ends slide with the sensor; one by one, each dash is short and keeps that motion.
-    bridged = cv2.morphologyEx(occupied.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    side = 2 * int(round(BRIDGE_M / grid.resolution / 2)) + 1  # 5 x 5 at 0.1 m
+    bridged = cv2.morphologyEx(occupied.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((side, side), np.uint8))
     n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
     idx = np.flatnonzero(occupied.reshape(-1))
     lab = labels.reshape(-1)[idx]
