@@ -34,7 +34,7 @@ class DogmConfig:
     max_cell_mass: float = 0.999  # predicted occupied mass per cell is capped below 1
 
     # --- occupancy ------------------------------------------------------------------------------
-    free_decay_per_s: float = 0.6  # free mass kept after 1 s without a measurement (delta^dt)
+    free_decay_per_s: float = 0.6  # free mass kept after 1 s, before the update (delta^dt)
     unobserved_decay_per_s: float = 0.1  # predicted occupied mass kept after 1 s unobserved
     #                                       (0.79 per 0.1 s sweep): see particles.update_cells
     unseen_free_decay_per_s: float = 1e-3  # and free mass kept after 1 s in cells the sweep does

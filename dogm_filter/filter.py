@@ -28,10 +28,6 @@ from .config import DogmConfig
 
 log = logging.getLogger(__name__)
 
-#: Sweeps a cell must have been inside the grid before its particles' velocity counts: one more
-#: than ``velocity_min_age``'s default, so that a particle can have come in from inside.
-NEW_CELL_SWEEPS = 3
-
 
 @dataclass(frozen=True)
 class Dogm:
@@ -225,9 +221,10 @@ class DogmFilter:
                 W,
             )
         with timer("states"):
-            if not reset:  # the ego frames of the last NEW_CELL_SWEEPS sweeps, seen from this one
+            if not reset:  # the ego frames of the last velocity_min_age + 1 sweeps, seen from this
+                # one: a cell that came into the grid since then holds no particle from inside it
                 now_from_past = [new_from_old] + [new_from_old @ m for m in self._now_from_past]
-                self._now_from_past = now_from_past[:NEW_CELL_SWEEPS]
+                self._now_from_past = now_from_past[: cfg.velocity_min_age + 1]
             past_from_now = [np.linalg.inv(m) for m in self._now_from_past]
             P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg, past_from_now)
         with timer("resample"):

@@ -22,7 +22,8 @@ reference for what lies beyond such a gap.
    all at once across a gap. So a ramp or a crest passes bin by bin, a long uphill passes ring
    by ring, and a car roof, a wall or a car seen only by one far ring fails.
 3. An accepted bin standing more than ``cfg.ground_outlier_m`` off the median ground of the
-   sectors s-2 .. s+2 that are measured near its range is dropped, and the sector regrown
+   sectors s-2 .. s+2 whose own accepted ground brackets its range (or lies within two bins of
+   it) is dropped, and the sector regrown
    without it (growth that crept up a hedge, or onto people across a gap).
 4. Each sector's ground is the piecewise-linear profile through its accepted bins, sampled every
    ``ground_cell_m / 4``; past its last accepted bin a sector takes the ground of the nearest
@@ -250,7 +251,7 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
 
 
 @nb.njit(cache=True)
-def _outliers(cand_r, cand_z, accepted, prof, step, cell_m, thr):  # pragma: no cover - compiled
+def _outliers(cand_r, cand_z, accepted, prof, step, thr):  # pragma: no cover - compiled
     """Accepted bins more than ``thr`` off the median ground of sectors s-2 .. s+2 at their range,
     counting only sectors whose own accepted ground lies on both sides of that range or within
     2 bins of it: past its last bin a profile is borrowed from other sectors (often from the bin
@@ -472,7 +473,7 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     accepted = _grow(cand_r, cand_z, banned, *args)
     prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
     for _ in range(2):  # prune outliers against the neighbouring sectors, regrow without them
-        out = _outliers(cand_r, cand_z, accepted, prof, step, cell_m, float(cfg.ground_outlier_m))
+        out = _outliers(cand_r, cand_z, accepted, prof, step, float(cfg.ground_outlier_m))
         if not out.any():
             break
         banned |= out

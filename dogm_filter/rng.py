@@ -52,7 +52,7 @@ def near_normal_np(key: np.uint64, index: np.ndarray) -> np.ndarray:
     """<np.float64: n> unit-variance near-normals: a sum of 4 uniforms (Irwin-Hall), centred and
     scaled. The four uniforms are the 16-bit lanes of one splitmix64 draw, each (lane + 0.5) /
     2^16: a quarter of the hashing of four draws (the predict step's largest cost), and steps of
-    1.5e-5 sigma, far below any use. Tails stop at 3.46 sigma, which process noise does not miss;
+    2.6e-5 sigma, far below any use. Tails stop at 3.46 sigma, which process noise does not miss;
     6x cheaper than Box-Muller (no log, no trigonometry)."""
     z = _splitmix_np(np.uint64(key) + index.astype(np.uint64))
     total = sum(((z >> np.uint64(16 * j)) & np.uint64(0xFFFF)).astype(np.float64) for j in range(4))

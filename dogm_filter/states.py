@@ -48,9 +48,10 @@ from .config import DogmConfig
 
 #: Structure-tensor window, cells (0.5 m at 0.1 m).
 _TENSOR_WINDOW = 5
-#: Segments bridge gaps up to this (m; a closing of radius half of it): a low wall or a hedge is
-#: seen in dashes whose ends slide with the sensor, and one by one each dash is short and keeps
-#: that motion.
+#: Segments bridge gaps up to this (m): a closing by floor(BRIDGE_M / resolution) + 1 cells, which
+#: fills gaps of up to floor(BRIDGE_M / resolution) cells (5 x 5 at 0.1 m, none at 0.5 m). A low
+#: wall or a hedge is seen in dashes whose ends slide with the sensor, and one by one each dash is
+#: short and keeps that motion.
 BRIDGE_M = 0.4
 
 
@@ -157,7 +158,7 @@ def four_states(
     mvx, mvy, cxx, cxy, cyy, fast, aged = moments
     m_occ2 = m_occ.reshape(H, W)
     occupied = m_occ2 > cfg.segment_occupancy
-    side = 2 * int(round(BRIDGE_M / grid.resolution / 2)) + 1  # 5 x 5 at 0.1 m
+    side = int(np.floor(BRIDGE_M / grid.resolution + 1e-9)) + 1
     bridged = cv2.morphologyEx(occupied.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((side, side), np.uint8))
     n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
     idx = np.flatnonzero(occupied.reshape(-1))

@@ -301,6 +301,26 @@ def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
     assert np.all(m_occ + m_free <= 1 + 1e-9)
 
 
+def test_the_filter_keeps_the_past_ego_frames_a_turning_ego_saw():
+    """The frames behind the grid-edge rule (states.four_states' past_from_now): after each
+    sweep of an ego that drives and turns, entry k is ego_now_from_ego_(now - 1 - k), the last
+    velocity_min_age + 1 of them; a reset forgets them."""
+    cfg = DogmConfig(rows=40, cols=40, resolution=0.5, n_particles=2_000, n_births=200)
+    flt = DogmFilter(cfg)
+    z = np.full((40, 40), 1e-5, np.float32)
+    poses = [geometry.transform_from_yaw(0.05 * k, (0.8 * k, 0.05 * k * k, 0.0)) for k in range(6)]
+    for k, pose in enumerate(poses):
+        flt.update(z, z, pose, 100_000 * k)
+        want = [geometry.se2_from_transform(geometry.invert(pose) @ poses[j]) for j in range(k - 1, -1, -1)][
+            : cfg.velocity_min_age + 1
+        ]
+        assert len(flt._now_from_past) == len(want)
+        for got, expected in zip(flt._now_from_past, want):
+            np.testing.assert_allclose(got, expected, atol=1e-9)
+    flt.update(z, z, poses[-1], 0)  # time going back: a reset
+    assert flt._now_from_past == []
+
+
 def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):
     _, scenes, _ = world
     frames = scenes["scene-0001"].frames

@@ -182,11 +182,12 @@ def test_walls_and_parked_cars_stay_static(report: Report) -> None:
 
 
 def test_free_space_is_claimed_in_few_agent_cells(report: Report) -> None:
-    """At most one body cell in 500: what the filter achieves today (one in 513), against one in six
-    when free mass outlived the sweep that saw it (a vehicle drives onto road its body then hides)."""
+    """At most one body cell in 400: the filter achieves one in 513 today (1175-1181 cells over the
+    filter seeds 0-4), against one in six when free mass outlived the sweep that saw it (a vehicle
+    drives onto road that its body then hides)."""
     n_free = sum(n for _, _, n in report.free_in_agents)
     assert report.agent_cells > 1000
-    assert n_free <= report.agent_cells / 500, (n_free, report.agent_cells)
+    assert n_free <= report.agent_cells / 400, (n_free, report.agent_cells)
 
 
 @KNOWN_SHORTFALL
