@@ -121,14 +121,13 @@ def _edge_tangents(
 
 
 def _new_to_grid(grid, rows: np.ndarray, cols: np.ndarray, past_from_now: list[np.ndarray]) -> np.ndarray:
-    """<np.bool_: n> cells whose centre lay outside the grid in any of the past ego frames."""
-    x, y = grid.metres_from_cell(rows, cols)
-    (xlo, xhi), (ylo, yhi) = grid.x_range, grid.y_range
+    """<np.bool_: n> cells whose centre lay outside the grid (``GridSpec.cell_index``'s rule) in
+    any of the past ego frames (<np.float64: 3, 3> planar ``past_from_now``)."""
+    xy = np.stack(grid.metres_from_cell(rows, cols))
     new = np.zeros(rows.shape[0], dtype=bool)
     for m in past_from_now:
-        px = m[0, 0] * x + m[0, 1] * y + m[0, 2]
-        py = m[1, 0] * x + m[1, 1] * y + m[1, 2]
-        new |= (px < xlo) | (px > xhi) | (py < ylo) | (py > yhi)
+        past = m[:2, :2] @ xy + m[:2, 2:3]
+        new |= ~grid.cell_index(past[0], past[1])[2]
     return new
 
 
