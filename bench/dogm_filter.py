@@ -88,8 +88,8 @@ from dogmflow.dogm_filter.measurement import measurement_grid
 start = time.perf_counter()
 flt = DogmFilter(cfg)
 for k in range(2):
-    z_occ, z_free = measurement_grid(sweep, cfg)
-    flt.update(z_occ, z_free, np.eye(4), 1 + k * 100000)
+    z = measurement_grid(sweep, cfg)
+    flt.update(z.occ, z.free, np.eye(4), 1 + k * 100000, z.top_surface)
 print(time.perf_counter() - start)
 """
 
@@ -112,9 +112,9 @@ def run(backend: str, frames, cfg: DogmConfig) -> tuple[list[float], dict[str, f
     for i, frame in enumerate(frames):
         sweep = frame.load_lidar()
         start = time.perf_counter()
-        z_occ, z_free = measurement_grid(sweep, cfg)
+        z = measurement_grid(sweep, cfg)
         t_meas = time.perf_counter()
-        flt.update(z_occ, z_free, frame.global_from_ego, frame.timestamp_us)
+        flt.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface)
         times.append(time.perf_counter() - start)
         if i == 0:  # compile / first touch: reported apart
             flt.timings.clear()

@@ -133,7 +133,12 @@ class DogmFilter:
         return dt, new_from_old, False
 
     def update(
-        self, z_occ: np.ndarray, z_free: np.ndarray, global_from_ego: np.ndarray, timestamp_us: int
+        self,
+        z_occ: np.ndarray,
+        z_free: np.ndarray,
+        global_from_ego: np.ndarray,
+        timestamp_us: int,
+        top_surface: np.ndarray | None = None,
     ) -> Dogm:
         """One filter cycle on a measurement grid.
 
@@ -141,11 +146,27 @@ class DogmFilter:
             both in [eps, 1 - eps] with z_occ + z_free <= 1 (see :mod:`dogm_filter.measurement`).
         :param global_from_ego: <np.float64: 4, 4> ego pose at the sweep.
         :param timestamp_us: sweep time, microseconds.
+        :param top_surface: <np.int64: k> flat cells (r * W + c) whose occupied mass is a top
+            surface's alone (``Measurement.top_surface``): a ring crossing a car's roof lands at
+            a range fixed by the sensor's height, so it slides along with the ego, and the
+            particles would take that for motion. The filter does not track that mass: its
+            particles see those cells as unobserved (no birth, no support). The DOGM shows it
+            as static occupied mass, sweep by sweep, where it exceeds the filter's own.
         """
         cfg, k = self.cfg, self._k
         H, W = cfg.grid.shape
         if z_occ.shape != (H, W) or z_free.shape != (H, W):
             raise ValueError(f"measurement grids must be {(H, W)}, got {z_occ.shape} and {z_free.shape}")
+        z_occ = np.ascontiguousarray(z_occ, np.float32).reshape(-1)
+        top = np.zeros(0, np.int64) if top_surface is None else np.asarray(top_surface)
+        if top.ndim != 1 or top.dtype.kind not in "iu":
+            raise ValueError(f"top_surface must be <int: k> flat cell indices, got {top.dtype} {top.shape}")
+        if top.size:
+            if not (top.min() >= 0 and top.max() < H * W):
+                raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
+            z_top = z_occ[top]
+            z_occ = z_occ.copy()  # the caller's grid stays as it was
+            z_occ[top] = cfg.mass_eps  # nothing measured there, for the particles
         dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us))
         if reset:
             self.reset()
@@ -190,7 +211,7 @@ class DogmFilter:
                 self.vy,
                 self.age,
                 free_prev,
-                np.ascontiguousarray(z_occ, np.float32).reshape(-1),
+                z_occ,
                 np.ascontiguousarray(z_free, np.float32).reshape(-1),
                 cfg.free_decay_per_s**dt,
                 cfg.unobserved_decay_per_s**dt,
@@ -242,6 +263,10 @@ class DogmFilter:
             )
 
         self.m_free = m_free.astype(np.float32).reshape(H, W)
+        m_occ = m_occ.astype(np.float32)
+        if top.size:  # the top surfaces, static, out of the unknown mass
+            shown = states.add_static_mass(P.reshape(4, -1), top, z_top)
+            m_occ[top] += shown
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1
@@ -251,7 +276,7 @@ class DogmFilter:
             P,
             V,
             cov,
-            m_occ.astype(np.float32).reshape(H, W),
+            m_occ.reshape(H, W),
             self.m_free,
             reset,
         )
@@ -261,5 +286,5 @@ class DogmFilter:
         from .measurement import measurement_grid
 
         sweep = frame.load_lidar() if sweep is None else sweep
-        z_occ, z_free = measurement_grid(sweep, self.cfg)
-        return self.update(z_occ, z_free, frame.global_from_ego, frame.timestamp_us)
+        z = measurement_grid(sweep, self.cfg)
+        return self.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface)

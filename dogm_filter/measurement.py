@@ -10,14 +10,19 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
 
    - *Occupied*: a Gaussian in range (``range_sigma_m``, peak ``p_occupied``) at every obstacle
      return, the first of its beam or behind it: a LiDAR mounted at 1.8 m sees over car roofs,
-     hedges, low walls and barriers, and what it hits there is there. One exception: between
+     hedges, low walls and barriers, and what it hits there is there. Between
      ``obstacle_depth_m`` and ``top_surface_depth_m`` behind the first obstacle on its own line
      of sight, a *lone* return (no other obstacle return within 0.25 m of its range, 0.1 m
-     higher or lower, in its beam or the spread ones) is a ring crossing that obstacle's top
-     (a car roof, a bonnet, a wall's coping) and gets no mass: its place on the top is fixed
-     by the sensor's height and range, so it slides along with the ego and would read as
-     motion. A vertical surface (a person, a car's face, a wall) is crossed by two rings or
-     more at one range; everything farther behind counts whatever it is. Returns nearer each
+     higher or lower, in its beam or the spread ones) may be a ring crossing that obstacle's
+     top (a car roof, a bonnet, a wall's coping): its place on the top is fixed by the
+     sensor's height and range, so it slides along with the ego, and tracked it would read as
+     motion. It may also be the head of a pedestrian behind a parked car, seen by one ring
+     over the roof. Either way something is there: it gets its occupied mass, and its cells
+     (those within ``3 range_sigma_m + resolution`` of a lone return and farther from every
+     other obstacle return) are listed in ``Measurement.top_surface``, which the filter shows
+     as static occupied mass without tracking it (``DogmFilter.update``). A vertical surface
+     (a person, a car's face, a wall) is crossed by two rings or more at one range;
+     everything farther behind counts whatever it is. Returns nearer each
      other in range than ``surface_chain_frac`` of it (in one beam or the spread ones) are one
      surface seen at a slant: the occupied mass runs between them, so a wall seen at a grazing
      angle is a line, not a row of dashes that would each move with the sampling.
@@ -60,6 +65,7 @@ non-finite point is safe: floats are range-checked before they become indices.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -305,28 +311,34 @@ def _fill_scan(
                     if v > scan[j + 1, k + 1, 1]:
                         scan[j + 1, k + 1, 1] = v
 
-    # 3. occupied mass: a Gaussian in range at every obstacle return, first or not, except the
-    #    lone returns of a top surface (module doc); it wins over free mass where both fall (a
-    #    return's own bins are never claimed free). A return whose nearest kept neighbour in
-    #    front, in its beam or the spread ones, lies within chain * range is the same surface
-    #    seen at a slant: the mass runs between them, so a grazing wall is a line, not dashes.
+    # 3. occupied mass: a Gaussian in range at every obstacle return, first or not; it wins over
+    #    free mass where both fall (a return's own bins are never claimed free). A lone return
+    #    of a top surface (module doc) gets its Gaussian and is marked ``lone``: its mass gives
+    #    no birth. Any other return whose nearest non-lone neighbour in front, in its beam or the
+    #    spread ones, lies within chain * range is the same surface seen at a slant: the mass
+    #    runs between them, so a grazing wall is a line, not dashes.
     kept = np.zeros(n, dtype=np.bool_)
+    lone = np.zeros(n, dtype=np.bool_)
     for i in nb.prange(n):
         if beam[i] < 0 or not obstacle[i]:
             continue
         behind = rng[i] - r_own[beam[i]]  # behind an obstacle on its own line of sight
-        kept[i] = not (
-            depth < behind <= top_depth
-            and not _has_vertical_partner(i, points, rng, beam[i], spread, n_beams, first, ob_r, ob_i)
+        lone[i] = depth < behind <= top_depth and not _has_vertical_partner(
+            i, points, rng, beam[i], spread, n_beams, first, ob_r, ob_i
         )
+        kept[i] = not lone[i]
     reach_bins = int(np.ceil(3.0 * sigma / dr))
     inv2s2 = 0.5 / (sigma * sigma)
     for i in range(n):
-        if not kept[i]:
+        if not (kept[i] or lone[i]):
             continue
         kc = int(rng[i] / dr)
-        r_prev = _surface_before(i, rng, beam[i], spread, n_beams, first, ob_r, ob_i, kept, chain * rng[i])
-        k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
+        k_prev = kc
+        if kept[i]:
+            r_prev = _surface_before(
+                i, rng, beam[i], spread, n_beams, first, ob_r, ob_i, kept, chain * rng[i]
+            )
+            k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
         for dj in range(-spread, spread + 1):
             j = (beam[i] + dj) % n_beams
             for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
@@ -351,7 +363,7 @@ def _fill_scan(
             scan[n_beams + 1, k, c] = scan[1, k, c]
     last[0] = last[n_beams]
     last[n_beams + 1] = last[1]
-    return last
+    return last, lone
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
@@ -395,6 +407,46 @@ def _to_grid(scan, last, row, col, w_col, w_row, eps):  # pragma: no cover - com
             occ[r, c] = o
             free[r, c] = f
     return occ, free
+
+
+@nb.njit(cache=True)
+def _top_surface_cells(points, lone, kept, x0, y0, res, H, W, radius):  # pragma: no cover - compiled
+    """Flat indices (ascending) of the cells whose centre lies within ``radius`` (m) of a lone
+    return and farther than that from every other kept obstacle return: the mass there is a top
+    surface's (or something seen over it by one ring) and must give no birth (module doc).
+
+    :param lone, kept: <np.bool_: n> per point of ``points`` <np.float32: 3, n> (ego frame).
+    :param x0, y0, res, H, W: the grid as the particle kernels take it (centre of cell (0, 0)).
+    """
+    mark = np.zeros(H * W, dtype=np.uint8)
+    k = int(np.ceil(radius / res))
+    r2 = radius * radius
+    for stage in range(2):  # mark around lone returns, then clear around the others
+        for i in range(points.shape[1]):
+            if not (lone[i] if stage == 0 else kept[i]):
+                continue
+            x, y = np.float64(points[0, i]), np.float64(points[1, i])
+            rf = (x0 - x) / res  # GridSpec.cell_index's row / column, unfloored
+            cf = (y0 - y) / res
+            if not (rf > -k - 1.0 and rf < H + k and cf > -k - 1.0 and cf < W + k):
+                continue
+            r0, c0 = int(np.floor(rf + 0.5)), int(np.floor(cf + 0.5))
+            for r in range(max(r0 - k, 0), min(r0 + k + 1, H)):
+                dx = x0 - r * res - x
+                for c in range(max(c0 - k, 0), min(c0 + k + 1, W)):
+                    dy = y0 - c * res - y
+                    if dx * dx + dy * dy <= r2:
+                        mark[r * W + c] = 1 - stage
+    n = 0
+    for c in range(H * W):
+        n += mark[c]
+    out = np.empty(n, dtype=np.int64)
+    n = 0
+    for c in range(H * W):
+        if mark[c]:
+            out[n] = c
+            n += 1
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -441,24 +493,27 @@ def _scan_size(cfg: DogmConfig) -> tuple[int, int]:
     return n_beams, n_range
 
 
-def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray]:
+def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The polar measurement image of a sweep (module doc, step 2), for inspection and tests.
 
     :return: (scan <np.float32: n_beams + 2, n_range + 2, 2> (occupied, free) masses, last
-        <np.int32: n_beams + 2>). Row 1 + j is beam j, angles [j, j+1) * beam_angle_deg
-        counter-clockwise from +x about the sensor origin; column 1 + k is range bin
-        [k, k+1) * range_bin_m. Rows 0 / n_beams + 1 wrap, columns 0 / n_range + 1 are 0.
+        <np.int32: n_beams + 2>, lone <np.bool_: n>, other <np.bool_: n>). Row 1 + j is beam j,
+        angles [j, j+1) * beam_angle_deg counter-clockwise from +x about the sensor origin;
+        column 1 + k is range bin [k, k+1) * range_bin_m. Rows 0 / n_beams + 1 wrap, columns
+        0 / n_range + 1 are 0. ``lone`` marks the sweep's lone top-surface returns, ``other``
+        every other obstacle return.
     """
     n_beams, n_range = _scan_size(cfg)
     # np.zeros is calloc: pages the beams never reach are never touched
     scan = np.zeros((n_beams + 2, n_range + 2, 2), dtype=np.float32)
     points = np.ascontiguousarray(sweep.points, dtype=np.float32).reshape(3, -1)
     if points.shape[1] == 0:
-        return scan, np.full(n_beams + 2, -1, dtype=np.int32)
+        none = np.zeros(0, dtype=bool)
+        return scan, np.full(n_beams + 2, -1, dtype=np.int32), none, none
     obstacle, ground, _ = classify_returns(sweep, cfg)
     origin = np.asarray(sweep.origin, dtype=np.float64)
     spread = int(np.floor(cfg.return_spread_deg / cfg.beam_angle_deg + 1e-9))
-    last = _fill_scan(
+    last, lone = _fill_scan(
         scan,
         points,
         obstacle,
@@ -478,24 +533,36 @@ def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarr
         float(cfg.top_surface_depth_m),
         float(cfg.surface_chain_frac),
     )
-    return scan, last
+    return scan, last, lone, obstacle & ~lone
 
 
-def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray]:
+class Measurement(NamedTuple):
+    """One sweep's measurement grid on ``cfg.grid`` (see :func:`measurement_grid`)."""
+
+    occ: np.ndarray  #: <np.float32: H, W> occupied mass
+    free: np.ndarray  #: <np.float32: H, W> free mass
+    top_surface: np.ndarray  #: <np.int64: k> flat cells (r * W + c) whose occupied mass gives no birth
+
+
+def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> Measurement:
     """Inverse sensor model of one sweep on ``cfg.grid`` (ego-centric, docs/design.md axes).
 
     :param sweep: points <np.float32: 3, n> and sensor origin <np.float64: 3> in the ego frame.
     :param cfg: sensor model, ground model and grid settings.
-    :return: (m_occ <np.float32: H, W>, m_free <np.float32: H, W>) belief masses, each in
-        ``[mass_eps, 1 - mass_eps]`` with ``m_occ + m_free <= 1 - mass_eps``; unknown is the rest.
-        An empty sweep gives all cells unknown.
+    :return: (occ <np.float32: H, W>, free <np.float32: H, W>, top_surface <np.int64: k>): belief
+        masses, each in ``[mass_eps, 1 - mass_eps]`` with ``occ + free <= 1 - mass_eps`` (unknown
+        is the rest), and the cells whose occupied mass comes from lone top-surface returns alone
+        (within ``3 range_sigma_m + resolution`` of one, farther from any other obstacle
+        return): evidence of something there, but none that it moves of its own accord (module
+        doc). An empty sweep gives all cells unknown.
     """
     n_beams, n_range = _scan_size(cfg)
     origin = np.asarray(sweep.origin, dtype=np.float64)
     if origin.shape != (3,) or not np.isfinite(origin).all():
         raise ValueError(f"sweep origin must be a finite <3>, got {origin}")
+    grid = cfg.grid
     tables = _lookup_tables(
-        cfg.grid,
+        grid,
         n_beams,
         n_range,
         float(cfg.range_bin_m),
@@ -504,5 +571,14 @@ def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np
         tuple(cfg.ego_box_x),
         tuple(cfg.ego_box_y),
     )
-    scan, last = polar_scan(sweep, cfg)
-    return _to_grid(scan, last, *tables, float(cfg.mass_eps))
+    scan, last, lone, other = polar_scan(sweep, cfg)
+    occ, free = _to_grid(scan, last, *tables, float(cfg.mass_eps))
+    top_surface = np.zeros(0, dtype=np.int64)
+    if lone.any():
+        x0, y0 = grid.metres_from_cell(0, 0)
+        points = np.ascontiguousarray(sweep.points, dtype=np.float32).reshape(3, -1)
+        radius = 3.0 * cfg.range_sigma_m + grid.resolution
+        top_surface = _top_surface_cells(
+            points, lone, other, float(x0), float(y0), grid.resolution, *grid.shape, radius
+        )
+    return Measurement(occ, free, top_surface)

@@ -215,3 +215,17 @@ def four_states(
     V[0, dyn_idx] = vx_f[lab[seg_moving]]
     V[1, dyn_idx] = vy_f[lab[seg_moving]]
     return P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W)
+
+
+def add_static_mass(P: np.ndarray, cells: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """Raise the occupied mass of ``cells`` to ``mass`` where it is lower, as static mass taken
+    from the unknown (never from free or dynamic mass): evidence that the filter does not track.
+
+    :param P: <np.float32: 4, C> [free, stat, dyn, unk], changed in place (it still sums to 1).
+    :param cells: <np.int64: k> flat cells; ``mass`` <np.float32: k> their occupied mass.
+    :return: <np.float32: k> the static mass added to each.
+    """
+    add = np.clip(mass - P[1, cells] - P[2, cells], 0.0, P[3, cells]).astype(np.float32)
+    P[1, cells] += add
+    P[3, cells] -= add
+    return add
