@@ -203,7 +203,7 @@ class DogmFilter:
         with timer("warp_free"):
             free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), x0, y0, res, H, W).reshape(-1)
         with timer("update"):
-            m_occ, m_free, rho_b, rho_p, moments = k.update_cells(
+            P, V, cov, rho_b, rho_p, fast, aged = k.update_cells(
                 starts,
                 order,
                 self.w,
@@ -247,7 +247,8 @@ class DogmFilter:
                 now_from_past = [new_from_old] + [new_from_old @ m for m in self._now_from_past]
                 self._now_from_past = now_from_past[: cfg.velocity_min_age + 1]
             past_from_now = [np.linalg.inv(m) for m in self._now_from_past]
-            P, V, cov = states.four_states(m_occ, m_free, rho_p, moments, cfg, past_from_now)
+            m_occ = P[1].copy()  # before the dynamic mass is split off
+            P, V, cov = states.four_states(P, V, cov, rho_p, fast, aged, cfg, past_from_now)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
                 self.px,
@@ -262,11 +263,9 @@ class DogmFilter:
                 offsets[1],
             )
 
-        self.m_free = m_free.astype(np.float32).reshape(H, W)
-        m_occ = m_occ.astype(np.float32)
+        self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller
         if top.size:  # the top surfaces, static, out of the unknown mass
-            shown = states.add_static_mass(P.reshape(4, -1), top, z_top)
-            m_occ[top] += shown
+            m_occ[top] += states.add_static_mass(P.reshape(4, -1), top, z_top)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1

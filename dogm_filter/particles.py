@@ -176,7 +176,8 @@ def update_cells(
     min_age,
 ):  # pragma: no cover
     """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
-    persistent reweighting ``w <- w rho_p / sum(w)``, and the velocity moments.
+    persistent reweighting ``w <- w rho_p / sum(w)``, the velocity moments, and the DOGM with
+    every occupied cell static (states.four_states then splits off the dynamic mass).
 
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
     :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
@@ -189,23 +190,21 @@ def update_cells(
     :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
         a few sweeps of landing on occupied cells have yet to confirm, and counting it biases
         the mean toward zero at the edges where new occupancy appears.
-    :return: (m_occ, m_free, rho_b, rho_p, moments) with moments = (mean_vx, mean_vy, var_x,
-        cov_xy, var_y, fast_share, aged_share), all <np.float64: C>: the moments of the aged
-        particles, the share of the cell's persistent mass that is aged and faster than
-        ``min_speed``, and the share that is aged at all.
+    :return: (P, V, cov, rho_b, rho_p, fast, aged): P <np.float32: 4, C> [free, occupied, 0,
+        unknown] masses; V <np.float32: 2, C> and cov <np.float32: 3, C> (var_x, cov_xy, var_y)
+        the mean and covariance of the aged particles' velocities where the persistent mass
+        exceeds 1e-6, else 0; rho_b <np.float64: C> newborn and rho_p <np.float32: C>
+        persistent occupied mass; fast and aged <np.float32: C>: the share of the cell's
+        persistent mass that is aged and faster than ``min_speed``, and that is aged at all.
     """
     n_cells = z_occ.shape[0]
-    m_occ = np.empty(n_cells)
-    m_free = np.empty(n_cells)
+    P = np.empty((4, n_cells), dtype=np.float32)
+    V = np.empty((2, n_cells), dtype=np.float32)
+    cov = np.empty((3, n_cells), dtype=np.float32)
     rho_b = np.empty(n_cells)
-    rho_p = np.empty(n_cells)
-    mvx = np.zeros(n_cells)
-    mvy = np.zeros(n_cells)
-    cxx = np.zeros(n_cells)
-    cxy = np.zeros(n_cells)
-    cyy = np.zeros(n_cells)
-    fast = np.zeros(n_cells)
-    aged = np.zeros(n_cells)
+    rho_p = np.empty(n_cells, dtype=np.float32)
+    fast = np.empty(n_cells, dtype=np.float32)
+    aged = np.empty(n_cells, dtype=np.float32)
     min2 = min_speed * min_speed
     for c in nb.prange(n_cells):
         w_sum = 0.0
@@ -223,40 +222,48 @@ def update_cells(
         zu = 1.0 - zo - zf
         k = mf_p * zo + mo_p * zf
         mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
-        m_occ[c] = mo
-        m_free[c] = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
+        mf = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
         b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
+        P[0, c] = mf
+        P[1, c] = mo
+        P[2, c] = 0.0
+        P[3, c] = max(1.0 - mo - mf, 0.0)
         rho_b[c] = b
         rho_p[c] = mo - b
-        if w_sum <= 0.0:
-            continue
-        scale = (mo - b) / w_sum
-        s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
-        for j in range(starts[c], starts[c + 1]):
-            i = order[j]
-            wi = w[i] * scale
-            w[i] = wi
-            s_all += wi
-            if age[i] < min_age:
-                continue
-            ax, ay = np.float64(vx[i]), np.float64(vy[i])
-            s += wi
-            sx += wi * ax
-            sy += wi * ay
-            sxx += wi * ax * ax
-            sxy += wi * ax * ay
-            syy += wi * ay * ay
-            if ax * ax + ay * ay > min2:
-                sf += wi
-        if s > 0.0:
-            mx, my = sx / s, sy / s
-            mvx[c], mvy[c] = mx, my
-            cxx[c] = max(sxx / s - mx * mx, 0.0)
-            cxy[c] = sxy / s - mx * my
-            cyy[c] = max(syy / s - my * my, 0.0)
-            fast[c] = sf / s_all
-            aged[c] = s / s_all
-    return m_occ, m_free, rho_b, rho_p, (mvx, mvy, cxx, cxy, cyy, fast, aged)
+        mx = my = vxx = vxy = vyy = f_share = a_share = 0.0
+        if w_sum > 0.0:
+            scale = (mo - b) / w_sum
+            s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
+            for j in range(starts[c], starts[c + 1]):
+                i = order[j]
+                wi = w[i] * scale
+                w[i] = wi
+                s_all += wi
+                if age[i] < min_age:
+                    continue
+                ax, ay = np.float64(vx[i]), np.float64(vy[i])
+                s += wi
+                sx += wi * ax
+                sy += wi * ay
+                sxx += wi * ax * ax
+                sxy += wi * ax * ay
+                syy += wi * ay * ay
+                if ax * ax + ay * ay > min2:
+                    sf += wi
+            if s > 0.0:
+                mx, my = sx / s, sy / s
+                vxx = max(sxx / s - mx * mx, 0.0)
+                vxy = sxy / s - mx * my
+                vyy = max(syy / s - my * my, 0.0)
+                f_share = sf / s_all
+                a_share = s / s_all
+        if not (mo - b > 1e-6):  # no persistent mass: no velocity to show
+            mx = my = vxx = vxy = vyy = 0.0
+        V[0, c], V[1, c] = mx, my
+        cov[0, c], cov[1, c], cov[2, c] = vxx, vxy, vyy
+        fast[c] = f_share
+        aged[c] = a_share
+    return P, V, cov, rho_b, rho_p, fast, aged
 
 
 @nb.njit(cache=True)

@@ -108,8 +108,15 @@ def update_cells(
         p_birth,
         max_cell_mass,
     )
-    moments = _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age)
-    return m_occ, m_free, rho_b, rho_p, moments
+    mx, my, cxx, cxy, cyy, fast, aged = _reweight_and_moments(
+        starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age
+    )
+    f32 = np.float32
+    P = np.stack([m_free, m_occ, np.zeros_like(m_occ), np.maximum(1.0 - m_occ - m_free, 0.0)]).astype(f32)
+    shown = rho_p > 1e-6  # no persistent mass: no velocity to show
+    V = np.stack([np.where(shown, mx, 0.0), np.where(shown, my, 0.0)]).astype(f32)
+    cov = np.stack([np.where(shown, q, 0.0) for q in (cxx, cxy, cyy)]).astype(f32)
+    return P, V, cov, rho_b, rho_p.astype(f32), fast.astype(f32), aged.astype(f32)
 
 
 def _masses(

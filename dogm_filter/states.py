@@ -89,24 +89,6 @@ def _structure_tensor(m_occ, rows, cols, half):  # pragma: no cover - compiled
     return jrr, jrc, jcc
 
 
-@nb.njit(parallel=True, cache=True)
-def _assemble(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy):  # pragma: no cover - compiled
-    """P with everything occupied counted static, V and V_cov from the cell's own particles."""
-    n = m_occ.shape[0]
-    P = np.empty((4, n), dtype=np.float32)
-    V = np.zeros((2, n), dtype=np.float32)
-    cov = np.zeros((3, n), dtype=np.float32)
-    for c in nb.prange(n):
-        P[0, c] = m_free[c]
-        P[1, c] = m_occ[c]
-        P[2, c] = 0.0
-        P[3, c] = max(1.0 - m_occ[c] - m_free[c], 0.0)
-        if rho_p[c] > 1e-6:
-            V[0, c], V[1, c] = mvx[c], mvy[c]
-            cov[0, c], cov[1, c], cov[2, c] = cxx[c], cxy[c], cyy[c]
-    return P, V, cov
-
-
 def _edge_tangents(
     m_occ: np.ndarray, rows: np.ndarray, cols: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,17 +114,24 @@ def _new_to_grid(grid, rows: np.ndarray, cols: np.ndarray, past_from_now: list[n
 
 
 def four_states(
-    m_occ: np.ndarray,
-    m_free: np.ndarray,
+    P: np.ndarray,
+    V: np.ndarray,
+    cov: np.ndarray,
     rho_p: np.ndarray,
-    moments: tuple,
+    fast: np.ndarray,
+    aged: np.ndarray,
     cfg: DogmConfig,
     past_from_now: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """States from the filter's per-cell outputs (all flat <np.float64: C>), with the thresholds of ``cfg``.
+    """The four states from the filter's per-cell outputs (:func:`dogm_filter.particles.update_cells`).
 
-    :param moments: (mean_vx, mean_vy, var_x, cov_xy, var_y, fast_share, aged_share), see
-        :func:`dogm_filter.particles.update_cells`.
+    :param P: <np.float32: 4, C> [free, occupied, 0, unknown]: every occupied cell static. The
+        moving segments' dynamic mass is moved from its second row to its third, in place.
+    :param V: <np.float32: 2, C> the cells' own particle mean velocity (m/s, ego frame), 0
+        without persistent mass; moving segments get their fused velocity, in place.
+    :param cov: <np.float32: 3, C> (var_x, cov_xy, var_y) of the cells' particle velocities.
+    :param rho_p: <np.float32: C> persistent occupied mass; ``fast`` and ``aged`` <np.float32: C>
+        the share of it that is aged and faster than ``dynamic_min_speed_mps``, and aged at all.
     :param past_from_now: <np.float64: 3, 3> planar transforms from this sweep's ego frame to
         those of the last few sweeps. A cell whose centre lay outside the grid in any of them has
         only just come in at the grid's edge: no particle can have reached it from inside, except
@@ -150,11 +139,11 @@ def four_states(
         sweep. So its particles' velocity carries no information (a parked car entering the grid
         ahead read as moving at the ego's speed).
     :return: (P <np.float32: 4, H, W> [free, stat, dyn, unk], V <np.float32: 2, H, W>,
-        V_cov <np.float32: 3, H, W>).
+        V_cov <np.float32: 3, H, W>): views of the arrays given.
     """
     grid, var_floor = cfg.grid, cfg.velocity_var_floor
     H, W = grid.shape
-    mvx, mvy, cxx, cxy, cyy, fast, aged = moments
+    m_occ = P[1]
     m_occ2 = m_occ.reshape(H, W)
     occupied = m_occ2 > cfg.segment_occupancy
     side = int(np.floor(BRIDGE_M / grid.resolution + 1e-9)) + 1
@@ -169,7 +158,7 @@ def four_states(
 
     # Per-cell information, the edge's tangent projected out by coherence.
     tx, ty, coherence = _edge_tangents(m_occ2, idx // W, idx % W)
-    a, b, d = cxx[idx] + var_floor, cxy[idx], cyy[idx] + var_floor
+    a, b, d = cov[0, idx] + var_floor, cov[1, idx], cov[2, idx] + var_floor
     det = a * d - b * b
     ia, ib, id_ = d / det, -b / det, a / det  # Sigma^-1
     q = coherence * line_weight[lab]  # Q = I - q t t^T
@@ -183,7 +172,7 @@ def four_states(
     i00 = w * (m00 * qxx + m01 * qxy)
     i01 = w * (m00 * qxy + m01 * qyy)
     i11 = w * (m10 * qxy + m11 * qyy)
-    ux, uy = mvx[idx], mvy[idx]
+    ux, uy = V[0, idx], V[1, idx]
     sums = [
         np.bincount(lab, weights=x, minlength=n_seg)
         for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)
@@ -207,9 +196,8 @@ def four_states(
     moving[0] = False  # label 0 is the background
 
     seg_moving = moving[lab]
-    P, V, cov = _assemble(m_occ, m_free, rho_p, mvx, mvy, cxx, cxy, cyy)
     dyn_idx = idx[seg_moving]
-    dyn = np.minimum(rho_p[dyn_idx] * fast[dyn_idx], m_occ[dyn_idx]).astype(np.float32)
+    dyn = np.minimum(rho_p[dyn_idx] * fast[dyn_idx], m_occ[dyn_idx])
     P[1, dyn_idx] -= dyn
     P[2, dyn_idx] = dyn
     V[0, dyn_idx] = vx_f[lab[seg_moving]]

@@ -276,7 +276,7 @@ def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
     z_free = np.array([0.7, 1e-5, 1e-5, 1e-5], np.float32)
     starts, order = np.zeros(5, np.int64), np.zeros(0, np.int64)
     empty = np.zeros(0, np.float32)
-    m_occ, m_free, *_ = k.update_cells(
+    P, *_ = k.update_cells(
         starts,
         order,
         np.zeros(0),
@@ -295,10 +295,11 @@ def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
         cfg.dynamic_min_speed_mps,
         cfg.velocity_min_age,
     )
+    m_free, m_occ = P[0], P[1]
     assert m_free[0] > 0.95  # seen free again
     assert m_free[1] < 0.5 and m_free[2] < 0.5  # hidden, or a face's tail: no longer free
     assert m_occ[3] > 0.8 and m_free[3] < 0.1
-    assert np.all(m_occ + m_free <= 1 + 1e-9)
+    assert np.all(m_occ + m_free <= 1 + 1e-6)
 
 
 def test_the_filter_keeps_the_past_ego_frames_a_turning_ego_saw():
