@@ -266,24 +266,64 @@ def update_cells(
     return P, V, cov, rho_b, rho_p, fast, aged
 
 
-@nb.njit(cache=True)
+#: The cumulative mass of a systematic draw is summed in this many blocks of cells, each in order:
+#: fixed, so that the sums (and the picks) are the same whatever the thread count.
+SYSTEMATIC_BLOCKS = 64
+
+
+@nb.njit(parallel=True, cache=True)
 def _systematic_cells(mass, n, offset):  # pragma: no cover
-    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
+    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position).
+
+    The cumulative sum is ``start[b] + (mass of block b's cells up to c, summed in order)``,
+    ``start`` the running sum of the block totals (reference._systematic_cells, to the bit):
+    the blocks are summed and walked in parallel.
+
+    :return: (cells <np.int64: n>, nondecreasing; total mass).
+    """
+    m = mass.shape[0]
+    size = (m + SYSTEMATIC_BLOCKS - 1) // SYSTEMATIC_BLOCKS
+    block = np.zeros(SYSTEMATIC_BLOCKS)
+    for b in nb.prange(SYSTEMATIC_BLOCKS):
+        t = 0.0
+        for c in range(b * size, min((b + 1) * size, m)):
+            t += mass[c]
+        block[b] = t
+    start = np.empty(SYSTEMATIC_BLOCKS + 1)  # the cumulative mass before block b
+    start[0] = 0.0
+    for b in range(SYSTEMATIC_BLOCKS):
+        start[b + 1] = start[b] + block[b]
+    total = start[SYSTEMATIC_BLOCKS]
     out = np.empty(n, dtype=np.int64)
-    total = 0.0
-    for c in range(mass.shape[0]):
-        total += mass[c]
-    if total <= 0.0 or n == 0:
+    if not (total > 0.0) or n == 0:
         return out[:0], total
     step = total / n
-    c = 0
-    acc = mass[0]
-    for j in range(n):
-        pos = (j + offset) * step
-        while acc <= pos and c < mass.shape[0] - 1:
-            c += 1
-            acc += mass[c]
-        out[j] = c
+    # first[b]: the first draw whose position reaches start[b] (the draws of block b follow)
+    first = np.empty(SYSTEMATIC_BLOCKS + 1, dtype=np.int64)
+    first[0] = 0
+    for b in range(1, SYSTEMATIC_BLOCKS + 1):
+        guess = start[b] / step - offset
+        j = min(max(int(guess) if guess > 0.0 else 0, first[b - 1]), n)
+        while j > first[b - 1] and (j - 1 + offset) * step >= start[b]:
+            j -= 1
+        while j < n and (j + offset) * step < start[b]:
+            j += 1
+        first[b] = j
+    first[SYSTEMATIC_BLOCKS] = n  # positions at or past the total (rounding): the last block
+    for b in nb.prange(SYSTEMATIC_BLOCKS):
+        if first[b] >= first[b + 1]:
+            continue
+        c = min(b * size, m - 1)
+        end = min((b + 1) * size, m)
+        local = mass[c]
+        acc = start[b] + local
+        for j in range(first[b], first[b + 1]):
+            pos = (j + offset) * step
+            while acc <= pos and c < end - 1:
+                c += 1
+                local += mass[c]
+                acc = start[b] + local
+            out[j] = c
     return out, total
 
 
@@ -297,9 +337,14 @@ def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W
     """
     cells, _ = _systematic_cells(rho_b, n_births, offset)
     m = cells.shape[0]
-    per_cell = np.zeros(rho_b.shape[0], dtype=np.int64)
-    for j in range(m):
-        per_cell[cells[j]] += 1
+    per_cell = np.empty(m, dtype=np.int64)  # newborns in the cell of newborn j: the cells come sorted
+    run = 0
+    for j in range(m):  # forwards: the place in the cell's run ...
+        run = run + 1 if j > 0 and cells[j] == cells[j - 1] else 1
+        per_cell[j] = run
+    for j in range(m - 2, -1, -1):  # ... backwards: the run's length
+        if cells[j] == cells[j + 1]:
+            per_cell[j] = per_cell[j + 1]
     bx = np.empty(m, dtype=np.float32)
     by = np.empty(m, dtype=np.float32)
     bvx = np.empty(m, dtype=np.float32)
@@ -319,7 +364,7 @@ def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W
             ay *= max_speed / speed
         bvx[j] = ax
         bvy[j] = ay
-        bw[j] = rho_b[c] / per_cell[c]
+        bw[j] = rho_b[c] / per_cell[j]
     return bx, by, bvx, bvy, bw
 
 
@@ -339,14 +384,15 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
         weights[j] = w[order[j]]
     weights[n_p:] = bw
     picks, total = _systematic_cells(weights, n_out, offset)
-    opx = np.zeros(n_out, dtype=np.float32)
-    opy = np.zeros(n_out, dtype=np.float32)
-    ovx = np.zeros(n_out, dtype=np.float32)
-    ovy = np.zeros(n_out, dtype=np.float32)
-    ow = np.zeros(n_out)
-    oage = np.zeros(n_out, dtype=np.uint8)
     if picks.shape[0] == 0:
-        return opx, opy, ovx, ovy, ow, oage
+        z = np.zeros(n_out, dtype=np.float32)
+        return z, z.copy(), z.copy(), z.copy(), np.zeros(n_out), np.zeros(n_out, dtype=np.uint8)
+    opx = np.empty(n_out, dtype=np.float32)  # every survivor is written below
+    opy = np.empty(n_out, dtype=np.float32)
+    ovx = np.empty(n_out, dtype=np.float32)
+    ovy = np.empty(n_out, dtype=np.float32)
+    ow = np.empty(n_out)
+    oage = np.empty(n_out, dtype=np.uint8)
     share = total / n_out
     for k in nb.prange(n_out):
         j = picks[k]
@@ -355,7 +401,7 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
             opx[k], opy[k], ovx[k], ovy[k], oage[k] = px[i], py[i], vx[i], vy[i], age[i]
         else:
             i = j - n_p
-            opx[k], opy[k], ovx[k], ovy[k] = bx[i], by[i], bvx[i], bvy[i]
+            opx[k], opy[k], ovx[k], ovy[k], oage[k] = bx[i], by[i], bvx[i], bvy[i], 0
         ow[k] = share
     return opx, opy, ovx, ovy, ow, oage
 
