@@ -266,64 +266,24 @@ def update_cells(
     return P, V, cov, rho_b, rho_p, fast, aged
 
 
-#: The cumulative mass of a systematic draw is summed in this many blocks of cells, each in order:
-#: fixed, so that the sums (and the picks) are the same whatever the thread count.
-SYSTEMATIC_BLOCKS = 64
-
-
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
 def _systematic_cells(mass, n, offset):  # pragma: no cover
-    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position).
-
-    The cumulative sum is ``start[b] + (mass of block b's cells up to c, summed in order)``,
-    ``start`` the running sum of the block totals (reference._systematic_cells, to the bit):
-    the blocks are summed and walked in parallel.
-
-    :return: (cells <np.int64: n>, nondecreasing; total mass).
-    """
-    m = mass.shape[0]
-    size = (m + SYSTEMATIC_BLOCKS - 1) // SYSTEMATIC_BLOCKS
-    block = np.zeros(SYSTEMATIC_BLOCKS)
-    for b in nb.prange(SYSTEMATIC_BLOCKS):
-        t = 0.0
-        for c in range(b * size, min((b + 1) * size, m)):
-            t += mass[c]
-        block[b] = t
-    start = np.empty(SYSTEMATIC_BLOCKS + 1)  # the cumulative mass before block b
-    start[0] = 0.0
-    for b in range(SYSTEMATIC_BLOCKS):
-        start[b + 1] = start[b] + block[b]
-    total = start[SYSTEMATIC_BLOCKS]
+    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
     out = np.empty(n, dtype=np.int64)
-    if not (total > 0.0) or n == 0:
+    total = 0.0
+    for c in range(mass.shape[0]):
+        total += mass[c]
+    if total <= 0.0 or n == 0:
         return out[:0], total
     step = total / n
-    # first[b]: the first draw whose position reaches start[b] (the draws of block b follow)
-    first = np.empty(SYSTEMATIC_BLOCKS + 1, dtype=np.int64)
-    first[0] = 0
-    for b in range(1, SYSTEMATIC_BLOCKS + 1):
-        guess = start[b] / step - offset
-        j = min(max(int(guess) if guess > 0.0 else 0, first[b - 1]), n)
-        while j > first[b - 1] and (j - 1 + offset) * step >= start[b]:
-            j -= 1
-        while j < n and (j + offset) * step < start[b]:
-            j += 1
-        first[b] = j
-    first[SYSTEMATIC_BLOCKS] = n  # positions at or past the total (rounding): the last block
-    for b in nb.prange(SYSTEMATIC_BLOCKS):
-        if first[b] >= first[b + 1]:
-            continue
-        c = min(b * size, m - 1)
-        end = min((b + 1) * size, m)
-        local = mass[c]
-        acc = start[b] + local
-        for j in range(first[b], first[b + 1]):
-            pos = (j + offset) * step
-            while acc <= pos and c < end - 1:
-                c += 1
-                local += mass[c]
-                acc = start[b] + local
-            out[j] = c
+    c = 0
+    acc = mass[0]
+    for j in range(n):
+        pos = (j + offset) * step
+        while acc <= pos and c < mass.shape[0] - 1:
+            c += 1
+            acc += mass[c]
+        out[j] = c
     return out, total
 
 

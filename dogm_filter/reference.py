@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .particles import SYSTEMATIC_BLOCKS
 from .rng import near_normal_np, normal_pair_np, uniform_np
 
 
@@ -177,23 +176,13 @@ def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed
 
 
 def _systematic_cells(mass, n, offset):
-    """particles._systematic_cells: the cumulative mass in SYSTEMATIC_BLOCKS blocks, each in order."""
-    m = mass.shape[0]
-    size = (m + SYSTEMATIC_BLOCKS - 1) // SYSTEMATIC_BLOCKS
-    cumulative = np.empty(m)
-    start = 0.0
-    for b in range(SYSTEMATIC_BLOCKS):
-        block = slice(b * size, min((b + 1) * size, m))
-        local = np.cumsum(mass[block])  # sequential, as the kernel's walk
-        cumulative[block] = start + local
-        if local.size:
-            start = start + local[-1]
-    total = start
-    if not (total > 0.0) or n == 0:
+    cumulative = np.cumsum(mass)  # sequential, like the kernel: the same total to the last bit
+    total = float(cumulative[-1]) if mass.shape[0] else 0.0
+    if total <= 0.0 or n == 0:
         return np.zeros(0, dtype=np.int64), total
     positions = (np.arange(n) + offset) * (total / n)
     picks = np.searchsorted(cumulative, positions, side="right")
-    return np.minimum(picks, m - 1), total
+    return np.minimum(picks, mass.shape[0] - 1), total
 
 
 def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W):
