@@ -421,6 +421,9 @@ def _top_surface_cells(points, lone, kept, x0, y0, res, H, W, radius):  # pragma
     mark = np.zeros(H * W, dtype=np.uint8)
     k = int(np.ceil(radius / res))
     r2 = radius * radius
+    found = np.empty(64, dtype=np.int64)  # the cells marked, in the order marked (grown as needed)
+    n_found = 0
+    lo_r, hi_r, lo_c, hi_c = H, -1, W, -1  # bounding box of the marks: the clearing skips the rest
     for stage in range(2):  # mark around lone returns, then clear around the others
         for i in range(points.shape[1]):
             if not (lone[i] if stage == 0 else kept[i]):
@@ -431,22 +434,24 @@ def _top_surface_cells(points, lone, kept, x0, y0, res, H, W, radius):  # pragma
             if not (rf > -k - 1.0 and rf < H + k and cf > -k - 1.0 and cf < W + k):
                 continue
             r0, c0 = int(np.floor(rf + 0.5)), int(np.floor(cf + 0.5))
+            if stage == 1 and not (lo_r - k <= r0 <= hi_r + k and lo_c - k <= c0 <= hi_c + k):
+                continue
             for r in range(max(r0 - k, 0), min(r0 + k + 1, H)):
                 dx = x0 - r * res - x
                 for c in range(max(c0 - k, 0), min(c0 + k + 1, W)):
                     dy = y0 - c * res - y
                     if dx * dx + dy * dy <= r2:
-                        mark[r * W + c] = 1 - stage
-    n = 0
-    for c in range(H * W):
-        n += mark[c]
-    out = np.empty(n, dtype=np.int64)
-    n = 0
-    for c in range(H * W):
-        if mark[c]:
-            out[n] = c
-            n += 1
-    return out
+                        if stage == 1:
+                            mark[r * W + c] = 0
+                        elif mark[r * W + c] == 0:
+                            mark[r * W + c] = 1
+                            if n_found == found.shape[0]:
+                                found = np.concatenate((found, np.empty_like(found)))
+                            found[n_found] = r * W + c
+                            n_found += 1
+                            lo_r, hi_r, lo_c, hi_c = min(lo_r, r), max(hi_r, r), min(lo_c, c), max(hi_c, c)
+    out = np.sort(found[:n_found])
+    return out[mark[out] == 1]
 
 
 # ---------------------------------------------------------------------------------------------
