@@ -119,33 +119,51 @@ def predict(
     return cell
 
 
+#: Cells per block of the counting sort's parallel prefix sum (any size gives the same result).
+SORT_BLOCKS = 64
+
+
 @nb.njit(parallel=True, cache=True)
 def counting_sort(cell, n_cells):  # pragma: no cover
     """Particles grouped by cell: histogram, exclusive prefix sum, scatter. O(V + C).
 
     Parallel over a few contiguous chunks of particles, each with its own histogram; chunk k
-    writes after chunks 0..k-1 within every cell, so the result is the serial one.
+    writes after chunks 0..k-1 within every cell, so the result is the serial one. The prefix
+    sum runs over SORT_BLOCKS blocks of cells in parallel, after a serial pass over the blocks'
+    totals (integers: exact in any order).
 
     :return: (starts <np.int64: n_cells + 1>, order <np.int64: n_alive>): the particles of cell c
         are ``order[starts[c]:starts[c + 1]]``, in increasing particle index.
     """
     n = cell.shape[0]
-    n_chunks = 2  # one per core here; more chunks only lengthen the serial pass over cells
+    n_chunks = 2  # one per core here; more chunks only lengthen the pass over cells
     bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
-    counts = np.zeros((n_chunks, n_cells), dtype=np.int64)
+    counts = np.zeros((n_chunks, n_cells), dtype=np.int32)  # counts, then write positions (< 2^31)
     for k in nb.prange(n_chunks):
         for i in range(bounds[k], bounds[k + 1]):
             if cell[i] >= 0:
                 counts[k, cell[i]] += 1
-    starts = np.zeros(n_cells + 1, dtype=np.int64)
-    for c in range(n_cells):  # per-chunk offsets inside each cell, then the cell's start
-        run = starts[c]
-        for k in range(n_chunks):
-            here = counts[k, c]
-            counts[k, c] = run
-            run += here
-        starts[c + 1] = run
-    order = np.empty(starts[-1], dtype=np.int64)
+    size = (n_cells + SORT_BLOCKS - 1) // SORT_BLOCKS
+    block_start = np.zeros(SORT_BLOCKS + 1, dtype=np.int64)
+    for b in nb.prange(SORT_BLOCKS):
+        total = 0
+        for c in range(b * size, min((b + 1) * size, n_cells)):
+            for k in range(n_chunks):
+                total += counts[k, c]
+        block_start[b + 1] = total
+    for b in range(SORT_BLOCKS):
+        block_start[b + 1] += block_start[b]
+    starts = np.empty(n_cells + 1, dtype=np.int64)
+    starts[n_cells] = block_start[SORT_BLOCKS]
+    for b in nb.prange(SORT_BLOCKS):  # per-chunk offsets inside each cell, then the cell's start
+        run = block_start[b]
+        for c in range(b * size, min((b + 1) * size, n_cells)):
+            starts[c] = run
+            for k in range(n_chunks):
+                here = counts[k, c]
+                counts[k, c] = run
+                run += here
+    order = np.empty(starts[n_cells], dtype=np.int64)
     for k in nb.prange(n_chunks):
         for i in range(bounds[k], bounds[k + 1]):
             c = cell[i]
