@@ -54,8 +54,9 @@ BYTES_PER_PARTICLE = {
 BYTES_PER_CELL = {
     "sort": 16,
     "warp_free": 4 + 4,
-    "update": 4 + 4 + 4 + 8 + 8 * 10,
-    "states": 8 * 9 + 4 * 9,
+    # z_occ, z_free, free_prev, starts; P, V, cov; rho_b; rho_p, fast, aged
+    "update": 4 + 4 + 4 + 8 + 4 * 9 + 8 + 4 * 3,
+    "states": 4 + 1 + 1 + 4 + 4 + 4,  # P[1] read, masks, labels, the m_occ copy
     "births": 8,
     "measurement": 4 * 4,
 }

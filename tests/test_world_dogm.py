@@ -38,8 +38,10 @@ pytestmark = pytest.mark.slow
 #: their lower face some 0.6 m above the road, 8-10 m past the last road ring, and that band passes
 #: the ground model's slope tests as road. Strict: the mark must go when the filter passes.
 #: Static shares with the filter's seed 0 (the tests'): walls 98.5 %, parked cars 99.7 %; over
-#: seeds 0-4 walls read 97.7-99.2 % (a wall's visible piece ends where a parked car's shadow
-#: starts, and that end slides along the wall as the ego drives), parked cars 99.7 % each.
+#: seeds 0-4 walls read 98.5-99.4 %, parked cars 99.6-99.8 %. The wall margin is thin: a re-rolled
+#: draw (the systematic walk summed in blocks) gave walls 97.9-99.4 % over the same seeds. A
+#: wall's visible piece ends where a parked car's shadow starts, and that end slides along the
+#: wall as the ego drives; a pedestrian standing within BRIDGE_M of a hedge joins its segment.
 KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
