@@ -90,7 +90,7 @@ start = time.perf_counter()
 flt = DogmFilter(cfg)
 for k in range(2):
     z = measurement_grid(sweep, cfg)
-    flt.update(z.occ, z.free, np.eye(4), 1 + k * 100000, z.top_surface)
+    flt.update(z.occ, z.free, np.eye(4), 1 + k * 100000, z.top_surface, z.top_occ)
 print(time.perf_counter() - start)
 """
 
@@ -115,7 +115,7 @@ def run(backend: str, frames, cfg: DogmConfig) -> tuple[list[float], dict[str, f
         start = time.perf_counter()
         z = measurement_grid(sweep, cfg)
         t_meas = time.perf_counter()
-        flt.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface)
+        flt.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface, z.top_occ)
         times.append(time.perf_counter() - start)
         if i == 0:  # compile / first touch: reported apart
             flt.timings.clear()

@@ -86,7 +86,7 @@ class DogmConfig:
     top_surface_depth_m: float = 5.0  # farther behind it, up to this, a lone return (no other at its range
     #                                   0.1 m higher or lower: a ring stripe on a roof or a bonnet, which
     #                                   moves with the sensor, or a head seen over a car) is shown as
-    #                                   static occupied mass that the particles do not track; a vertical
+    #                                   occupied mass that the particles do not track; a vertical
     #                                   surface, and everything farther, is tracked (measurement.py)
     surface_chain_frac: float = 0.05  # obstacle returns nearer each other in range than this share of it,
     #                                   in one beam or its spread ones, are one surface: occupied between

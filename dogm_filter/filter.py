@@ -139,6 +139,7 @@ class DogmFilter:
         global_from_ego: np.ndarray,
         timestamp_us: int,
         top_surface: np.ndarray | None = None,
+        top_occ: np.ndarray | None = None,
     ) -> Dogm:
         """One filter cycle on a measurement grid.
 
@@ -146,27 +147,27 @@ class DogmFilter:
             both in [eps, 1 - eps] with z_occ + z_free <= 1 (see :mod:`dogm_filter.measurement`).
         :param global_from_ego: <np.float64: 4, 4> ego pose at the sweep.
         :param timestamp_us: sweep time, microseconds.
-        :param top_surface: <np.int64: k> flat cells (r * W + c) whose occupied mass is a top
-            surface's alone (``Measurement.top_surface``): a ring crossing a car's roof lands at
-            a range fixed by the sensor's height, so it slides along with the ego, and the
-            particles would take that for motion. The filter does not track that mass: its
-            particles see those cells as unobserved (no birth, no support). The DOGM shows it
-            as static occupied mass, sweep by sweep, where it exceeds the filter's own.
+        :param top_surface: <np.int64: k> flat cells (r * W + c) and ``top_occ`` <np.float32: k>
+            their occupied mass from lone top-surface returns (``Measurement``), kept out of
+            ``z_occ``: a ring crossing a car's roof lands at a range fixed by the sensor's
+            height, so it slides along with the ego, and the particles would take that for
+            motion. The DOGM shows that mass, sweep by sweep, where it exceeds the filter's own:
+            static, or split as the filter's own mass in the cell is (states.add_untracked_mass);
+            the particles never see it.
         """
         cfg, k = self.cfg, self._k
         H, W = cfg.grid.shape
         if z_occ.shape != (H, W) or z_free.shape != (H, W):
             raise ValueError(f"measurement grids must be {(H, W)}, got {z_occ.shape} and {z_free.shape}")
-        z_occ = np.ascontiguousarray(z_occ, np.float32).reshape(-1)
         top = np.zeros(0, np.int64) if top_surface is None else np.asarray(top_surface)
-        if top.ndim != 1 or top.dtype.kind not in "iu":
-            raise ValueError(f"top_surface must be <int: k> flat cell indices, got {top.dtype} {top.shape}")
-        if top.size:
-            if not (top.min() >= 0 and top.max() < H * W):
-                raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
-            z_top = z_occ[top]
-            z_occ = z_occ.copy()  # the caller's grid stays as it was
-            z_occ[top] = cfg.mass_eps  # nothing measured there, for the particles
+        top_occ = np.zeros(0, np.float32) if top_occ is None else np.asarray(top_occ, np.float32)
+        if top.ndim != 1 or top.dtype.kind not in "iu" or top_occ.shape != top.shape:
+            raise ValueError(
+                f"top_surface must be <int: k> flat cells and top_occ <float: k> their masses, got "
+                f"{top.dtype} {top.shape} and {top_occ.shape}"
+            )
+        if top.size and not (top.min() >= 0 and top.max() < H * W):
+            raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
         dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us))
         if reset:
             self.reset()
@@ -211,7 +212,7 @@ class DogmFilter:
                 self.vy,
                 self.age,
                 free_prev,
-                z_occ,
+                np.ascontiguousarray(z_occ, np.float32).reshape(-1),
                 np.ascontiguousarray(z_free, np.float32).reshape(-1),
                 cfg.free_decay_per_s**dt,
                 cfg.unobserved_decay_per_s**dt,
@@ -264,8 +265,8 @@ class DogmFilter:
             )
 
         self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller
-        if top.size:  # the top surfaces, static, out of the unknown mass
-            m_occ[top] += states.add_static_mass(P.reshape(4, -1), top, z_top)
+        if top.size:  # the top surfaces, out of the unknown mass
+            m_occ[top] += states.add_untracked_mass(P.reshape(4, -1), top, top_occ)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1
@@ -286,4 +287,4 @@ class DogmFilter:
 
         sweep = frame.load_lidar() if sweep is None else sweep
         z = measurement_grid(sweep, self.cfg)
-        return self.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface)
+        return self.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface, z.top_occ)

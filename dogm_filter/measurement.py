@@ -17,10 +17,10 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      top (a car roof, a bonnet, a wall's coping): its place on the top is fixed by the
      sensor's height and range, so it slides along with the ego, and tracked it would read as
      motion. It may also be the head of a pedestrian behind a parked car, seen by one ring
-     over the roof. Either way something is there: it gets its occupied mass, and its cells
-     (those within ``3 range_sigma_m + resolution`` of a lone return and farther from every
-     other obstacle return) are listed in ``Measurement.top_surface``, which the filter shows
-     as static occupied mass without tracking it (``DogmFilter.update``). A vertical surface
+     over the roof. Either way something is there: its occupied mass goes to a channel of
+     its own, sampled at the cells within ``3 range_sigma_m + resolution`` of a lone return
+     (``Measurement.top_surface``, ``top_occ``), which the filter shows as static occupied
+     mass without tracking it (``DogmFilter.update``). A vertical surface
      (a person, a car's face, a wall) is crossed by two rings or more at one range;
      everything farther behind counts whatever it is. Returns nearer each
      other in range than ``surface_chain_frac`` of it (in one beam or the spread ones) are one
@@ -217,7 +217,8 @@ def _fill_scan(
 ):  # pragma: no cover - compiled
     """Write the polar measurement image into ``scan`` (zeros on entry, see :func:`polar_scan`).
 
-    :param scan: <np.float32: n_beams + 2, n_range + 2, 2> (occupied, free); row 1 + j is beam j,
+    :param scan: <np.float32: n_beams + 2, n_range + 2, 3> (occupied, free, top-surface occupied:
+        the lone returns' mass, which the filter shows but does not track); row 1 + j is beam j,
         column 1 + k range bin k; rows 0 and n_beams + 1 repeat the last and the first beam (the
         angle wraps), columns 0 and n_range + 1 stay 0 (unknown at the sensor and past max range).
     :param points: <np.float32: 3, n> ego frame; ``obstacle``, ``ground`` <np.bool_: n>.
@@ -313,8 +314,8 @@ def _fill_scan(
 
     # 3. occupied mass: a Gaussian in range at every obstacle return, first or not; it wins over
     #    free mass where both fall (a return's own bins are never claimed free). A lone return
-    #    of a top surface (module doc) gets its Gaussian and is marked ``lone``: its mass gives
-    #    no birth. Any other return whose nearest non-lone neighbour in front, in its beam or the
+    #    of a top surface (module doc) writes its Gaussian to channel 2, which is shown and not
+    #    tracked. Any other return whose nearest non-lone neighbour in front, in its beam or the
     #    spread ones, lies within chain * range is the same surface seen at a slant: the mass
     #    runs between them, so a grazing wall is a line, not dashes.
     kept = np.zeros(n, dtype=np.bool_)
@@ -334,6 +335,7 @@ def _fill_scan(
             continue
         kc = int(rng[i] / dr)
         k_prev = kc
+        channel = 0 if kept[i] else 2  # a lone return's mass is shown, not tracked (module doc)
         if kept[i]:
             r_prev = _surface_before(
                 i, rng, beam[i], spread, n_beams, first, ob_r, ob_i, kept, chain * rng[i]
@@ -344,8 +346,8 @@ def _fill_scan(
             for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
                 d = (k + 0.5) * dr - rng[i]
                 v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
-                if v > scan[j + 1, k + 1, 0]:
-                    scan[j + 1, k + 1, 0] = v
+                if v > scan[j + 1, k + 1, channel]:
+                    scan[j + 1, k + 1, channel] = v
                 f = p_free * (1.0 - v / p_occ)
                 if f < scan[j + 1, k + 1, 1]:
                     scan[j + 1, k + 1, 1] = f
@@ -358,7 +360,7 @@ def _fill_scan(
     # wrap-around padding, element by element: a slice assignment compiles Numba's shape-checking
     # error path (about 4 s on first use) for nothing
     for k in range(n_range + 2):
-        for c in range(2):
+        for c in range(3):
             scan[0, k, c] = scan[n_beams, k, c]
             scan[n_beams + 1, k, c] = scan[1, k, c]
     last[0] = last[n_beams]
@@ -392,11 +394,11 @@ def _to_grid(scan, last, row, col, w_col, w_row, eps):  # pragma: no cover - com
                 if k <= last[j] or k <= last[j + 1]:  # else all four taps are 0: unknown
                     a = np.float32(w_col[r, c]) * step
                     b = np.float32(w_row[r, c]) * step
-                    p = 2 * (j * ncol + k)
-                    q = p + 2 * ncol
+                    p = 3 * (j * ncol + k)
+                    q = p + 3 * ncol
                     w00, w01, w10, w11 = (1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b
-                    o = w00 * flat[p] + w01 * flat[p + 2] + w10 * flat[q] + w11 * flat[q + 2]
-                    f = w00 * flat[p + 1] + w01 * flat[p + 3] + w10 * flat[q + 1] + w11 * flat[q + 3]
+                    o = w00 * flat[p] + w01 * flat[p + 3] + w10 * flat[q] + w11 * flat[q + 3]
+                    f = w00 * flat[p + 1] + w01 * flat[p + 4] + w10 * flat[q + 1] + w11 * flat[q + 4]
                     o = min(max(o, e), hi)
                     f = min(max(f, e), hi)
                     s = o + f
@@ -410,12 +412,10 @@ def _to_grid(scan, last, row, col, w_col, w_row, eps):  # pragma: no cover - com
 
 
 @nb.njit(cache=True)
-def _top_surface_cells(points, lone, kept, x0, y0, res, H, W, radius):  # pragma: no cover - compiled
-    """Flat indices (ascending) of the cells whose centre lies within ``radius`` (m) of a lone
-    return and farther than that from every other kept obstacle return: the mass there is a top
-    surface's (or something seen over it by one ring) and must give no birth (module doc).
+def _cells_near(points, mask, x0, y0, res, H, W, radius):  # pragma: no cover - compiled
+    """Flat indices (ascending, unique) of the cells whose centre lies within ``radius`` (m) of a
+    point of ``points`` <np.float32: 3, n> (ego frame) with ``mask`` <np.bool_: n> set.
 
-    :param lone, kept: <np.bool_: n> per point of ``points`` <np.float32: 3, n> (ego frame).
     :param x0, y0, res, H, W: the grid as the particle kernels take it (centre of cell (0, 0)).
     """
     mark = np.zeros(H * W, dtype=np.uint8)
@@ -423,35 +423,51 @@ def _top_surface_cells(points, lone, kept, x0, y0, res, H, W, radius):  # pragma
     r2 = radius * radius
     found = np.empty(64, dtype=np.int64)  # the cells marked, in the order marked (grown as needed)
     n_found = 0
-    lo_r, hi_r, lo_c, hi_c = H, -1, W, -1  # bounding box of the marks: the clearing skips the rest
-    for stage in range(2):  # mark around lone returns, then clear around the others
-        for i in range(points.shape[1]):
-            if not (lone[i] if stage == 0 else kept[i]):
-                continue
-            x, y = np.float64(points[0, i]), np.float64(points[1, i])
-            rf = (x0 - x) / res  # GridSpec.cell_index's row / column, unfloored
-            cf = (y0 - y) / res
-            if not (rf > -k - 1.0 and rf < H + k and cf > -k - 1.0 and cf < W + k):
-                continue
-            r0, c0 = int(np.floor(rf + 0.5)), int(np.floor(cf + 0.5))
-            if stage == 1 and not (lo_r - k <= r0 <= hi_r + k and lo_c - k <= c0 <= hi_c + k):
-                continue
-            for r in range(max(r0 - k, 0), min(r0 + k + 1, H)):
-                dx = x0 - r * res - x
-                for c in range(max(c0 - k, 0), min(c0 + k + 1, W)):
-                    dy = y0 - c * res - y
-                    if dx * dx + dy * dy <= r2:
-                        if stage == 1:
-                            mark[r * W + c] = 0
-                        elif mark[r * W + c] == 0:
-                            mark[r * W + c] = 1
-                            if n_found == found.shape[0]:
-                                found = np.concatenate((found, np.empty_like(found)))
-                            found[n_found] = r * W + c
-                            n_found += 1
-                            lo_r, hi_r, lo_c, hi_c = min(lo_r, r), max(hi_r, r), min(lo_c, c), max(hi_c, c)
-    out = np.sort(found[:n_found])
-    return out[mark[out] == 1]
+    for i in range(points.shape[1]):
+        if not mask[i]:
+            continue
+        x, y = np.float64(points[0, i]), np.float64(points[1, i])
+        rf = (x0 - x) / res  # GridSpec.cell_index's row / column, unfloored
+        cf = (y0 - y) / res
+        if not (rf > -k - 1.0 and rf < H + k and cf > -k - 1.0 and cf < W + k):
+            continue
+        r0, c0 = int(np.floor(rf + 0.5)), int(np.floor(cf + 0.5))
+        for r in range(max(r0 - k, 0), min(r0 + k + 1, H)):
+            dx = x0 - r * res - x
+            for c in range(max(c0 - k, 0), min(c0 + k + 1, W)):
+                dy = y0 - c * res - y
+                if dx * dx + dy * dy <= r2 and mark[r * W + c] == 0:
+                    mark[r * W + c] = 1
+                    if n_found == found.shape[0]:
+                        found = np.concatenate((found, np.empty_like(found)))
+                    found[n_found] = r * W + c
+                    n_found += 1
+    return np.sort(found[:n_found])
+
+
+@nb.njit(cache=True)
+def _sample_channel(scan, channel, cells, row, col, w_col, w_row, eps):  # pragma: no cover - compiled
+    """One channel of the polar scan at the given flat cells, bilinear as :func:`_to_grid`,
+    clamped to ``[0, 1 - eps]``: <np.float32: k>."""
+    W = row.shape[1]
+    out = np.zeros(cells.shape[0], dtype=np.float32)
+    step = np.float32(1.0 / 256.0)
+    for n in range(cells.shape[0]):
+        r, c = cells[n] // W, cells[n] % W
+        j = np.int64(row[r, c])
+        if j < 0:
+            continue  # the ego box, or past the scan
+        k = np.int64(col[r, c])
+        a = np.float32(w_col[r, c]) * step
+        b = np.float32(w_row[r, c]) * step
+        v = (
+            (1 - a) * (1 - b) * scan[j, k, channel]
+            + a * (1 - b) * scan[j, k + 1, channel]
+            + (1 - a) * b * scan[j + 1, k, channel]
+            + a * b * scan[j + 1, k + 1, channel]
+        )
+        out[n] = min(max(v, np.float32(0.0)), np.float32(1.0 - eps))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -498,23 +514,21 @@ def _scan_size(cfg: DogmConfig) -> tuple[int, int]:
     return n_beams, n_range
 
 
-def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The polar measurement image of a sweep (module doc, step 2), for inspection and tests.
 
-    :return: (scan <np.float32: n_beams + 2, n_range + 2, 2> (occupied, free) masses, last
-        <np.int32: n_beams + 2>, lone <np.bool_: n>, other <np.bool_: n>). Row 1 + j is beam j,
-        angles [j, j+1) * beam_angle_deg counter-clockwise from +x about the sensor origin;
-        column 1 + k is range bin [k, k+1) * range_bin_m. Rows 0 / n_beams + 1 wrap, columns
-        0 / n_range + 1 are 0. ``lone`` marks the sweep's lone top-surface returns, ``other``
-        every other obstacle return.
+    :return: (scan <np.float32: n_beams + 2, n_range + 2, 3> (occupied, free, top-surface
+        occupied) masses, last <np.int32: n_beams + 2>, lone <np.bool_: n>: the sweep's lone
+        top-surface returns). Row 1 + j is beam j, angles [j, j+1) * beam_angle_deg
+        counter-clockwise from +x about the sensor origin; column 1 + k is range bin
+        [k, k+1) * range_bin_m. Rows 0 / n_beams + 1 wrap, columns 0 / n_range + 1 are 0.
     """
     n_beams, n_range = _scan_size(cfg)
     # np.zeros is calloc: pages the beams never reach are never touched
-    scan = np.zeros((n_beams + 2, n_range + 2, 2), dtype=np.float32)
+    scan = np.zeros((n_beams + 2, n_range + 2, 3), dtype=np.float32)
     points = np.ascontiguousarray(sweep.points, dtype=np.float32).reshape(3, -1)
     if points.shape[1] == 0:
-        none = np.zeros(0, dtype=bool)
-        return scan, np.full(n_beams + 2, -1, dtype=np.int32), none, none
+        return scan, np.full(n_beams + 2, -1, dtype=np.int32), np.zeros(0, dtype=bool)
     obstacle, ground, _ = classify_returns(sweep, cfg)
     origin = np.asarray(sweep.origin, dtype=np.float64)
     spread = int(np.floor(cfg.return_spread_deg / cfg.beam_angle_deg + 1e-9))
@@ -538,15 +552,16 @@ def polar_scan(sweep: LidarSweep, cfg: DogmConfig) -> tuple[np.ndarray, np.ndarr
         float(cfg.top_surface_depth_m),
         float(cfg.surface_chain_frac),
     )
-    return scan, last, lone, obstacle & ~lone
+    return scan, last, lone
 
 
 class Measurement(NamedTuple):
     """One sweep's measurement grid on ``cfg.grid`` (see :func:`measurement_grid`)."""
 
-    occ: np.ndarray  #: <np.float32: H, W> occupied mass
+    occ: np.ndarray  #: <np.float32: H, W> occupied mass, for the filter to track
     free: np.ndarray  #: <np.float32: H, W> free mass
-    top_surface: np.ndarray  #: <np.int64: k> flat cells (r * W + c) whose occupied mass gives no birth
+    top_surface: np.ndarray  #: <np.int64: k> flat cells (r * W + c) near a lone top-surface return
+    top_occ: np.ndarray  #: <np.float32: k> their top-surface occupied mass: shown, not tracked
 
 
 def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> Measurement:
@@ -554,12 +569,12 @@ def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> Measurement:
 
     :param sweep: points <np.float32: 3, n> and sensor origin <np.float64: 3> in the ego frame.
     :param cfg: sensor model, ground model and grid settings.
-    :return: (occ <np.float32: H, W>, free <np.float32: H, W>, top_surface <np.int64: k>): belief
-        masses, each in ``[mass_eps, 1 - mass_eps]`` with ``occ + free <= 1 - mass_eps`` (unknown
-        is the rest), and the cells whose occupied mass comes from lone top-surface returns alone
-        (within ``3 range_sigma_m + resolution`` of one, farther from any other obstacle
-        return): evidence of something there, but none that it moves of its own accord (module
-        doc). An empty sweep gives all cells unknown.
+    :return: (occ <np.float32: H, W>, free <np.float32: H, W>, top_surface <np.int64: k>,
+        top_occ <np.float32: k>): belief masses, each in ``[mass_eps, 1 - mass_eps]`` with
+        ``occ + free <= 1 - mass_eps`` (unknown is the rest), and the occupied mass of the lone
+        top-surface returns at the cells within ``3 range_sigma_m + resolution`` of one: evidence
+        of something there, but none that it moves of its own accord, so it is kept out of
+        ``occ`` (module doc). An empty sweep gives all cells unknown.
     """
     n_beams, n_range = _scan_size(cfg)
     origin = np.asarray(sweep.origin, dtype=np.float64)
@@ -576,14 +591,16 @@ def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> Measurement:
         tuple(cfg.ego_box_x),
         tuple(cfg.ego_box_y),
     )
-    scan, last, lone, other = polar_scan(sweep, cfg)
+    scan, last, lone = polar_scan(sweep, cfg)
     occ, free = _to_grid(scan, last, *tables, float(cfg.mass_eps))
     top_surface = np.zeros(0, dtype=np.int64)
+    top_occ = np.zeros(0, dtype=np.float32)
     if lone.any():
         x0, y0 = grid.metres_from_cell(0, 0)
         points = np.ascontiguousarray(sweep.points, dtype=np.float32).reshape(3, -1)
         radius = 3.0 * cfg.range_sigma_m + grid.resolution
-        top_surface = _top_surface_cells(
-            points, lone, other, float(x0), float(y0), grid.resolution, *grid.shape, radius
-        )
-    return Measurement(occ, free, top_surface)
+        near = _cells_near(points, lone, float(x0), float(y0), grid.resolution, *grid.shape, radius)
+        mass = _sample_channel(scan, 2, near, *tables, float(cfg.mass_eps))
+        keep = mass > cfg.mass_eps
+        top_surface, top_occ = near[keep], mass[keep]
+    return Measurement(occ, free, top_surface, top_occ)

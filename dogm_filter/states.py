@@ -205,15 +205,21 @@ def four_states(
     return P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W)
 
 
-def add_static_mass(P: np.ndarray, cells: np.ndarray, mass: np.ndarray) -> np.ndarray:
-    """Raise the occupied mass of ``cells`` to ``mass`` where it is lower, as static mass taken
-    from the unknown (never from free or dynamic mass): evidence that the filter does not track.
+def add_untracked_mass(P: np.ndarray, cells: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """Raise the occupied mass of ``cells`` to ``mass`` where it is lower, out of the unknown mass
+    (never out of the free mass): evidence of something there that the filter does not track,
+    and so carries no motion of its own. It takes the split of what the filter holds in the cell
+    (a pedestrian's head seen by one ring over a car, while the filter tracks the pedestrian),
+    and is static where the filter holds nothing (a roof stripe on a parked car).
 
     :param P: <np.float32: 4, C> [free, stat, dyn, unk], changed in place (it still sums to 1).
     :param cells: <np.int64: k> flat cells; ``mass`` <np.float32: k> their occupied mass.
-    :return: <np.float32: k> the static mass added to each.
+    :return: <np.float32: k> the occupied mass added to each.
     """
-    add = np.clip(mass - P[1, cells] - P[2, cells], 0.0, P[3, cells]).astype(np.float32)
-    P[1, cells] += add
+    held = P[1, cells] + P[2, cells]
+    add = np.clip(mass - held, 0.0, P[3, cells]).astype(np.float32)
+    moving = np.where(held > 1e-6, P[2, cells] / np.maximum(held, 1e-6), 0.0).astype(np.float32)
+    P[1, cells] += add * (1 - moving)
+    P[2, cells] += add * moving
     P[3, cells] -= add
     return add

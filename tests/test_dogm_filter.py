@@ -325,19 +325,23 @@ def test_the_filter_keeps_the_past_ego_frames_a_turning_ego_saw():
 def test_a_top_surface_sliding_with_the_ego_reads_static_occupied():
     """A ring crossing a roof lands at a range fixed by the sensor's height: a band that stays in
     the same ego-frame cells while the ego drives at 8 m/s. Tracked, it reads as moving at the
-    ego's speed (the particles that ride along with the sensor win). Given as top_surface
-    (Measurement.top_surface), it is shown as static occupied mass and holds no particle."""
+    ego's speed (the particles that ride along with the sensor win). Given as top-surface mass
+    (Measurement.top_surface, top_occ), it is shown as static occupied mass and holds no particle."""
     cfg = DogmConfig(rows=80, cols=80, resolution=0.25, n_particles=20_000, n_births=2_000)
     band = np.zeros(cfg.grid.shape, bool)
     band[22:24, 30:50] = True  # 0.5 x 5 m, 4.5 m ahead, across the direction of travel
-    z_occ = np.where(band, 0.9, 1e-5).astype(np.float32)
-    z_free = np.full(cfg.grid.shape, 1e-5, np.float32)
+    nothing = np.full(cfg.grid.shape, 1e-5, np.float32)
+    tracked = np.where(band, 0.9, 1e-5).astype(np.float32)
+    top, top_occ = np.flatnonzero(band), np.full(band.sum(), 0.9, np.float32)
     poses = [geometry.transform_from_yaw(0.0, (0.8 * k, 0.0, 0.0)) for k in range(12)]
-    for top in (None, np.flatnonzero(band)):
+    for shown in (False, True):
         flt = DogmFilter(cfg)
         for k, pose in enumerate(poses):
-            dogm = flt.update(z_occ, z_free, pose, 100_000 * k, top)
-        if top is None:
+            if shown:
+                dogm = flt.update(nothing, nothing, pose, 100_000 * k, top, top_occ)
+            else:
+                dogm = flt.update(tracked, nothing, pose, 100_000 * k)
+        if not shown:
             assert dogm.P[2][band].mean() > 0.3 and abs(dogm.V[0][band].mean() - 8.0) < 0.5
             continue
         assert dogm.P[1][band].min() > 0.85 and dogm.P[2][band].max() < 0.01
@@ -347,8 +351,13 @@ def test_a_top_surface_sliding_with_the_ego_reads_static_occupied():
         in_band = np.zeros_like(inside)
         in_band[inside] = band[r[inside], c[inside]]
         assert flt.w[in_band].sum() < 1e-3 * band.sum()  # tracked, each cell holds ~0.96
+    t_next = 100_000 * len(poses)
     with pytest.raises(ValueError, match="top_surface cells"):
-        flt.update(z_occ, z_free, poses[-1], 100_000 * len(poses), np.array([cfg.rows * cfg.cols]))
+        flt.update(
+            nothing, nothing, poses[-1], t_next, np.array([cfg.rows * cfg.cols]), np.ones(1, np.float32)
+        )
+    with pytest.raises(ValueError, match="top_occ"):
+        flt.update(nothing, nothing, poses[-1], t_next, top)
 
 
 def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):
@@ -358,7 +367,7 @@ def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):
     flt.process(frames[0])
     assert not flt.process(frames[1]).reset
     with caplog.at_level(logging.WARNING):
-        z_occ, z_free, _ = measurement_grid(frames[2].load_lidar(), SMALL)
+        z_occ, z_free, *_ = measurement_grid(frames[2].load_lidar(), SMALL)
         assert flt.update(z_occ, z_free, frames[2].global_from_ego, frames[1].timestamp_us).reset
         jumped = frames[3].global_from_ego.copy()
         jumped[0, 3] += 50.0

@@ -89,11 +89,10 @@ def test_hostile_sweeps_never_crash_the_filter_and_outputs_stay_valid():
         obstacle, ground, height = classify_returns(sweep, CFG)
         assert obstacle.shape == ground.shape == height.shape == (points.shape[1],), name
         assert not (obstacle & ground).any(), name
-        m_occ, m_free, top_surface = measurement_grid(sweep, CFG)
+        m_occ, m_free, top_surface, top_occ = measurement_grid(sweep, CFG)
         _check_masses(m_occ, m_free, CFG)
-        dogm = flt.update(
-            m_occ, m_free, pose, t_us, top_surface
-        )  # one filter: the hostile sweeps follow each other
+        # one filter: the hostile sweeps follow each other
+        dogm = flt.update(m_occ, m_free, pose, t_us, top_surface, top_occ)
         _check_dogm(dogm)
         t_us += 100_000
         pose = pose.copy()
@@ -106,7 +105,7 @@ def test_points_beyond_the_grid_never_mark_it():
     far = _hostile(rng, 50_000)
     far = far[:, np.hypot(far[0].astype(np.float64), far[1].astype(np.float64)) > 1e5]
     assert far.shape[1] > 10_000 and np.abs(far).max() > 1e38
-    m_occ, m_free, _ = measurement_grid(_sweep(far), CFG)
+    m_occ, m_free, *_ = measurement_grid(_sweep(far), CFG)
     _check_masses(m_occ, m_free, CFG)
     assert m_occ.max() <= 2 * CFG.mass_eps and m_free.max() <= 2 * CFG.mass_eps
 
@@ -115,7 +114,7 @@ def test_a_million_returns_in_one_cell_occupy_that_cell():
     rng = np.random.default_rng(2)
     x, y = CFG.grid.metres_from_cell(60, 88)  # a cell centre, 9.4 m from the sensor
     points = np.array([[x], [y], [1.0]]) + rng.uniform(-0.04, 0.04, (3, 1_000_000)) * [[1], [1], [10]]
-    m_occ, m_free, _ = measurement_grid(_sweep(points), CFG)
+    m_occ, m_free, *_ = measurement_grid(_sweep(points), CFG)
     _check_masses(m_occ, m_free, CFG)
     assert m_occ[60, 88] > 0.5
     assert (m_occ > 0.5).sum() < 20  # and nothing far from it

@@ -145,7 +145,7 @@ def test_measurement_marks_the_cell_gridspec_names(grid):
             continue
         pole = np.stack([np.full(11, x), np.full(11, y), np.linspace(0.5, 1.5, 11)])
         sweep = LidarSweep(points=pole.astype(np.float32), intensity=np.zeros(11, np.float32), origin=origin)
-        m_occ, _, _ = measurement_grid(sweep, cfg)
+        m_occ, *_ = measurement_grid(sweep, cfg)
         ri, ci, inside = grid.cell_index(np.array([x]), np.array([y]))
         assert inside[0] and (ri[0], ci[0]) == (r, c)
         assert m_occ[r, c] > 0.5 and m_occ[r, c] == m_occ.max()

@@ -92,7 +92,7 @@ def real(realdata_dir: Path):
     frame = NuScenesAdapter(str(root), "v1.0-derived").load_scene("scene-0061").frames[0]
     sweep = frame.load_lidar()
     cfg = DogmConfig()
-    m_occ, m_free, _ = measurement_grid(sweep, cfg)
+    m_occ, m_free, *_ = measurement_grid(sweep, cfg)
     return frame, sweep, cfg, m_occ, m_free
 
 
@@ -205,7 +205,7 @@ def test_nonfinite_points_are_ignored(real):
     pts[:, ::97] = np.nan
     pts[2, 5::89] = np.inf
     dirty = LidarSweep(points=pts, intensity=sweep.intensity, origin=sweep.origin)
-    o2, f2, _ = measurement_grid(dirty, cfg)
+    o2, f2, *_ = measurement_grid(dirty, cfg)
     check_masses(o2, f2, cfg)
     # about 2 % of the points lost: the grid barely changes
     assert np.mean(np.abs(f2 - m_free) > 0.1) < 0.02
@@ -217,7 +217,7 @@ def test_nonfinite_points_are_ignored(real):
 def test_empty_sweep_is_unknown():
     cfg = DogmConfig(rows=200, cols=200)
     sweep = LidarSweep(points=np.zeros((3, 0), np.float32), intensity=np.zeros(0, np.float32), origin=SENSOR)
-    m_occ, m_free, _ = measurement_grid(sweep, cfg)
+    m_occ, m_free, *_ = measurement_grid(sweep, cfg)
     check_masses(m_occ, m_free, cfg)
     assert np.all(m_occ == np.float32(cfg.mass_eps)) and np.all(m_free == np.float32(cfg.mass_eps))
     obstacle, ground, height = classify_returns(sweep, cfg)
@@ -240,7 +240,7 @@ def synth(tmp_path_factory):
     sweep = frame.load_lidar()
     # SynthConfig.small fires every 1 deg: a return speaks for the 0.25 deg beams 0.5 deg around
     cfg = DogmConfig(return_spread_deg=0.5)
-    m_occ, m_free, _ = measurement_grid(sweep, cfg)
+    m_occ, m_free, *_ = measurement_grid(sweep, cfg)
     return frame, sweep, truth, sweep_truth, cfg, m_occ, m_free
 
 
@@ -342,7 +342,7 @@ def test_synth_ground_free_and_beyond_range_unknown(synth):
     assert beyond.sum() > 100
     assert m_occ[beyond].max() < 0.05 and m_free[beyond].max() < 0.05
     short = DogmConfig(rows=800, cols=800, max_range_m=25.0, return_spread_deg=0.5)
-    o2, f2, _ = measurement_grid(sweep, short)
+    o2, f2, *_ = measurement_grid(sweep, short)
     x, y = short.grid.cell_centres()
     beyond = np.hypot(x - o[0], y - o[1]) > 25.2
     assert o2[beyond].max() < 0.05 and f2[beyond].max() < 0.05
@@ -435,7 +435,7 @@ def test_tilted_plane_is_ground_box_is_obstacle():
         tall = (label == b) & (truth_h > 0.35)
         assert tall.sum() > 20 and obstacle[tall].mean() > 0.95
     # the measurement grid: the box occupied, the uphill road free, never occupied
-    m_occ, m_free, _ = measurement_grid(sweep, cfg)
+    m_occ, m_free, *_ = measurement_grid(sweep, cfg)
     check_masses(m_occ, m_free, cfg)
     grid = cfg.grid
     box = footprint_mask(grid, (22.0, 4.0), (2.0, 4.0), 0.0)
@@ -494,7 +494,7 @@ def test_a_person_behind_a_low_wall_is_occupied_and_road_beyond_is_free():
     sweep = _sweep(pts)
     obstacle, _, _ = classify_returns(sweep, cfg)
     assert obstacle[label == 1].mean() > 0.9
-    m_occ, m_free, _ = measurement_grid(sweep, cfg)
+    m_occ, m_free, *_ = measurement_grid(sweep, cfg)
     check_masses(m_occ, m_free, cfg)
     grid = cfg.grid
     body = footprint_mask(grid, (13.4, 0.0), (0.6, 0.4), 0.0)
@@ -511,12 +511,19 @@ def test_a_person_behind_a_low_wall_is_occupied_and_road_beyond_is_free():
     assert m_occ[beyond].max() < 0.05
 
 
-def test_a_roof_is_occupied_but_gives_no_birth_and_a_car_behind_it_is_seen():
+def _top_grid(grid, top_surface, top_occ) -> np.ndarray:
+    """<float32: H, W> the top-surface occupied mass of a Measurement, 0 elsewhere."""
+    out = np.zeros(grid.shape, np.float32).reshape(-1)
+    out[top_surface] = top_occ
+    return out.reshape(grid.shape)
+
+
+def test_a_roof_is_shown_occupied_but_not_tracked_and_a_car_behind_it_is_seen():
     """A parked car (1.5 m) 6 m to the side and a taller van (2.0 m) 2.5 m behind it. The ring
-    that lands on the car's roof is occupied (the roof is there) but its cells give no birth:
-    its place on the roof is fixed by the sensor's height, so it slides along with the ego, and
-    particles born on it would read that as motion. The van's face, crossed by several rings at
-    one range, gives births as any face does."""
+    that lands on the car's roof is occupied (the roof is there), but as top-surface mass, kept
+    out of the tracked grid: its place on the roof is fixed by the sensor's height, so it slides
+    along with the ego, and particles born on it would read that as motion. The van's face,
+    crossed by several rings at one range, is tracked as any face is."""
     cfg = DogmConfig(rows=800, cols=800)
 
     def flat(x, y):
@@ -527,29 +534,25 @@ def test_a_roof_is_occupied_but_gives_no_birth_and_a_car_behind_it_is_seen():
     pts, label = _cast(flat, [car, van])
     roof = (label == 0) & (pts[2] > 1.45)
     assert roof.sum() >= 10 and (label == 1).sum() >= 20
-    m_occ, _, top_surface = measurement_grid(_sweep(pts), cfg)
+    m_occ, _, top_surface, top_occ = measurement_grid(_sweep(pts), cfg)
     grid = cfg.grid
+    top = _top_grid(grid, top_surface, top_occ)
     r, c, inside = grid.cell_index(pts[0, roof], pts[1, roof])
     deep = inside & (pts[1, roof] > 6.0 + cfg.obstacle_depth_m + 0.5)  # roof returns well behind the face
     assert deep.sum() >= 5
-    assert (m_occ[r[deep], c[deep]] > 0.5).all()
-    no_birth = np.zeros(grid.shape, bool).reshape(-1)
-    no_birth[top_surface] = True
-    no_birth = no_birth.reshape(grid.shape)
-    assert no_birth[r[deep], c[deep]].all()
+    assert (top[r[deep], c[deep]] > 0.5).all() and m_occ[r[deep], c[deep]].max() < 0.5
     van_face = footprint_mask(grid, (0.0, 10.3), (0.4, 5.0), 0.0)
-    assert m_occ[van_face].max() > 0.5
-    assert not no_birth[van_face & (m_occ > 0.5)].any()
+    assert m_occ[van_face].max() > 0.5 and top[van_face].max() < 0.05
     face = footprint_mask(grid, (0.25, 6.0), (0.4, 4.5), 0.0)  # the car's own face
-    assert not no_birth[face & (m_occ > 0.5)].any()
+    assert m_occ[face].max() > 0.5 and top[face].max() < 0.05
 
 
 def test_a_head_seen_over_a_parked_car_by_one_ring_is_occupied():
     """A pedestrian (1.75 m) 0.4 m behind a parked car (1.45 m, 4 m long) 9 m ahead: one ring
     passes over the roof and hits the head, 4.4 m behind the car's face. Those returns are lone
-    (one ring, one height: just like a roof stripe), so their cells are top-surface cells, which
-    the filter shows static without tracking; but they are occupied (they had no mass at all
-    when lone returns were dropped: the real keyframe's pedestrians at 18-29 m, issue 11)."""
+    (one ring, one height: just like a roof stripe), so their mass is top-surface mass, which
+    the filter shows static without tracking; but it is there (it had no mass at all when lone
+    returns were dropped: the real keyframe's pedestrians at 18-29 m, issue 11)."""
     cfg = DogmConfig(rows=800, cols=800)
 
     def flat(x, y):
@@ -559,12 +562,12 @@ def test_a_head_seen_over_a_parked_car_by_one_ring_is_occupied():
     pts, label = _cast(flat, [car, ped])
     head = label == 1
     assert head.sum() >= 5 and np.ptp(pts[2, head]) < 0.1  # one ring only
-    m_occ, _, top_surface = measurement_grid(_sweep(pts), cfg)
+    m_occ, m_free, top_surface, top_occ = measurement_grid(_sweep(pts), cfg)
     r, c, inside = cfg.grid.cell_index(pts[0, head], pts[1, head])
-    assert inside.all() and m_occ[r, c].min() > 0.5
-    assert np.isin(r * cfg.cols + c, top_surface).all()
-    dogm = DogmFilter(cfg).update(m_occ, np.full_like(m_occ, 1e-5), np.eye(4), 0, top_surface)
+    assert inside.all() and _top_grid(cfg.grid, top_surface, top_occ)[r, c].min() > 0.5
+    dogm = DogmFilter(cfg).update(m_occ, m_free, np.eye(4), 0, top_surface, top_occ)
     assert dogm.P[1][r, c].min() > 0.5 and dogm.P[2][r, c].max() < 0.01
+    assert dogm.m_occ[r, c].min() > 0.5
 
 
 def test_road_seen_under_a_far_car_proves_no_free_space_in_it():
@@ -583,7 +586,7 @@ def test_road_seen_under_a_far_car_proves_no_free_space_in_it():
     r = np.hypot(pts[0] - SENSOR[0], pts[1] - SENSOR[1])
     under = (label == -1) & (pts[0] > 0) & (np.abs(pts[1]) < 0.8) & (r > 37.5) & (r < 42.0)
     assert under.sum() >= 5 and (label == 0).sum() >= 10  # the case is there: rays under the body
-    m_occ, m_free, _ = measurement_grid(_sweep(pts), cfg)
+    m_occ, m_free, *_ = measurement_grid(_sweep(pts), cfg)
     body = footprint_mask(cfg.grid, (35.25, 0.0), (1.7, 4.3), 0.0)
     assert m_occ[footprint_mask(cfg.grid, (35.25, 0.0), (1.9, 4.5), 0.0, grow_m=0.2)].max() > 0.5
     assert m_free[body].max() < 0.5, int((m_free[body] > 0.5).sum())
