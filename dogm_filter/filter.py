@@ -152,7 +152,7 @@ class DogmFilter:
             ``z_occ``: a ring crossing a car's roof lands at a range fixed by the sensor's
             height, so it slides along with the ego, and the particles would take that for
             motion. The DOGM shows that mass, sweep by sweep, where it exceeds the filter's own:
-            static, or split as the filter's own mass in the cell is (states.add_untracked_mass);
+            split as the filter's own mass in or beside the cell is (states.add_untracked_mass);
             the particles never see it.
         """
         cfg, k = self.cfg, self._k
@@ -266,7 +266,7 @@ class DogmFilter:
 
         self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller
         if top.size:  # the top surfaces, out of the unknown mass
-            m_occ[top] += states.add_untracked_mass(P.reshape(4, -1), top, top_occ)
+            m_occ[top] += states.add_untracked_mass(P.reshape(4, -1), top, top_occ, cfg)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1
