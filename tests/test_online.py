@@ -152,19 +152,21 @@ def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path
     # The online loop rounds its input to float16 as the store does. An input within 1e-5 of the
     # offline one can round to the neighbouring float16 (seen: 1 element of 259 200 in some samples),
     # so the stored input equals the online one bit for bit or differs there by one float16 step.
+    # Which elements do depends on torch: the LSS's S differs in its last float32 bits between the
+    # online batch of one and the stages' batches, more so with one thread (as under xdist).
     stored = ShardDataset(offline["store"], "train")
-    identical = []
+    n_off = []
     for i, t in enumerate(times):
         want = stored[i]["inputs"].numpy()
         got16 = online[t].inputs.astype(np.float16).astype(np.float32)
         off = want != got16
         step = np.abs(np.spacing(want.astype(np.float16))).astype(np.float32)
         assert off.sum() <= 10 and np.all(np.abs(want - got16)[off] <= step[off]), f"sample {i}"
-        if not off.any():
-            identical.append(i)
-    assert len(identical) >= 3, f"only samples {identical} have bit-identical float16 inputs"
-    # the forecast against dogmflow predict on the stored sample, at three of those samples
-    for i in (identical[0], identical[len(identical) // 2], identical[-1]):
+        n_off.append(int(off.sum()))
+    # The forecast against dogmflow predict on the stored sample, at the three samples whose
+    # inputs differ least: where they are bit-identical the forecast is too (to 1e-5; measured:
+    # exactly); where a few elements differ by one float16 step, to 1e-3 (measured: 3.2e-4).
+    for i in sorted(range(len(times)), key=lambda i: (n_off[i], i))[:3]:
         out = tmp_path / f"predict{i}"
         written = run_predict(
             offline["model"], offline["store"], str(out), split="train", scene=scene.name, index=i
@@ -175,7 +177,8 @@ def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path
         assert set(pred) <= set(got)
         for key, want in pred.items():
             diff = float(np.abs(got[key] - want).max())
-            assert diff <= 1e-5, f"sample {i}: online {key} differs from dogmflow predict by {diff}"
+            bound = 1e-5 if n_off[i] == 0 else 1e-3
+            assert diff <= bound, f"sample {i} ({n_off[i]} inputs off): online {key} differs by {diff}"
 
 
 @pytest.mark.slow
