@@ -36,7 +36,8 @@ class Dogm:
     :param P: <np.float32: 4, H, W> probabilities [free, stat, dyn, unk], summing to 1 per cell.
     :param V: <np.float32: 2, H, W> mean velocity (vx, vy) in m/s, ego frame; 0 without occupied mass.
     :param V_cov: <np.float32: 3, H, W> velocity covariance (var_x, cov_xy, var_y), (m/s)^2.
-    :param m_occ: <np.float32: H, W> occupied mass, ``m_free`` the free mass (before the split).
+    :param m_occ: <np.float32: H, W> occupied mass (the filter's, and the untracked top-surface
+        mass it shows), ``m_free`` the free mass (before the split).
     :param reset: True if the filter restarted at this sweep (first sweep, time or pose jump).
     """
 

@@ -229,8 +229,9 @@ def _fill_scan(
     :param depth, top_depth: ``obstacle_depth_m``, ``top_surface_depth_m``: between them behind a
         beam's first obstacle, a return without a vertical partner gets no mass (module doc).
     :param chain: ``surface_chain_frac``: returns closer in range than this share of it are one surface.
-    :return: <np.int32: n_beams + 2> per row the last column holding mass (-1: none), which
-        lets the Cartesian lookup skip the unknown majority of cells without reading the scan.
+    :return: (last <np.int32: n_beams + 2>: per row the last column holding mass (-1: none),
+        which lets the Cartesian lookup skip the unknown majority of cells without reading the
+        scan; lone <np.bool_: n>: the lone top-surface returns, whose mass is in channel 2).
     """
     n_beams = scan.shape[0] - 2
     n_range = scan.shape[1] - 2
