@@ -167,6 +167,8 @@ class DogmFilter:
                 f"top_surface must be <int: k> flat cells and top_occ <float: k> their masses, got "
                 f"{top.dtype} {top.shape} and {top_occ.shape}"
             )
+        if not np.isfinite(top_occ).all():
+            raise ValueError("top_occ must be finite")
         if top.size and not (top.min() >= 0 and top.max() < H * W):
             raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
         dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us))
@@ -267,7 +269,7 @@ class DogmFilter:
 
         self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller
         if top.size:  # the top surfaces, out of the unknown mass
-            m_occ[top] += states.add_untracked_mass(P.reshape(4, -1), top, top_occ, cfg)
+            m_occ[top] += states.add_untracked_mass(P.reshape(4, -1), V.reshape(2, -1), top, top_occ, cfg)
         self.global_from_ego = np.asarray(global_from_ego, dtype=np.float64)
         self.timestamp_us = int(timestamp_us)
         self._step += 1

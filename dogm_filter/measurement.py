@@ -40,7 +40,9 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
    - A ground return whose ray ran under an obstacle return (up to ``top_surface_depth_m`` in
      front of the stretch it would prove free) was seen under an overhang, a car's body over
      its ground clearance: no free.
-   - Occupied mass wins where both fall: a return's own bins are never claimed free.
+   - Occupied mass wins where both fall: a return's own bins are never claimed free. That holds
+     for lone returns too, so their cells are unknown to the particles (neither occupied nor
+     free), which is what a top surface seen by one ring proves about its motion.
    - What lies behind an obstacle with no evidence stays unknown.
 
    The sensor fires at its own azimuth step (HDL-32E ~0.33 deg), coarser than the 0.25 deg
@@ -599,6 +601,8 @@ def measurement_grid(sweep: LidarSweep, cfg: DogmConfig) -> Measurement:
     if lone.any():
         x0, y0 = grid.metres_from_cell(0, 0)
         points = np.ascontiguousarray(sweep.points, dtype=np.float32).reshape(3, -1)
+        # the Gaussian's reach in range and one tap; across the beam the mass spreads by about
+        # 0.5 deg (spread + bilinear), wider than this past ~45 m: there its edges are cut off
         radius = 3.0 * cfg.range_sigma_m + grid.resolution
         near = _cells_near(points, lone, float(x0), float(y0), grid.resolution, *grid.shape, radius)
         mass = _sample_channel(scan, 2, near, *tables, float(cfg.mass_eps))

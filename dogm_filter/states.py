@@ -205,16 +205,21 @@ def four_states(
     return P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W)
 
 
-def add_untracked_mass(P: np.ndarray, cells: np.ndarray, mass: np.ndarray, cfg: DogmConfig) -> np.ndarray:
+def add_untracked_mass(
+    P: np.ndarray, V: np.ndarray, cells: np.ndarray, mass: np.ndarray, cfg: DogmConfig
+) -> np.ndarray:
     """Raise the occupied mass of ``cells`` to ``mass`` where it is lower, out of the unknown mass
     (never out of the free mass): evidence of something there that the filter does not track,
     and so carries no motion of its own. It takes the split of what the filter holds in the cell
     (a pedestrian's head seen by one ring over a car, while the filter tracks the pedestrian);
     where the cell is in no segment (its mass is static by default, not by evidence), the mass
     is dynamic if a moving cell lies within BRIDGE_M (what the closing would have joined to a
-    moving segment), else static (a roof stripe on a parked car).
+    moving segment), with the velocity of the most dynamic one, else static (a roof stripe on a
+    parked car).
 
     :param P: <np.float32: 4, C> [free, stat, dyn, unk], changed in place (it still sums to 1).
+    :param V: <np.float32: 2, C> the DOGM's velocity, set in place where mass turns dynamic in a
+        cell of no segment.
     :param cells: <np.int64: k> flat cells; ``mass`` <np.float32: k> their occupied mass.
     :return: <np.float32: k> the occupied mass added to each.
     """
@@ -223,14 +228,20 @@ def add_untracked_mass(P: np.ndarray, cells: np.ndarray, mass: np.ndarray, cfg: 
     add = np.clip(mass - held, 0.0, P[3, cells]).astype(np.float32)
     moving = P[2, cells] / np.maximum(held, 1e-6)
     alone = held <= cfg.segment_occupancy  # in no segment: static by default, not by evidence
-    if alone.any():  # the motion of the nearest tracked cells: any moving one within BRIDGE_M
+    if alone.any():  # the motion of the most dynamic moving cell within BRIDGE_M, if any
         reach = int(np.floor(BRIDGE_M / cfg.resolution + 1e-9))
         d = np.arange(-reach, reach + 1)
         r = np.clip(cells[alone, None, None] // W + d[None, :, None], 0, H - 1)
         c = np.clip(cells[alone, None, None] % W + d[None, None, :], 0, W - 1)
-        stat, dyn = P[1].reshape(H, W)[r, c], P[2].reshape(H, W)[r, c]
-        near = ((dyn > stat) & (stat + dyn > cfg.segment_occupancy)).any(axis=(1, 2))
+        around = (r * W + c).reshape(r.shape[0], -1)  # <k_alone, (2 reach + 1)^2> flat cells
+        stat, dyn = P[1, around], P[2, around]
+        lead = np.where((dyn > stat) & (stat + dyn > cfg.segment_occupancy), dyn, 0.0)
+        source = around[np.arange(len(around)), lead.argmax(axis=1)]
+        near = P[2, source] > P[1, source]  # the argmax is a moving cell, not a zero
+        near &= P[1, source] + P[2, source] > cfg.segment_occupancy
         moving[alone] = near
+        joined = near & (add[alone] > 0)
+        V[:, cells[alone][joined]] = V[:, source[joined]]
     moving = moving.astype(np.float32)
     P[1, cells] += add * (1 - moving)
     P[2, cells] += add * moving

@@ -20,6 +20,7 @@ from dogmflow.dogm_filter.measurement import measurement_grid
 GRIDS = [GridSpec(200, 200, 0.1), GridSpec(121, 87, 0.25), GridSpec(64, 300, 0.3)]
 BACKENDS = [particles, reference]
 KEYS = np.arange(4, dtype=np.uint64)
+SENSOR = np.array([0.943713, 0.0, 1.84023])  # nuScenes LIDAR_TOP in the ego frame
 
 
 def _args(grid: GridSpec):
@@ -151,3 +152,36 @@ def test_measurement_marks_the_cell_gridspec_names(grid):
         assert m_occ[r, c] > 0.5 and m_occ[r, c] == m_occ.max()
         hits += 1
     assert hits >= 8
+
+
+def test_counting_sort_matches_the_reference_on_an_odd_grid():
+    """The blocked prefix sum: a cell count (121 x 87) that 64 blocks do not divide, dead and
+    out-of-grid particles (-1), crowded and empty cells."""
+    rs = np.random.default_rng(3)
+    n_cells = 121 * 87
+    cell = np.where(rs.random(50_000) < 0.1, -1, rs.integers(0, n_cells, 50_000) // 7 * 7)
+    starts, order = particles.counting_sort(cell, n_cells)
+    want_starts, want_order = reference.counting_sort(cell, n_cells)
+    np.testing.assert_array_equal(starts, want_starts)
+    np.testing.assert_array_equal(order, want_order)
+
+
+def test_the_top_surface_channel_is_sampled_as_the_grid_is():
+    """measurement._sample_channel reads a scan channel at given cells with the taps and weights
+    of _to_grid: on channel 0 it gives _to_grid's occupied mass wherever no clamp applies."""
+    from dogmflow.dogm_filter import measurement as M
+
+    cfg = DogmConfig(rows=300, cols=300)
+    rs = np.random.default_rng(5)
+    pts = np.stack([rs.uniform(-14, 14, 4000), rs.uniform(-14, 14, 4000), rs.uniform(0.4, 1.6, 4000)])
+    sweep = LidarSweep(points=pts.astype(np.float32), intensity=np.zeros(4000, np.float32), origin=SENSOR)
+    n_beams, n_range = M._scan_size(cfg)
+    tables = M._lookup_tables(
+        cfg.grid, n_beams, n_range, cfg.range_bin_m, *SENSOR[:2], cfg.ego_box_x, cfg.ego_box_y
+    )
+    scan, last, _ = M.polar_scan(sweep, cfg)
+    occ, free = M._to_grid(scan, last, *tables, cfg.mass_eps)
+    cells = np.flatnonzero((occ > 0.05) & (occ < 0.8) & (occ + free < 0.95))
+    assert cells.size > 1000
+    got = M._sample_channel(scan, 0, cells, *tables, cfg.mass_eps)
+    np.testing.assert_allclose(got, occ.reshape(-1)[cells], atol=1e-6)

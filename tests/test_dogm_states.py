@@ -198,17 +198,21 @@ def test_untracked_mass_takes_the_motion_of_what_it_joins():
     W = cfg.cols
     P = np.zeros((4, cfg.rows * cfg.cols), np.float32)
     P[3] = 1.0
-    walker, parked, head, roof, half = 50 * W + 50, 100 * W + 100, 50 * W + 53, 100 * W + 120, 120 * W + 20
+    walker, parked, head, roof, half = 50 * W + 50, 100 * W + 100, 50 * W + 53, 50 * W + 55, 120 * W + 20
+    V = np.zeros((2, cfg.rows * cfg.cols), np.float32)
+    V[:, walker] = (1.2, -0.4)
     P[:, walker] = (0.0, 0.1, 0.8, 0.1)  # a moving cell
     P[:, parked] = (0.0, 0.6, 0.0, 0.4)  # a still one
     P[:, half] = (0.2, 0.2, 0.2, 0.4)  # in a segment, half moving
     cells = np.array([head, roof, parked, half])
     mass = np.array([0.7, 0.7, 0.9, 0.9], np.float32)
-    added = add_untracked_mass(P, cells, mass, cfg)
+    added = add_untracked_mass(P, V, cells, mass, cfg)
     np.testing.assert_allclose(P.sum(axis=0), 1.0, atol=1e-6)
     np.testing.assert_allclose(added, [0.7, 0.7, 0.3, 0.4], atol=1e-6)  # never more than the unknown
-    assert P[2, head] > 0.69 and P[1, head] < 1e-6  # 0.3 m from the moving cell: dynamic
-    assert P[1, roof] > 0.69 and P[2, roof] < 1e-6  # nothing moving near: static
+    assert P[2, head] > 0.69 and P[1, head] < 1e-6  # 0.3 m from the moving cell: dynamic,
+    np.testing.assert_allclose(V[:, head], (1.2, -0.4))  # at its velocity
+    assert np.all(V[:, roof] == 0.0)
+    assert P[1, roof] > 0.69 and P[2, roof] < 1e-6  # 0.5 m from it, past BRIDGE_M: static
     assert P[1, parked] > 0.89 and P[2, parked] == 0.0
     np.testing.assert_allclose(P[1:3, half], [0.4, 0.4], atol=1e-6)  # the cell's own split
     assert P[0, half] == np.float32(0.2)  # free mass is not touched
