@@ -19,8 +19,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      motion. It may also be the head of a pedestrian behind a parked car, seen by one ring
      over the roof. Either way something is there: its occupied mass goes to a channel of
      its own, sampled at the cells within ``3 range_sigma_m + resolution`` of a lone return
-     (``Measurement.top_surface``, ``top_occ``), which the filter shows as static occupied
-     mass without tracking it (``DogmFilter.update``). A vertical surface
+     (``Measurement.top_surface``, ``top_occ``), which the filter shows as occupied mass
+     without tracking it (``DogmFilter.update``). A vertical surface
      (a person, a car's face, a wall) is crossed by two rings or more at one range;
      everything farther behind counts whatever it is. Returns nearer each
      other in range than ``surface_chain_frac`` of it (in one beam or the spread ones) are one
@@ -229,7 +229,7 @@ def _fill_scan(
     :param h_min: ``obstacle_min_height_m``: a ray this low over the ground proves it clear of obstacles.
     :param reach_max: ``ground_free_max_m``, the longest free stretch one ground return proves.
     :param depth, top_depth: ``obstacle_depth_m``, ``top_surface_depth_m``: between them behind a
-        beam's first obstacle, a return without a vertical partner gets no mass (module doc).
+        beam's first obstacle, a return without a vertical partner is lone (module doc).
     :param chain: ``surface_chain_frac``: returns closer in range than this share of it are one surface.
     :return: (last <np.int32: n_beams + 2>: per row the last column holding mass (-1: none),
         which lets the Cartesian lookup skip the unknown majority of cells without reading the

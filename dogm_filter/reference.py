@@ -111,12 +111,21 @@ def update_cells(
     mx, my, cxx, cxy, cyy, fast, aged = _reweight_and_moments(
         starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age
     )
+    P, V, cov = static_dogm(m_occ, m_free, rho_p, (mx, my), (cxx, cxy, cyy))
+    f32 = np.float32
+    return P, V, cov, rho_b, rho_p.astype(f32), fast.astype(f32), aged.astype(f32)
+
+
+def static_dogm(m_occ, m_free, rho_p, mean, var):
+    """The DOGM that particles.update_cells writes, every occupied cell static: P <np.float32:
+    4, C> [free, occupied, 0, unknown], V <np.float32: 2, C> the ``mean`` (vx, vy) and cov
+    <np.float32: 3, C> the ``var`` (var_x, cov_xy, var_y) where rho_p > 1e-6, else 0."""
     f32 = np.float32
     P = np.stack([m_free, m_occ, np.zeros_like(m_occ), np.maximum(1.0 - m_occ - m_free, 0.0)]).astype(f32)
     shown = rho_p > 1e-6  # no persistent mass: no velocity to show
-    V = np.stack([np.where(shown, mx, 0.0), np.where(shown, my, 0.0)]).astype(f32)
-    cov = np.stack([np.where(shown, q, 0.0) for q in (cxx, cxy, cyy)]).astype(f32)
-    return P, V, cov, rho_b, rho_p.astype(f32), fast.astype(f32), aged.astype(f32)
+    V = np.stack([np.where(shown, q, 0.0) for q in mean]).astype(f32)
+    cov = np.stack([np.where(shown, q, 0.0) for q in var]).astype(f32)
+    return P, V, cov
 
 
 def _masses(

@@ -55,6 +55,11 @@ _TENSOR_WINDOW = 5
 BRIDGE_M = 0.4
 
 
+def _bridge_cells(resolution: float) -> int:
+    """The widest gap (cells) that BRIDGE_M bridges at ``resolution``."""
+    return int(np.floor(BRIDGE_M / resolution + 1e-9))
+
+
 @nb.njit(parallel=True, cache=True)
 def _structure_tensor(m_occ, rows, cols, half):  # pragma: no cover - compiled
     """Sobel-gradient structure tensor (J_rr, J_rc, J_cc) summed over a (2 half + 1)^2 window,
@@ -146,7 +151,7 @@ def four_states(
     m_occ = P[1]
     m_occ2 = m_occ.reshape(H, W)
     occupied = m_occ2 > cfg.segment_occupancy
-    side = int(np.floor(BRIDGE_M / grid.resolution + 1e-9)) + 1
+    side = _bridge_cells(grid.resolution) + 1
     bridged = cv2.morphologyEx(occupied.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((side, side), np.uint8))
     n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
     idx = np.flatnonzero(occupied.reshape(-1))
@@ -229,7 +234,7 @@ def add_untracked_mass(
     moving = P[2, cells] / np.maximum(held, 1e-6)
     alone = held <= cfg.segment_occupancy  # in no segment: static by default, not by evidence
     if alone.any():  # the motion of the most dynamic moving cell within BRIDGE_M, if any
-        reach = int(np.floor(BRIDGE_M / cfg.resolution + 1e-9))
+        reach = _bridge_cells(cfg.resolution)
         d = np.arange(-reach, reach + 1)
         r = np.clip(cells[alone, None, None] // W + d[None, :, None], 0, H - 1)
         c = np.clip(cells[alone, None, None] % W + d[None, None, :], 0, W - 1)
@@ -237,8 +242,7 @@ def add_untracked_mass(
         stat, dyn = P[1, around], P[2, around]
         lead = np.where((dyn > stat) & (stat + dyn > cfg.segment_occupancy), dyn, 0.0)
         source = around[np.arange(len(around)), lead.argmax(axis=1)]
-        near = P[2, source] > P[1, source]  # the argmax is a moving cell, not a zero
-        near &= P[1, source] + P[2, source] > cfg.segment_occupancy
+        near = lead.max(axis=1) > 0  # a moving cell has dyn > stat >= 0
         moving[alone] = near
         joined = near & (add[alone] > 0)
         V[:, cells[alone][joined]] = V[:, source[joined]]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.reference import static_dogm
 from dogmflow.dogm_filter.states import four_states
 
 CFG = DogmConfig(rows=160, cols=160, resolution=0.1)  # 16 x 16 m around the ego
@@ -60,13 +61,9 @@ class Cells:
 
     def states(self, past_from_now=None):
         """four_states on what particles.update_cells would hand it for these cells."""
-        f32 = np.float32
-        unknown = np.maximum(1.0 - self.m_occ - self.m_free, 0.0)
-        P = np.stack([self.m_free, self.m_occ, np.zeros_like(self.m_occ), unknown]).astype(f32)
-        shown = self.rho_p > 1e-6
-        V = np.stack([np.where(shown, q, 0.0) for q in (self.mvx, self.mvy)]).astype(f32)
-        cov = np.stack([np.where(shown, q, 0.0) for q in (self.cxx, self.cxy, self.cyy)]).astype(f32)
-        rho_p, fast, aged = (q.astype(f32) for q in (self.rho_p, self.fast, self.aged))
+        mean, var = (self.mvx, self.mvy), (self.cxx, self.cxy, self.cyy)
+        P, V, cov = static_dogm(self.m_occ, self.m_free, self.rho_p, mean, var)
+        rho_p, fast, aged = (q.astype(np.float32) for q in (self.rho_p, self.fast, self.aged))
         P, V, cov = four_states(P, V, cov, rho_p, fast, aged, self.cfg, past_from_now)
         np.testing.assert_allclose(P.sum(axis=0), 1.0, atol=1e-6)
         assert P.min() >= 0.0
