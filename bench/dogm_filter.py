@@ -44,18 +44,18 @@ from dogmflow.dogm_filter.filter import DogmFilter  # noqa: E402
 from dogmflow.dogm_filter.measurement import measurement_grid  # noqa: E402
 
 # Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
-# int64 indices), counted from the kernels in dogm_filter/particles.py and states.py.
+# int32 cells, starts and order), counted from the kernels in dogm_filter/particles.py and states.py.
 BYTES_PER_PARTICLE = {
-    "predict": 16 + 8 + 1 + 16 + 8 + 1 + 8,
-    "sort": 8 + 8 + 8 + 8,
-    "update": 8 + 8 + 8 + 8 + 8 + 1 + 8,
-    "resample": 8 + 8 + 8 + 25 + 25,
+    "predict": 16 + 8 + 1 + 16 + 8 + 1 + 4,  # state, w, age read and written; the cell written
+    "sort": 4 + 4 + 4,  # the cell read twice (histogram, scatter); the order written
+    "update": 4 + 8 + 4 + 8 + 8 + 8 + 1,  # order and w (sum), order, w (rewritten), v, age
+    "resample": 4 + 8 + 8 + 8 + 25 + 25,  # the weights gathered, written, summed; 25 B a copy
 }
 BYTES_PER_CELL = {
-    "sort": 16,
+    "sort": 4 * 2 * 2 + 4,  # two chunks' int32 counts, counted then turned to offsets; starts
     "warp_free": 4 + 4,
     # z_occ, z_free, free_prev, starts; P, V, cov; rho_b; rho_p, fast, aged
-    "update": 4 + 4 + 4 + 8 + 4 * 9 + 8 + 4 * 3,
+    "update": 4 + 4 + 4 + 4 + 4 * 9 + 8 + 4 * 3,
     "states": 4 + 1 + 1 + 4 + 4 + 4,  # P[1] read, masks, labels, the m_occ copy
     "births": 8,
     "measurement": 4 * 4,

@@ -48,6 +48,14 @@ from .config import DogmConfig
 # ---------------------------------------------------------------------------------------------
 # kernels
 # ---------------------------------------------------------------------------------------------
+@nb.njit(cache=True, inline="always")
+def wrap_index(i, n):  # pragma: no cover - compiled
+    """``i % n`` for -n <= i < 2 n (a neighbour of a sector or beam, the angle wrapping): Python's
+    ``%`` on a run-time ``n`` compiles to an integer division, which dominated the ground
+    profiles' loops. (Kernels of other files that inline it are not recompiled when it changes.)"""
+    return i + n if i < 0 else (i - n if i >= n else i)
+
+
 @nb.njit(cache=True)
 def polar_of(x, y, ox, oy, n_sec, dtheta):  # pragma: no cover - compiled
     """(fractional sector coordinate in [0, n_sec), range) of a point about (ox, oy)."""
@@ -232,9 +240,9 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
                 continue
             left, right = -1, -1
             for off in range(1, reach + 1):
-                if left < 0 and r_last[(s - off) % n_sec] >= r:
+                if left < 0 and r_last[wrap_index(s - off, n_sec)] >= r:
                     left = off
-                if right < 0 and r_last[(s + off) % n_sec] >= r:
+                if right < 0 and r_last[wrap_index(s + off, n_sec)] >= r:
                     right = off
                 if left > 0 and right > 0:
                     break
@@ -242,11 +250,12 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
                 break  # no sector is measured this far: the rest of the row keeps its last height
             if left > 0 and right > 0:
                 w = left / (left + right)  # the right side's weight: larger the farther the left side
-                out[s, j] = (1.0 - w) * prof[(s - left) % n_sec, j] + w * prof[(s + right) % n_sec, j]
+                s_l, s_r = wrap_index(s - left, n_sec), wrap_index(s + right, n_sec)
+                out[s, j] = (1.0 - w) * prof[s_l, j] + w * prof[s_r, j]
             elif left > 0:
-                out[s, j] = prof[(s - left) % n_sec, j]
+                out[s, j] = prof[wrap_index(s - left, n_sec), j]
             elif right > 0:
-                out[s, j] = prof[(s + right) % n_sec, j]
+                out[s, j] = prof[wrap_index(s + right, n_sec), j]
     return out
 
 
@@ -276,7 +285,7 @@ def _outliers(cand_r, cand_z, accepted, prof, step, thr):  # pragma: no cover - 
             for off in range(-2, 3):
                 if off == 0:
                     continue
-                ss = (s + off) % n_sec
+                ss = wrap_index(s + off, n_sec)
                 before, after = count[ss, k], count[ss, n_bins] - count[ss, k + 1]
                 if (before > 0 and after > 0) or count[ss, min(k + 3, n_bins)] > count[ss, max(k - 2, 0)]:
                     vals[q] = (1.0 - t) * prof[ss, j] + t * prof[ss, j + 1]
@@ -306,8 +315,8 @@ def _height_polar(fsec, rng, prof, step):  # pragma: no cover - compiled
             fs += n_sec
         s0 = int(fs)
         ts = fs - s0
-        s0 = s0 % n_sec
-        s1 = (s0 + 1) % n_sec
+        s0 = wrap_index(s0, n_sec)
+        s1 = wrap_index(s0 + 1, n_sec)
         f = min(rng[i] / step, n_prof - 1.0)
         j = min(int(f), n_prof - 2)
         t = f - j

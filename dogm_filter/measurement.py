@@ -76,7 +76,7 @@ from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import LidarSweep
 
 from .config import DogmConfig
-from .ground import classify_returns
+from .ground import classify_returns, wrap_index
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,7 +143,7 @@ def _has_vertical_partner(i, points, rng, j, spread, n_beams, first, ob_r, ob_i)
     j - spread .. j + spread, stands PAIR_HEIGHT_M higher or lower: a vertical surface."""
     r, z = rng[i], points[2, i]
     for dj in range(-spread, spread + 1):
-        jj = (j + dj) % n_beams
+        jj = wrap_index(j + dj, n_beams)
         lo, hi = first[jj], first[jj + 1]
         q = lo + np.searchsorted(ob_r[lo:hi], r - PAIR_RANGE_M)
         looks = 0
@@ -162,7 +162,7 @@ def _surface_before(i, rng, j, spread, n_beams, first, ob_r, ob_i, kept, gap):  
     r = rng[i]
     best = r
     for dj in range(-spread, spread + 1):
-        jj = (j + dj) % n_beams
+        jj = wrap_index(j + dj, n_beams)
         lo, hi = first[jj], first[jj + 1]
         q = lo + np.searchsorted(ob_r[lo:hi], r) - 1  # the last one in front of r
         looks = 0
@@ -183,7 +183,7 @@ def _passed_under(i, points, rng, oz, j, spread, n_beams, first, ob_r, ob_i, rea
     body over its ground clearance), which proves no free space."""
     r, z = rng[i], np.float64(points[2, i])
     for dj in range(-spread, spread + 1):
-        jj = (j + dj) % n_beams
+        jj = wrap_index(j + dj, n_beams)
         lo, hi = first[jj], first[jj + 1]
         q = lo + np.searchsorted(ob_r[lo:hi], r) - 1
         looks = 0
@@ -258,7 +258,7 @@ def _fill_scan(
         if obstacle[i]:
             r_own[j] = min(r_own[j], r)
         for dj in range(-spread, spread + 1):
-            jj = (j + dj) % n_beams
+            jj = wrap_index(j + dj, n_beams)
             if obstacle[i]:
                 r_first[jj] = min(r_first[jj], r)
                 r_far[jj] = max(r_far[jj], r + 3.0 * sigma)
@@ -301,7 +301,7 @@ def _fill_scan(
         ):
             continue  # road seen under a body that may overhang the stretch: the body is still there
         for dj in range(-spread, spread + 1):
-            j = (beam[i] + dj) % n_beams
+            j = wrap_index(beam[i] + dj, n_beams)
             start = max(r - reach, r_first[j] + 2.0 * sigma)
             if not (start < r):  # in front of the first obstacle (step 1 has it) or too short
                 continue
@@ -344,14 +344,14 @@ def _fill_scan(
                 i, rng, beam[i], spread, n_beams, first, ob_r, ob_i, kept, chain * rng[i]
             )
             k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
-        for dj in range(-spread, spread + 1):
-            j = (beam[i] + dj) % n_beams
-            for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
-                d = (k + 0.5) * dr - rng[i]
-                v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
+        for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
+            d = (k + 0.5) * dr - rng[i]
+            v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
+            f = p_free * (1.0 - v / p_occ)
+            for dj in range(-spread, spread + 1):  # max and min: the order of writes is free
+                j = wrap_index(beam[i] + dj, n_beams)
                 if v > scan[j + 1, k + 1, channel]:
                     scan[j + 1, k + 1, channel] = v
-                f = p_free * (1.0 - v / p_occ)
                 if f < scan[j + 1, k + 1, 1]:
                     scan[j + 1, k + 1, 1] = f
 

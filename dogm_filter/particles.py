@@ -79,43 +79,41 @@ def predict(
     :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
     :param age: <np.uint8: n> sweeps each particle has been predicted (0 = newborn), incremented.
     :param keys: <np.uint64: 4> stream keys of the noise on x, y, vx, vy (near-normals, see rng).
-    :return: <np.int64: n> flat cell index, -1 for dead particles and those that left the grid.
+    :return: <np.int32: n> flat cell index, -1 for dead particles and those that left the grid
+        (int32: half the memory traffic of the sort that reads it twice; grids hold < 2^31 cells).
     """
     n = px.shape[0]
-    cell = np.empty(n, dtype=np.int64)
+    cell = np.empty(n, dtype=np.int32)
     c00, c01, c10, c11 = new_from_old[0, 0], new_from_old[0, 1], new_from_old[1, 0], new_from_old[1, 1]
     t0, t1 = new_from_old[0, 2], new_from_old[1, 2]
+    # Branch-free (selects, every store made): LLVM vectorises the loop, 1.6x faster than with
+    # an early exit for dead particles and conditional stores, and bit-identical to it.
     for i in nb.prange(n):
-        if w[i] <= 0.0:
-            cell[i] = -1
-            continue
+        alive = w[i] > 0.0
         ax = vx[i] + sigma_vel * near_normal_nb(keys[2], i)
         ay = vy[i] + sigma_vel * near_normal_nb(keys[3], i)
         speed = np.sqrt(ax * ax + ay * ay)
-        if speed > max_speed:
-            ax *= max_speed / speed
-            ay *= max_speed / speed
+        clip = max_speed / speed if speed > max_speed else 1.0
+        ax *= clip
+        ay *= clip
         bx = px[i] + vx[i] * dt + sigma_pos * near_normal_nb(keys[0], i)
         by = py[i] + vy[i] * dt + sigma_pos * near_normal_nb(keys[1], i)
-        nx = c00 * bx + c01 * by + t0
-        ny = c10 * bx + c11 * by + t1
-        px[i] = nx
-        py[i] = ny
-        vx[i] = c00 * ax + c01 * ay
-        vy[i] = c10 * ax + c11 * ay
+        nx = np.float32(c00 * bx + c01 * by + t0)
+        ny = np.float32(c10 * bx + c11 * by + t1)
         # GridSpec.cell_index's own arithmetic on the stored float32 position, so that a point on
-        # a cell border falls the same way. The float is range-checked before it becomes an
-        # integer: int() of a huge or NaN float is undefined (INT64_MIN on x86).
-        rf = (H / 2.0 - 0.5 - np.float64(px[i]) / res) + 0.5
-        cf = (W / 2.0 - 0.5 - np.float64(py[i]) / res) + 0.5
-        if not (rf >= 0.0 and rf < H and cf >= 0.0 and cf < W):  # NaN fails too
-            w[i] = 0.0
-            cell[i] = -1
-        else:
-            w[i] *= p_survival
-            cell[i] = np.int64(rf) * W + np.int64(cf)  # floor: rf, cf >= 0
-            if age[i] < 255:
-                age[i] += 1
+        # a cell border falls the same way. The index is used only where the float is in range:
+        # int() of a huge or NaN float is undefined (INT64_MIN on x86).
+        rf = (H / 2.0 - 0.5 - np.float64(nx) / res) + 0.5
+        cf = (W / 2.0 - 0.5 - np.float64(ny) / res) + 0.5
+        inside = alive and (rf >= 0.0 and rf < H and cf >= 0.0 and cf < W)  # NaN fails too
+        px[i] = nx if alive else px[i]
+        py[i] = ny if alive else py[i]
+        vx[i] = np.float32(c00 * ax + c01 * ay) if alive else vx[i]
+        vy[i] = np.float32(c10 * ax + c11 * ay) if alive else vy[i]
+        w[i] = w[i] * p_survival if inside else 0.0
+        cell[i] = np.int32(np.int64(rf) * W + np.int64(cf)) if inside else -1  # floor: rf, cf >= 0
+        a = age[i]
+        age[i] = a + np.uint8(1) if (inside and a < 255) else a
     return cell
 
 
@@ -132,8 +130,9 @@ def counting_sort(cell, n_cells):  # pragma: no cover
     sum runs over SORT_BLOCKS blocks of cells in parallel, after a serial pass over the blocks'
     totals (integers: exact in any order).
 
-    :return: (starts <np.int64: n_cells + 1>, order <np.int64: n_alive>): the particles of cell c
-        are ``order[starts[c]:starts[c + 1]]``, in increasing particle index.
+    :return: (starts <np.int32: n_cells + 1>, order <np.int32: n_alive>): the particles of cell c
+        are ``order[starts[c]:starts[c + 1]]``, in increasing particle index (int32: the update
+        and the resampling read both twice; a population holds < 2^31 particles).
     """
     n = cell.shape[0]
     n_chunks = 2  # one per core here; more chunks only lengthen the pass over cells
@@ -153,7 +152,7 @@ def counting_sort(cell, n_cells):  # pragma: no cover
         block_start[b + 1] = total
     for b in range(SORT_BLOCKS):
         block_start[b + 1] += block_start[b]
-    starts = np.empty(n_cells + 1, dtype=np.int64)
+    starts = np.empty(n_cells + 1, dtype=np.int32)
     starts[n_cells] = block_start[SORT_BLOCKS]
     for b in nb.prange(SORT_BLOCKS):  # per-chunk offsets inside each cell, then the cell's start
         run = block_start[b]
@@ -163,7 +162,7 @@ def counting_sort(cell, n_cells):  # pragma: no cover
                 here = counts[k, c]
                 counts[k, c] = run
                 run += here
-    order = np.empty(starts[n_cells], dtype=np.int64)
+    order = np.empty(starts[n_cells], dtype=np.int32)
     for k in nb.prange(n_chunks):
         for i in range(bounds[k], bounds[k + 1]):
             c = cell[i]
@@ -284,24 +283,50 @@ def update_cells(
     return P, V, cov, rho_b, rho_p, fast, aged
 
 
-@nb.njit(cache=True)
+#: Blocks of draws that the systematic walk runs in parallel (any number gives the same picks).
+SYSTEMATIC_BLOCKS = 16
+
+
+@nb.njit(parallel=True, cache=True)
 def _systematic_cells(mass, n, offset):  # pragma: no cover
-    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
-    out = np.empty(n, dtype=np.int64)
+    """Cell of each of ``n`` systematic draws over ``mass`` <np.float64: m>, all >= 0: the first c
+    whose cumulative mass exceeds draw j's position (j + offset) * total / n, else the last.
+
+    The cumulative sum runs serially, in index order (as the reference's np.cumsum: the same
+    total and the same partial sums to the last bit); the walk over it runs in SYSTEMATIC_BLOCKS
+    blocks of draws, each starting at its first draw's cell found by bisection. The sums do not
+    decrease, so every block finds what one serial walk would.
+
+    :return: (<np.int64: n> cells, ascending; an empty array if the total is not > 0), total.
+    """
+    m = mass.shape[0]
+    cumulative = np.empty(m)
     total = 0.0
-    for c in range(mass.shape[0]):
+    for c in range(m):
         total += mass[c]
-    if total <= 0.0 or n == 0:
-        return out[:0], total
+        cumulative[c] = total
+    if not (total > 0.0) or n == 0:
+        return np.empty(0, dtype=np.int64), total
+    out = np.empty(n, dtype=np.int64)
     step = total / n
-    c = 0
-    acc = mass[0]
-    for j in range(n):
-        pos = (j + offset) * step
-        while acc <= pos and c < mass.shape[0] - 1:
-            c += 1
-            acc += mass[c]
-        out[j] = c
+    for b in nb.prange(SYSTEMATIC_BLOCKS):
+        j0, j1 = b * n // SYSTEMATIC_BLOCKS, (b + 1) * n // SYSTEMATIC_BLOCKS
+        if j0 >= j1:
+            continue
+        first = (j0 + offset) * step
+        lo, hi = 0, m - 1  # the first c with cumulative[c] > first, or m - 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cumulative[mid] > first:
+                hi = mid
+            else:
+                lo = mid + 1
+        c = lo
+        for j in range(j0, j1):
+            pos = (j + offset) * step
+            while cumulative[c] <= pos and c < m - 1:
+                c += 1
+            out[j] = c
     return out, total
 
 

@@ -58,13 +58,13 @@ def predict(
     vx[alive], vy[alive] = nvx[alive], nvy[alive]
     w[:] = np.where(inside, w * p_survival, 0.0)
     age[inside] = np.minimum(age[inside].astype(np.int64) + 1, 255)
-    return np.where(inside, r * W + c, -1)
+    return np.where(inside, r * W + c, -1).astype(np.int32)
 
 
 def counting_sort(cell, n_cells):
     alive = np.flatnonzero(cell >= 0)
-    order = alive[np.argsort(cell[alive], kind="stable")]
-    starts = np.zeros(n_cells + 1, dtype=np.int64)
+    order = alive[np.argsort(cell[alive], kind="stable")].astype(np.int32)
+    starts = np.zeros(n_cells + 1, dtype=np.int32)
     np.cumsum(np.bincount(cell[alive], minlength=n_cells), out=starts[1:])
     return starts, order
 

@@ -166,6 +166,49 @@ def test_counting_sort_matches_the_reference_on_an_odd_grid():
     np.testing.assert_array_equal(order, want_order)
 
 
+@pytest.mark.parametrize("n", [1, 15, 16, 1001, 100_000])
+def test_systematic_draws_match_the_reference_in_blocks(n):
+    """The systematic walk runs in SYSTEMATIC_BLOCKS blocks of draws, each starting where a
+    bisection finds it: the picks are the reference's (cumsum + searchsorted) for draw counts
+    below, at and above the block count, over masses with runs of zeros (a block may start on
+    one) and a zero last cell."""
+    rs = np.random.default_rng(n)
+    mass = np.where(rs.random(20_000) < 0.7, 0.0, rs.exponential(1.0, 20_000))
+    mass[-50:] = 0.0
+    for offset in (0.0, 0.5, 0.999):
+        got, total = particles._systematic_cells(mass, n, offset)
+        want, want_total = reference._systematic_cells(mass, n, offset)
+        assert total == want_total  # the same serial sum, to the bit
+        np.testing.assert_array_equal(got, want)
+        assert mass[got].min() > 0  # no draw lands on an empty cell
+    empty, total = particles._systematic_cells(np.zeros(10), n, 0.5)
+    assert empty.shape == (0,) and total == 0.0
+
+
+@pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
+def test_predict_leaves_dead_particles_as_they_are(k):
+    """A dead particle (w = 0) keeps its state and age and has no cell; live ones move, age and
+    lose weight (p_survival), in the same call: the kernel writes every particle branch-free."""
+    grid = GRIDS[0]
+    n = 1000
+    rs = np.random.default_rng(2)
+    px, py = (rs.uniform(-5, 5, n).astype(np.float32) for _ in range(2))
+    vx, vy = (rs.uniform(-3, 3, n).astype(np.float32) for _ in range(2))
+    w = np.where(np.arange(n) % 3 == 0, 0.0, 1.0)
+    age = rs.integers(0, 256, n).astype(np.uint8)
+    before = [a.copy() for a in (px, py, vx, vy, age)]
+    cell = k.predict(
+        px, py, vx, vy, w, age, np.eye(3), 0.1, 0.05, 0.3, 0.9, 30.0, KEYS, *_args(grid), *grid.shape
+    )
+    dead = np.arange(n) % 3 == 0
+    for a, b in zip((px, py, vx, vy, age), before):
+        np.testing.assert_array_equal(a[dead], b[dead])
+        assert (a[~dead] != b[~dead]).any()
+    assert np.all(cell[dead] == -1) and np.all(cell[~dead] >= 0) and cell.dtype == np.int32
+    np.testing.assert_array_equal(w, np.where(dead, 0.0, 0.9))
+    np.testing.assert_array_equal(age[~dead], np.minimum(before[4][~dead].astype(int) + 1, 255))
+
+
 def test_the_top_surface_channel_is_sampled_as_the_grid_is():
     """measurement._sample_channel reads a scan channel at given cells with the taps and weights
     of _to_grid: on channel 0 it gives _to_grid's occupied mass wherever no clamp applies."""
