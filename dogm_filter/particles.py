@@ -283,50 +283,24 @@ def update_cells(
     return P, V, cov, rho_b, rho_p, fast, aged
 
 
-#: Blocks of draws that the systematic walk runs in parallel (any number gives the same picks).
-SYSTEMATIC_BLOCKS = 16
-
-
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
 def _systematic_cells(mass, n, offset):  # pragma: no cover
-    """Cell of each of ``n`` systematic draws over ``mass`` <np.float64: m>, all >= 0: the first c
-    whose cumulative mass exceeds draw j's position (j + offset) * total / n, else the last.
-
-    The cumulative sum runs serially, in index order (as the reference's np.cumsum: the same
-    total and the same partial sums to the last bit); the walk over it runs in SYSTEMATIC_BLOCKS
-    blocks of draws, each starting at its first draw's cell found by bisection. The sums do not
-    decrease, so every block finds what one serial walk would.
-
-    :return: (<np.int64: n> cells, ascending; an empty array if the total is not > 0), total.
-    """
-    m = mass.shape[0]
-    cumulative = np.empty(m)
-    total = 0.0
-    for c in range(m):
-        total += mass[c]
-        cumulative[c] = total
-    if not (total > 0.0) or n == 0:
-        return np.empty(0, dtype=np.int64), total
+    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
     out = np.empty(n, dtype=np.int64)
+    total = 0.0
+    for c in range(mass.shape[0]):
+        total += mass[c]
+    if total <= 0.0 or n == 0:
+        return out[:0], total
     step = total / n
-    for b in nb.prange(SYSTEMATIC_BLOCKS):
-        j0, j1 = b * n // SYSTEMATIC_BLOCKS, (b + 1) * n // SYSTEMATIC_BLOCKS
-        if j0 >= j1:
-            continue
-        first = (j0 + offset) * step
-        lo, hi = 0, m - 1  # the first c with cumulative[c] > first, or m - 1
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if cumulative[mid] > first:
-                hi = mid
-            else:
-                lo = mid + 1
-        c = lo
-        for j in range(j0, j1):
-            pos = (j + offset) * step
-            while cumulative[c] <= pos and c < m - 1:
-                c += 1
-            out[j] = c
+    c = 0
+    acc = mass[0]
+    for j in range(n):
+        pos = (j + offset) * step
+        while acc <= pos and c < mass.shape[0] - 1:
+            c += 1
+            acc += mass[c]
+        out[j] = c
     return out, total
 
 

@@ -167,11 +167,10 @@ def test_counting_sort_matches_the_reference_on_an_odd_grid():
 
 
 @pytest.mark.parametrize("n", [1, 15, 16, 1001, 100_000])
-def test_systematic_draws_match_the_reference_in_blocks(n):
-    """The systematic walk runs in SYSTEMATIC_BLOCKS blocks of draws, each starting where a
-    bisection finds it: the picks are the reference's (cumsum + searchsorted) for draw counts
-    below, at and above the block count, over masses with runs of zeros (a block may start on
-    one) and a zero last cell."""
+def test_systematic_draws_match_the_reference(n):
+    """The kernel's walk (a running sum beside the draws) picks what the reference's cumsum +
+    searchsorted picks, for few and many draws, over masses with runs of zeros and a zero last
+    cell."""
     rs = np.random.default_rng(n)
     mass = np.where(rs.random(20_000) < 0.7, 0.0, rs.exponential(1.0, 20_000))
     mass[-50:] = 0.0
