@@ -77,9 +77,13 @@ class DogmConfig:
     ground_tol_m: float = 0.1  # height noise allowed on top of the slope rules when growing ground
     ground_search_m: float = 8.0  # a sector's ground line is fitted to its ground this far inward ...
     ground_search_frac: float = 0.5  # ... or this fraction of the range, if farther (rings spread out)
+    ground_grade_change: float = 0.075  # the road's grade may change by this (rise/run) across a gap in
+    #                                   its ground: a candidate that far from the line through the
+    #                                   sector's ground is no road (a car's roof or a cyclist seen by
+    #                                   one ring across the gap, ground.py step 2)
     ground_outlier_m: float = 0.35  # accepted ground this far off the neighbouring sectors' is dropped
     ground_seed_z_m: float | None = None  # ground height under the sensor, ego frame (m); None: estimated
-    #                                      from the sweep (ground.estimate_seed_z), any mounting
+    #                                      from the sweep (ground.estimate_ground_plane), any mounting
     ground_seed_range_m: tuple[float, float] = (2.0, 12.0)  # ranges about the sensor the estimate reads
     ground_band_m: float = 0.2  # |height above ground| up to this: a ground return (it proves free space)
     obstacle_depth_m: float = 0.5  # returns this far behind a beam's first obstacle: its depth, occupied

@@ -17,14 +17,19 @@ reference for what lies beyond such a gap.
    (0 in nuScenes' ego frame, whose origin lies on the road) at range 0. Going outward, a
    candidate is accepted when (i) its slope from the last accepted ground is below
    ``cfg.ground_max_slope`` (+ ``ground_tol_m`` of noise), and (ii) it lies within
-   ``ground_tol_m + ground_max_slope / 2 * gap`` of the line fitted to the sector's ground over
-   the last ``max(ground_search_m, ground_search_frac * range)``: the slope may change, but not
-   all at once across a gap. So a ramp or a crest passes bin by bin, a long uphill passes ring
-   by ring, and a car roof, a wall or a car seen only by one far ring fails.
+   ``ground_tol_m + ground_grade_change * gap`` of the line fitted to the sector's ground over
+   the last ``max(ground_search_m, ground_search_frac * range)`` (while the seed is the only
+   ground, the line along the plane fitted near the ego: a car's face hides the road near the
+   ego, and a roof 9 m away is no road): the slope may change, but not all at once across a
+   gap. So a ramp or a crest passes bin by bin, a long uphill passes ring by ring, and a car
+   roof, a wall or a car seen only by one far ring fails.
 3. An accepted bin standing more than ``cfg.ground_outlier_m`` off the median ground of the
    sectors s-2 .. s+2 whose own accepted ground brackets its range (or lies within two bins of
-   it) is dropped, and the sector regrown
-   without it (growth that crept up a hedge, or onto people across a gap).
+   it) is dropped, and the sector regrown without it (growth that crept up a hedge, or onto
+   people across a gap). Without two such sectors, the nearest one on either side within 20 deg
+   judges (a road falling away takes the last rings off it in several sectors at once, and
+   across that gap growth landed on car roofs); every neighbour's ground is carried over by the
+   tilt of the ground plane fitted near the ego.
 4. Each sector's ground is the piecewise-linear profile through its accepted bins, sampled every
    ``ground_cell_m / 4``; past its last accepted bin a sector takes the ground of the nearest
    sectors (within 20 deg) measured that far, else keeps its last height. A point's ground is
@@ -160,10 +165,15 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
 
 
 @nb.njit(cache=True)
-def _grow(cand_r, cand_z, banned, seed_z, max_slope, tol, fit_m, fit_frac):  # pragma: no cover
+def _grow(
+    cand_r, cand_z, banned, seed_z, seed_slope, max_slope, tol, fit_m, fit_frac, grade_change
+):  # pragma: no cover
     """Accept ground bins outward along every sector (module doc, step 2).
 
     :param banned: <np.bool_: n_sec, n_bins> bins that may not be accepted (pruned before).
+    :param seed_slope: <np.float64: n_sec> the slope (rise/run) along each sector of the ground
+        plane near the ego, which the line test uses while the seed is a sector's only ground;
+        NaN: unknown (the line test waits for a second node).
     :return: accepted <np.bool_: n_sec, n_bins>.
     """
     n_sec, n_bins = cand_r.shape
@@ -193,11 +203,11 @@ def _grow(cand_r, cand_z, banned, seed_z, max_slope, tol, fit_m, fit_frac):  # p
                 srr += node_r[q] * node_r[q]
                 srz += node_r[q] * node_z[q]
             var = srr - sr * sr / sw
-            if sw >= 2.0 and var > 1e-6:  # (with the seed alone the slope is unknown: (i) only)
+            slope = seed_slope[s]  # the seed alone: the near plane's slope, if known
+            if sw >= 2.0 and var > 1e-6:
                 slope = min(max((srz - sr * sz / sw) / var, -max_slope), max_slope)
-                pred = sz / sw + slope * (r - sr / sw)
-                if abs(z - pred) > tol + 0.5 * max_slope * gap:
-                    continue
+            if not np.isnan(slope) and abs(z - (sz / sw + slope * (r - sr / sw))) > tol + grade_change * gap:
+                continue
             node_r[m], node_z[m] = r, z
             m += 1
             accepted[s, k] = True
@@ -260,41 +270,94 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
 
 
 @nb.njit(cache=True)
-def _outliers(cand_r, cand_z, accepted, prof, step, thr):  # pragma: no cover - compiled
-    """Accepted bins more than ``thr`` off the median ground of sectors s-2 .. s+2 at their range,
-    counting only sectors whose own accepted ground lies on both sides of that range or within
-    2 bins of it: past its last bin a profile is borrowed from other sectors (often from the bin
-    under test itself), which is no evidence. Needs two such sectors."""
+def _profile_at(row, r, step):  # pragma: no cover - compiled
+    """A profile row <n_prof> at range r (m), linear between its samples, held past its end."""
+    f = min(max(r, 0.0) / step, row.shape[0] - 1.0)
+    j = min(int(f), row.shape[0] - 2)
+    t = f - j
+    return (1.0 - t) * row[j] + t * row[j + 1]
+
+
+@nb.njit(cache=True)
+def _own_ground_at(row, r, r_last, step):  # pragma: no cover - compiled
+    """A sector's own ground at r: its profile up to its last accepted bin (``r_last``), beyond
+    that the line through its last 4 m (a sector cut short on a hill still rises)."""
+    if r <= r_last:
+        return _profile_at(row, r, step)
+    back = max(r_last - 4.0, 0.0)
+    end = _profile_at(row, r_last, step)
+    slope = (end - _profile_at(row, back, step)) / (r_last - back) if r_last > back else 0.0
+    return end + slope * (r - r_last)
+
+
+@nb.njit(cache=True)
+def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, gx, gy):  # pragma: no cover - compiled
+    """Accepted bins more than ``thr`` off the ground of their neighbouring sectors at their range.
+
+    A neighbour speaks only if its own accepted ground lies on both sides of that range or within
+    2 bins of it, and then with its own ground (:func:`_own_ground_at`): past its last bin a
+    profile is borrowed from other sectors, often from the bin under test itself, which is no
+    evidence. The reference is the median of sectors s-2 .. s+2 if two of them speak; else the
+    nearest speaking sector on either side within ``reach``, interpolated by angle, if there is
+    one on both sides (a road falling away takes the last rings off the ground in several sectors
+    at once, and across that gap the growth may land on a car's roof); else the nearest one on
+    one side. Every neighbour's ground is carried over to sector s by the tilt (gx, gy) of the
+    ground plane near the ego (:func:`estimate_ground_plane`): on a road that tilts across the
+    sectors, a neighbour 20 deg away at 60 m stands 0.6 m higher or lower."""
     n_sec, n_bins = cand_r.shape
-    n_prof = prof.shape[1]
+    dtheta = 2.0 * np.pi / n_sec
     out = np.zeros((n_sec, n_bins), dtype=np.bool_)
     vals = np.empty(4)
     count = np.zeros((n_sec, n_bins + 1), dtype=np.int64)  # accepted bins before bin k, per sector
+    r_last = np.zeros(n_sec)  # range of each sector's last accepted bin
     for s in range(n_sec):
         for k in range(n_bins):
             count[s, k + 1] = count[s, k] + accepted[s, k]
+            if accepted[s, k]:
+                r_last[s] = cand_r[s, k]
     for s in range(n_sec):
         for k in range(n_bins):
             if not accepted[s, k]:
                 continue
             r = cand_r[s, k]
-            f = min(r / step, n_prof - 1.0)
-            j = min(int(f), n_prof - 2)
-            t = f - j
+            cos_s, sin_s = np.cos((s + 0.5) * dtheta), np.sin((s + 0.5) * dtheta)
             q = 0
-            for off in range(-2, 3):
-                if off == 0:
-                    continue
-                ss = wrap_index(s + off, n_sec)
-                before, after = count[ss, k], count[ss, n_bins] - count[ss, k + 1]
-                if (before > 0 and after > 0) or count[ss, min(k + 3, n_bins)] > count[ss, max(k - 2, 0)]:
-                    vals[q] = (1.0 - t) * prof[ss, j] + t * prof[ss, j + 1]
-                    q += 1
-            if q < 2:
+            near_l = near_r = 0  # the nearest speaking sector's offset on either side (0: none)
+            val_l = val_r = 0.0
+            for off in range(1, max(reach, 2) + 1):
+                if off > 2 and (q >= 2 or (near_l and near_r)):
+                    break
+                for side in (-1, 1):
+                    if off > 2 and (near_l if side < 0 else near_r):
+                        continue
+                    ss = wrap_index(s + side * off, n_sec)
+                    before, after = count[ss, k], count[ss, n_bins] - count[ss, k + 1]
+                    if not (
+                        (before > 0 and after > 0) or count[ss, min(k + 3, n_bins)] > count[ss, max(k - 2, 0)]
+                    ):
+                        continue
+                    v = _own_ground_at(prof[ss], r, r_last[ss], step) + r * (
+                        gx * (cos_s - np.cos((ss + 0.5) * dtheta))
+                        + gy * (sin_s - np.sin((ss + 0.5) * dtheta))
+                    )  # carried to sector s by the tilt of the ground near the ego
+                    if off <= 2:
+                        vals[q] = v
+                        q += 1
+                    if side < 0 and not near_l:
+                        near_l, val_l = off, v
+                    elif side > 0 and not near_r:
+                        near_r, val_r = off, v
+            if q >= 2:
+                v = np.sort(vals[:q])
+                ref = v[q // 2] if q % 2 == 1 else 0.5 * (v[q // 2 - 1] + v[q // 2])
+            elif near_l and near_r:
+                w = near_l / (near_l + near_r)  # the right side's weight: larger the farther the left
+                ref = (1.0 - w) * val_l + w * val_r
+            elif near_l or near_r:
+                ref = val_l if near_l else val_r
+            else:
                 continue
-            v = np.sort(vals[:q])
-            med = v[q // 2] if q % 2 == 1 else 0.5 * (v[q // 2 - 1] + v[q // 2])
-            if abs(cand_z[s, k] - med) > thr:
+            if abs(cand_z[s, k] - ref) > thr:
                 out[s, k] = True
     return out
 
@@ -340,7 +403,7 @@ class GroundModel:
     :param origin: <np.float64: 2> (x, y) the sectors are centred on (the sensor), ego frame.
     :param step: profile sample spacing, metres.
     :param seed_z: the ground height under the sensor the sectors grew from (ego z, metres):
-        ``cfg.ground_seed_z_m`` or :func:`estimate_seed_z`.
+        ``cfg.ground_seed_z_m`` or :func:`estimate_ground_plane`.
     :param face: <np.bool_: n_sec, n_bins> bins whose candidate is a face's foot (never ground).
     """
 
@@ -395,10 +458,12 @@ def fit_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = 
 SEED_MAX_ABS_M = 3.0
 
 
-def estimate_seed_z(
+def estimate_ground_plane(
     cand_r: np.ndarray, cand_z: np.ndarray, face: np.ndarray, cfg: DogmConfig
-) -> float | None:
-    """The ground height under the sensor, read off the sweep's own ground candidates.
+) -> tuple[float, float, float] | None:
+    """The ground plane near the sensor, read off the sweep's own ground candidates: its height
+    under the sensor (the seed of the growth) and its gradient (the road's tilt in the ego frame:
+    a pitched or rolled ego, or a grade in a level one).
 
     The candidates (lowest supported band per bin, :func:`_bin_candidates`) that are no face's
     foot, lie ``cfg.ground_seed_range_m`` from the sensor (nearer, the ego's body hides the
@@ -412,7 +477,8 @@ def estimate_seed_z(
 
     :param cand_r, cand_z: <np.float64: n_sec, n_bins> range and height (ego z, m) per bin, NaN: none.
     :param face: <np.bool_: n_sec, n_bins>.
-    :return: metres, ego frame; None where fewer than 8 candidates qualify.
+    :return: (z under the sensor m, dz/dx, dz/dy) in the ego frame, the gradient 0 where the
+        fallback applies; None where fewer than 8 candidates qualify.
     """
     n_sec = cand_r.shape[0]
     lo, hi = cfg.ground_seed_range_m
@@ -437,8 +503,8 @@ def estimate_seed_z(
         coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
         keep = np.abs(A @ coef - z) < tol
     if np.hypot(coef[1], coef[2]) > cfg.ground_max_slope:
-        return z0
-    return float(coef[0])
+        return z0, 0.0, 0.0
+    return float(coef[0]), float(coef[1]), float(coef[2])
 
 
 def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.ndarray, np.ndarray]:
@@ -462,27 +528,34 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     )
     step = cell_m / 4.0
     n_prof = int(np.ceil(n_bins * cell_m / step)) + 2
+    plane = estimate_ground_plane(cand_r, cand_z, face, cfg)
+    tilt = (0.0, 0.0) if plane is None else plane[1:]
     if cfg.ground_seed_z_m is not None:
         seed = float(cfg.ground_seed_z_m)
     else:
-        estimate = estimate_seed_z(cand_r, cand_z, face, cfg)
-        seed = 0.0 if estimate is None else estimate  # too little ground near the ego: the ego origin's z
+        seed = 0.0 if plane is None else plane[0]  # too little ground near the ego: the ego origin's z
     # ground never grows onto a car body or a wall's foot; but a foot level with the seed, near
     # the ego, is the road in front of a face that stands in the same bin
     level = (cand_r <= cfg.ground_seed_range_m[1]) & (np.abs(cand_z - seed) <= cfg.ground_tol_m)
     banned = face & ~level
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
+    theta = (np.arange(n_sec) + 0.5) * (2.0 * np.pi / n_sec)
+    seed_slope = (
+        np.full(n_sec, np.nan) if plane is None else tilt[0] * np.cos(theta) + tilt[1] * np.sin(theta)
+    )
     args = (
         seed,
+        seed_slope,
         float(cfg.ground_max_slope),
         float(cfg.ground_tol_m),
         float(cfg.ground_search_m),
         float(cfg.ground_search_frac),
+        float(cfg.ground_grade_change),
     )
     accepted = _grow(cand_r, cand_z, banned, *args)
     prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
     for _ in range(2):  # prune outliers against the neighbouring sectors, regrow without them
-        out = _outliers(cand_r, cand_z, accepted, prof, step, float(cfg.ground_outlier_m))
+        out = _outliers(cand_r, cand_z, accepted, prof, step, float(cfg.ground_outlier_m), reach, *tilt)
         if not out.any():
             break
         banned |= out

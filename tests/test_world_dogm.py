@@ -11,7 +11,8 @@ crowned roads. What a DOGM must get right there:
   >= 95 % of them, and the pedestrians seen only over a parked car are not let off;
 - moving pedestrians and cyclists seen over a parked car read dynamic within 1 s;
 - walls and parked cars stay >= 98 % static;
-- free space (P_free > 0.5) is never claimed in a cell that holds an agent.
+- free space (P_free > 0.5) is never claimed in a cell that holds an agent;
+- the ground model never grows onto an agent's body (its returns 0.5 m or more above the road).
 """
 
 from __future__ import annotations
@@ -26,22 +27,25 @@ import pytest
 from dogmflow.datasets import geometry
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.datasets.synthetic.terrain import Terrain
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.dogm_filter.ground import classify_returns
 from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
 #: The known shortfall of the filter on the street cases (issue 11, still open): P_free > 0.5 in
-#: 1175 of 603 363 (agent, sweep) body cells (it was 100 592 before free mass faded in cells the
-#: sweep does not see free). Nearly all (1117) are the sweep's own claim, inside two cars parked
-#: 45-52 m away on the downhill grade: car-parked-5 (576) and car-parked-1 (541). One ring hits
-#: their lower face some 0.6 m above the road, 8-10 m past the last road ring, and that band passes
-#: the ground model's slope tests as road. Strict: the mark must go when the filter passes.
-#: Static shares with the filter's seed 0 (the tests'): walls 98.5 %, parked cars 99.7 %; over
-#: seeds 0-4 walls read 98.5-99.4 %, parked cars 99.6-99.8 %. The wall margin is thin: a re-rolled
-#: draw (the systematic walk summed in blocks) gave walls 97.9-99.4 % over the same seeds. A
-#: wall's visible piece ends where a parked car's shadow starts, and that end slides along the
-#: wall as the ego drives; a pedestrian standing within BRIDGE_M of a hedge joins its segment.
+#: 37 of 603 363 (agent, sweep) body cells with the filter's seed 0 (28-37 over seeds 0-4). It was
+#: 1175 until the ground model judged a sector's far ground against its neighbours' own ground
+#: (ground._outliers): two cars parked 35-52 m away on the downhill grade had their roof or lower
+#: face, seen by one ring past the last road ring, grown as road. 23 of the 37 are one sweep of
+#: cyclist-0 at 47 m: its three returns, 0.8 m above the road, 10 m past the sector's last road
+#: ring, pass the line test as a rise of the road (its neighbours' road ends 7-10 m short of it,
+#: too far to speak). Strict: the mark must go when the filter passes.
+#: Static shares with the filter's seed 0 (the tests'): walls 98.8 %, parked cars 99.7 %; over
+#: seeds 0-4 walls read 98.8-99.5 %, parked cars 99.5-99.7 %. A wall's visible piece ends where a
+#: parked car's shadow starts, and that end slides along the wall as the ego drives; a
+#: pedestrian standing within BRIDGE_M of a hedge joins its segment.
 KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
 
 CFG = SynthConfig(scene_duration_s=4.0)
@@ -65,6 +69,8 @@ class Report:
     static_cells: dict[str, list[int]] = field(default_factory=lambda: {"walls": [0, 0], "parked": [0, 0]})
     free_in_agents: list[tuple[str, int, int]] = field(default_factory=list)  # (key, sweep, cells)
     agent_cells: int = 0
+    body_returns: int = 0  # returns inside an agent's box, >= 0.5 m above the road
+    body_ground: dict[str, int] = field(default_factory=dict)  # key -> those of them read as ground
 
 
 def _rect_cells(grid, ego_from_global, cx, cy, yaw, length, width):
@@ -85,10 +91,17 @@ def report(tmp_path_factory) -> Report:
     grid, flt, out = cfg.grid, DogmFilter(cfg), Report()
     meta = truth["agents"]
     walls = [s for s in truth["solids"] if s["kind"] in ("wall", "hedge", "low-wall")]
+    terrain = dict(truth["terrain"])
+    offset = terrain.pop("layout_offset")
+    terrain = Terrain(**terrain)
     t0 = scene.frames[0].timestamp_us
     for k, (frame, sweep) in enumerate(zip(scene.frames, truth["sweeps"])):
         assert sweep["sample_data_token"] == frame.token
-        dogm = flt.process(frame)
+        lidar = frame.load_lidar()
+        dogm = flt.process(frame, lidar)
+        _, ground, _ = classify_returns(lidar, cfg)
+        xyz = geometry.transform_points(frame.global_from_ego, lidar.points.astype(np.float64))
+        high = xyz[2] - terrain.height(xyz[0] - offset[0], xyz[1] - offset[1]) >= 0.5
         P = dogm.P
         t = (frame.timestamp_us - t0) * 1e-6
         occ = (P[1] + P[2]) > 0.5
@@ -98,6 +111,13 @@ def report(tmp_path_factory) -> Report:
             a = meta[tok]
             w, l, _ = a["size_wlh"]
             key, hits = a["key"], state["lidar_hits"]
+            cos_yaw, sin_yaw = np.cos(state["yaw"]), np.sin(state["yaw"])
+            dx, dy = xyz[0] - state["x"], xyz[1] - state["y"]
+            along, across = cos_yaw * dx + sin_yaw * dy, cos_yaw * dy - sin_yaw * dx
+            body = high & (np.abs(along) <= l / 2) & (np.abs(across) <= w / 2)
+            out.body_returns += int(body.sum())
+            if (body & ground).any():
+                out.body_ground[key] = out.body_ground.get(key, 0) + int((body & ground).sum())
             # the body (the annotation less its margin) holds the agent: never free
             m = 2 * a["body_margin"]
             rows, cols = _rect_cells(
@@ -184,15 +204,26 @@ def test_walls_and_parked_cars_stay_static(report: Report) -> None:
 
 
 def test_free_space_is_claimed_in_few_agent_cells(report: Report) -> None:
-    """At most one body cell in 400: the filter achieves one in 513 today (1175-1181 cells over the
-    filter seeds 0-4), against one in six when free mass outlived the sweep that saw it (a vehicle
-    drives onto road that its body then hides)."""
+    """At most one body cell in 5000: the filter achieves one in 16 000 today (28-37 cells over
+    the filter seeds 0-4), against one in 513 when the ground grew onto far car roofs across a
+    ring gap, and one in six when free mass outlived the sweep that saw it (a vehicle drives onto
+    road that its body then hides)."""
     n_free = sum(n for _, _, n in report.free_in_agents)
     assert report.agent_cells > 1000
-    assert n_free <= report.agent_cells / 400, (n_free, report.agent_cells)
+    assert n_free <= report.agent_cells / 5000, (n_free, report.agent_cells)
 
 
 @KNOWN_SHORTFALL
 def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
     assert report.agent_cells > 1000
     assert not report.free_in_agents, report.free_in_agents[:10]
+
+
+def test_ground_does_not_grow_onto_agents(report: Report) -> None:
+    """At most one in 1000 of the returns that agents give 0.5 m or more above the road reads
+    as ground: 141 of 160 758 today, 292 when the ground grew onto far car roofs and a cyclist
+    across the ring gap of a downhill grade (the growth then also freed their cells). The rest
+    are single rings on far cars and on cyclist-0 at 47 m (40), which pass as a rise of the road."""
+    n_ground = sum(report.body_ground.values())
+    assert report.body_returns > 10_000
+    assert n_ground <= report.body_returns / 1000, (n_ground, sorted(report.body_ground.items()))
