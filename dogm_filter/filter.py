@@ -89,6 +89,12 @@ class DogmFilter:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
         self.backend = backend
+        H, W = self.cfg.grid.shape
+        if H * W >= 2**31 or self.cfg.n_particles + self.cfg.n_births >= 2**31:
+            raise ValueError(
+                f"the kernels index cells and particles in int32: got {H} x {W} cells and "
+                f"{self.cfg.n_particles} + {self.cfg.n_births} particles (each must stay below 2^31)"
+            )
         _keep_freed_memory()
         self._k = particles if backend == "numba" else reference
         grid = self.cfg.grid

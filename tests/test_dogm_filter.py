@@ -424,3 +424,12 @@ def test_real_nuscenes_sweep_boxes_occupied_free_space_up_to_them(realdata_dir):
         checked += 1
     assert checked >= 2
     assert np.isfinite(dogm.P).all()
+
+
+def test_a_grid_or_population_beyond_int32_is_refused():
+    """The kernels index cells and particles in int32: a config past 2^31 of either is refused
+    when the filter is built, before any memory is taken, with a message naming both counts."""
+    with pytest.raises(ValueError, match="50000 x 50000 cells"):
+        DogmFilter(DogmConfig(rows=50_000, cols=50_000))
+    with pytest.raises(ValueError, match="2147483647 \\+ 100000 particles"):
+        DogmFilter(DogmConfig(n_particles=2**31 - 1))
