@@ -269,7 +269,7 @@ def _profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # 
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _profile_at(row, r, step):  # pragma: no cover - compiled
     """A profile row <n_prof> at range r (m), linear between its samples, held past its end."""
     f = min(max(r, 0.0) / step, row.shape[0] - 1.0)
@@ -291,7 +291,7 @@ def _own_ground_at(row, r, r_last, step):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
-def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, gx, gy):  # pragma: no cover - compiled
+def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # pragma: no cover - compiled
     """Accepted bins more than ``thr`` off the ground of their neighbouring sectors at their range.
 
     A neighbour speaks only if its own accepted ground lies on both sides of that range or within
@@ -301,11 +301,11 @@ def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, gx, gy):  # prag
     nearest speaking sector on either side within ``reach``, interpolated by angle, if there is
     one on both sides (a road falling away takes the last rings off the ground in several sectors
     at once, and across that gap the growth may land on a car's roof); else the nearest one on
-    one side. Every neighbour's ground is carried over to sector s by the tilt (gx, gy) of the
-    ground plane near the ego (:func:`estimate_ground_plane`): on a road that tilts across the
-    sectors, a neighbour 20 deg away at 60 m stands 0.6 m higher or lower."""
+    one side. Every neighbour's ground is carried over to sector s by the tilt of the ground plane
+    near the ego (:func:`estimate_ground_plane`), ``tilt`` <np.float64: n_sec> its slope along
+    each sector: on a road that tilts across the sectors, a neighbour 20 deg away at 60 m stands
+    0.6 m higher or lower."""
     n_sec, n_bins = cand_r.shape
-    dtheta = 2.0 * np.pi / n_sec
     out = np.zeros((n_sec, n_bins), dtype=np.bool_)
     vals = np.empty(4)
     count = np.zeros((n_sec, n_bins + 1), dtype=np.int64)  # accepted bins before bin k, per sector
@@ -320,7 +320,6 @@ def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, gx, gy):  # prag
             if not accepted[s, k]:
                 continue
             r = cand_r[s, k]
-            cos_s, sin_s = np.cos((s + 0.5) * dtheta), np.sin((s + 0.5) * dtheta)
             q = 0
             near_l = near_r = 0  # the nearest speaking sector's offset on either side (0: none)
             val_l = val_r = 0.0
@@ -336,10 +335,8 @@ def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, gx, gy):  # prag
                         (before > 0 and after > 0) or count[ss, min(k + 3, n_bins)] > count[ss, max(k - 2, 0)]
                     ):
                         continue
-                    v = _own_ground_at(prof[ss], r, r_last[ss], step) + r * (
-                        gx * (cos_s - np.cos((ss + 0.5) * dtheta))
-                        + gy * (sin_s - np.sin((ss + 0.5) * dtheta))
-                    )  # carried to sector s by the tilt of the ground near the ego
+                    # carried to sector s by the tilt of the ground near the ego
+                    v = _own_ground_at(prof[ss], r, r_last[ss], step) + r * (tilt[s] - tilt[ss])
                     if off <= 2:
                         vals[q] = v
                         q += 1
@@ -367,7 +364,7 @@ def _height_polar(fsec, rng, prof, step):  # pragma: no cover - compiled
     """Ground height <np.float32: n> at polar coordinates (:func:`_polar_coords`): bilinear in
     (sector centre angle, range) over the profiles; NaN where the coordinates are NaN."""
     n = fsec.shape[0]
-    n_sec, n_prof = prof.shape
+    n_sec = prof.shape[0]
     out = np.empty(n, dtype=np.float32)
     for i in nb.prange(n):
         if not (np.isfinite(fsec[i]) and np.isfinite(rng[i])):
@@ -380,11 +377,7 @@ def _height_polar(fsec, rng, prof, step):  # pragma: no cover - compiled
         ts = fs - s0
         s0 = wrap_index(s0, n_sec)
         s1 = wrap_index(s0 + 1, n_sec)
-        f = min(rng[i] / step, n_prof - 1.0)
-        j = min(int(f), n_prof - 2)
-        t = f - j
-        g0 = (1.0 - t) * prof[s0, j] + t * prof[s0, j + 1]
-        g1 = (1.0 - t) * prof[s1, j] + t * prof[s1, j + 1]
+        g0, g1 = _profile_at(prof[s0], rng[i], step), _profile_at(prof[s1], rng[i], step)
         out[i] = (1.0 - ts) * g0 + ts * g1
     return out
 
@@ -453,6 +446,11 @@ def fit_ground(points: np.ndarray, cfg: DogmConfig, origin: np.ndarray | None = 
     return _fit(_as_points(points), cfg, origin)[0]
 
 
+def _sector_centres(n_sec: int) -> np.ndarray:
+    """<np.float64: n_sec> the centre angle (rad, counter-clockwise from +x) of each sector."""
+    return (np.arange(n_sec) + 0.5) * (2.0 * np.pi / n_sec)
+
+
 #: An ego frame's origin lies within this (m) of the road under it (nuScenes, Lyft: on the road;
 #: rear-axle or IMU origins 0.3-0.5 m above it): farther candidates cannot be that road.
 SEED_MAX_ABS_M = 3.0
@@ -480,13 +478,11 @@ def estimate_ground_plane(
     :return: (z under the sensor m, dz/dx, dz/dy) in the ego frame, the gradient 0 where the
         fallback applies; None where fewer than 8 candidates qualify.
     """
-    n_sec = cand_r.shape[0]
     lo, hi = cfg.ground_seed_range_m
     sel = np.isfinite(cand_r) & ~face & (cand_r >= lo) & (cand_r <= hi) & (np.abs(cand_z) <= SEED_MAX_ABS_M)
     if sel.sum() < 8:
         return None
-    s = np.nonzero(sel)[0]
-    theta = (s + 0.5) * (2.0 * np.pi / n_sec)
+    theta = _sector_centres(cand_r.shape[0])[np.nonzero(sel)[0]]
     r, z = cand_r[sel], cand_z[sel]
     x, y = r * np.cos(theta), r * np.sin(theta)
     zs = np.sort(z)
@@ -529,7 +525,8 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     step = cell_m / 4.0
     n_prof = int(np.ceil(n_bins * cell_m / step)) + 2
     plane = estimate_ground_plane(cand_r, cand_z, face, cfg)
-    tilt = (0.0, 0.0) if plane is None else plane[1:]
+    theta = _sector_centres(n_sec)
+    tilt = np.zeros(n_sec) if plane is None else plane[1] * np.cos(theta) + plane[2] * np.sin(theta)
     if cfg.ground_seed_z_m is not None:
         seed = float(cfg.ground_seed_z_m)
     else:
@@ -539,13 +536,9 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     level = (cand_r <= cfg.ground_seed_range_m[1]) & (np.abs(cand_z - seed) <= cfg.ground_tol_m)
     banned = face & ~level
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
-    theta = (np.arange(n_sec) + 0.5) * (2.0 * np.pi / n_sec)
-    seed_slope = (
-        np.full(n_sec, np.nan) if plane is None else tilt[0] * np.cos(theta) + tilt[1] * np.sin(theta)
-    )
     args = (
         seed,
-        seed_slope,
+        np.full(n_sec, np.nan) if plane is None else tilt,  # the seed's line: unknown without a plane
         float(cfg.ground_max_slope),
         float(cfg.ground_tol_m),
         float(cfg.ground_search_m),
@@ -555,7 +548,7 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     accepted = _grow(cand_r, cand_z, banned, *args)
     prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)
     for _ in range(2):  # prune outliers against the neighbouring sectors, regrow without them
-        out = _outliers(cand_r, cand_z, accepted, prof, step, float(cfg.ground_outlier_m), reach, *tilt)
+        out = _outliers(cand_r, cand_z, accepted, prof, step, float(cfg.ground_outlier_m), reach, tilt)
         if not out.any():
             break
         banned |= out
