@@ -81,6 +81,9 @@ class DogmConfig:
     #                                   its ground: a candidate that far from the line through the
     #                                   sector's ground is no road (a car's roof or a cyclist seen by
     #                                   one ring across the gap, ground.py step 2)
+    ground_min_width_m: float = 2.5  # a ring that crosses a rise of the road across a gap in its ground
+    #                                  crosses it this wide at least; narrower, it stands on the road (a
+    #                                  cyclist, a post, a car's end: ground.py step 2)
     ground_outlier_m: float = 0.35  # accepted ground this far off the neighbouring sectors' is dropped
     ground_seed_z_m: float | None = None  # ground height under the sensor, ego frame (m); None: estimated
     #                                      from the sweep (ground.estimate_ground_plane), any mounting

@@ -22,14 +22,20 @@ reference for what lies beyond such a gap.
    ground, the line along the plane fitted near the ego: a car's face hides the road near the
    ego, and a roof 9 m away is no road): the slope may change, but not all at once across a
    gap. So a ramp or a crest passes bin by bin, a long uphill passes ring by ring, and a car
-   roof, a wall or a car seen only by one far ring fails.
-3. An accepted bin standing more than ``cfg.ground_outlier_m`` off the median ground of the
+   roof, a wall or a car seen only by one far ring fails. A candidate standing more than
+   ``obstacle_min_height_m`` above that line must be as wide as a road, where its ring crossed
+   it: narrower than ``cfg.ground_min_width_m`` across the sectors, with the ring going on past
+   both ends unhindered (nothing nearer at its elevation), it is something standing on the road,
+   a cyclist or a post, and not the road rising; road seen through a gap ends at the gap's
+   nearer sides and is kept (:func:`_is_narrow`).
+3. An accepted bin standing more than ``cfg.ground_outlier_m`` above the median ground of the
    sectors s-2 .. s+2 whose own accepted ground brackets its range (or lies within two bins of
    it) is dropped, and the sector regrown without it (growth that crept up a hedge, or onto
-   people across a gap). Without two such sectors, the nearest one on either side within 20 deg
-   judges (a road falling away takes the last rings off it in several sectors at once, and
-   across that gap growth landed on car roofs); every neighbour's ground is carried over by the
-   tilt of the ground plane fitted near the ego.
+   people across a gap); never one below it, for the road is the lowest surface there is (a
+   neighbour grown onto a car roof pruned the true road beside it). Without two such sectors,
+   the nearest one on either side within 20 deg judges (a road falling away takes the last
+   rings off it in several sectors at once, and across that gap growth landed on car roofs);
+   every neighbour's ground is carried over by the tilt of the ground plane fitted near the ego.
 4. Each sector's ground is the piecewise-linear profile through its accepted bins, sampled every
    ``ground_cell_m / 4``; past its last accepted bin a sector takes the ground of the nearest
    sectors (within 20 deg) measured that far, else keeps its last height. A point's ground is
@@ -93,12 +99,15 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
         is safe).
     :param h_face: height (m) that points must stand above (below) a candidate, at its range, to
         make it a face's foot (a ledge on top of one).
-    :return: (r <np.float64: n_sec, n_bins>, z <same>, face <np.bool_: n_sec, n_bins>): range and
-        height of the mean of the lowest supported band of each bin, NaN where a bin has no
-        candidate; ``face`` where the band has >= 3 points above it no farther than its nearest
-        point (+ 0.1 m: a car's lower body, a wall's foot, with no road in front of them in the
-        bin; road in front of a car in the same bin is not one) or >= 2 points below it
-        within 0.3 m of its range (a torso whose legs were too few to count as a band).
+    :return: (r <np.float64: n_sec, n_bins>, z <same>, face <np.bool_: n_sec, n_bins>, span
+        <np.float64: n_sec, n_bins, 2>): range and height of the mean of the lowest supported band
+        of each bin, NaN where a bin has no candidate; ``face`` where the band has >= 3 points
+        above it no farther than its nearest point (+ 0.1 m: a car's lower body, a wall's foot,
+        with no road in front of them in the bin; road in front of a car in the same bin is not
+        one) or >= 2 points below it within 0.3 m of its range (a torso whose legs were too few
+        to count as a band); ``span`` the band's first and last azimuth (fractional sector);
+        and the points grouped by bin, (counts <np.int64: n_sec * n_bins + 1>, order <np.int64>):
+        bin b = s * n_bins + k holds points ``order[counts[b]:counts[b + 1]]``.
     """
     n = points.shape[1]
     cell = np.full(n, -1, dtype=np.int64)
@@ -123,6 +132,7 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
     cand_r = np.full((n_sec, n_bins), np.nan)
     cand_z = np.full((n_sec, n_bins), np.nan)
     face = np.zeros((n_sec, n_bins), dtype=np.bool_)
+    span = np.full((n_sec, n_bins, 2), np.nan)
     for b in range(n_sec * n_bins):
         lo, hi = counts[b], counts[b + 1]
         m = hi - lo
@@ -140,6 +150,7 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
                 break
             sz, sr, cnt = 0.0, 0.0, 0
             r_near = np.inf  # the band's nearest point
+            a_lo, a_hi = np.inf, -np.inf  # and its azimuths
             for q in range(lo, hi):
                 z = points[2, order[q]]
                 if zmin <= z <= zmin + tol:
@@ -147,10 +158,13 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
                     sr += rng[order[q]]
                     cnt += 1
                     r_near = min(r_near, rng[order[q]])
+                    a_lo, a_hi = min(a_lo, fsec[order[q]]), max(a_hi, fsec[order[q]])
             if cnt >= need:
                 zc, rc = sz / cnt, sr / cnt
                 cand_r[b // n_bins, b % n_bins] = rc
                 cand_z[b // n_bins, b % n_bins] = zc
+                span[b // n_bins, b % n_bins, 0] = a_lo
+                span[b // n_bins, b % n_bins, 1] = a_hi
                 above = below = 0
                 for q in range(lo, hi):
                     z, r = points[2, order[q]], rng[order[q]]
@@ -161,16 +175,91 @@ def _bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):
                 face[b // n_bins, b % n_bins] = above >= 3 or below >= 2
                 break
             floor = zmin  # unsupported: an outlier below the road; drop it and look higher
-    return cand_r, cand_z, face
+    return cand_r, cand_z, face, span, counts, order
+
+
+@nb.njit(cache=True)
+def _side_occluded(
+    points, fsec, rng, counts, order, n_bins, cell_m, a0, a1, elev, r_max, oz
+):  # pragma: no cover
+    """Whether a point nearer than ``r_max`` (m) lies in azimuths [a0, a1) (sectors, unwrapped:
+    may pass 0 or n_sec) within RING_DEG of elevation ``elev`` (deg, from the sensor at height
+    ``oz``): the ring there met an occluder. Reads only the bins that can hold one."""
+    n_sec = (counts.shape[0] - 1) // n_bins
+    k_max = min(int(r_max / cell_m), n_bins - 1)
+    for u in range(int(np.floor(a0)), int(np.floor(a1)) + 1):
+        ss = u % n_sec
+        for b in range(ss * n_bins, ss * n_bins + k_max + 1):
+            for q in range(counts[b], counts[b + 1]):
+                i = order[q]
+                f = fsec[i] + (u - ss)  # unwrapped like a0, a1
+                if a0 <= f < a1 and rng[i] < r_max:
+                    if abs(np.degrees(np.arctan2(points[2, i] - oz, rng[i])) - elev) <= RING_DEG:
+                        return True
+    return False
+
+
+@nb.njit(cache=True)
+def _is_narrow(s, k, cand_r, cand_z, ring):  # pragma: no cover - compiled
+    """Whether bin (s, k)'s band is what a ring crossed on something narrow standing on the road
+    (a cyclist, a post), not the road rising (module doc, step 2): joined with the bands of the
+    neighbouring sectors at its height and range (within ``tol`` and ``cell_m``; the next at
+    most ``gap`` sectors of azimuth away), it spans less than ``width`` metres across the
+    sectors, and on both sides the ring went on past it unhindered: nothing nearer at its
+    elevation within ``gap`` of its ends (:func:`_side_occluded`). A band cut short by a nearer
+    occluder on either side may be road seen through a gap.
+
+    :param ring: (points, fsec, rng, counts, order: the points grouped by bin, span <np.float64:
+        n_sec, n_bins, 2>: each band's first and last azimuth in sectors (:func:`_bin_candidates`),
+        oz: the sensor's height, NaN if unknown (then no band is narrow), tol, cell_m, gap, width).
+    """
+    points, fsec, rng, counts, order, span, oz, tol, cell_m, gap, width = ring
+    n_sec, n_bins = cand_r.shape
+    r, z = cand_r[s, k], cand_z[s, k]
+    if np.isnan(oz):
+        return False
+    need = width / (r * 2.0 * np.pi / n_sec)  # in sectors
+    lo, hi = span[s, k, 0] - s, span[s, k, 1] - s  # relative to sector s's start
+    for side in (-1, 1):
+        for off in range(1, int(need) + 2):
+            if hi - lo >= need:
+                return False
+            ss = wrap_index(s + side * off, n_sec)
+            found = False
+            for kk in range(max(k - 1, 0), min(k + 2, n_bins)):
+                if (
+                    np.isnan(cand_r[ss, kk])
+                    or abs(cand_z[ss, kk] - z) > tol
+                    or abs(cand_r[ss, kk] - r) > cell_m
+                ):
+                    continue
+                a0 = span[ss, kk, 0] - ss + side * off  # relative to sector s's start
+                a1 = span[ss, kk, 1] - ss + side * off
+                if side < 0 and a1 >= lo - gap:
+                    lo, found = min(lo, a0), True
+                elif side > 0 and a0 <= hi + gap:
+                    hi, found = max(hi, a1), True
+            if not found:
+                break
+    if hi - lo >= need:
+        return False
+    elev = np.degrees(np.arctan2(z - oz, r))
+    r_max = r - 0.5 * cell_m
+    grouped = (points, fsec, rng, counts, order, n_bins, cell_m)
+    return not _side_occluded(*grouped, s + lo - gap, s + lo, elev, r_max, oz) and not (
+        _side_occluded(*grouped, s + hi, s + hi + gap, elev, r_max, oz)
+    )
 
 
 @nb.njit(cache=True)
 def _grow(
-    cand_r, cand_z, banned, seed_z, seed_slope, max_slope, tol, fit_m, fit_frac, grade_change
+    cand_r, cand_z, banned, ring, seed_z, seed_slope, max_slope, tol, fit_m, fit_frac, grade_change, rise
 ):  # pragma: no cover
     """Accept ground bins outward along every sector (module doc, step 2).
 
     :param banned: <np.bool_: n_sec, n_bins> bins that may not be accepted (pruned before).
+    :param ring: what :func:`_is_narrow` reads: a narrow band standing more than ``rise`` (m)
+        above the sector's line is something on the road, not the road rising.
     :param seed_slope: <np.float64: n_sec> the slope (rise/run) along each sector of the ground
         plane near the ego, which the line test uses while the seed is a sector's only ground;
         NaN: unknown (the line test waits for a second node).
@@ -206,7 +295,10 @@ def _grow(
             slope = seed_slope[s]  # the seed alone: the near plane's slope, if known
             if sw >= 2.0 and var > 1e-6:
                 slope = min(max((srz - sr * sz / sw) / var, -max_slope), max_slope)
-            if not np.isnan(slope) and abs(z - (sz / sw + slope * (r - sr / sw))) > tol + grade_change * gap:
+            line = z_l if np.isnan(slope) else sz / sw + slope * (r - sr / sw)
+            if not np.isnan(slope) and abs(z - line) > tol + grade_change * gap:
+                continue
+            if z - line > rise and _is_narrow(s, k, cand_r, cand_z, ring):
                 continue
             node_r[m], node_z[m] = r, z
             m += 1
@@ -292,7 +384,8 @@ def _own_ground_at(row, r, r_last, step):  # pragma: no cover - compiled
 
 @nb.njit(cache=True)
 def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # pragma: no cover - compiled
-    """Accepted bins more than ``thr`` off the ground of their neighbouring sectors at their range.
+    """Accepted bins more than ``thr`` above the ground of their neighbouring sectors at their
+    range (never below it: the road is the lowest surface, and a neighbour on a car roof is not).
 
     A neighbour speaks only if its own accepted ground lies on both sides of that range or within
     2 bins of it, and then with its own ground (:func:`_own_ground_at`): past its last bin a
@@ -354,7 +447,7 @@ def _outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # pragma
                 ref = val_l if near_l else val_r
             else:
                 continue
-            if abs(cand_z[s, k] - ref) > thr:
+            if cand_z[s, k] - ref > thr:
                 out[s, k] = True
     return out
 
@@ -451,6 +544,15 @@ def _sector_centres(n_sec: int) -> np.ndarray:
     return (np.arange(n_sec) + 0.5) * (2.0 * np.pi / n_sec)
 
 
+#: Bands of neighbouring sectors this far apart in azimuth (sectors: 1 deg at 2 deg, three
+#: HDL-32E firings) are one surface when :func:`_narrow` joins them: a missed return or two. It
+#: is also how far past a band's end :func:`_narrow` looks for an occluder of its ring.
+NARROW_GAP_SECTORS = 0.5
+#: A ring's returns lie within this elevation (deg) of each other: HDL-32E's rings are 1.33 deg
+#: apart, so a neighbouring ring is not taken for an occluder (a denser sensor's would be, and the
+#: rule then errs toward the road).
+RING_DEG = 0.5
+
 #: An ego frame's origin lies within this (m) of the road under it (nuScenes, Lyft: on the road;
 #: rear-axle or IMU origins 0.3-0.5 m above it): farther candidates cannot be that road.
 SEED_MAX_ABS_M = 3.0
@@ -511,7 +613,7 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     n_bins = int(np.ceil(cfg.max_range_m / cell_m)) + 1
     fsec, rng = _polar_coords(points[0].astype(np.float64), points[1].astype(np.float64), o[0], o[1], n_sec)
     use = np.isfinite(points).all(axis=0) & ~ego_box_mask(points, cfg)
-    cand_r, cand_z, face = _bin_candidates(
+    cand_r, cand_z, face, span, counts, order = _bin_candidates(
         points,
         fsec,
         rng,
@@ -536,7 +638,22 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
     level = (cand_r <= cfg.ground_seed_range_m[1]) & (np.abs(cand_z - seed) <= cfg.ground_tol_m)
     banned = face & ~level
     reach = max(1, int(round(20.0 / cfg.ground_sector_deg)))  # lateral fill up to 20 deg away
+    oz = float(origin[2]) if origin is not None and len(origin) > 2 else np.nan
+    ring = (
+        points,
+        fsec,
+        rng,
+        counts,
+        order,
+        span,
+        oz,
+        float(cfg.ground_tol_m),
+        cell_m,
+        NARROW_GAP_SECTORS,
+        float(cfg.ground_min_width_m),
+    )
     args = (
+        ring,
         seed,
         np.full(n_sec, np.nan) if plane is None else tilt,  # the seed's line: unknown without a plane
         float(cfg.ground_max_slope),
@@ -544,6 +661,7 @@ def _fit(points: np.ndarray, cfg: DogmConfig, origin) -> tuple[GroundModel, np.n
         float(cfg.ground_search_m),
         float(cfg.ground_search_frac),
         float(cfg.ground_grade_change),
+        float(cfg.obstacle_min_height_m),
     )
     accepted = _grow(cand_r, cand_z, banned, *args)
     prof = _profiles(cand_r, cand_z, accepted, seed, step, n_prof, reach, cell_m)

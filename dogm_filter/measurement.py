@@ -28,7 +28,9 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      angle is a line, not a row of dashes that would each move with the sampling.
    - *Free*, only where a beam proves the space clear: ``p_free`` from the sensor to
      ``r0 - 2 range_sigma_m`` (``r0`` the beam's first obstacle, sub-bin exact at its end); a
-     beam without obstacles is free up to its farthest ground return. Behind the first
+     beam without obstacles is free up to its farthest ground return. A surface sampled on
+     either side of a beam (FACE_GAP_DEG) bounds ``r0`` by its range there, interpolated by
+     angle: a car's slanted face runs through the beams between its samples. Behind the first
      obstacle, a ground return at planar range ``r`` and height ``z`` was reached by a ray that
      ran less than ``obstacle_min_height_m`` (``h``) above the road for its last
      ``h * r / (z_sensor - z)`` metres (flat road between): nothing an obstacle could be stood
@@ -39,7 +41,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      own first obstacle, so the spread fills gaps between azimuth samples, never a shadow.
    - A ground return whose ray ran under an obstacle return (up to ``top_surface_depth_m`` in
      front of the stretch it would prove free) was seen under an overhang, a car's body over
-     its ground clearance: no free.
+     its ground clearance: no free, and no road behind its beam's first obstacle to speak for
+     the spread beams with.
    - Occupied mass wins where both fall: a return's own bins are never claimed free. That holds
      for lone returns too, so their cells are unknown to the particles (neither occupied nor
      free), which is what a top surface seen by one ring proves about its motion.
@@ -102,6 +105,11 @@ PAIR_RANGE_M = 0.25
 PAIR_HEIGHT_M = 0.1
 #: Partner candidates looked at per return: bounds the work where many returns share a range.
 PAIR_MAX_LOOKS = 64
+#: Two first obstacles this far apart in azimuth (deg) on either side of a beam, one surface by
+#: their ranges, bound the beam's free stretch by that surface's range between them: a slanted
+#: face sampled every 0.33 deg (HDL-32E), or every 0.67 deg past one missed firing, runs through
+#: the beams between its samples at ranges of its own, not at the nearer or farther sample's.
+FACE_GAP_DEG = 0.75
 
 
 @nb.njit(parallel=True, cache=True)
@@ -196,6 +204,34 @@ def _passed_under(i, points, rng, oz, j, spread, n_beams, first, ob_r, ob_i, rea
     return False
 
 
+@nb.njit(cache=True)
+def _face_between(j, r_own, at_own, gap, chain):  # pragma: no cover - compiled
+    """The nearest range, at beam ``j``'s two edges, of a surface sampled on either side of the
+    edge (FACE_GAP_DEG): of the beams' first obstacles (``r_own``, at ``at_own`` beams from their
+    beam's start), any two on either side of the edge, at most ``gap`` beams apart and one surface
+    by their ranges (within ``chain`` of the farther), interpolated by angle. A sample between
+    them that is no part of it (a wall seen past the surface's edge) does not break the pair.
+    ``inf`` where no edge has such a pair."""
+    n_beams = r_own.shape[0]
+    look = int(np.ceil(gap))
+    best = np.inf
+    for e in range(2):  # the edges, in beams from beam 0: the neighbours wrap, the offsets do not
+        edge = np.int64(j) + e
+        for dl in range(look):
+            ql = wrap_index(edge - 1 - dl, n_beams)
+            r_l = r_own[ql]
+            if r_l == np.inf:
+                continue
+            a_l = edge - 1 - dl + at_own[ql]
+            for dr in range(look):
+                qr = wrap_index(edge + dr, n_beams)
+                r_r = r_own[qr]
+                a_r = edge + dr + at_own[qr]
+                if r_r < np.inf and 0.0 < a_r - a_l <= gap and abs(r_l - r_r) <= chain * max(r_l, r_r):
+                    best = min(best, r_l + (r_r - r_l) * (edge - a_l) / (a_r - a_l))
+    return best
+
+
 @nb.njit(parallel=True, cache=True)
 def _fill_scan(
     scan,
@@ -243,6 +279,7 @@ def _fill_scan(
     rng = np.zeros(n)
     r_first = np.full(n_beams, np.inf)  # nearest obstacle return per beam, spread ones included
     r_own = np.full(n_beams, np.inf)  # nearest obstacle return of the beam's own azimuths
+    at_own = np.zeros(n_beams)  # its azimuth, in beams from the beam's start: [0, 1)
     r_ground = np.full(n_beams, -1.0)  # farthest ground return per beam
     r_far = np.full(n_beams, -1.0)  # farthest range holding mass per beam
     for i in range(n):
@@ -255,8 +292,10 @@ def _fill_scan(
         if not (r < max_range):
             continue
         beam[i], rng[i] = j, r
-        if obstacle[i]:
-            r_own[j] = min(r_own[j], r)
+        if obstacle[i] and r < r_own[j]:
+            r_own[j] = r
+            theta = np.arctan2(y - oy, x - ox)
+            at_own[j] = min(max((theta + 2.0 * np.pi if theta < 0.0 else theta) / dtheta - j, 0.0), 1.0)
         for dj in range(-spread, spread + 1):
             jj = wrap_index(j + dj, n_beams)
             if obstacle[i]:
@@ -266,9 +305,11 @@ def _fill_scan(
                 r_ground[jj] = max(r_ground[jj], r)
 
     # 1. free mass up to the first obstacle; beams independent -> parallel; sub-bin exact end
+    gap = FACE_GAP_DEG / np.degrees(dtheta)  # in beams
     for j in nb.prange(n_beams):
-        if r_first[j] < np.inf:
-            end = r_first[j] - 2.0 * sigma  # up to the first obstacle
+        r_stop = min(r_first[j], _face_between(j, r_own, at_own, gap, chain))
+        if r_stop < np.inf:
+            end = r_stop - 2.0 * sigma  # up to the first obstacle
         elif r_ground[j] >= 0.0:
             end = r_ground[j]  # the road seen this far proves the beam clear
         else:
@@ -285,24 +326,31 @@ def _fill_scan(
     #    within h_min of the ground for the last h_min * r / (oz - z) metres (module doc). A
     #    return speaks for a neighbouring beam only up to where that beam sees road behind its
     #    own first obstacle: the spread fills gaps between azimuth samples, never a shadow.
-    r_behind = np.full(n_beams, -1.0)  # farthest own ground return behind the first obstacle
-    for i in range(n):
-        if beam[i] >= 0 and ground[i] and rng[i] > r_first[beam[i]] + 2.0 * sigma:
-            r_behind[beam[i]] = max(r_behind[beam[i]], rng[i])
     first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
+    reach = np.zeros(n)  # the stretch each ground return proves free; 0: none (under a body)
+    r_behind = np.full(n_beams, -1.0)  # farthest own such ground return behind the first obstacle
     for i in range(n):
         if beam[i] < 0 or not ground[i]:
             continue
         r = rng[i]
         drop = max(oz - np.float64(points[2, i]), h_min)
-        reach = min(h_min * r / drop, reach_max)
-        if r > r_first[beam[i]] and _passed_under(
-            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, reach + top_depth
+        reach[i] = min(h_min * r / drop, reach_max)
+        r_front = np.inf  # the nearest first obstacle of the beams it speaks for
+        for dj in range(-spread, spread + 1):
+            r_front = min(r_front, r_first[wrap_index(beam[i] + dj, n_beams)])
+        if r > r_front and _passed_under(
+            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, reach[i] + top_depth
         ):
-            continue  # road seen under a body that may overhang the stretch: the body is still there
+            reach[i] = 0.0  # road seen under a body that may overhang the stretch: the body is still there
+        elif r > r_first[beam[i]] + 2.0 * sigma:
+            r_behind[beam[i]] = max(r_behind[beam[i]], r)
+    for i in range(n):
+        if reach[i] == 0.0:
+            continue
+        r = rng[i]
         for dj in range(-spread, spread + 1):
             j = wrap_index(beam[i] + dj, n_beams)
-            start = max(r - reach, r_first[j] + 2.0 * sigma)
+            start = max(r - reach[i], r_first[j] + 2.0 * sigma)
             if not (start < r):  # in front of the first obstacle (step 1 has it) or too short
                 continue
             if dj != 0 and not (r_behind[j] >= start):

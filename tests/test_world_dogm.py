@@ -34,19 +34,9 @@ from dogmflow.dogm_filter.ground import classify_returns
 from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
-#: The known shortfall of the filter on the street cases (issue 11, still open): P_free > 0.5 in
-#: 37 of 603 363 (agent, sweep) body cells with the filter's seed 0 (28-37 over seeds 0-4). It was
-#: 1175 until the ground model judged a sector's far ground against its neighbours' own ground
-#: (ground._outliers): two cars parked 35-52 m away on the downhill grade had their roof or lower
-#: face, seen by one ring past the last road ring, grown as road. 23 of the 37 are one sweep of
-#: cyclist-0 at 47 m: its three returns, 0.8 m above the road, 10 m past the sector's last road
-#: ring, pass the line test as a rise of the road (its neighbours' road ends 7-10 m short of it,
-#: too far to speak). Strict: the mark must go when the filter passes.
-#: Static shares with the filter's seed 0 (the tests'): walls 98.8 %, parked cars 99.7 %; over
-#: seeds 0-4 walls read 98.8-99.5 %, parked cars 99.5-99.7 %. A wall's visible piece ends where a
-#: parked car's shadow starts, and that end slides along the wall as the ego drives; a
-#: pedestrian standing within BRIDGE_M of a hedge joins its segment.
-KNOWN_SHORTFALL = pytest.mark.xfail(reason="known shortfall of the DOGM filter (issue 11)", strict=True)
+#: Static shares with the filter's seed 0 (the tests'): walls 99.0 %, parked cars 99.6 %. A
+#: wall's visible piece ends where a parked car's shadow starts, and that end slides along the
+#: wall as the ego drives; a pedestrian standing within BRIDGE_M of a hedge joins its segment.
 
 CFG = SynthConfig(scene_duration_s=4.0)
 SEED = 11
@@ -203,27 +193,26 @@ def test_walls_and_parked_cars_stay_static(report: Report) -> None:
         assert static / n >= 0.98, (what, static, n)
 
 
-def test_free_space_is_claimed_in_few_agent_cells(report: Report) -> None:
-    """At most one body cell in 5000: the filter achieves one in 16 000 today (28-37 cells over
-    the filter seeds 0-4), against one in 513 when the ground grew onto far car roofs across a
-    ring gap, and one in six when free mass outlived the sweep that saw it (a vehicle drives onto
-    road that its body then hides)."""
-    n_free = sum(n for _, _, n in report.free_in_agents)
-    assert report.agent_cells > 1000
-    assert n_free <= report.agent_cells / 5000, (n_free, report.agent_cells)
-
-
-@KNOWN_SHORTFALL
 def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
+    """No body cell of any agent reads P_free > 0.5 (filter seeds 0-4 alike). It was one in six
+    when free mass outlived the sweep that saw it (a vehicle drives onto road that its body then
+    hides), one in 513 when the ground grew onto far car roofs across a ring gap, and 37 cells
+    (one in 16 000) until: the outlier pass pruned true road below a neighbour's bogus ground
+    (now only ground standing above its neighbours' is pruned); a face sampled on either side
+    of a beam left that beam free up to the farther sample (measurement.FACE_GAP_DEG); a
+    ground return in front of its own beam's car face freed the spread beam behind that face;
+    and a cyclist's one ring, 0.8 m up and 10 m past the last road ring, passed as a rise of
+    the road (ground._narrow)."""
     assert report.agent_cells > 1000
     assert not report.free_in_agents, report.free_in_agents[:10]
 
 
 def test_ground_does_not_grow_onto_agents(report: Report) -> None:
-    """At most one in 1000 of the returns that agents give 0.5 m or more above the road reads
-    as ground: 141 of 160 758 today, 292 when the ground grew onto far car roofs and a cyclist
-    across the ring gap of a downhill grade (the growth then also freed their cells). The rest
-    are single rings on far cars and on cyclist-0 at 47 m (40), which pass as a rise of the road."""
+    """At most one in 2000 of the returns that agents give 0.5 m or more above the road reads
+    as ground: 51 of 160 758 today (single returns on the lower faces of seven agents), 141 while
+    a cyclist's one ring across a ring gap passed as a rise of the road (ground._narrow), 292
+    when the ground grew onto far car roofs across the ring gap of a downhill grade (the growth
+    then also freed their cells)."""
     n_ground = sum(report.body_ground.values())
     assert report.body_returns > 10_000
-    assert n_ground <= report.body_returns / 1000, (n_ground, sorted(report.body_ground.items()))
+    assert n_ground <= report.body_returns / 2000, (n_ground, sorted(report.body_ground.items()))
