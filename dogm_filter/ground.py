@@ -545,8 +545,8 @@ def _sector_centres(n_sec: int) -> np.ndarray:
 
 
 #: Bands of neighbouring sectors this far apart in azimuth (sectors: 1 deg at 2 deg, three
-#: HDL-32E firings) are one surface when :func:`_narrow` joins them: a missed return or two. It
-#: is also how far past a band's end :func:`_narrow` looks for an occluder of its ring.
+#: HDL-32E firings) are one surface when :func:`_is_narrow` joins them: a missed return or two. It
+#: is also how far past a band's end :func:`_is_narrow` looks for an occluder of its ring.
 NARROW_GAP_SECTORS = 0.5
 #: A ring's returns lie within this elevation (deg) of each other: HDL-32E's rings are 1.33 deg
 #: apart, so a neighbouring ring is not taken for an occluder (a denser sensor's would be, and the
