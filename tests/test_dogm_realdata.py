@@ -115,6 +115,29 @@ def test_pedestrians_behind_barriers_are_occupied_not_unknown(keyframe):
         assert dogm.P[3][cells].min() < 0.5  # not all unknown any more
 
 
+def test_the_ground_does_not_grow_onto_far_bodies(keyframe):
+    """Of every box within the scan's range, the returns 0.5 m or more above its bottom (its
+    body, over the road it stands on) mostly read as no ground. A bus at 53 m, its body seen
+    1.8 m up by one ring 24-31 m past its sectors' last road bins, passed as a rise of the road
+    until a narrow band with the ring unhindered past both ends counted as no road
+    (ground._is_narrow); so did single returns on pedestrians at 44-68 m (15 body returns of 753
+    read ground then, 8 now, on pedestrians at 29 and 48 m and a vehicle past the range)."""
+    frame, sweep, _ = keyframe
+    _, ground, _ = classify_returns(sweep, CFG)
+    origin = np.asarray(sweep.origin)[:2]
+    judged = 0
+    for box in frame.boxes:
+        box_from_ego = geometry.invert(geometry.invert(frame.global_from_ego) @ box.global_from_box())
+        local = geometry.transform_points(box_from_ego, sweep.points)
+        w, l, h = box.size_wlh
+        body = (np.abs(local[0]) <= l / 2) & (np.abs(local[1]) <= w / 2) & (local[2] >= 0.5 - h / 2)
+        body &= (local[2] <= h / 2) & (np.hypot(*(sweep.points[:2] - origin[:, None])) < CFG.max_range_m)
+        if body.sum() >= 3:
+            judged += 1
+            assert ground[body].mean() < 0.5, (box.category, int(ground[body].sum()), int(body.sum()))
+    assert judged >= 10
+
+
 def _lowered_dataroot(src: Path, dst: Path, lift_m: float) -> Path:
     """A copy of the keyframe whose ego origin is ``lift_m`` above the road: the LiDAR's
     calibrated z lowered and every ego pose raised by ``lift_m``, so the world is unchanged
