@@ -201,7 +201,7 @@ def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
     (now only ground standing above its neighbours' is pruned); a face sampled on either side
     of a beam left that beam free up to the farther sample (measurement.FACE_GAP_DEG); a
     ground return in front of its own beam's car face freed the spread beam behind that face;
-    and a cyclist's one ring, 0.8 m up and 10 m past the last road ring, passed as a rise of
+    and a cyclist's one ring, 0.8 m up and 9 m past the last road ring, passed as a rise of
     the road (ground._is_narrow)."""
     assert report.agent_cells > 1000
     assert not report.free_in_agents, report.free_in_agents[:10]
