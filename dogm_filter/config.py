@@ -84,7 +84,7 @@ class DogmConfig:
     ground_min_width_m: float = 2.5  # a ring that crosses a rise of the road across a gap in its ground
     #                                  crosses it this wide at least; narrower, it stands on the road (a
     #                                  cyclist, a post, a car's end: ground.py step 2)
-    ground_outlier_m: float = 0.35  # accepted ground this far off the neighbouring sectors' is dropped
+    ground_outlier_m: float = 0.35  # accepted ground this far above the neighbouring sectors' is dropped
     ground_seed_z_m: float | None = None  # ground height under the sensor, ego frame (m); None: estimated
     #                                      from the sweep (ground.estimate_ground_plane), any mounting
     ground_seed_range_m: tuple[float, float] = (2.0, 12.0)  # ranges about the sensor the estimate reads

@@ -218,10 +218,10 @@ def _is_narrow(s, k, cand_r, cand_z, ring):  # pragma: no cover - compiled
     r, z = cand_r[s, k], cand_z[s, k]
     if np.isnan(oz):
         return False
-    need = width / (r * 2.0 * np.pi / n_sec)  # in sectors
+    need = width / (max(r, 0.1) * 2.0 * np.pi / n_sec)  # in sectors (a finite count at the sensor)
     lo, hi = span[s, k, 0] - s, span[s, k, 1] - s  # relative to sector s's start
     for side in (-1, 1):
-        for off in range(1, int(need) + 2):
+        for off in range(1, min(int(need) + 2, n_sec // 2)):
             if hi - lo >= need:
                 return False
             ss = wrap_index(s + side * off, n_sec)
@@ -246,8 +246,9 @@ def _is_narrow(s, k, cand_r, cand_z, ring):  # pragma: no cover - compiled
     elev = np.degrees(np.arctan2(z - oz, r))
     r_max = r - 0.5 * cell_m
     grouped = (points, fsec, rng, counts, order, n_bins, cell_m)
-    return not _side_occluded(*grouped, s + lo - gap, s + lo, elev, r_max, oz) and not (
-        _side_occluded(*grouped, s + hi, s + hi + gap, elev, r_max, oz)
+    eps = 1e-6  # the windows start just past the band's ends: its own points are no occluder
+    return not _side_occluded(*grouped, s + lo - gap, s + lo - eps, elev, r_max, oz) and not (
+        _side_occluded(*grouped, s + hi + eps, s + hi + gap, elev, r_max, oz)
     )
 
 
@@ -259,7 +260,8 @@ def _grow(
 
     :param banned: <np.bool_: n_sec, n_bins> bins that may not be accepted (pruned before).
     :param ring: what :func:`_is_narrow` reads: a narrow band standing more than ``rise`` (m)
-        above the sector's line is something on the road, not the road rising.
+        above the sector's line (its last ground while the line is unknown) is something on the
+        road, not the road rising.
     :param seed_slope: <np.float64: n_sec> the slope (rise/run) along each sector of the ground
         plane near the ego, which the line test uses while the seed is a sector's only ground;
         NaN: unknown (the line test waits for a second node).

@@ -29,8 +29,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
    - *Free*, only where a beam proves the space clear: ``p_free`` from the sensor to
      ``r0 - 2 range_sigma_m`` (``r0`` the beam's first obstacle, sub-bin exact at its end); a
      beam without obstacles is free up to its farthest ground return. A surface sampled on
-     either side of a beam (FACE_GAP_DEG) bounds ``r0`` by its range there, interpolated by
-     angle: a car's slanted face runs through the beams between its samples. Behind the first
+     either side of a beam (FACE_GAP_DEG) bounds that free end by its range there, interpolated
+     by angle: a car's slanted face runs through the beams between its samples. Behind the first
      obstacle, a ground return at planar range ``r`` and height ``z`` was reached by a ray that
      ran less than ``obstacle_min_height_m`` (``h``) above the road for its last
      ``h * r / (z_sensor - z)`` metres (flat road between): nothing an obstacle could be stood
@@ -41,8 +41,8 @@ Pipeline (docs/dogm-filter.md, "The measurement grid"):
      own first obstacle, so the spread fills gaps between azimuth samples, never a shadow.
    - A ground return whose ray ran under an obstacle return (up to ``top_surface_depth_m`` in
      front of the stretch it would prove free) was seen under an overhang, a car's body over
-     its ground clearance: no free, and no road behind its beam's first obstacle to speak for
-     the spread beams with.
+     its ground clearance: no free, neither behind its beam's first obstacle (nor for the
+     spread beams) nor as the farthest road of a beam without obstacles.
    - Occupied mass wins where both fall: a return's own bins are never claimed free. That holds
      for lone returns too, so their cells are unknown to the particles (neither occupied nor
      free), which is what a top surface seen by one ring proves about its motion.
@@ -279,8 +279,8 @@ def _fill_scan(
     rng = np.zeros(n)
     r_first = np.full(n_beams, np.inf)  # nearest obstacle return per beam, spread ones included
     r_own = np.full(n_beams, np.inf)  # nearest obstacle return of the beam's own azimuths
-    at_own = np.zeros(n_beams)  # its azimuth, in beams from the beam's start: [0, 1)
-    r_ground = np.full(n_beams, -1.0)  # farthest ground return per beam
+    at_own = np.zeros(n_beams)  # its azimuth, in beams from the beam's start: [0, 1]
+    r_ground = np.full(n_beams, -1.0)  # farthest ground return per beam (none seen under a body)
     r_far = np.full(n_beams, -1.0)  # farthest range holding mass per beam
     for i in range(n):
         if not (obstacle[i] or ground[i]):
@@ -296,22 +296,46 @@ def _fill_scan(
             r_own[j] = r
             theta = np.arctan2(y - oy, x - ox)
             at_own[j] = min(max((theta + 2.0 * np.pi if theta < 0.0 else theta) / dtheta - j, 0.0), 1.0)
-        for dj in range(-spread, spread + 1):
-            jj = wrap_index(j + dj, n_beams)
-            if obstacle[i]:
+        if obstacle[i]:
+            for dj in range(-spread, spread + 1):
+                jj = wrap_index(j + dj, n_beams)
                 r_first[jj] = min(r_first[jj], r)
                 r_far[jj] = max(r_far[jj], r + 3.0 * sigma)
-            else:
-                r_ground[jj] = max(r_ground[jj], r)
 
-    # 1. free mass up to the first obstacle; beams independent -> parallel; sub-bin exact end
+    # ground returns: the stretch each proves free (its ray ran within h_min of the ground for
+    # the last h_min * r / (oz - z) metres, module doc), none where the ray ran under a body
+    # (a return behind the first obstacle of any beam it speaks for, under an obstacle return)
+    first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
+    reach = np.zeros(n)  # 0: no ground return, or one seen under a body
+    r_behind = np.full(n_beams, -1.0)  # farthest own such ground return behind the first obstacle
+    for i in range(n):
+        if beam[i] < 0 or not ground[i]:
+            continue
+        r = rng[i]
+        drop = max(oz - np.float64(points[2, i]), h_min)
+        r_front = np.inf  # the nearest first obstacle of the beams it speaks for
+        for dj in range(-spread, spread + 1):
+            r_front = min(r_front, r_first[wrap_index(beam[i] + dj, n_beams)])
+        reach_i = min(h_min * r / drop, reach_max)
+        if r > r_front and _passed_under(
+            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, reach_i + top_depth
+        ):
+            continue  # road seen under a body that may overhang the stretch: the body is still there
+        reach[i] = reach_i
+        for dj in range(-spread, spread + 1):
+            jj = wrap_index(beam[i] + dj, n_beams)
+            r_ground[jj] = max(r_ground[jj], r)
+        if r > r_first[beam[i]] + 2.0 * sigma:
+            r_behind[beam[i]] = max(r_behind[beam[i]], r)
+
+    # 1. free mass up to the first obstacle; beams independent -> parallel; sub-bin exact end.
+    #    A surface sampled on either side of the beam bounds that end, never extends it.
     gap = FACE_GAP_DEG / np.degrees(dtheta)  # in beams
     for j in nb.prange(n_beams):
-        r_stop = min(r_first[j], _face_between(j, r_own, at_own, gap, chain))
-        if r_stop < np.inf:
-            end = r_stop - 2.0 * sigma  # up to the first obstacle
-        elif r_ground[j] >= 0.0:
-            end = r_ground[j]  # the road seen this far proves the beam clear
+        if r_first[j] < np.inf:
+            end = min(r_first[j], _face_between(j, r_own, at_own, gap, chain)) - 2.0 * sigma
+        elif r_ground[j] >= 0.0:  # the road seen this far proves the beam clear
+            end = min(r_ground[j], _face_between(j, r_own, at_own, gap, chain) - 2.0 * sigma)
         else:
             continue  # no return: unknown
         end = min(end, max_range)
@@ -322,28 +346,9 @@ def _fill_scan(
                 break
             scan[j + 1, k + 1, 1] = p_free * min(cover, 1.0)
 
-    # 2. free mass behind the first obstacle, where a ground return shows the road: its ray ran
-    #    within h_min of the ground for the last h_min * r / (oz - z) metres (module doc). A
-    #    return speaks for a neighbouring beam only up to where that beam sees road behind its
-    #    own first obstacle: the spread fills gaps between azimuth samples, never a shadow.
-    first, ob_r, ob_i = _obstacles_by_beam(points, obstacle, beam, rng, n_beams)
-    reach = np.zeros(n)  # the stretch each ground return proves free; 0: none (under a body)
-    r_behind = np.full(n_beams, -1.0)  # farthest own such ground return behind the first obstacle
-    for i in range(n):
-        if beam[i] < 0 or not ground[i]:
-            continue
-        r = rng[i]
-        drop = max(oz - np.float64(points[2, i]), h_min)
-        reach[i] = min(h_min * r / drop, reach_max)
-        r_front = np.inf  # the nearest first obstacle of the beams it speaks for
-        for dj in range(-spread, spread + 1):
-            r_front = min(r_front, r_first[wrap_index(beam[i] + dj, n_beams)])
-        if r > r_front and _passed_under(
-            i, points, rng, oz, beam[i], spread, n_beams, first, ob_r, ob_i, reach[i] + top_depth
-        ):
-            reach[i] = 0.0  # road seen under a body that may overhang the stretch: the body is still there
-        elif r > r_first[beam[i]] + 2.0 * sigma:
-            r_behind[beam[i]] = max(r_behind[beam[i]], r)
+    # 2. free mass behind the first obstacle, over the stretch a ground return proves. A return
+    #    speaks for a neighbouring beam only up to where that beam sees road behind its own
+    #    first obstacle: the spread fills gaps between azimuth samples, never a shadow.
     for i in range(n):
         if reach[i] == 0.0:
             continue

@@ -34,9 +34,10 @@ from dogmflow.dogm_filter.ground import classify_returns
 from dogmflow.pipeline.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
-#: Static shares with the filter's seed 0 (the tests'): walls 99.0 %, parked cars 99.6 %. A
-#: wall's visible piece ends where a parked car's shadow starts, and that end slides along the
-#: wall as the ego drives; a pedestrian standing within BRIDGE_M of a hedge joins its segment.
+#: Static shares with the filter's seed 0 (the tests'): walls 98.5 %, parked cars 99.5 %; over
+#: seeds 0-4, 98.5-99.7 % and 99.5-99.7 %. A wall's visible piece ends where a parked car's
+#: shadow starts, and that end slides along the wall as the ego drives; a pedestrian standing
+#: within BRIDGE_M of a hedge joins its segment.
 
 CFG = SynthConfig(scene_duration_s=4.0)
 SEED = 11
@@ -209,10 +210,10 @@ def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
 
 def test_ground_does_not_grow_onto_agents(report: Report) -> None:
     """At most one in 2000 of the returns that agents give 0.5 m or more above the road reads
-    as ground: 51 of 160 758 today (single returns on the lower faces of seven agents), 141 while
-    a cyclist's one ring across a ring gap passed as a rise of the road (ground._is_narrow), 292
-    when the ground grew onto far car roofs across the ring gap of a downhill grade (the growth
-    then also freed their cells)."""
+    as ground: 46 of 160 758 today (single rings on the lower faces of six agents at 51-67 m),
+    141 while a cyclist's one ring across a ring gap passed as a rise of the road
+    (ground._is_narrow), 292 when the ground grew onto far car roofs across the ring gap of a
+    downhill grade (the growth then also freed their cells)."""
     n_ground = sum(report.body_ground.values())
     assert report.body_returns > 10_000
     assert n_ground <= report.body_returns / 2000, (n_ground, sorted(report.body_ground.items()))
