@@ -292,11 +292,11 @@ def _fill_scan(
         if not (r < max_range):
             continue
         beam[i], rng[i] = j, r
-        if obstacle[i] and r < r_own[j]:
-            r_own[j] = r
-            theta = np.arctan2(y - oy, x - ox)
-            at_own[j] = min(max((theta + 2.0 * np.pi if theta < 0.0 else theta) / dtheta - j, 0.0), 1.0)
         if obstacle[i]:
+            if r < r_own[j]:
+                r_own[j] = r
+                theta = np.arctan2(y - oy, x - ox)
+                at_own[j] = min(max((theta + 2.0 * np.pi if theta < 0.0 else theta) / dtheta - j, 0.0), 1.0)
             for dj in range(-spread, spread + 1):
                 jj = wrap_index(j + dj, n_beams)
                 r_first[jj] = min(r_first[jj], r)
@@ -332,10 +332,11 @@ def _fill_scan(
     #    A surface sampled on either side of the beam bounds that end, never extends it.
     gap = FACE_GAP_DEG / np.degrees(dtheta)  # in beams
     for j in nb.prange(n_beams):
+        face = _face_between(j, r_own, at_own, gap, chain)
         if r_first[j] < np.inf:
-            end = min(r_first[j], _face_between(j, r_own, at_own, gap, chain)) - 2.0 * sigma
+            end = min(r_first[j], face) - 2.0 * sigma
         elif r_ground[j] >= 0.0:  # the road seen this far proves the beam clear
-            end = min(r_ground[j], _face_between(j, r_own, at_own, gap, chain) - 2.0 * sigma)
+            end = min(r_ground[j], face - 2.0 * sigma)
         else:
             continue  # no return: unknown
         end = min(end, max_range)
