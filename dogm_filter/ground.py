@@ -188,7 +188,7 @@ def _side_occluded(
     n_sec = (counts.shape[0] - 1) // n_bins
     k_max = min(int(r_max / cell_m), n_bins - 1)
     for u in range(int(np.floor(a0)), int(np.floor(a1)) + 1):
-        ss = u % n_sec
+        ss = wrap_index(u, n_sec)  # -1 <= u <= n_sec
         for b in range(ss * n_bins, ss * n_bins + k_max + 1):
             for q in range(counts[b], counts[b + 1]):
                 i = order[q]

@@ -87,16 +87,17 @@ from .ground import classify_returns, wrap_index
 # ---------------------------------------------------------------------------------------------
 @nb.njit(cache=True)
 def _beam_of(x, y, ox, oy, n_beams, dtheta):  # pragma: no cover - compiled
-    """(beam index, planar range from the sensor) of one finite point. (Its twin ground.polar_of
-    is not imported: Numba's cache would not notice an edit to it from this file.) The float is
-    clamped before it becomes an index, so that no input reaches ``int`` out of range."""
+    """(beam index, planar range from the sensor, azimuth in beams from beam 0's start) of one
+    finite point. (Its twin ground.polar_of is not imported: Numba's cache would not notice an
+    edit to it from this file.) The float is clamped before it becomes an index, so that no
+    input reaches ``int`` out of range."""
     dx, dy = x - ox, y - oy
     theta = np.arctan2(dy, dx)
     if theta < 0.0:
         theta += 2.0 * np.pi
     f = theta / dtheta
     j = n_beams - 1 if not (f < n_beams - 1) else max(int(f), 0)
-    return j, np.sqrt(dx * dx + dy * dy)
+    return j, np.sqrt(dx * dx + dy * dy), f
 
 
 #: A return's vertical partner lies within this range (m) of it, in its beam or the spread ones ...
@@ -288,15 +289,13 @@ def _fill_scan(
         x, y = np.float64(points[0, i]), np.float64(points[1, i])
         if not (abs(x - ox) < max_range and abs(y - oy) < max_range):  # also drops NaN
             continue
-        j, r = _beam_of(x, y, ox, oy, n_beams, dtheta)
+        j, r, f = _beam_of(x, y, ox, oy, n_beams, dtheta)
         if not (r < max_range):
             continue
         beam[i], rng[i] = j, r
         if obstacle[i]:
             if r < r_own[j]:
-                r_own[j] = r
-                theta = np.arctan2(y - oy, x - ox)
-                at_own[j] = min(max((theta + 2.0 * np.pi if theta < 0.0 else theta) / dtheta - j, 0.0), 1.0)
+                r_own[j], at_own[j] = r, min(max(f - j, 0.0), 1.0)
             for dj in range(-spread, spread + 1):
                 jj = wrap_index(j + dj, n_beams)
                 r_first[jj] = min(r_first[jj], r)

@@ -66,12 +66,13 @@ def _box_coverage(frame, dogm, grid) -> dict[str, bool]:
     }
 
 
-def _returns_in_box(points: np.ndarray, frame, box) -> np.ndarray:
-    """<bool: n> ego-frame points inside the 3-D box."""
+def _returns_in_box(points: np.ndarray, frame, box, above_bottom_m: float = 0.0) -> np.ndarray:
+    """<bool: n> ego-frame points inside the 3-D box, at least ``above_bottom_m`` above its bottom."""
     box_from_ego = geometry.invert(geometry.invert(frame.global_from_ego) @ box.global_from_box())
     local = geometry.transform_points(box_from_ego, points)
     w, l, h = box.size_wlh
-    return (np.abs(local[0]) <= l / 2) & (np.abs(local[1]) <= w / 2) & (np.abs(local[2]) <= h / 2)
+    inside = (np.abs(local[0]) <= l / 2) & (np.abs(local[1]) <= w / 2) & (local[2] <= h / 2)
+    return inside & (local[2] >= above_bottom_m - h / 2)
 
 
 @pytest.fixture(scope="module")
@@ -124,14 +125,11 @@ def test_the_ground_does_not_grow_onto_far_bodies(keyframe):
     read ground then, 8 now, on pedestrians at 29 and 48 m and a vehicle past the range)."""
     frame, sweep, _ = keyframe
     _, ground, _ = classify_returns(sweep, CFG)
-    origin = np.asarray(sweep.origin)[:2]
+    origin = np.asarray(sweep.origin)[:2, None]
+    in_range = np.hypot(*(sweep.points[:2] - origin)) < CFG.max_range_m
     judged = 0
     for box in frame.boxes:
-        box_from_ego = geometry.invert(geometry.invert(frame.global_from_ego) @ box.global_from_box())
-        local = geometry.transform_points(box_from_ego, sweep.points)
-        w, l, h = box.size_wlh
-        body = (np.abs(local[0]) <= l / 2) & (np.abs(local[1]) <= w / 2) & (local[2] >= 0.5 - h / 2)
-        body &= (local[2] <= h / 2) & (np.hypot(*(sweep.points[:2] - origin[:, None])) < CFG.max_range_m)
+        body = _returns_in_box(sweep.points, frame, box, above_bottom_m=0.5) & in_range
         if body.sum() >= 3:
             judged += 1
             assert ground[body].mean() < 0.5, (box.category, int(ground[body].sum()), int(body.sum()))
