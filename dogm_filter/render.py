@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from dogmflow.datasets.grid import GridSpec
-from dogmflow.datasets.pictures import GIF_SIDE, dogm_rgb, fit_side, write_gif  # noqa: F401 (re-exported)
+from dogmflow.datasets.pictures import GIF_SIDE, block_peaks, dogm_rgb, fit_side, write_gif  # noqa: F401 (re-exported)
 
 
 def draw_dogm(
@@ -28,28 +28,19 @@ def draw_dogm(
     :return: <np.uint8: H, W, 3> RGB.
     """
     image = dogm_rgb(P)
-    step = max(1, int(round(arrow_every_m / grid.resolution)))
-    dyn = P[2]
-    H, W = grid.shape
-    for r0 in range(0, H, step):
-        for c0 in range(0, W, step):
-            block = dyn[r0 : r0 + step, c0 : c0 + step]
-            if block.max() < min_dyn:
-                continue
-            dr, dc = np.unravel_index(int(block.argmax()), block.shape)
-            r, c = r0 + dr, c0 + dc
-            x, y = grid.metres_from_cell(r, c)
-            tip = np.array([[float(x) + arrow_s * V[0, r, c]], [float(y) + arrow_s * V[1, r, c]]])
-            u, v = grid.pixel_from_metres(tip)[0]
-            cv2.arrowedLine(
-                image,
-                (int(c), int(r)),
-                (int(round(u)), int(round(v))),
-                (255, 255, 255),
-                1,
-                cv2.LINE_AA,
-                tipLength=0.3,
-            )
+    rows, cols = block_peaks(P[2], max(1, int(round(arrow_every_m / grid.resolution))), min_dyn)
+    x, y = grid.metres_from_cell(rows, cols)
+    tips = grid.pixel_from_metres(np.stack([x + arrow_s * V[0, rows, cols], y + arrow_s * V[1, rows, cols]]))
+    for r, c, (u, v) in zip(rows, cols, tips):
+        cv2.arrowedLine(
+            image,
+            (int(c), int(r)),
+            (int(round(u)), int(round(v))),
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+            tipLength=0.3,
+        )
     ego = np.round(grid.pixel_from_metres(np.array([[0.0], [0.0]]))[0]).astype(int)
     cv2.circle(image, tuple(int(v) for v in ego), 3, (255, 255, 0), -1)
     if title:

@@ -11,10 +11,10 @@ import argparse
 import logging
 import sys
 
-from . import data_cli, eval_cli, lss_cli, model_cli, online_cli, run_cli
+from . import data_cli, eval_cli, lss_cli, model_cli, online_cli, run_cli, view_cli
 
 #: The areas, in the order ``dogmflow --help`` lists their commands.
-AREAS = (data_cli, run_cli, lss_cli, model_cli, eval_cli, online_cli)
+AREAS = (data_cli, run_cli, lss_cli, model_cli, eval_cli, online_cli, view_cli)
 
 
 def build_parser() -> argparse.ArgumentParser:
