@@ -87,7 +87,9 @@ def add_commands(sub) -> None:
     p.add_argument("--scene", required=True, help="scene name")
     p.add_argument("--dataroot", help="dataset root (default: the one the frames store was made from)")
     p.add_argument("--version", help="dataset version, e.g. v1.0-mini (default: the frames store's)")
-    p.add_argument("--dataset", choices=("nuscenes", "lyft"), help="default: the frames store's, else nuscenes")
+    p.add_argument(
+        "--dataset", choices=("nuscenes", "lyft"), help="default: the frames store's, else nuscenes"
+    )
     p.add_argument("--frames", help="a frames store (dogmflow frames): its DOGM, rasters and S at keyframes")
     p.add_argument("--store", help="a sample store (dogmflow shards): the true futures of each keyframe")
     p.add_argument("--checkpoint", help="a forecaster run or checkpoint (dogmflow train): its forecasts")

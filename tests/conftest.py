@@ -107,3 +107,44 @@ def forecast_store(tmp_path_factory) -> str:
     write_scene(path, "train", "scene-a", moving_car_samples(4, seed=0))
     write_scene(path, "val", "scene-b", moving_car_samples(2, seed=1))
     return path
+
+
+class Recording:
+    """A Rerun recording read back with Rerun's own reader (``rerun.dataframe``), for assertions."""
+
+    def __init__(self, path: str) -> None:
+        import rerun.dataframe as rd
+
+        self._recording = rd.load_recording(path)
+        self.schema = self._recording.schema()
+
+    @property
+    def entities(self) -> set[str]:
+        """Every entity path that holds a component, without the leading ``/``."""
+        return {c.entity_path.lstrip("/") for c in self.schema.component_columns()}
+
+    def components(self, entity: str) -> set[str]:
+        """The component names of ``entity`` (e.g. ``'rerun.components.Position3D'``)."""
+        return {c.component_name for c in self.schema.component_columns() if c.entity_path == "/" + entity}
+
+    def column(self, entity: str, component: str, index: str = "frame") -> tuple[list, list]:
+        """(index values, the component's rows: None where the entity was not logged at that time)."""
+        view = self._recording.view(index=index, contents={"/" + entity: [component]})
+        table = view.select().read_all()
+        name = f"/{entity}:{component}"
+        values = table.column(name).to_pylist() if name in table.schema.names else [None] * table.num_rows
+        return [_index_value(v) for v in table.column(index).to_pylist()], values
+
+
+def _index_value(v):
+    import datetime
+
+    if isinstance(v, datetime.datetime):  # a timestamp timeline reads back as a datetime: to microseconds
+        return int(round(v.replace(tzinfo=datetime.timezone.utc).timestamp() * 1e6))
+    return v
+
+
+@pytest.fixture(scope="session")
+def read_recording():
+    """``read_recording(path) -> Recording``."""
+    return Recording

@@ -34,7 +34,7 @@ def _frames_and_shards(world: str, version: str, out) -> tuple[str, str]:
 
 
 @pytest.mark.slow
-def test_lidar_only_world_runs_the_dogm_stages_and_the_lss_stages_refuse_it(tmp_path, capsys):
+def test_lidar_only_world_runs_the_dogm_stages_and_the_lss_stages_refuse_it(tmp_path, capsys, read_recording):
     cfg = SynthConfig.small(cameras=False, scene_duration_s=SCENE_S)
     world = str(tmp_path / "world")
     generate_world(world, n_scenes=2, seed=5, cfg=cfg, workers=1)
@@ -56,6 +56,14 @@ def test_lidar_only_world_runs_the_dogm_stages_and_the_lss_stages_refuse_it(tmp_
     root = zarr.open_group(store, mode="r")
     assert sum(int(root[s][n].attrs["n_samples"]) for s in ("train", "val") for n in root[s].group_keys()) > 0
 
+    # The Rerun recording of a LiDAR-only scene: points, boxes and grids, no camera entity.
+    rrd = tmp_path / "view.rrd"
+    assert (
+        main(["view", "--frames", frames, "--scene", "scene-0001", "--store", store, "--out", str(rrd)]) == 0
+    )
+    rec = read_recording(str(rrd))
+    assert {"world/ego/lidar", "world/boxes", "bev/dogm", "forecast/tau_1/truth"} <= rec.entities
+    assert not any(path.startswith("world/cameras") for path in rec.entities)
     capsys.readouterr()
     code = main(["train-lss", "--frames", frames, "--out", str(tmp_path / "lss"), "--steps", "1"])
     err = capsys.readouterr().err

@@ -103,3 +103,77 @@ def test_run_names_a_typo_in_the_config_before_doing_anything(tmp_path, capsys):
     assert main(argv + ["--set", "dogm.n_particle=5"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: unknown key 'dogm.n_particle' in config tiny (--set)") and not out.exists()
+
+
+@pytest.mark.slow
+def test_view_records_what_every_stage_wrote_for_a_scene(demo, read_recording):
+    """``dogmflow view`` over the run's frames store, S, sample store and trained network: the
+    recording read back with Rerun's reader holds the stages' own arrays at their times."""
+    import numpy as np
+
+    from dogmflow.datasets import frames_store as fs
+    from dogmflow.datasets.open import open_adapter
+    from dogmflow.datasets.pictures import dogm_rgb
+    from dogmflow.datasets.shards import ShardDataset
+    from dogmflow.pipeline.view import layout
+
+    out, code, _ = demo
+    assert code == 0
+    scene, n_frames = "scene-0002", 17  # keyframes 0..3 at 10 Hz: the samples at t = keyframes 2 and 3
+    rrd = out / "view" / f"{scene}.rrd"
+    argv = ["view", "--frames", str(out / "frames"), "--scene", scene, "--store", str(out / "store.zarr")]
+    argv += ["--checkpoint", str(out / "runs" / "dogmflow"), "--max-frames", str(n_frames), "--out", str(rrd)]
+    assert main(argv) == 0
+    rec = read_recording(str(rrd))
+    for path in (
+        layout.LIDAR,
+        layout.BOXES,
+        layout.DOGM_GROUND,
+        layout.BEV_DOGM,
+        layout.BEV_FLOW,
+        layout.LSS_S,
+    ):
+        assert path in rec.entities, path
+    for tau in range(1, 6):
+        for what in ("truth", "truth_flow", "predicted", "predicted_flow"):
+            assert layout.forecast_path(tau, what) in rec.entities
+
+    frames = (
+        open_adapter("nuscenes", str(out / "world"), "v1.0-synthetic").load_scene(scene).at_rate(10.0).frames
+    )
+    frame_index, points = rec.column(layout.LIDAR, "Position3D")
+    assert frame_index == list(range(n_frames))
+    assert [len(p) for p in points[:6:5]] == [frames[i].load_lidar().points.shape[1] for i in (0, 5)]
+    times, _ = rec.column(layout.LIDAR, "Position3D", index=layout.SENSOR_TIME)
+    assert times == [f.timestamp_us for f in frames[:n_frames]]
+
+    doc = fs.load_frames_scene(str(out / "frames"), scene)
+    keyframe_rows = [i for i, f in enumerate(frames[:n_frames]) if f.is_keyframe]
+    logged_at, labels = rec.column(layout.BOXES, "Text")  # boxes at keyframes only
+    assert logged_at == keyframe_rows == [0, 5, 10, 15]
+    assert [len(b) for b in labels] == [len(kf["boxes"]) for kf in doc["keyframes"][:4]]
+    # The DOGM picture of keyframe 3 is the frames store's P, pixel for pixel (a lossless PNG).
+    import cv2
+
+    logged_at, blobs = rec.column(layout.BEV_DOGM, "Blob")  # the frames store's DOGM: keyframes only
+    assert logged_at == keyframe_rows
+    png = cv2.imdecode(np.asarray(blobs[3][0], np.uint8), cv2.IMREAD_COLOR)
+    P = fs.load_keyframe_grids(str(out / "frames"), scene, 3, ("P",))["P"].astype(np.float32)
+    np.testing.assert_array_equal(cv2.cvtColor(png, cv2.COLOR_BGR2RGB), dogm_rgb(P))
+
+    # A forecast per sample within the frames, at t on the sensor timeline and at t + tau * 0.5 s
+    # on its own; its truth is the store's future vehicle grid.
+    data = ShardDataset(str(out / "store.zarr"), "val")
+    samples = {int(data[k]["meta"][0]): data[k] for k, e in enumerate(data._index) if e.scene == scene}
+    within = sorted(k for k in samples if k <= 3)
+    assert within == [2, 3]
+    at, truth = rec.column(layout.forecast_path(2, "truth"), "ImageBuffer", index=layout.SENSOR_TIME)
+    assert at == [doc["keyframes"][k]["timestamp_us"] for k in within]
+    H, W = data.grid.shape
+    grid = np.asarray(truth[0][0], np.uint8).reshape(H, W)
+    np.testing.assert_array_equal(grid, np.round(samples[2]["fut_veh"][1].numpy() * 255).astype(np.uint8))
+    when, predicted = rec.column(
+        layout.forecast_path(5, "predicted"), "ImageBuffer", index=layout.FORECAST_TIME
+    )
+    assert when == [doc["keyframes"][k]["timestamp_us"] + 2_500_000 for k in within]
+    assert all(p is not None for p in predicted)

@@ -78,7 +78,10 @@ def blueprint(cameras: tuple[str, ...], with_lss: bool, horizons: int):
     if horizons:
         grids.append(
             rrb.Grid(
-                *(rrb.Spatial2DView(origin=f"{FORECAST}/tau_{k}", name=f"tau {k}") for k in range(1, horizons + 1)),
+                *(
+                    rrb.Spatial2DView(origin=f"{FORECAST}/tau_{k}", name=f"tau {k}")
+                    for k in range(1, horizons + 1)
+                ),
                 name="forecast vs truth",
             )
         )

@@ -91,7 +91,9 @@ def log_cameras(rec, cameras: dict[str, Camera]) -> list[str]:
     for channel, cam in cameras.items():
         path = f"{layout.CAMERAS}/{channel}"
         global_from_camera = cam.global_from_ego @ cam.ego_from_camera
-        rec.log(path, rr.Transform3D(translation=global_from_camera[:3, 3], mat3x3=global_from_camera[:3, :3]))
+        rec.log(
+            path, rr.Transform3D(translation=global_from_camera[:3, 3], mat3x3=global_from_camera[:3, :3])
+        )
         rec.log(
             path,
             rr.Pinhole(
@@ -135,7 +137,9 @@ def log_dogm(rec, P: np.ndarray, V: np.ndarray, grid: GridSpec) -> None:
     rec.log(
         layout.DOGM_VELOCITY,
         rr.Arrows3D(
-            origins=np.stack([x, y, np.full_like(x, 0.3)], 1), vectors=np.stack([vx, vy, 0 * vx], 1), radii=0.06
+            origins=np.stack([x, y, np.full_like(x, 0.3)], 1),
+            vectors=np.stack([vx, vy, 0 * vx], 1),
+            radii=0.06,
         ),
     )
     rec.log(layout.BEV_VELOCITY, _grid_arrows(rows, cols, 0.5 * vx, 0.5 * vy, grid, (255, 255, 255)))
@@ -163,8 +167,13 @@ def log_agents(rec, agents: np.ndarray, flow: np.ndarray | None, grid: GridSpec)
     if flow is None:
         return
     length = np.hypot(flow[0], flow[1])
-    rows, cols = block_peaks(np.where(length > 0, length, -1.0), max(1, int(round(1.0 / grid.resolution))), 1e-6)
-    rec.log(layout.BEV_FLOW, _grid_arrows(rows, cols, flow[0, rows, cols], flow[1, rows, cols], grid, (255, 80, 80)))
+    rows, cols = block_peaks(
+        np.where(length > 0, length, -1.0), max(1, int(round(1.0 / grid.resolution))), 1e-6
+    )
+    rec.log(
+        layout.BEV_FLOW,
+        _grid_arrows(rows, cols, flow[0, rows, cols], flow[1, rows, cols], grid, (255, 80, 80)),
+    )
 
 
 def log_probability(rec, path: str, p: np.ndarray) -> None:

@@ -74,7 +74,9 @@ class _Scene:
     samples: dict[int, dict]  # keyframe index of t -> the sample store's arrays (numpy)
 
 
-def open_scene(src: ViewSources, cfg: DogmConfig | None, max_frames: int | None) -> tuple[_Scene, ViewSources]:
+def open_scene(
+    src: ViewSources, cfg: DogmConfig | None, max_frames: int | None
+) -> tuple[_Scene, ViewSources]:
     """The scene's frames (at the filter's rate, the first ``max_frames``) and what the stages wrote."""
     from dogmflow.datasets import frames_store as fs
     from dogmflow.datasets.open import open_adapter
@@ -92,9 +94,14 @@ def open_scene(src: ViewSources, cfg: DogmConfig | None, max_frames: int | None)
             checkpoint=src.checkpoint,
         )
         if not fs.is_complete(src.frames, src.scene):
-            raise DatasetError(f"scene {src.scene!r} is not a complete scene of this frames store", path=src.frames)
+            raise DatasetError(
+                f"scene {src.scene!r} is not a complete scene of this frames store", path=src.frames
+            )
         doc = fs.load_frames_scene(src.frames, src.scene)
-        stored, cfg = doc["keyframes"], DogmConfig.from_dict(doc["dogm_config"], "the frames store's scene.json")
+        stored, cfg = (
+            doc["keyframes"],
+            DogmConfig.from_dict(doc["dogm_config"], "the frames store's scene.json"),
+        )
         dynamic_speed_mps, rate_hz = float(doc["dynamic_speed_mps"]), float(doc["rate_hz"])
         lss = fs.lss_scene_status(src.frames, src.scene) is not None
     if not (src.dataroot and src.version):
@@ -181,7 +188,13 @@ def record_scene(
     rec = rr.new_recording("dogmflow", recording_id=f"{src.scene}", make_default=False)
     tmp = None
     if serve_port is not None:
-        rr.serve_web(open_browser=False, web_port=serve_port, ws_port=serve_port + 1, default_blueprint=bp, recording=rec)
+        rr.serve_web(
+            open_browser=False,
+            web_port=serve_port,
+            ws_port=serve_port + 1,
+            default_blueprint=bp,
+            recording=rec,
+        )
     else:
         tmp = temporary_path(out, ".rrd")
         rec.save(tmp, default_blueprint=bp)
@@ -219,7 +232,9 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
     flt = DogmFilter(scene.cfg) if scene.stored_keyframes is None else None
     grid = scene.cfg.grid
     k, previous_boxes, missing, forecasts = -1, None, 0, 0
-    for i, frame in enumerate(tqdm(scene.frames, desc=f"view {src.scene}", unit="sweep", disable=not progress)):
+    for i, frame in enumerate(
+        tqdm(scene.frames, desc=f"view {src.scene}", unit="sweep", disable=not progress)
+    ):
         rec.set_time_sequence(layout.FRAME, i)
         rec.set_time_nanos(layout.SENSOR_TIME, frame.timestamp_us * 1000)
         sweep = frame.load_lidar()
@@ -242,7 +257,11 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
                 vlog.log_probability(rec, layout.LSS_S, fs.load_lss_s(src.frames, src.scene, k))
         else:
             gt = rasterise_agents(
-                frame.boxes, ego_from_global, grid, scene.dynamic_speed_mps, ego_footprints=[ego_footprint(scene.cfg)]
+                frame.boxes,
+                ego_from_global,
+                grid,
+                scene.dynamic_speed_mps,
+                ego_footprints=[ego_footprint(scene.cfg)],
             )
             agents = vlog.agent_raster(vars(gt))
         flow = None
@@ -253,7 +272,12 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
         if k in scene.samples:
             _log_sample(rec, scene.samples[k], frame.timestamp_us)
             forecasts += 1
-    return {"n_frames": len(scene.frames), "n_keyframes": k + 1, "n_forecasts": forecasts, "missing_images": missing}
+    return {
+        "n_frames": len(scene.frames),
+        "n_keyframes": k + 1,
+        "n_forecasts": forecasts,
+        "missing_images": missing,
+    }
 
 
 def _log_sample(rec, sample: dict, t_us: int) -> None:
