@@ -6,6 +6,7 @@ The recording itself is :func:`pipeline.view.record.record_scene`; this module o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 
@@ -20,7 +21,7 @@ the ground plane (R unknown, G dynamic, B static) with velocity arrows, and the 
 agent grid with its backward flow. With --frames the DOGM, the rasters and the LSS S are the
 frames stage's; without, the filter runs here (--config/--set set it). --store adds each
 keyframe's true future vehicle grids and flow, --checkpoint the forecast of every horizon beside
-them. Timelines: sensor_time, frame (the sweep index) and forecast_time (the moment a forecast is
+them. Timelines: sensor_time, frame (the sweep index) and predicted_time (the moment a forecast is
 for). Open the file with `rerun FILE.rrd` (the viewer comes with the install)."""
 
 
@@ -56,12 +57,15 @@ def cmd_view(args: argparse.Namespace) -> int:
     if report.missing_images:
         print(f"warning: {report.missing_images} camera images were missing and left out")
     if report.path is None:
-        print(f"serving {report.scene} ({what}) at http://localhost:{args.serve}; Ctrl-C ends it")
+        url = f"http://localhost:{args.serve}?url=ws://localhost:{args.serve + 1}"
+        print(f"serving {args.scene} ({what}) at {url}; Ctrl-C ends it")
         _wait_for_interrupt()
         return 0
-    doc = {"command": "view", **{k: getattr(args, k) for k in ("scene", "dataset", "dataroot", "version")}}
-    doc.update(frames=args.frames, store=args.store, checkpoint=args.checkpoint, max_frames=args.max_frames)
-    doc.update(dogm_config=cfg.to_dict() if cfg else "the frames store's", report=vars(report))
+    doc = {"command": "view", **dataclasses.asdict(report.sources), "max_frames": args.max_frames}
+    doc["dogm_config"] = report.dogm_config.to_dict()
+    doc["report"] = {
+        k: v for k, v in dataclasses.asdict(report).items() if k not in ("sources", "dogm_config")
+    }
     write_json(os.path.splitext(args.out)[0] + ".json", json.loads(json.dumps(doc, default=list)))
     print(f"wrote {report.path}: {what}; open it with: rerun {report.path}")
     return 0

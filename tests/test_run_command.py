@@ -135,7 +135,7 @@ def test_view_records_what_every_stage_wrote_for_a_scene(demo, read_recording):
     ):
         assert path in rec.entities, path
     for tau in range(1, 6):
-        for what in ("truth", "truth_flow", "predicted", "predicted_flow"):
+        for what in ("truth", "truth/flow", "predicted", "predicted/flow"):
             assert layout.forecast_path(tau, what) in rec.entities
 
     frames = (

@@ -18,7 +18,7 @@ from dogmflow.datasets.categories import AgentClass
 #: index in the filtered sequence); a forecast also carries FORECAST_TIME, the moment it predicts.
 SENSOR_TIME = "sensor_time"
 FRAME = "frame"
-FORECAST_TIME = "forecast_time"
+FORECAST_TIME = "predicted_time"
 
 WORLD = "world"
 EGO = "world/ego"
@@ -34,11 +34,12 @@ BEV_VELOCITY = "bev/dogm/velocity"  # Arrows2D: 0.5 s of the cell velocity
 BEV_AGENTS = "bev/truth/agents"  # SegmentationImage of AGENT_CLASSES, DOGM grid (keyframes)
 BEV_FLOW = "bev/truth/agents/flow"  # Arrows2D: backward flow to the previous keyframe, metres
 LSS_S = "bev_lss/S"  # Image: the LSS vehicle probability S on the LSS grid (keyframes)
-FORECAST = "forecast"  # forecast/tau_<k>/{predicted, truth, truth_flow, predicted_flow}, sample grid
+FORECAST = "forecast"  # forecast/tau_<k>/{predicted, truth}[/flow]: one horizon, sample grid
 
 
 def forecast_path(tau: int, what: str) -> str:
-    """``forecast/tau_<tau>/<what>``: one horizon's grid (``predicted``, ``truth``, ...)."""
+    """``forecast/tau_<tau>/<what>``: ``predicted`` or ``truth`` (an Image of the vehicle grid),
+    or ``predicted/flow`` or ``truth/flow`` (Arrows2D of the backward flow), horizon ``tau`` >= 1."""
     return f"{FORECAST}/tau_{tau}/{what}"
 
 
@@ -79,9 +80,11 @@ def blueprint(cameras: tuple[str, ...], with_lss: bool, horizons: int):
         grids.append(
             rrb.Grid(
                 *(
-                    rrb.Spatial2DView(origin=f"{FORECAST}/tau_{k}", name=f"tau {k}")
+                    rrb.Spatial2DView(origin=forecast_path(k, what), name=f"tau {k} {what}")
+                    for what in ("predicted", "truth")
                     for k in range(1, horizons + 1)
                 ),
+                grid_columns=horizons,
                 name="forecast vs truth",
             )
         )
@@ -89,7 +92,7 @@ def blueprint(cameras: tuple[str, ...], with_lss: bool, horizons: int):
         rrb.Spatial3DView(origin=WORLD, name="global frame"),
         rrb.Spatial3DView(origin=EGO, contents=["/world/**"], name="ego frame"),
     )
-    rows = [top, rrb.Tabs(*grids)]
+    rows = [top, rrb.Horizontal(*grids, column_shares=[1.0] * (len(grids) - 1) + [2.0 if horizons else 1.0])]
     if camera_views:
         rows.insert(1, rrb.Grid(*camera_views))
     return rrb.Blueprint(rrb.Vertical(*rows), collapse_panels=True)

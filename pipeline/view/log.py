@@ -188,12 +188,12 @@ def log_forecast(rec, tau: int, truth: dict, pred: dict | None, grid: GridSpec) 
     :param pred: ``veh`` <H, W> and ``flow`` <2, H, W> of the network, or None.
     """
     log_probability(rec, layout.forecast_path(tau, "truth"), truth["fut_veh"])
-    _log_flow(rec, layout.forecast_path(tau, "truth_flow"), truth["fut_veh"], truth["fut_flow"], grid)
+    _log_flow(rec, layout.forecast_path(tau, "truth/flow"), truth["fut_veh"], truth["fut_flow"], grid)
     if pred is None:
         return
     log_probability(rec, layout.forecast_path(tau, "predicted"), pred["veh"])
     if "flow" in pred:
-        _log_flow(rec, layout.forecast_path(tau, "predicted_flow"), pred["veh"] > 0.5, pred["flow"], grid)
+        _log_flow(rec, layout.forecast_path(tau, "predicted/flow"), pred["veh"] > 0.5, pred["flow"], grid)
 
 
 def _log_flow(rec, path: str, where: np.ndarray, flow: np.ndarray, grid: GridSpec) -> None:

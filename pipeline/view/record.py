@@ -9,7 +9,7 @@ and backward flow, and a checkpoint the network's forecast of them. Entity paths
 
 from __future__ import annotations
 
-import logging
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -23,8 +23,6 @@ from dogmflow.dogm_filter.config import DogmConfig
 
 from . import layout
 from . import log as vlog
-
-log = logging.getLogger(__name__)
 
 #: Seconds between the horizons of a sample (docs/design.md: 0.5 s steps).
 HORIZON_STEP_S = 0.5
@@ -50,10 +48,15 @@ class ViewSources:
 
 @dataclass(frozen=True)
 class ViewReport:
-    """What a recording holds: ``n_frames`` time steps, of which ``n_keyframes`` carry boxes."""
+    """What a recording holds: ``n_frames`` time steps, of which ``n_keyframes`` carry boxes.
+
+    :param sources: the sources as resolved (the dataroot a frames store named, the dataset).
+    :param dogm_config: the DOGM settings of the grids and the return classes (the frames store's).
+    """
 
     path: str | None
-    scene: str
+    sources: ViewSources
+    dogm_config: DogmConfig
     n_frames: int
     n_keyframes: int
     n_forecasts: int
@@ -84,14 +87,11 @@ def open_scene(
     stored, dynamic_speed_mps, rate_hz, lss = None, 0.5, 10.0, False
     if src.frames:
         head = fs.read_frames_config(src.frames)
-        src = ViewSources(
-            scene=src.scene,
+        src = dataclasses.replace(
+            src,
             dataset=src.dataset or head.get("dataset"),
             dataroot=src.dataroot or head.get("dataroot"),
             version=src.version or head.get("version"),
-            frames=src.frames,
-            store=src.store,
-            checkpoint=src.checkpoint,
         )
         if not fs.is_complete(src.frames, src.scene):
             raise DatasetError(
@@ -108,7 +108,9 @@ def open_scene(
         raise ValueError("give --dataroot and --version (or --frames, whose config names them)")
     if not os.path.isdir(src.dataroot):
         raise DatasetError("the dataroot does not exist (give --dataroot)", path=src.dataroot)
-    scene = open_adapter(src.dataset or "nuscenes", src.dataroot, src.version).load_scene(src.scene)
+    if src.dataset is None:
+        src = dataclasses.replace(src, dataset="nuscenes")
+    scene = open_adapter(src.dataset, src.dataroot, src.version).load_scene(src.scene)
     frames = scene.at_rate(rate_hz).frames[: max_frames or None]
     if stored is not None:
         _check_keyframes(frames, stored, src)
@@ -212,7 +214,8 @@ def record_scene(
         raise
     return ViewReport(
         path=out if tmp is not None else None,
-        scene=src.scene,
+        sources=src,
+        dogm_config=scene.cfg,
         cameras=cameras,
         seconds=time.perf_counter() - start,
         **counts,
