@@ -67,6 +67,29 @@ def keyframe_gif(frames_dir: str, scene: str, path: str) -> str:
     return path
 
 
+#: Sweeps of the demo's recording: 10 s at 10 Hz, with forecasts from 1 s on.
+VIEW_FRAMES = 100
+
+
+def demo_recording(out: str, world: str, version: str, scene: str, progress: bool) -> str:
+    """``dogmflow view`` of ``scene`` over the run's frames store, sample store and network."""
+    from .run import run_paths
+    from .view.record import ViewSources, record_scene
+
+    paths = run_paths(out)
+    rrd = os.path.join(out, "view", f"{scene}.rrd")
+    os.makedirs(os.path.dirname(rrd), exist_ok=True)
+    src = ViewSources(
+        scene=scene,
+        dataroot=world,
+        version=version,
+        frames=paths["frames"],
+        store=paths["store"],
+        checkpoint=os.path.join(paths["runs"], "dogmflow"),
+    )
+    return record_scene(src, rrd, max_frames=VIEW_FRAMES, progress=progress).path
+
+
 def demo_config(
     small: bool,
     workers: int | None = None,
@@ -150,6 +173,14 @@ def run_demo(
         world, synth.version, out, cfg, "nuscenes", progress=progress, say=say, on_stage=after
     )
     seconds.update(result.seconds)
+    if result.ok:
+        view_start = time.perf_counter()
+        rrd = demo_recording(
+            out, world, synth.version, adapter.scene_names(adapter.splits()[-1])[0], progress
+        )
+        say(f"[view] a Rerun recording of the first {VIEW_FRAMES} sweeps of the validation scene: {rrd}")
+        say(f"        open it with: .venv/bin/rerun {rrd}")
+        seconds["view"] = round(time.perf_counter() - view_start, 1)
     total = time.perf_counter() - start
     write_json(
         os.path.join(out, "demo_timing.json"),

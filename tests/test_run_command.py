@@ -53,6 +53,7 @@ def test_demo_generates_loads_summarises_and_draws(demo, capsys):
     for name in ("fig5_panel.png", "fig6_unknown.png", "fig7_dynamic_recall.png", "vehicle_recall.png"):
         assert cv2.imread(str(out / "evaluation" / "figures" / name)) is not None, name
     assert "demo done in" in printed and (out / "demo_timing.json").is_file()
+    assert "[view] a Rerun recording" in printed and len(list((out / "view").glob("*.rrd"))) == 1
     # A second run reuses the world instead of regenerating it.
     mtime = os.path.getmtime(out / "world" / "v1.0-synthetic" / "scene.json")
     capsys.readouterr()
@@ -120,7 +121,7 @@ def test_view_records_what_every_stage_wrote_for_a_scene(demo, read_recording):
     out, code, _ = demo
     assert code == 0
     scene, n_frames = "scene-0002", 17  # keyframes 0..3 at 10 Hz: the samples at t = keyframes 2 and 3
-    rrd = out / "view" / f"{scene}.rrd"
+    rrd = out / "view-test" / f"{scene}.rrd"
     argv = ["view", "--frames", str(out / "frames"), "--scene", scene, "--store", str(out / "store.zarr")]
     argv += ["--checkpoint", str(out / "runs" / "dogmflow"), "--max-frames", str(n_frames), "--out", str(rrd)]
     assert main(argv) == 0
