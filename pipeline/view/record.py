@@ -74,7 +74,7 @@ class _Scene:
     dynamic_speed_mps: float
     stored_keyframes: list[dict] | None  # the frames store's scene.json keyframes, or None
     lss: bool  # the frames store has S for this scene
-    samples: dict[int, dict]  # keyframe index of t -> the sample store's arrays (numpy)
+    samples: _Samples | None  # the sample store's samples of the scene
 
 
 def open_scene(
@@ -114,7 +114,7 @@ def open_scene(
     frames = scene.at_rate(rate_hz).frames[: max_frames or None]
     if stored is not None:
         _check_keyframes(frames, stored, src)
-    samples = _store_samples(src) if src.store else {}
+    samples = _Samples(src) if src.store else None
     return _Scene(frames, cfg or DogmConfig(), dynamic_speed_mps, stored, lss, samples), src
 
 
@@ -130,38 +130,48 @@ def _check_keyframes(frames: tuple[Frame, ...], stored: list[dict], src: ViewSou
             )
 
 
-def _store_samples(src: ViewSources) -> dict[int, dict]:
-    """{keyframe index of t: the sample's arrays} of the scene, and the network's forecast of each."""
-    import torch
+class _Samples:
+    """The sample store's samples of one scene, read (and forecast) when their keyframe comes.
 
-    from dogmflow.datasets.shards import ShardDataset, open_store, store_grid
+    :param src: ``store`` and, optionally, ``checkpoint``.
+    """
 
-    manifest = open_store(src.store).attrs.get("manifest") or {}
-    splits = [key.split("/", 1)[0] for key in manifest if key.split("/", 1)[1] == src.scene]
-    if not splits:
-        raise DatasetError(f"scene {src.scene!r} is not in the sample store", path=src.store)
-    data = ShardDataset(src.store, splits[0])
-    model = None
-    if src.checkpoint:
-        from dogmflow.model.checkpoint import check_trained_grid
-        from dogmflow.model.predict import load_forecaster
+    def __init__(self, src: ViewSources) -> None:
+        import zarr
 
-        check_trained_grid(src.checkpoint, store_grid(src.store))
-        model = load_forecaster(src.checkpoint)
-    out = {}
-    for k, entry in enumerate(data._index):
-        if entry.scene != src.scene:
-            continue
-        item = data[k]
+        from dogmflow.datasets.shards import N_FUTURE, ShardDataset, open_store, store_grid
+
+        manifest = open_store(src.store).attrs.get("manifest") or {}
+        splits = [key.split("/", 1)[0] for key in manifest if key.split("/", 1)[1] == src.scene]
+        if not splits:
+            raise DatasetError(f"scene {src.scene!r} is not in the sample store", path=src.store)
+        self.data = ShardDataset(src.store, splits[0])
+        first = next(k for k, entry in enumerate(self.data._index) if entry.scene == src.scene)
+        meta = np.asarray(zarr.open_group(src.store, mode="r")[splits[0]][src.scene]["meta"][:])
+        #: keyframe index of t -> the sample's index in the split
+        self.at = {int(m[0]): first + i for i, m in enumerate(meta)}
+        self.horizons = N_FUTURE
+        self.model = None
+        if src.checkpoint:
+            from dogmflow.model.checkpoint import check_trained_grid
+            from dogmflow.model.predict import load_forecaster
+
+            check_trained_grid(src.checkpoint, store_grid(src.store))
+            self.model = load_forecaster(src.checkpoint)
+
+    def sample(self, k: int) -> dict | None:
+        """The arrays of the sample at keyframe ``k`` (numpy), with the forecast as ``pred``."""
+        import torch
+
+        if k not in self.at:
+            return None
+        item = self.data[self.at[k]]
         sample = {key: v.numpy() for key, v in item.items() if torch.is_tensor(v)}
-        if model is not None:
+        if self.model is not None:
             with torch.no_grad():
-                batch = {key: (v[None] if torch.is_tensor(v) else [v]) for key, v in item.items()}
-                pred = model(batch)
+                pred = self.model({key: (v[None] if torch.is_tensor(v) else [v]) for key, v in item.items()})
             sample["pred"] = {key: pred[key][0].float().numpy() for key in ("veh", "flow") if key in pred}
-        sample["grid"] = data.grid
-        out[int(sample["meta"][0])] = sample
-    return out
+        return sample
 
 
 def record_scene(
@@ -185,7 +195,7 @@ def record_scene(
     start = time.perf_counter()
     scene, src = open_scene(src, cfg, max_frames)
     cameras = tuple(sorted({c for f in scene.frames if f.is_keyframe for c in f.cameras}))
-    horizons = max((s["fut_veh"].shape[0] for s in scene.samples.values()), default=0)
+    horizons = scene.samples.horizons if scene.samples else 0
     bp = layout.blueprint(cameras, scene.lss, horizons)
     rec = rr.new_recording("dogmflow", recording_id=f"{src.scene}", make_default=False)
     tmp = None
@@ -272,8 +282,9 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
             flow = backward_flow(frame.boxes, previous_boxes, ego_from_global, grid)
         vlog.log_agents(rec, agents, flow, grid)
         previous_boxes = frame.boxes
-        if k in scene.samples:
-            _log_sample(rec, scene.samples[k], frame.timestamp_us)
+        sample = scene.samples.sample(k) if scene.samples else None
+        if sample is not None:
+            _log_sample(rec, sample, frame.timestamp_us, scene.samples.data.grid)
             forecasts += 1
     return {
         "n_frames": len(scene.frames),
@@ -283,12 +294,12 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
     }
 
 
-def _log_sample(rec, sample: dict, t_us: int) -> None:
+def _log_sample(rec, sample: dict, t_us: int, grid) -> None:
     """Every horizon of the sample at t, on the sensor timeline at t and at the time it predicts."""
     pred = sample.get("pred")
     for tau in range(1, sample["fut_veh"].shape[0] + 1):
         rec.set_time_nanos(layout.FORECAST_TIME, int(t_us + tau * HORIZON_STEP_S * 1e6) * 1000)
         truth = {"fut_veh": sample["fut_veh"][tau - 1], "fut_flow": sample["fut_flow"][tau - 1]}
         horizon = None if pred is None else {key: v[tau - 1] for key, v in pred.items()}
-        vlog.log_forecast(rec, tau, truth, horizon, sample["grid"])
+        vlog.log_forecast(rec, tau, truth, horizon, grid)
     rec.disable_timeline(layout.FORECAST_TIME)
