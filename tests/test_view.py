@@ -140,3 +140,47 @@ def test_an_unknown_scene_is_one_error_line_and_no_file(realdata_dir, tmp_path, 
     assert main(argv + ["--out", str(tmp_path / "v.rrd")]) == 2
     assert "scene-9999" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def _free_port_pair() -> int:
+    """A loopback port whose successor is free too (the web viewer's page and its data)."""
+    import socket
+
+    for _ in range(50):
+        with socket.socket() as a, socket.socket() as b:
+            a.bind(("127.0.0.1", 0))
+            port = a.getsockname()[1]
+            try:
+                b.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no two adjacent free loopback ports")
+
+
+def test_serve_hosts_the_web_viewer_on_a_local_port(realdata_dir):
+    """``--serve PORT``: the page answers on localhost, and the process ends on an interrupt."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    port = _free_port_pair()
+    root = str(realdata_dir / "nuscenes-scene0061-kf0")
+    argv = [sys.executable, "-m", "dogmflow.pipeline.cli", "view", "--dataroot", root, "--version", VERSION]
+    proc = subprocess.Popen(
+        argv + ["--scene", "scene-0061", "--serve", str(port)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        line = ""
+        deadline = time.monotonic() + 120
+        while "serving" not in line and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+        assert f"http://localhost:{port}?url=ws://localhost:{port + 1}" in line, line
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as page:
+            assert page.status == 200 and "Rerun" in page.read().decode()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()
