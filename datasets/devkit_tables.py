@@ -35,6 +35,7 @@ from . import geometry
 from .adapter import DatasetAdapter, hash_split
 from .categories import AgentClass
 from .errors import DatasetError
+from .names import path_inside, plain_name
 from .records import Box, Camera, Frame, Scene
 
 log = logging.getLogger(__name__)
@@ -189,6 +190,8 @@ class DevkitTablesAdapter(DatasetAdapter):
             isinstance(v, list) and all(isinstance(n, str) for n in v) for v in raw.values()
         ):
             raise DatasetError('split file must be {"split": ["scene name", ...], ...}', path=path)
+        for split in raw:
+            plain_name(split, "a split of the split file", path=path)  # it names the store's split group
         listed = [n for names in raw.values() for n in names]
         unknown = sorted(set(listed) - set(present))
         if unknown:
@@ -231,6 +234,7 @@ class DevkitTablesAdapter(DatasetAdapter):
                 f"{len(records)} scene records share this name", path=self._table_path("scene"), scene=name
             )
         scene = records[0]
+        plain_name(name, f"scene record {scene['token']}", path=self._table_path("scene"))
         sample = self._first_sample(scene, name)
         frames = [self._frame(sd, smp, name) for sd, smp in self._walk_lidar(sample, scene["token"], name)]
         for before, after in zip(frames, frames[1:]):
@@ -321,7 +325,7 @@ class DevkitTablesAdapter(DatasetAdapter):
                 timestamp_us=_timestamp_us(sd["timestamp"]),
                 global_from_ego=global_from_ego,
                 ego_from_lidar=ego_from_sensor,
-                lidar_path=os.path.join(self.dataroot, sd["filename"]),
+                lidar_path=self._file(sd, name),
                 is_keyframe=keyframe,
                 sample_token=sd["sample_token"],
                 scene=name,
@@ -335,6 +339,13 @@ class DevkitTablesAdapter(DatasetAdapter):
                 cameras[channel] = camera
         boxes = tuple(self._box(token, name) for token in sample["anns"])
         return dataclasses.replace(frame, cameras=cameras, boxes=boxes)
+
+    def _file(self, sd: dict, name: str) -> str:
+        """The sensor file of a ``sample_data`` record, refused if its filename leaves the dataroot."""
+        what = f"sample_data {sd['token']} filename"
+        return path_inside(
+            self.dataroot, sd.get("filename"), what, path=self._table_path("sample_data"), scene=name
+        )
 
     def _poses(self, sd: dict, name: str) -> tuple[np.ndarray, np.ndarray, dict]:
         """(global_from_ego at this sample_data's time, ego_from_sensor, calibrated_sensor record)."""
@@ -365,7 +376,7 @@ class DevkitTablesAdapter(DatasetAdapter):
                 raise ValueError(f"camera_intrinsic must be 3x3, got shape {intrinsics.shape}")
             return Camera(
                 channel=channel,
-                image_path=os.path.join(self.dataroot, sd["filename"]),
+                image_path=self._file(sd, name),
                 timestamp_us=_timestamp_us(sd["timestamp"]),
                 width=int(sd["width"]),
                 height=int(sd["height"]),

@@ -30,6 +30,7 @@ import os
 import numpy as np
 
 from .errors import DatasetError
+from .names import plain_name
 from .records import Box
 
 COMPLETE = "COMPLETE"
@@ -55,16 +56,21 @@ def keyframe_name(k: int) -> str:
     return f"kf_{k:03d}.npz"
 
 
+def scene_dir(frames_dir: str, scene: str) -> str:
+    """``FRAMES/<scene>``; a scene name that is no plain path component is a :class:`DatasetError`."""
+    return os.path.join(frames_dir, plain_name(scene, "scene", path=frames_dir))
+
+
 def keyframe_path(frames_dir: str, scene: str, k: int) -> str:
-    return os.path.join(frames_dir, scene, keyframe_name(k))
+    return os.path.join(scene_dir(frames_dir, scene), keyframe_name(k))
 
 
 def lss_path(frames_dir: str, scene: str, k: int) -> str:
-    return os.path.join(frames_dir, scene, f"lss_{k:03d}.npz")
+    return os.path.join(scene_dir(frames_dir, scene), f"lss_{k:03d}.npz")
 
 
 def is_complete(frames_dir: str, scene: str) -> bool:
-    return os.path.isfile(os.path.join(frames_dir, scene, COMPLETE))
+    return os.path.isfile(os.path.join(scene_dir(frames_dir, scene), COMPLETE))
 
 
 def read_frames_config(frames_dir: str) -> dict:
@@ -99,7 +105,7 @@ def complete_scenes(frames_dir: str) -> dict[str, dict]:
 
 
 def _read_scene_json(frames_dir: str, scene: str) -> dict:
-    path = os.path.join(frames_dir, scene, SCENE_JSON)
+    path = os.path.join(scene_dir(frames_dir, scene), SCENE_JSON)
     try:
         with open(path) as f:
             return json.load(f)
@@ -176,7 +182,7 @@ def read_keyframe_file(
 
 def lss_scene_status(frames_dir: str, scene: str) -> dict | None:
     """``lss.json`` of a scene whose S is complete, else None."""
-    path = os.path.join(frames_dir, scene, LSS_JSON)
+    path = os.path.join(scene_dir(frames_dir, scene), LSS_JSON)
     if not os.path.isfile(path):
         return None
     with open(path) as f:

@@ -15,6 +15,8 @@ import shutil
 from collections.abc import Callable
 from typing import Any
 
+from .errors import DatasetError
+
 PARTIAL = ".partial-"  # temporary folder names: ``.<name>.partial-<pid>``
 LATEST = "latest"
 
@@ -66,13 +68,25 @@ def start_folder(final: str) -> str:
     return tmp
 
 
-def publish_folder(tmp: str, final: str) -> str:
+def publish_folder(tmp: str, final: str, marker: str) -> str:
     """Replace ``final`` (if any) by the complete folder ``tmp``; returns ``final``.
 
     ``os.replace`` cannot replace a non-empty folder, so an existing ``final`` is removed first: a
     reader between the two calls sees no folder, which every stage takes for "not done yet".
+    Only a folder this stage wrote is removed: one that holds ``marker``, the file every folder
+    it publishes holds (``COMPLETE``, ``zarr.json``, the weights). Anything else at ``final`` is a
+    :class:`~datasets.errors.DatasetError`, and ``tmp`` is removed instead.
     """
-    if os.path.isdir(final):
+    if os.path.lexists(final):
+        if not (
+            os.path.isdir(final) and not os.path.islink(final) and os.path.isfile(os.path.join(final, marker))
+        ):
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise DatasetError(
+                f"refusing to replace it: it holds no {marker}, so this stage did not write it "
+                "(move it away, or choose another output folder)",
+                path=final,
+            )
         shutil.rmtree(final)
     os.replace(tmp, final)
     return final
@@ -115,7 +129,7 @@ def publish_checkpoint(run_dir: str, name: str, write: Callable[[str], Any]) -> 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    publish_folder(tmp, final)
+    publish_folder(tmp, final, marker=WEIGHTS)
     write_latest(root, name)
     return final
 

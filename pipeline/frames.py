@@ -13,7 +13,7 @@ import shutil
 
 import numpy as np
 
-from dogmflow.datasets.frames_store import COMPLETE, SCENE_JSON, box_to_json, keyframe_name
+from dogmflow.datasets.frames_store import COMPLETE, SCENE_JSON, box_to_json, keyframe_name, scene_dir
 from dogmflow.datasets.publish import publish_folder, start_folder
 from dogmflow.datasets.records import Scene
 from dogmflow.dogm_filter.config import DogmConfig
@@ -45,7 +45,7 @@ def run_frames_scene(
 
     from dogmflow.datasets import geometry
 
-    final = os.path.join(frames_dir, scene.name)
+    final = scene_dir(frames_dir, scene.name)
     tmp = start_folder(final)
     try:
         flt = DogmFilter(cfg)
@@ -102,4 +102,4 @@ def run_frames_scene(
     except BaseException:  # a failed scene (a bad sweep, a full disk) leaves no temporary folder
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return publish_folder(tmp, final)
+    return publish_folder(tmp, final, marker=COMPLETE)

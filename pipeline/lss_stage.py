@@ -176,7 +176,7 @@ def infer_scene(
         "s": "vehicle probability <float16: H, W>, ego frame of the keyframe",
         "n_keyframes": len(records),
     }
-    path = os.path.join(frames_dir, scene, LSS_JSON)
+    path = os.path.join(frames_store.scene_dir(frames_dir, scene), LSS_JSON)
     old = None
     if os.path.isfile(path):
         with open(path) as f:

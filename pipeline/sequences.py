@@ -36,10 +36,12 @@ from pyquaternion import Quaternion
 from dogmflow.datasets import geometry
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import (
+    SCENE_JSON,
     load_frames_scene,
     load_keyframe_grids,
     load_lss_s,
     lss_scene_status,
+    scene_dir,
 )
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.records import Box
@@ -134,7 +136,7 @@ def scene_resets(doc: dict) -> list[int]:
 
 def expected_samples(frames_dir: str, scene: str) -> int:
     """How many samples :func:`build_scene_samples` makes of a complete frames scene (the manifest)."""
-    with open(os.path.join(frames_dir, scene, "scene.json")) as f:
+    with open(os.path.join(scene_dir(frames_dir, scene), SCENE_JSON)) as f:
         doc = json.load(f)
     return len(windows([kf["timestamp_us"] for kf in doc["keyframes"]], scene_resets(doc)))
 

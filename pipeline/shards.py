@@ -25,6 +25,7 @@ import numpy as np
 
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.names import plain_name
 from dogmflow.datasets.publish import publish_folder
 from dogmflow.datasets.shards import (
     INPUT_CHANNELS,
@@ -204,7 +205,8 @@ def write_scene(
     if missing or len(set(n.values())) != 1:
         raise ValueError(f"scene {scene}: arrays missing {missing} or sample counts differ {n}")
     count = next(iter(n.values()))
-    split_dir = os.path.join(path, split)
+    split_dir = os.path.join(path, plain_name(split, "split", path=path))
+    plain_name(scene, "scene", path=path)
     tmp = os.path.join(split_dir, f".{scene}{PARTIAL}{os.getpid()}@{socket.gethostname()}")
     shutil.rmtree(tmp, ignore_errors=True)
     group = zarr.open_group(tmp, mode="w", zarr_format=3)
@@ -229,7 +231,7 @@ def write_scene(
             array[:] = data.astype(dtype)
     group.attrs.update({"scene": scene, "n_samples": int(count), **(attrs or {})})
     # --rebuild, or a rerun of a scene that did complete, replaces the old group
-    return publish_folder(tmp, os.path.join(split_dir, scene))
+    return publish_folder(tmp, os.path.join(split_dir, scene), marker="zarr.json")
 
 
 @dataclass

@@ -18,6 +18,7 @@ from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import complete_scenes, describe_s_source
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.names import plain_name
 from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import write_json
 from dogmflow.dogm_filter.config import DogmConfig
@@ -100,8 +101,15 @@ def run_frames(
     )
     report = StageReport("frames", out)
     units = []
+    scene_table = os.path.join(getattr(adapter, "table_root", dataroot), "scene.json")
     for split in adapter.splits():
         for scene in adapter.scene_names(split):
+            try:  # a scene name becomes a folder: one that is a path fails that scene alone
+                plain_name(scene, "a scene record", path=scene_table)
+            except DatasetError as exc:
+                log.error("%s", exc)
+                report.failed[scene] = str(exc)
+                continue
             if frames_store.is_complete(out, scene) and not rebuild:
                 report.skipped.append(scene)
                 continue
@@ -118,7 +126,7 @@ def run_frames(
         on_result=on_result,
     )
     report.done = [r.name for r in results if r.ok]
-    report.failed = {r.name: r.detail for r in results if not r.ok}
+    report.failed.update({r.name: r.detail for r in results if not r.ok})
     _record_failures(os.path.join(out, frames_store.FAILURES), report)
     return report
 

@@ -1,0 +1,122 @@
+"""Bad input as a user or an attacker would give it: each case gets one clear error naming the
+file or record, writes nothing outside the output, and changes no folder it did not create.
+
+The dataroot is a copy of the repo's real nuScenes keyframe (one sweep, 69 boxes), edited.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+
+from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.names import path_inside, plain_name
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.publish import publish_folder, start_folder
+from dogmflow.pipeline.cli import main
+
+VERSION = "v1.0-derived"
+#: A small, quick filter: the cases are about names and paths, not the DOGM.
+LIGHT = ["--extent", "20", "--resolution", "0.2", "--particles", "10000", "--births", "1000"]
+
+
+@pytest.fixture
+def dataroot(realdata_dir, tmp_path) -> str:
+    """A writable copy of the real keyframe's dataroot, under ``tmp_path/data``."""
+    root = tmp_path / "data"
+    shutil.copytree(realdata_dir / "nuscenes-scene0061-kf0", root)
+    return str(root)
+
+
+def _edit_table(root: str, table: str, edit) -> None:
+    path = os.path.join(root, VERSION, f"{table}.json")
+    with open(path) as f:
+        records = json.load(f)
+    edit(records)
+    with open(path, "w") as f:
+        json.dump(records, f)
+
+
+def _tree(folder) -> dict[str, bytes]:
+    return {str(p): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("name", ["../../x/evil", "ABSOLUTE"])
+def test_a_scene_name_that_is_a_path_writes_nothing_outside_out(dataroot, tmp_path, capsys, name):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "keep.txt").write_text("the user's file")
+    name = str(victim) if name == "ABSOLUTE" else name
+    _edit_table(dataroot, "scene", lambda recs: recs[0].update(name=name))
+    before = _tree(tmp_path)
+    out = tmp_path / "out"
+    argv = ["frames", "--dataroot", dataroot, "--version", VERSION, "--out", str(out / "frames")]
+    assert main(argv + ["--workers", "1", *LIGHT]) != 0
+    assert (victim / "keep.txt").read_text() == "the user's file"
+    written = {p for p in _tree(tmp_path) if p not in before}
+    assert written and all(p.startswith(str(out)) for p in written), written
+    failures = json.loads((out / "frames" / "failures.json").read_text())
+    assert (
+        list(failures) == [name]
+        and "scene.json" in failures[name]
+        and "plain path component" in failures[name]
+    )
+
+
+def test_a_bad_scene_name_is_one_error_naming_the_table_and_record(dataroot):
+    _edit_table(dataroot, "scene", lambda recs: recs[0].update(name="../evil"))
+    adapter = NuScenesAdapter(dataroot, VERSION)
+    with pytest.raises(
+        DatasetError, match=r"scene\.json: scene record \w+: the name '\.\./evil' holds a path"
+    ):
+        adapter.load_scene("../evil")
+
+
+@pytest.mark.parametrize("filename", ["/etc/hostname", "../outside.pcd.bin", "samples/../../outside.pcd.bin"])
+def test_a_sensor_filename_outside_the_dataroot_is_refused(dataroot, filename):
+    def edit(recs):
+        lidar = next(r for r in recs if "LIDAR_TOP" in r["filename"])
+        lidar["filename"] = filename
+
+    _edit_table(dataroot, "sample_data", edit)
+    with pytest.raises(DatasetError, match=r"sample_data\.json.*sample_data \w+ filename .* points outside"):
+        NuScenesAdapter(dataroot, VERSION).load_scene("scene-0061")
+
+
+def test_a_split_named_as_a_path_is_refused(dataroot):
+    path = os.path.join(dataroot, VERSION, "splits.json")
+    with open(path, "w") as f:
+        json.dump({"../train": ["scene-0061"]}, f)
+    with pytest.raises(DatasetError, match=r"splits\.json: a split of the split file: the name '\.\./train'"):
+        NuScenesAdapter(dataroot, VERSION).splits()
+
+
+@pytest.mark.parametrize("name", ["", ".", "..", "a/b", "/abs", ".hidden", "a\x00b", "a\nb", "x" * 256, 7])
+def test_plain_name_refuses_anything_but_one_path_component(name):
+    with pytest.raises(DatasetError, match="plain path component"):
+        plain_name(name, "scene record t", path="scene.json")
+
+
+def test_plain_names_and_paths_under_the_root_pass():
+    assert plain_name("scene-0061", "scene") == "scene-0061"
+    assert path_inside("/data", "samples/LIDAR_TOP/a.bin", "f") == "/data/samples/LIDAR_TOP/a.bin"
+    assert path_inside("/data", "samples/../sweeps/a.bin", "f") == "/data/samples/../sweeps/a.bin"
+
+
+def test_publish_replaces_only_a_folder_it_wrote(tmp_path):
+    final = tmp_path / "scene-0001"
+    final.mkdir()
+    (final / "notes.txt").write_text("the user's own folder")
+    tmp = start_folder(str(final))
+    (open(os.path.join(tmp, "COMPLETE"), "w")).close()
+    with pytest.raises(DatasetError, match="refusing to replace it: it holds no COMPLETE"):
+        publish_folder(tmp, str(final), marker="COMPLETE")
+    assert (final / "notes.txt").read_text() == "the user's own folder" and not os.path.exists(tmp)
+    (final / "COMPLETE").write_text("")  # a folder it did write is replaced
+    tmp = start_folder(str(final))
+    (open(os.path.join(tmp, "COMPLETE"), "w")).close()
+    publish_folder(tmp, str(final), marker="COMPLETE")
+    assert sorted(os.listdir(final)) == ["COMPLETE"]
