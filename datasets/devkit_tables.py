@@ -20,6 +20,7 @@ relative to ``<dataroot>``. Two optional files extend the schema:
 from __future__ import annotations
 
 import abc
+import collections
 import dataclasses
 import json
 import logging
@@ -119,6 +120,7 @@ class DevkitTablesAdapter(DatasetAdapter):
             raise DatasetError(
                 f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
             ) from exc
+        self._check_duplicate_tokens()
         self._scenes: dict[str, list[dict]] = {}
         for rec in self.nusc.scene:
             self._scenes.setdefault(rec["name"], []).append(rec)
@@ -337,8 +339,37 @@ class DevkitTablesAdapter(DatasetAdapter):
             camera = self._camera(sample, channel, name)
             if camera is not None:
                 cameras[channel] = camera
-        boxes = tuple(self._box(token, name) for token in sample["anns"])
+        # dict.fromkeys: an annotation whose record the table holds twice is listed twice
+        boxes = tuple(self._box(token, name) for token in dict.fromkeys(sample["anns"]))
         return dataclasses.replace(frame, cameras=cameras, boxes=boxes)
+
+    def _check_duplicate_tokens(self) -> None:
+        """A token twice in a table: the devkit keeps the last record, silently. Two records that
+        differ are a :class:`DatasetError` naming the table and the token; copies, a warning."""
+        for table in self.nusc.table_names:
+            records = getattr(self.nusc, table)
+            counts = collections.Counter(r["token"] for r in records)
+            repeated = {t for t, n in counts.items() if n > 1}
+            if not repeated:
+                continue
+            by_token: dict[str, list[dict]] = collections.defaultdict(list)
+            for r in records:
+                if r["token"] in repeated:
+                    by_token[r["token"]].append(r)
+            for token, copies in by_token.items():
+                # Only the fields every copy has: the devkit's reverse index adds fields to one of them.
+                shared = set.intersection(*(set(c) for c in copies))
+                if any({k: c[k] for k in shared} != {k: copies[0][k] for k in shared} for c in copies[1:]):
+                    raise DatasetError(
+                        f"token {token} names {len(copies)} different records; a token must be unique",
+                        path=self._table_path(table),
+                    )
+            log.warning(
+                "%s: %d tokens appear more than once with the same record (e.g. %s): one copy is used",
+                self._table_path(table),
+                len(repeated),
+                sorted(repeated)[0],
+            )
 
     def _file(self, sd: dict, name: str) -> str:
         """The sensor file of a ``sample_data`` record, refused if its filename leaves the dataroot."""

@@ -24,6 +24,10 @@ POINT_DIMS = 5
 #: A real LiDAR reaches a few hundred metres; 1e37 m values come from corrupt files.
 MAX_POINT_RANGE_M = 1e4
 
+#: The most points a sweep file may hold. A 128-beam LiDAR gives about 260 000 a sweep; a larger
+#: file (a sparse 2 GB one is 100 M points) is refused by its size, before any byte is read.
+MAX_LIDAR_POINTS = 2_000_000
+
 #: A sweep whose every point lies this close to the sensor (metres) is logged as degenerate.
 ORIGIN_ATOL_M = 1e-3
 
@@ -33,6 +37,7 @@ def read_lidar_bin(
     scene: str | None = None,
     nonfinite: str = "drop",
     max_range_m: float = MAX_POINT_RANGE_M,
+    max_points: int = MAX_LIDAR_POINTS,
 ) -> tuple[np.ndarray, int]:
     """Read a LiDAR sweep.
 
@@ -43,6 +48,8 @@ def read_lidar_bin(
     :param max_range_m: points farther than this from the sensor (Euclidean, metres) are
         dropped, counted and logged whatever ``nonfinite`` says: no kernel downstream then sees
         a coordinate that overflows an index.
+    :param max_points: a file of more points than this is a :class:`DatasetError` (its size is
+        checked before reading: the file is never read whole into memory).
     :return: (points <np.float32: 5, n> in the LiDAR frame, number of points dropped: non-finite
         or beyond ``max_range_m``). A 0-byte file is a valid empty sweep (n = 0), and a sweep
         whose points all sit at the sensor is kept; both are logged as a warning naming the file.
@@ -59,6 +66,13 @@ def read_lidar_bin(
         raise DatasetError(
             f"LiDAR file is truncated or not float32x{POINT_DIMS}: "
             f"{size} bytes is not a multiple of {record}",
+            path=path,
+            scene=scene,
+        )
+    if size // record > max_points:
+        raise DatasetError(
+            f"LiDAR file holds {size // record} points ({size} bytes), more than the {max_points} a sweep "
+            "may hold: not a sweep, or a corrupt one",
             path=path,
             scene=scene,
         )

@@ -120,3 +120,54 @@ def test_publish_replaces_only_a_folder_it_wrote(tmp_path):
     (open(os.path.join(tmp, "COMPLETE"), "w")).close()
     publish_folder(tmp, str(final), marker="COMPLETE")
     assert sorted(os.listdir(final)) == ["COMPLETE"]
+
+
+def test_a_sparse_2gb_sweep_is_refused_by_its_size_without_reading_it(tmp_path):
+    """A 2 GB file that takes a few kB on disk: refused with its name, at a peak RSS under 1 GB."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "sparse.pcd.bin"
+    with open(path, "wb") as f:
+        f.truncate(2_000_000_000)  # 100 M points of zeros, none of them on disk
+    code = (
+        "import resource, sys\n"
+        "from dogmflow.datasets.errors import DatasetError\n"
+        "from dogmflow.datasets.sensor_io import read_lidar_bin\n"
+        "try:\n"
+        f"    read_lidar_bin({str(path)!r}, scene='s')\n"
+        "except DatasetError as exc:\n"
+        "    print(exc)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n"
+    )
+    lines = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    message, peak_mb = lines.strip().splitlines()
+    assert str(path) in message and "100000000 points" in message and "more than the 2000000" in message
+    assert int(peak_mb) < 1024
+
+
+def _duplicate_first_annotation(root: str, shift_m: float) -> str:
+    def edit(recs):
+        twin = json.loads(json.dumps(recs[0]))
+        twin["translation"][0] += shift_m
+        recs.append(twin)
+
+    _edit_table(root, "sample_annotation", edit)
+    with open(os.path.join(root, VERSION, "sample_annotation.json")) as f:
+        return json.load(f)[0]["token"]
+
+
+def test_a_token_naming_two_different_records_is_an_error_naming_table_and_token(dataroot):
+    token = _duplicate_first_annotation(dataroot, shift_m=3.0)
+    with pytest.raises(
+        DatasetError, match=rf"sample_annotation\.json: token {token} names 2 different records"
+    ):
+        NuScenesAdapter(dataroot, VERSION)
+
+
+def test_an_exact_duplicate_record_is_a_warning(dataroot, caplog):
+    token = _duplicate_first_annotation(dataroot, shift_m=0.0)
+    with caplog.at_level("WARNING"):
+        adapter = NuScenesAdapter(dataroot, VERSION)
+    assert any("sample_annotation.json: 1 tokens appear more than once" in r.message for r in caplog.records)
+    assert token in caplog.text and len(adapter.load_scene("scene-0061").frames[0].boxes) == 69
