@@ -38,6 +38,11 @@ SCENE_JSON = "scene.json"
 FRAMES_CONFIG = "frames_config.json"
 FAILURES = "failures.json"
 LSS_JSON = "lss.json"
+#: The writers' lock (:func:`datasets.locks.exclusive_writer`); a ``.`` name, so no reader takes it
+#: for a scene.
+LOCK = ".dogmflow.lock"
+#: The settings that shape every scene of a store: one store, one value of each.
+SHAPING_KEYS = ("dataset", "version", "dogm_config")
 #: The arrays of a keyframe file, in the order the frames stage writes them.
 KEYFRAME_ARRAYS = (
     "P",
@@ -83,6 +88,26 @@ def read_frames_config(frames_dir: str) -> dict:
             return json.load(f)
     except (OSError, json.JSONDecodeError) as exc:
         raise DatasetError(f"cannot read the frames config: {exc}", path=path) from exc
+
+
+def settings_changes(frames_dir: str, head: dict) -> list[str]:
+    """The shaping settings (``SHAPING_KEYS``; a DOGM setting as ``dogm_config.<key>``) in which
+    ``head`` differs from what the store's scenes were built with: its ``frames_config.json``, or,
+    without one, its first complete scene. Empty for a new store."""
+    if os.path.isfile(os.path.join(frames_dir, FRAMES_CONFIG)):
+        old = read_frames_config(frames_dir)
+    else:
+        scenes = complete_scenes(frames_dir) if os.path.isdir(frames_dir) else {}
+        if not scenes:
+            return []
+        old = next(iter(scenes.values()))
+    changed = [k for k in SHAPING_KEYS[:-1] if k in old and old[k] != head[k]]
+    before, now = old.get("dogm_config") or {}, head["dogm_config"]
+    same = lambda a, b: json.dumps(a) == json.dumps(b)  # noqa: E731 (tuples come back as lists)
+    changed += [
+        f"dogm_config.{k}" for k in sorted(set(before) | set(now)) if not same(before.get(k), now.get(k))
+    ]
+    return changed
 
 
 def complete_scenes(frames_dir: str) -> dict[str, dict]:

@@ -20,6 +20,7 @@ from dogmflow.datasets import frames_store
 from dogmflow.datasets.adapter import require_cameras
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import LSS_JSON, complete_scenes, lss_path, lss_scene_status
+from dogmflow.datasets.locks import exclusive_writer
 from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import publish_file, write_json
 from dogmflow.datasets.threads import torch_threads
@@ -217,7 +218,8 @@ def run_lss_infer(
     model, cfg, state = load_checkpoint(checkpoint)
     records, failed = frame_records(frames_dir, scenes=scenes, cameras=cfg.cameras)
     report = InferReport("infer-lss", frames_dir, failed=dict(failed), grid=cfg.bev_grid.to_dict())
-    with torch_threads(threads):
+    lock = os.path.join(frames_dir, frames_store.LOCK)
+    with exclusive_writer(lock, "this frames store"), torch_threads(threads):
         for scene, recs in records.items():
             status = lss_scene_status(frames_dir, scene)
             if status and status["checkpoint"] == state["path"] and not rebuild:

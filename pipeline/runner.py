@@ -20,6 +20,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -50,12 +51,31 @@ def _guarded(func: Callable, name: str, args: tuple) -> UnitResult:
 
 
 def _one_thread_per_worker() -> None:
-    """Worker initializer: N workers on N cores, not N x (Numba's and OpenCV's own threads)."""
+    """N workers on N cores, not N x (Numba's and OpenCV's own threads)."""
     import cv2
     import numba
 
     numba.set_num_threads(1)
     cv2.setNumThreads(1)
+
+
+def _die_with(parent_pid: int) -> None:
+    """On Linux, have the kernel kill this worker when the stage's process dies (a ``kill -9``):
+    an orphan would go on writing scenes beside the next run, which would take it for a second
+    writer. Elsewhere a worker ends when it finds its pool gone."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # it died before prctl took effect
+        os._exit(1)
+
+
+def _local_worker(parent_pid: int) -> None:
+    """Initializer of the local pool's workers."""
+    _die_with(parent_pid)
+    _one_thread_per_worker()
 
 
 def _ray_unit(func: Callable, name: str, args: tuple) -> UnitResult:
@@ -125,7 +145,8 @@ def run_units(
             with ProcessPoolExecutor(
                 max_workers=workers,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=_one_thread_per_worker,
+                initializer=_local_worker,
+                initargs=(os.getpid(),),
             ) as pool:
                 futures = {pool.submit(_guarded, func, name, args): name for name, args in units}
                 for future in as_completed(futures):

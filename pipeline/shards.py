@@ -171,7 +171,9 @@ def clean_dead_partials(path: str) -> list[str]:
     return removed
 
 
-def store_config_changes(path: str, config: dict, keys=("flow_mode", "s_source", "grid")) -> set[str]:
+def store_config_changes(
+    path: str, config: dict, keys=("flow_mode", "s_source", "grid", "dogm_config")
+) -> set[str]:
     """Settings among ``keys`` whose value in the existing store at ``path`` differs from ``config``
     (empty when the store does not exist yet): its scenes were made another way."""
     import json

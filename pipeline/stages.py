@@ -18,6 +18,7 @@ from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import complete_scenes, describe_s_source
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.locks import exclusive_writer
 from dogmflow.datasets.names import plain_name
 from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import write_json
@@ -90,16 +91,38 @@ def run_frames(
     """
     adapter = cached_adapter(dataset, dataroot, version)  # a missing dataroot fails here, clearly
     os.makedirs(out, exist_ok=True)
-    write_json(
-        os.path.join(out, frames_store.FRAMES_CONFIG),
-        {
-            "dataset": dataset,
-            "dataroot": os.path.abspath(dataroot),
-            "version": version,
-            "dogm_config": cfg.to_dict(),
-        },
-    )
-    report = StageReport("frames", out)
+    with exclusive_writer(os.path.join(out, frames_store.LOCK), "this frames store"):
+        head = {"dataset": dataset, "version": version, "dogm_config": cfg.to_dict()}
+        changed = frames_store.settings_changes(out, head)
+        if changed and not rebuild:
+            raise DatasetError(
+                f"this frames store was built with other settings ({', '.join(changed)}); run with "
+                "those, or --rebuild to rebuild every scene, or give another --out",
+                path=out,
+            )
+        write_json(
+            os.path.join(out, frames_store.FRAMES_CONFIG), {**head, "dataroot": os.path.abspath(dataroot)}
+        )
+        report = StageReport("frames", out)
+        units = _frames_units(adapter, dataset, dataroot, version, out, cfg, rebuild, report)
+        results = run_units(
+            frames_job,
+            units,
+            workers=workers,
+            desc="frames",
+            backend=backend,
+            address=address,
+            on_result=on_result,
+        )
+        report.done = [r.name for r in results if r.ok]
+        report.failed.update({r.name: r.detail for r in results if not r.ok})
+        _record_failures(os.path.join(out, frames_store.FAILURES), report)
+    return report
+
+
+def _frames_units(adapter, dataset, dataroot, version, out, cfg, rebuild, report) -> list[tuple[str, tuple]]:
+    """The scenes to filter: every scene not complete (all with ``rebuild``); complete ones are
+    reported skipped, and a scene whose name is a path fails alone."""
     units = []
     scene_table = os.path.join(getattr(adapter, "table_root", dataroot), "scene.json")
     for split in adapter.splits():
@@ -116,19 +139,7 @@ def run_frames(
             units.append(
                 (scene, (dataset, os.path.abspath(dataroot), version, scene, split, out, cfg.to_dict()))
             )
-    results = run_units(
-        frames_job,
-        units,
-        workers=workers,
-        desc="frames",
-        backend=backend,
-        address=address,
-        on_result=on_result,
-    )
-    report.done = [r.name for r in results if r.ok]
-    report.failed.update({r.name: r.detail for r in results if not r.ok})
-    _record_failures(os.path.join(out, frames_store.FAILURES), report)
-    return report
+    return units
 
 
 # --- shards -------------------------------------------------------------------------------------
@@ -201,15 +212,53 @@ def run_shards(
     Scenes already in the store are skipped unless ``rebuild``. A store built with another S
     source, flow or grid is refused (:class:`DatasetError`) unless ``rebuild``. The store's root
     attributes get the ``manifest`` (samples expected per ``split/scene``) and this run's ``failures``.
+    A frames store whose scenes differ in their DOGM settings is refused; a second writer of the
+    same store is refused while the first runs.
     """
+    scenes = complete_scenes(frames_dir)
+    if not scenes:
+        raise DatasetError("no complete scenes in the frames store (run dogmflow frames)", path=frames_dir)
+    _check_one_dogm_config(frames_dir, scenes)
+    with exclusive_writer(out.rstrip(os.sep) + ".lock", "this sample store"):
+        return _write_shards(
+            frames_dir, out, scenes, flow, workers, rebuild, backend, address, on_result, s_source, grid
+        )
+
+
+def _check_one_dogm_config(frames_dir: str, scenes: dict[str, dict]) -> None:
+    """Refuse a frames store whose scenes were filtered with different DOGM settings (a resumed
+    ``frames`` run with other settings): one store of samples has one DOGM."""
+    first_name, first = next(iter(scenes.items()))
+    for name, other in scenes.items():
+        ours, theirs = first["dogm_config"], other["dogm_config"]
+        keys = [k for k in sorted(set(ours) | set(theirs)) if ours.get(k) != theirs.get(k)]
+        if keys:
+            raise DatasetError(
+                f"the frames store mixes DOGM settings: {name} differs from {first_name} in "
+                f"{', '.join(keys)}; rebuild it with one configuration (dogmflow frames --rebuild)",
+                path=frames_dir,
+            )
+
+
+def _write_shards(
+    frames_dir: str,
+    out: str,
+    scenes: dict[str, dict],
+    flow: str,
+    workers: int,
+    rebuild: bool,
+    backend: str,
+    address: str | None,
+    on_result: Callable[[UnitResult], None] | None,
+    s_source: str,
+    grid: GridSpec,
+) -> StageReport:
+    """:func:`run_shards` after its checks, while it holds the store's lock."""
     import zarr
 
     from .sequences import expected_samples, s_source_config
     from .shards import create_store, store_config_changes, verify_store
 
-    scenes = complete_scenes(frames_dir)
-    if not scenes:
-        raise DatasetError("no complete scenes in the frames store (run dogmflow frames)", path=frames_dir)
     first = next(iter(scenes.values()))
     config = shards_config(frames_dir, scenes, flow, grid)
     config["s_source"] = s_source_config(config["s_source"], s_source)

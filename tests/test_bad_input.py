@@ -171,3 +171,55 @@ def test_an_exact_duplicate_record_is_a_warning(dataroot, caplog):
         adapter = NuScenesAdapter(dataroot, VERSION)
     assert any("sample_annotation.json: 1 tokens appear more than once" in r.message for r in caplog.records)
     assert token in caplog.text and len(adapter.load_scene("scene-0061").frames[0].boxes) == 69
+
+
+def _frames_argv(root: str, out, *extra: str) -> list[str]:
+    return ["frames", "--dataroot", root, "--version", VERSION, "--out", str(out), "--workers", "1", *extra]
+
+
+def test_a_rerun_with_other_settings_is_refused_naming_the_keys(dataroot, tmp_path, capsys):
+    out = tmp_path / "frames"
+    assert main(_frames_argv(dataroot, out, *LIGHT)) == 0
+    config = (out / "frames_config.json").read_text()
+    other = [*LIGHT[:-4], "--particles", "12000", "--births", "1000"]
+    capsys.readouterr()
+    assert main(_frames_argv(dataroot, out, *other)) == 2
+    err = capsys.readouterr().err
+    assert "built with other settings (dogm_config.n_particles)" in err and "--rebuild" in err
+    assert (out / "frames_config.json").read_text() == config  # not rewritten to settings no scene has
+    assert main(_frames_argv(dataroot, out, *other, "--rebuild")) == 0
+    assert json.loads((out / "scene-0061" / "scene.json").read_text())["dogm_config"]["n_particles"] == 12000
+
+
+def test_shards_refuse_a_frames_store_that_mixes_dogm_settings(dataroot, tmp_path, capsys):
+    out = tmp_path / "frames"
+    assert main(_frames_argv(dataroot, out, *LIGHT)) == 0
+    shutil.copytree(out / "scene-0061", out / "scene-0062")  # as if resumed with other settings
+    doc = json.loads((out / "scene-0062" / "scene.json").read_text())
+    doc["dogm_config"]["n_particles"] = 60000
+    (out / "scene-0062" / "scene.json").write_text(json.dumps(doc))
+    store = tmp_path / "store.zarr"
+    capsys.readouterr()
+    assert main(["shards", "--frames", str(out), "--out", str(store), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "mixes DOGM settings: scene-0062 differs from scene-0061 in n_particles" in err
+    assert not store.exists()
+
+
+@pytest.mark.parametrize("stage", ["frames", "shards"])
+def test_a_second_writer_of_one_folder_is_refused_while_the_first_runs(dataroot, tmp_path, capsys, stage):
+    from dogmflow.datasets.locks import exclusive_writer
+
+    frames, store = tmp_path / "frames", tmp_path / "store.zarr"
+    assert main(_frames_argv(dataroot, frames, *LIGHT)) == 0
+    lock = frames / ".dogmflow.lock" if stage == "frames" else tmp_path / "store.zarr.lock"
+    argv = _frames_argv(dataroot, frames, *LIGHT, "--rebuild")
+    if stage == "shards":
+        argv = ["shards", "--frames", str(frames), "--out", str(store), "--workers", "1"]
+    before = _tree(frames)
+    capsys.readouterr()
+    with exclusive_writer(str(lock), "the first run's folder"):  # the first writer, still running
+        assert main(argv) == 2
+    assert f"another process (pid {os.getpid()}) is writing this" in capsys.readouterr().err
+    assert _tree(frames) == before and not store.exists()
+    assert main(argv) == 0  # and once it has ended, the same command runs

@@ -125,3 +125,45 @@ def test_a_full_disk_keeps_what_was_written_and_exits_non_zero(dataroot, tmp_pat
     assert _frames(dataroot, tmp_path / "other") == 2
     err = capsys.readouterr().err
     assert err.strip() == f"error: {tmp_path / 'other' / 'frames_config.json'}: No space left on device"
+
+
+def _alive_with(marker: str) -> list[int]:
+    """Pids of the live (not zombie) processes whose environment holds ``marker``."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                if marker.encode() not in f.read():
+                    continue
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] != "Z":
+                    pids.append(int(entry))
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return pids
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal")
+def test_the_workers_die_with_a_killed_stage(tmp_path):
+    """A ``kill -9`` of the stage's process takes its worker processes with it: none goes on
+    writing beside the next run."""
+    import time
+    import uuid
+
+    marker = f"DOGMFLOW_TEST_RUN={uuid.uuid4().hex}"
+    code = (
+        "import time\n"
+        "from dogmflow.pipeline.runner import run_units\n"
+        "run_units(time.sleep, [('a', (0.5,)), ('b', (120.0,)), ('c', (120.0,))], workers=2)\n"
+    )
+    key, value = marker.split("=")
+    env = {**os.environ, KILL_AFTER_ENV: "1", key: value}
+    # no pipes: an orphaned worker would hold them open, and run() would wait for it
+    done = subprocess.run([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, timeout=120)
+    assert done.returncode == -9
+    deadline = time.monotonic() + 10
+    while _alive_with(marker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _alive_with(marker) == []
