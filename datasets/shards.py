@@ -180,11 +180,16 @@ class ShardDataset:
             self._root = zarr.open_group(self.store, mode="r")
         entry = self._index[k]
         group = self._root[self.split][entry.scene]
-        out = {
-            name: torch.from_numpy(
-                np.asarray(group[name][entry.i]).astype(np.float32 if name != "meta" else np.int64)
-            )
-            for name in array_specs(self.grid)
-        }
+        out = {}
+        for name in array_specs(self.grid):
+            try:
+                data = np.asarray(group[name][entry.i])
+            except Exception as exc:  # a corrupt or missing chunk, a missing array: say which
+                raise DatasetError(
+                    f"cannot read {name} of sample {entry.i} of {self.split}/{entry.scene}: "
+                    f"{type(exc).__name__}: {exc}",
+                    path=os.path.join(self.store, self.split, entry.scene, name),
+                ) from exc
+            out[name] = torch.from_numpy(data.astype(np.float32 if name != "meta" else np.int64))
         out["scene"] = entry.scene
         return out

@@ -36,7 +36,12 @@ def error_line(exc: BaseException) -> str | None:
         where = f"{exc.filename}: " if exc.filename else ""
         return f"{where}{exc.strerror or exc}"
     if isinstance(exc, DatasetError | ValueError | FileNotFoundError | NotADirectoryError):
-        return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        lines = str(exc).strip().splitlines()
+        if len(lines) > 1 and lines[0].startswith("Caught ") and "worker" in lines[0]:
+            # torch's DataLoader re-raises a worker's error with its traceback: the last line is
+            # "<module>.<Type>: <the message>"
+            return lines[-1].split(": ", 1)[-1]
+        return lines[0] if lines else type(exc).__name__
     return None
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from .argtypes import nonnegative_int, positive_float, positive_int
+from .model_cli import NO_VERIFY_HELP
 
 ALLOW_GT_S = "score a store whose S is the ground-truth vehicle raster (its s_source gt or mixed)"
 
@@ -42,6 +43,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.no_progress,
         allow_gt_s=args.allow_gt_s,
+        verify=not args.no_verify,
     )
     for table in all_tables(report).values():
         print(table.markdown())
@@ -108,6 +110,7 @@ def add_commands(sub) -> None:
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--allow-gt-s", action="store_true", help=ALLOW_GT_S)
+    p.add_argument("--no-verify", action="store_true", help=NO_VERIFY_HELP)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("ablate", help="train and evaluate the decoder configurations of Table III")

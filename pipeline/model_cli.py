@@ -46,7 +46,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = forecast_config(args)
     try:
-        result = run_train(cfg, args.store, args.out, resume=args.resume, progress=not args.no_progress)
+        result = run_train(
+            cfg,
+            args.store,
+            args.out,
+            resume=args.resume,
+            progress=not args.no_progress,
+            verify=not args.no_verify,
+        )
     except NonFiniteLoss as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
@@ -97,6 +104,11 @@ def cmd_model_summary(args: argparse.Namespace) -> int:
     return 0
 
 
+NO_VERIFY_HELP = (
+    "use the store without reading every chunk first (by default a store that fails verify is refused)"
+)
+
+
 def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arch", choices=("dogmflow", "prednet", "predrnn"), help="network (default dogmflow)")
     p.add_argument(
@@ -128,6 +140,7 @@ def add_commands(sub) -> None:
     p.add_argument("--seed", type=nonnegative_int, help="default 0")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-verify", action="store_true", help=NO_VERIFY_HELP)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("predict", help="predicted grids of one sample, and a Fig. 5-like panel (PNG + GIF)")

@@ -7,24 +7,56 @@ A resumed training checks its run's checkpoint against the configuration first
 
 from __future__ import annotations
 
+import logging
 import os
 
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.threads import torch_threads
 from dogmflow.model.config import ForecastConfig
 
+log = logging.getLogger(__name__)
 
-def open_sample_store(path: str):
-    """The root group of a sample store; an empty or foreign folder is one error naming it."""
+
+def open_sample_store(path: str, verify: bool = False):
+    """The root group of a sample store; an empty or foreign folder is one error naming it.
+
+    :param verify: read every chunk first (:func:`pipeline.shards.verify_store`): a store that
+        fails, incomplete or with a missing or corrupt chunk, is a :class:`DatasetError` naming its
+        first problems, before anything is trained or scored on it. Under torchrun, rank 0 alone
+        reads it (the others read the same files).
+    """
     from dogmflow.datasets.shards import open_store
 
     if os.path.isdir(path) and not os.path.isfile(os.path.join(path, "zarr.json")):
         raise DatasetError("not a sample store (no zarr.json; build one with dogmflow shards)", path=path)
-    return open_store(path)
+    root = open_store(path)
+    if verify and os.environ.get("RANK", "0") == "0":
+        from .shards import verify_store
+
+        problems = verify_store(path).problems
+        if problems:
+            more = f" (and {len(problems) - 2} more)" if len(problems) > 2 else ""
+            raise DatasetError(
+                f"the store fails verification: {'; '.join(problems[:2])}{more}. Rebuild it "
+                "(dogmflow shards), see dogmflow verify, or pass --no-verify to use it as it is",
+                path=path,
+            )
+    elif not verify:
+        log.warning("%s: the store is used unverified (--no-verify): a bad chunk fails its batch only", path)
+    return root
 
 
-def run_train(cfg: ForecastConfig, store: str, out: str, resume: bool = False, progress: bool = True):
+def run_train(
+    cfg: ForecastConfig,
+    store: str,
+    out: str,
+    resume: bool = False,
+    progress: bool = True,
+    verify: bool = True,
+):
     """Train ``cfg.arch`` on ``store`` into the run folder ``out``; returns :class:`model.train.TrainResult`.
+
+    :param verify: refuse a store that fails verification (see :func:`open_sample_store`).
 
     :raises model.checkpoint.CheckpointError: with ``resume``, when the run's checkpoint is of
         another architecture or does not fit ``cfg`` (nothing written).
@@ -32,7 +64,7 @@ def run_train(cfg: ForecastConfig, store: str, out: str, resume: bool = False, p
     from dogmflow.model.checkpoint import check_resumable
     from dogmflow.model.train import train
 
-    open_sample_store(store)  # an empty or foreign folder fails here, naming it, before any output
+    open_sample_store(store, verify)  # a foreign or bad store fails here, naming it, before any output
     if resume:
         check_resumable(out, cfg)
     return train(cfg, store, out, resume=resume, progress=progress)
@@ -73,14 +105,16 @@ def run_evaluate(
     workers: int = 0,
     progress: bool = True,
     allow_gt_s: bool = False,
+    verify: bool = True,
 ) -> dict:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
-    ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths)."""
+    ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths).
+    ``verify``: refuse a store that fails verification (see :func:`open_sample_store`)."""
     from dogmflow.model.checkpoint import load_config, load_weights
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model
 
-    open_sample_store(store)
+    open_sample_store(store, verify)
     for checkpoint in checkpoints:  # every checkpoint is checked before the first is scored
         load_weights(build_model(load_config(checkpoint)), checkpoint)
     with torch_threads(threads):

@@ -300,11 +300,15 @@ def verify_store(path: str, expected: dict[str, int] | None = None, tol: float =
         report.problems.extend(f"incomplete store: {p}" for p in store_completeness(root))
     else:
         for key in sorted(set(expected) | set(report.counts)):
-            if expected.get(key) != report.counts.get(key):
-                what = "missing from the store" if key not in report.counts else "in the store"
-                report.problems.append(
-                    f"{key}: {report.counts.get(key)} samples {what}, manifest says {expected.get(key)}"
-                )
+            have, want = report.counts.get(key), expected.get(key)
+            if have == want:
+                continue
+            if have is None:
+                report.problems.append(f"{key}: missing from the store, the manifest says {want} samples")
+            elif want is None:
+                report.problems.append(f"{key}: {have} samples in the store, but not in the manifest")
+            else:
+                report.problems.append(f"{key}: {have} samples in the store, the manifest says {want}")
     return report
 
 

@@ -223,3 +223,55 @@ def test_a_second_writer_of_one_folder_is_refused_while_the_first_runs(dataroot,
     assert f"another process (pid {os.getpid()}) is writing this" in capsys.readouterr().err
     assert _tree(frames) == before and not store.exists()
     assert main(argv) == 0  # and once it has ended, the same command runs
+
+
+@pytest.fixture
+def store_copy(forecast_store, tmp_path) -> str:
+    """A copy of the small moving-car store (4 train, 2 val samples), to be broken."""
+    path = tmp_path / "store.zarr"
+    shutil.copytree(forecast_store, path)
+    return str(path)
+
+
+def _shard_files(store: str, split: str, scene: str, array: str) -> list[str]:
+    root = os.path.join(store, split, scene, array, "c")
+    return sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs)
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_train_and_evaluate_refuse_a_store_that_fails_verify(store_copy, tmp_path, capsys, command):
+    os.remove(_shard_files(store_copy, "train", "scene-a", "fut_flow")[0])
+    os.remove(_shard_files(store_copy, "val", "scene-b", "fut_flow")[0])
+    out = tmp_path / "run"
+    argv = ["train", "--store", store_copy, "--out", str(out), "--config", "tiny", "--max-steps", "1"]
+    if command == "evaluate":
+        argv = ["evaluate", str(tmp_path / "no-run"), "--store", store_copy, "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "fails verification" in err and "fut_flow" in err and "--no-verify" in err, err
+    assert not out.exists()
+
+
+def test_a_corrupt_chunk_names_its_array_scene_and_sample(store_copy):
+    from dogmflow.datasets.shards import ShardDataset
+
+    shard = _shard_files(store_copy, "train", "scene-a", "inputs")[0]
+    with open(shard, "r+b") as f:  # one flipped byte in the first chunk's compressed bytes
+        f.seek(40)
+        byte = f.read(1)
+        f.seek(40)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    with pytest.raises(DatasetError, match=r"cannot read inputs of sample 0 of train/scene-a: "):
+        ShardDataset(store_copy, "train")[0]
+    shutil.rmtree(os.path.join(store_copy, "train", "scene-a", "meta"))
+    with pytest.raises(DatasetError, match=r"cannot read meta of sample 1 of train/scene-a: "):
+        ShardDataset(store_copy, "train")[1]
+
+
+def test_verify_says_which_scene_is_missing_in_words(store_copy):
+    from dogmflow.pipeline.shards import verify_store
+
+    shutil.rmtree(os.path.join(store_copy, "val", "scene-b"))
+    problems = verify_store(store_copy, {"train/scene-a": 4, "val/scene-b": 2}).problems
+    assert "val/scene-b: missing from the store, the manifest says 2 samples" in problems
+    assert not any("None" in p for p in problems)
