@@ -38,8 +38,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .bounded_zstd import use_bounded_zstd
 from .errors import DatasetError
 from .grid import SAMPLE_GRID, GridSpec, sample_grid_from
+
+# Every process that reads a store (the trainer's DataLoader workers too) imports this module:
+# here zstd becomes the codec that inflates no chunk past its shape.
+use_bounded_zstd()
 
 SCHEMA_VERSION = 2
 #: What changed since each older schema: said when a reader refuses an old store.

@@ -71,9 +71,10 @@ def moving_car_samples(n: int, seed: int = 0):
             stat[20:24, :] = 0.9  # the wall across the road ahead
             dyn = np.zeros((240, 240), np.float32)
             dyn[r : r + 16, c0 : c0 + 8] = 0.9
+            unk_now = np.minimum(unk, 1.0 - stat - dyn)  # probabilities: the store verifies them
             if slot < 3:
                 out["inputs"][i, slot, 0], out["inputs"][i, slot, 1], out["inputs"][i, slot, 2] = (
-                    unk,
+                    unk_now,
                     stat,
                     dyn,
                 )
@@ -87,7 +88,7 @@ def moving_car_samples(n: int, seed: int = 0):
             out["fut_veh"][i, f, r : r + 16, c0 : c0 + 8] = 1
             out["fut_veh_dyn"][i, f, r : r + 16, c0 : c0 + 8] = 1  # 2 m/s: dynamic
             out["fut_flow"][i, f, 0, r : r + 16, c0 : c0 + 8] = -1.0  # origin 1 m behind (-x)
-            out["fut_ogm"][i, f] = np.stack([unk, stat, dyn])
+            out["fut_ogm"][i, f] = np.stack([unk_now, stat, dyn])
         out["meta"][i] = (i, 1_000_000 * i, i)
     return out
 

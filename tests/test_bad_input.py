@@ -19,6 +19,13 @@ from dogmflow.datasets.publish import publish_folder, start_folder
 from dogmflow.pipeline.cli import main
 
 VERSION = "v1.0-derived"
+#: The peak RSS of the process itself, in MB: VmHWM, since ru_maxrss carries over from the parent.
+PEAK_MB = (
+    "def peak_mb():\n"
+    "    for line in open('/proc/self/status'):\n"
+    "        if line.startswith('VmHWM:'):\n"
+    "            return int(line.split()[1]) // 1024\n"
+)
 #: A small, quick filter: the cases are about names and paths, not the DOGM.
 LIGHT = ["--extent", "20", "--resolution", "0.2", "--particles", "10000", "--births", "1000"]
 
@@ -131,14 +138,13 @@ def test_a_sparse_2gb_sweep_is_refused_by_its_size_without_reading_it(tmp_path):
     with open(path, "wb") as f:
         f.truncate(2_000_000_000)  # 100 M points of zeros, none of them on disk
     code = (
-        "import resource, sys\n"
-        "from dogmflow.datasets.errors import DatasetError\n"
+        PEAK_MB + "from dogmflow.datasets.errors import DatasetError\n"
         "from dogmflow.datasets.sensor_io import read_lidar_bin\n"
         "try:\n"
         f"    read_lidar_bin({str(path)!r}, scene='s')\n"
         "except DatasetError as exc:\n"
         "    print(exc)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\n"
+        "print(peak_mb())\n"
     )
     lines = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     message, peak_mb = lines.strip().splitlines()
@@ -275,3 +281,61 @@ def test_verify_says_which_scene_is_missing_in_words(store_copy):
     problems = verify_store(store_copy, {"train/scene-a": 4, "val/scene-b": 2}).problems
     assert "val/scene-b: missing from the store, the manifest says 2 samples" in problems
     assert not any("None" in p for p in problems)
+
+
+def _zstd_bomb(claimed: int) -> bytes:
+    """A valid zstd frame of ``claimed`` zero bytes in RLE blocks: a few bytes per 128 KiB."""
+    block = 128 * 1024
+    frame = bytearray((0xFD2FB528).to_bytes(4, "little") + bytes([0xE0]) + claimed.to_bytes(8, "little"))
+    left = claimed
+    while left:
+        n = min(block, left)
+        left -= n
+        frame += ((n << 3) | (1 << 1) | (1 if not left else 0)).to_bytes(3, "little") + b"\0"
+    return bytes(frame)
+
+
+def _bomb_shard(path: str, claimed: int) -> None:
+    """Replace a one-chunk shard file by one whose chunk is a zstd bomb, checksums intact."""
+    import google_crc32c
+    import numpy as np
+
+    frame = _zstd_bomb(claimed)
+    chunk = frame + np.uint32(google_crc32c.value(frame)).tobytes()
+    index = np.array([0, len(chunk)], "<u8").tobytes()
+    with open(path, "wb") as f:
+        f.write(chunk + index + np.uint32(google_crc32c.value(index)).tobytes())
+
+
+def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
+    """A 30 KB chunk that inflates to 1e9 bytes: verify and the reader name it, at a peak RSS
+    under 1 GB (they read it in a process of their own here, to measure that)."""
+    import subprocess
+    import sys
+
+    from conftest import moving_car_samples
+
+    from dogmflow.pipeline.shards import create_store, write_scene
+
+    store = str(tmp_path / "store.zarr")
+    create_store(store, dataset="synthetic", config={}, manifest={"train/scene-a": 1})
+    write_scene(store, "train", "scene-a", moving_car_samples(1))
+    (shard,) = _shard_files(store, "train", "scene-a", "fut_flow")
+    _bomb_shard(shard, 10**9)
+    assert os.path.getsize(shard) < 64_000
+    code = (
+        PEAK_MB + "from dogmflow.datasets.errors import DatasetError\n"
+        "from dogmflow.datasets.shards import ShardDataset\n"
+        "from dogmflow.pipeline.shards import verify_store\n"
+        f"print([p for p in verify_store({store!r}).problems if 'fut_flow' in p][0])\n"
+        "try:\n"
+        f"    ShardDataset({store!r}, 'train')[0]\n"
+        "except DatasetError as exc:\n"
+        "    print(exc)\n"
+        "print(peak_mb())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    verified, read, peak_mb = out.strip().splitlines()
+    assert "claims 1000000000 bytes" in verified and "refused before inflating" in verified
+    assert "cannot read fut_flow of sample 0 of train/scene-a" in read and "claims 1000000000 bytes" in read
+    assert int(peak_mb) < 1024

@@ -80,7 +80,10 @@ def test_persistence_matches_the_hand_computed_moving_car(forecast_store, tmp_pa
     moved = np.minimum(2 * 4 * k * 8, 2 * 16 * 8)
     expected = float(np.float16(0.9)) ** 2 * moved / (240 * 240)
     np.testing.assert_allclose(m["ogm/mse_dyn"]["per_tau"], expected, rtol=1e-9)
-    assert m["ogm/mse_unk"]["mean"] == 0.0 and m["ogm/mse_stat"]["mean"] == 0.0
+    # O_unk is 0.2, and 0.1 under the car (the three sum to 1): it differs on the same cells
+    unk_step = float(np.float16(0.2)) - float(np.float16(np.float32(1.0) - np.float32(0.9)))
+    np.testing.assert_allclose(m["ogm/mse_unk"]["per_tau"], unk_step**2 * moved / (240 * 240), rtol=1e-6)
+    assert m["ogm/mse_stat"]["mean"] == 0.0
     # no pedestrians in the store: undefined, never 0
     assert m["ped_dyn/recall_o_dyn"]["mean"] is None and m["ped_dyn/recall_o_dyn"]["n_tau_undefined"] == 5
     _, rows = _csv(os.path.join(tmp_path, "table_1.csv"))
