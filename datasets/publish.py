@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .errors import DatasetError
+from .names import plain_name
 
 PARTIAL = ".partial-"  # temporary folder names: ``.<name>.partial-<pid>``
 LATEST = "latest"
@@ -103,7 +104,9 @@ def read_latest(root: str) -> str | None:
     if not os.path.isfile(pointer):
         return None
     with open(pointer) as f:
-        return os.path.join(root, f.read().strip())
+        name = f.read().strip()
+    # the pointer names a folder beside it: "../../elsewhere" would resume from anywhere
+    return os.path.join(root, plain_name(name, "the latest pointer", path=pointer))
 
 
 # --- checkpoint folders (lss_seg.train and model.checkpoint share this layout) ---------------------
@@ -150,3 +153,53 @@ def resolve_checkpoint(path: str, what: str = "checkpoint") -> str:
     raise FileNotFoundError(
         f"no {what} at {path} (want a step_* folder holding {WEIGHTS}, a run folder or its {CHECKPOINTS}/)"
     )
+
+
+#: The counters of ``trainer_state.json``: integers this large are a corrupt file, not a position.
+MAX_COUNT = 2**53
+
+
+def read_trainer_state(path: str) -> dict:
+    """``trainer_state.json``: a JSON object whose counters (``step``, ``epoch``,
+    ``batch_in_epoch``) are integers in [0, 2**53] and whose ``seconds`` is finite and >= 0;
+    anything else is a :class:`DatasetError` naming the file and the field."""
+    import math
+
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"cannot read the trainer state: {exc}", path=path) from exc
+    if not isinstance(doc, dict):
+        raise DatasetError("the trainer state must be a JSON object", path=path)
+    for key in ("step", "epoch", "batch_in_epoch"):
+        value = doc.get(key, 0)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_COUNT:
+            raise DatasetError(f"{key} must be an integer in [0, 2**53], got {value!r}", path=path)
+    seconds = doc.get("seconds", 0.0)
+    if (
+        isinstance(seconds, bool)
+        or not isinstance(seconds, int | float)
+        or not (math.isfinite(seconds) and seconds >= 0)
+    ):
+        raise DatasetError(f"seconds must be a finite number >= 0, got {seconds!r}", path=path)
+    return doc
+
+
+def load_tensors(path: str):
+    """A ``torch.save`` file of tensors and plain containers (``weights_only``: no code runs);
+    a file that holds anything else, or is unreadable, is a :class:`DatasetError` naming it."""
+    import pickle
+
+    import torch
+
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except pickle.UnpicklingError as exc:
+        raise DatasetError(
+            "holds more than tensors (a pickle that would run code on loading): refused", path=path
+        ) from exc
+    except (OSError, RuntimeError, EOFError, ValueError) as exc:
+        raise DatasetError(
+            f"cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0]})", path=path
+        ) from exc

@@ -106,11 +106,7 @@ def read_trainer_state(ckpt: str) -> dict:
     for name in (publish.TRAINER_STATE, LEGACY_STATE):
         path = os.path.join(ckpt, name)
         if os.path.isfile(path):
-            try:
-                with open(path) as f:
-                    return json.load(f)
-            except (OSError, json.JSONDecodeError) as exc:
-                raise DatasetError(f"cannot read the trainer state: {exc}", path=path) from exc
+            return publish.read_trainer_state(path)
     raise DatasetError(f"no {publish.TRAINER_STATE} in the LSS checkpoint", path=ckpt)
 
 
@@ -191,8 +187,8 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
             raise DatasetError(
                 f"the run's checkpoint does not fit this config: {str(exc).splitlines()[0]}", path=ckpt
             ) from exc
-        opt.load_state_dict(torch.load(os.path.join(ckpt, "optimizer.pt"), weights_only=True))
-        torch.set_rng_state(torch.load(os.path.join(ckpt, "rng.pt"), weights_only=True)["torch"])
+        opt.load_state_dict(publish.load_tensors(os.path.join(ckpt, "optimizer.pt")))
+        torch.set_rng_state(publish.load_tensors(os.path.join(ckpt, "rng.pt"))["torch"])
         step, history, best = state["step"], state.get("val_history", []), state.get("best_iou", -1.0)
         log.info("resumed from %s at step %d", ckpt, step)
     os.makedirs(run_dir, exist_ok=True)

@@ -125,13 +125,15 @@ def load_checkpoint(
     folder = resolve_checkpoint(checkpoint)
     load_weights(model, folder)
     try:
-        optimizer.load_state_dict(
-            torch.load(os.path.join(folder, "optimizer.pt"), weights_only=True, map_location="cpu")
-        )
-        rng = torch.load(os.path.join(folder, "rng.pt"), weights_only=True)
-        with open(os.path.join(folder, publish.TRAINER_STATE)) as f:
-            state = TrainerState(**json.load(f))
-    except (OSError, RuntimeError, ValueError, TypeError) as exc:
+        optimizer_state = publish.load_tensors(os.path.join(folder, "optimizer.pt"))
+        rng = publish.load_tensors(os.path.join(folder, "rng.pt"))
+        doc = publish.read_trainer_state(os.path.join(folder, publish.TRAINER_STATE))
+    except DatasetError as exc:
+        raise CheckpointError(f"cannot restore the training state: {exc}") from exc
+    try:
+        optimizer.load_state_dict(optimizer_state)
+        state = TrainerState(**doc)
+    except (RuntimeError, ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"cannot restore the training state: {exc}", path=folder) from exc
     torch.set_rng_state(rng["torch"])
     if "cuda" in rng and torch.cuda.is_available():
@@ -162,13 +164,22 @@ def check_resumable(run_dir: str, cfg: ForecastConfig) -> str | None:
     """
     from .registry import build_model
 
-    if publish.read_latest(os.path.join(run_dir, publish.CHECKPOINTS)) is None:
-        return None
+    try:
+        if publish.read_latest(os.path.join(run_dir, publish.CHECKPOINTS)) is None:
+            return None
+    except DatasetError as exc:  # a pointer that leaves the checkpoints folder
+        raise CheckpointError(str(exc)) from exc
     folder = resolve_checkpoint(run_dir)
     saved = load_config(folder)
     if saved.arch != cfg.arch:
         raise CheckpointError(f"{run_dir} was trained with --arch {saved.arch}; this is {cfg.arch}")
     load_weights(build_model(cfg), folder)
+    try:  # the rest of the state too: a resume that fails later would have rewritten the run's config
+        for name in ("optimizer.pt", "rng.pt"):
+            publish.load_tensors(os.path.join(folder, name))
+        publish.read_trainer_state(os.path.join(folder, publish.TRAINER_STATE))
+    except DatasetError as exc:
+        raise CheckpointError(f"cannot restore the training state: {exc}") from exc
     return folder
 
 

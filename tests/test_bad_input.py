@@ -339,3 +339,67 @@ def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
     assert "claims 1000000000 bytes" in verified and "refused before inflating" in verified
     assert "cannot read fut_flow of sample 0 of train/scene-a" in read and "claims 1000000000 bytes" in read
     assert int(peak_mb) < 1024
+
+
+class _Payload:
+    """An object that a pickle could only rebuild by running this module's code."""
+
+    def __reduce__(self):
+        return (os.getcwd, ())
+
+
+@pytest.fixture(scope="module")
+def _one_step_run(forecast_store, tmp_path_factory) -> str:
+    run = str(tmp_path_factory.mktemp("trained") / "run")
+    assert (
+        main(["train", "--store", forecast_store, "--out", run, "--config", "tiny", "--max-steps", "1"]) == 0
+    )
+    return run
+
+
+@pytest.fixture
+def trained_run(_one_step_run, tmp_path) -> str:
+    """A copy of a run folder with one checkpoint of the tiny network (1 step), to be broken."""
+    run = str(tmp_path / "run")
+    shutil.copytree(_one_step_run, run)
+    return run
+
+
+def _resume(store: str, run: str) -> list[str]:
+    return ["train", "--store", store, "--out", run, "--config", "tiny", "--max-steps", "2", "--resume"]
+
+
+@pytest.mark.parametrize(
+    ("broken", "message"),
+    [
+        ("step", "step must be an integer in [0, 2**53], got 1e+300"),
+        ("state", "cannot read the trainer state"),
+        ("pickle", "holds more than tensors (a pickle that would run code on loading): refused"),
+        ("latest", "the latest pointer: the name '../../elsewhere' holds a path separator"),
+    ],
+)
+def test_a_bad_checkpoint_is_one_line_and_resumes_nothing(store_copy, trained_run, capsys, broken, message):
+    import torch
+
+    from dogmflow.datasets.publish import read_latest
+
+    ckpt = read_latest(os.path.join(trained_run, "checkpoints"))
+    if broken == "step":
+        state = json.loads(open(os.path.join(ckpt, "trainer_state.json")).read())
+        with open(os.path.join(ckpt, "trainer_state.json"), "w") as f:
+            json.dump({**state, "step": 1e300}, f)
+    elif broken == "state":
+        with open(os.path.join(ckpt, "trainer_state.json"), "w") as f:
+            f.write('{"step": 1, ')
+    elif broken == "pickle":
+        torch.save({"state": _Payload()}, os.path.join(ckpt, "optimizer.pt"))
+    else:
+        with open(os.path.join(trained_run, "checkpoints", "latest"), "w") as f:
+            f.write("../../elsewhere")
+    before = _tree(__import__("pathlib").Path(trained_run))
+    capsys.readouterr()
+    assert main(_resume(store_copy, trained_run)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and len(err.strip().splitlines()) == 1, err
+    assert "weights_only=False" not in err
+    assert _tree(__import__("pathlib").Path(trained_run)) == before
