@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 
 import cv2
 import numpy as np
@@ -119,17 +120,74 @@ def read_lidar_bin(
     return points, n_bad + n_far
 
 
+#: The most pixels a camera image may have (nuScenes: 1.4 M, Woven Planet: 2.1 M); a larger one is
+#: refused from its header, before it is decoded (a 30000 x 30000 JPEG decodes to 2.7 GB).
+MAX_IMAGE_PIXELS = 50_000_000
+
+
 def read_image_rgb(path: str, scene: str | None = None) -> np.ndarray:
-    """Read a camera image as <np.uint8: H, W, 3> RGB; a missing or undecodable file is a DatasetError."""
+    """Read a camera image as <np.uint8: H, W, 3> RGB.
+
+    Its header is read first: an image past ``MAX_IMAGE_PIXELS`` is refused undecoded. A JPEG
+    must end in its end-of-image marker, and decode without a libjpeg warning (a stream cut short
+    and closed with the marker decodes to grey rows, with only a line on stderr). A missing,
+    oversized, truncated or undecodable file is a :class:`DatasetError` naming it.
+    """
+    from PIL import Image, UnidentifiedImageError
+
     if not os.path.isfile(path):
         raise DatasetError("camera image is missing", path=path, scene=scene)
-    if path.lower().endswith((".jpg", ".jpeg")) and not _jpeg_complete(path):
+    try:
+        with Image.open(path) as header:  # reads the header only
+            kind, (width, height) = header.format, header.size
+    except Image.DecompressionBombError as exc:  # PIL's own bound, far above ours
+        raise DatasetError(
+            f"camera image has more than the {MAX_IMAGE_PIXELS} pixels a camera may have ({exc})",
+            path=path,
+            scene=scene,
+        ) from exc
+    except (UnidentifiedImageError, OSError) as exc:
+        raise DatasetError(
+            f"camera image cannot be decoded (corrupt or not an image: {exc})", path=path, scene=scene
+        ) from exc
+    if width * height > MAX_IMAGE_PIXELS:
+        raise DatasetError(
+            f"camera image is {width} x {height}: more than the {MAX_IMAGE_PIXELS} pixels a camera may have",
+            path=path,
+            scene=scene,
+        )
+    if kind == "JPEG" and not _jpeg_complete(path):
         # OpenCV decodes a cut-off JPEG with only a console warning: grey rows, silently.
         raise DatasetError("camera image is truncated (no JPEG end-of-image marker)", path=path, scene=scene)
-    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if kind != "JPEG" and path.lower().endswith((".jpg", ".jpeg")):
+        log.warning(
+            "scene %r: %s: the camera image is a %s file, not the JPEG its name says", scene, path, kind
+        )
+    bgr, warning = _decode_catching_stderr(path)
     if bgr is None:
         raise DatasetError("camera image cannot be decoded (corrupt or not an image)", path=path, scene=scene)
+    if kind == "JPEG" and warning:
+        raise DatasetError(f"camera image is corrupt: libjpeg says {warning!r}", path=path, scene=scene)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _decode_catching_stderr(path: str) -> tuple[np.ndarray | None, str]:
+    """``cv2.imread`` and what the decoder wrote to stderr meanwhile: libjpeg reports corrupt
+    data there (file descriptor 2), not to Python."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        text = caught.read().decode(errors="replace").strip()
+    return bgr, text.splitlines()[0] if text else ""
 
 
 def _jpeg_complete(path: str) -> bool:

@@ -403,3 +403,47 @@ def test_a_bad_checkpoint_is_one_line_and_resumes_nothing(store_copy, trained_ru
     assert err.startswith("error: ") and message in err and len(err.strip().splitlines()) == 1, err
     assert "weights_only=False" not in err
     assert _tree(__import__("pathlib").Path(trained_run)) == before
+
+
+def _front_jpeg(realdata_dir) -> bytes:
+    (path,) = (realdata_dir / "nuscenes-scene0061-kf0" / "samples" / "CAM_FRONT").glob("*.jpg")
+    return path.read_bytes()
+
+
+def test_a_jpeg_cut_short_and_closed_with_its_marker_is_refused(realdata_dir, tmp_path):
+    from dogmflow.datasets.sensor_io import read_image_rgb
+
+    data = _front_jpeg(realdata_dir)
+    path = tmp_path / "cut.jpg"
+    path.write_bytes(data[: len(data) * 6 // 10] + b"\xff\xd9")
+    with pytest.raises(DatasetError, match=r"cut\.jpg: camera image is corrupt: libjpeg says 'Corrupt JPEG"):
+        read_image_rgb(str(path))
+
+
+def test_a_huge_jpeg_is_refused_from_its_header_before_decoding(realdata_dir, tmp_path):
+    from dogmflow.datasets.sensor_io import read_image_rgb
+
+    data = bytearray(_front_jpeg(realdata_dir))
+    sof = data.index(b"\xff\xc0")  # baseline frame header: length, precision, height, width
+    for side, said in ((30000, "has more than"), (8000, "is 8000 x 8000: more than")):
+        data[sof + 5 : sof + 9] = side.to_bytes(2, "big") * 2
+        path = tmp_path / "huge.jpg"
+        path.write_bytes(bytes(data))
+        with pytest.raises(DatasetError, match=rf"huge\.jpg: camera image {said} the 50000000 pixels"):
+            read_image_rgb(str(path))
+
+
+def test_a_png_named_jpg_is_read_with_a_warning_not_called_truncated(tmp_path, caplog):
+    import cv2
+    import numpy as np
+
+    from dogmflow.datasets.sensor_io import read_image_rgb
+
+    picture = np.zeros((9, 16, 3), np.uint8)
+    picture[:, :, 2] = 200  # red, in OpenCV's BGR
+    path = tmp_path / "cam.jpg"
+    path.write_bytes(cv2.imencode(".png", picture)[1].tobytes())
+    with caplog.at_level("WARNING"):
+        rgb = read_image_rgb(str(path))
+    assert rgb.shape == (9, 16, 3) and rgb[0, 0, 0] == 200
+    assert "is a PNG file, not the JPEG its name says" in caplog.text
