@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import types
 import typing
 from collections.abc import Iterable
 from typing import Any, TypeVar
@@ -66,10 +67,63 @@ def from_dict(cls: type[T], d: dict[str, Any], where: str | None = None, ignore:
         for k, v in d.items()
         if k not in ignore
     }
+    hints = _type_hints(cls)
+    for key, value in kw.items():
+        if key in hints and not _fits(value, hints[key]):
+            raise ConfigError(
+                f"{key!r} in {where or cls.__name__} must be {_describe(hints[key])}, got {value!r}"
+            )
     try:
         return cls(**kw)
     except TypeError as exc:
         raise ConfigError(f"{where or cls.__name__}: {exc}") from exc
+
+
+def _type_hints(cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # an annotation that cannot be evaluated here: no type check
+        return {}
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether a JSON value can be a field of type ``hint``: an integer is a float too, a bool is
+    neither; a type this does not know (a dataclass, a dict of anything) is not checked here."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if origin is typing.Literal:
+        return value in args
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if hint is tuple or origin is tuple:
+        if not isinstance(value, tuple | list):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_fits(v, args[0]) for v in value)
+        return not args or (len(args) == len(value) and all(_fits(v, a) for v, a in zip(value, args)))
+    if hint is dict or origin is dict:
+        return isinstance(value, dict)
+    return True
+
+
+def _describe(hint: Any) -> str:
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", type(None): "null"}
+    if hint in names:
+        return names[hint]
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(hint))
+    return str(hint).replace("typing.", "")
 
 
 def parse_value(text: str) -> Any:

@@ -32,10 +32,16 @@ def add_config_args(p: argparse.ArgumentParser, section: str, what: str) -> None
     )
 
 
-def section_of(doc: dict, section: str) -> dict:
-    """A run config's ``section``, or ``doc`` itself when it is not a run config."""
-    if section in doc and set(doc) <= set(SECTIONS):
-        return doc[section]
+def section_of(doc: dict, section: str, where: str = "the config") -> dict:
+    """A run config's ``section``, or ``doc`` itself when it is not a run config.
+
+    A document with a section of a run config as a JSON object (``"dogm": {...}``) is a run config:
+    a top-level key that is no section then names itself in the error, instead of the stage's
+    settings blaming ``description``.
+    """
+    if any(isinstance(doc.get(s), dict) for s in SECTIONS):
+        settings.check_keys(doc, SECTIONS, f"{where} (its sections)")
+        return doc.get(section, {})
     return doc
 
 
@@ -44,7 +50,7 @@ def config_doc(args: argparse.Namespace, section: str) -> tuple[dict, str]:
     name = getattr(args, "config", None)
     if not name:
         return {}, f"the {section} defaults"
-    return section_of(settings.load_json_config(name), section), f"config {name}"
+    return section_of(settings.load_json_config(name), section, f"config {name}"), f"config {name}"
 
 
 def stage_config(

@@ -425,11 +425,11 @@ def test_a_huge_jpeg_is_refused_from_its_header_before_decoding(realdata_dir, tm
 
     data = bytearray(_front_jpeg(realdata_dir))
     sof = data.index(b"\xff\xc0")  # baseline frame header: length, precision, height, width
-    for side, said in ((30000, "has more than"), (8000, "is 8000 x 8000: more than")):
+    for side in (30000, 8000):  # PIL refuses the first itself, unless a library lifted its bound
         data[sof + 5 : sof + 9] = side.to_bytes(2, "big") * 2
         path = tmp_path / "huge.jpg"
         path.write_bytes(bytes(data))
-        with pytest.raises(DatasetError, match=rf"huge\.jpg: camera image {said} the 50000000 pixels"):
+        with pytest.raises(DatasetError, match=r"huge\.jpg: camera image .*more than the 50000000 pixels"):
             read_image_rgb(str(path))
 
 
@@ -447,3 +447,35 @@ def test_a_png_named_jpg_is_read_with_a_warning_not_called_truncated(tmp_path, c
         rgb = read_image_rgb(str(path))
     assert rgb.shape == (9, 16, 3) and rgb[0, 0, 0] == 200
     assert "is a PNG file, not the JPEG its name says" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ('dogm.resolution="fine"', "'resolution' in section 'dogm' of config tiny must be a number"),
+        (
+            "model.train.bf16=maybe",
+            "'bf16' in section 'train' of section 'model' of config tiny must be true",
+        ),
+        (
+            "model.train.max_steps=2.5",
+            "'max_steps' in section 'train' of section 'model' of config tiny must be an integer or null, "
+            "got 2.5",
+        ),
+        ("dogm.rows=true", "'rows' in section 'dogm' of config tiny must be an integer, got True"),
+    ],
+)
+def test_set_values_have_their_types_checked_naming_the_key(tmp_path, capsys, setting, message):
+    out = tmp_path / "out"
+    argv = ["run", "--dataroot", str(tmp_path), "--version", "v", "--out", str(out), "--config", "tiny"]
+    assert main(argv + ["--set", setting]) == 2
+    assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_an_unknown_section_of_a_run_config_names_itself(tmp_path, capsys):
+    config = tmp_path / "mine.json"
+    config.write_text(json.dumps({"description": "mine", "dogm": {"rows": 100}, "extra": {}}))
+    argv = ["frames", "--dataroot", str(tmp_path), "--version", "v", "--out", str(tmp_path / "f")]
+    assert main(argv + ["--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'extra' in config" in err and "'description'" not in err.split(";")[0]
