@@ -61,9 +61,14 @@ def stage_config(
     ignore: tuple[str, ...] = (),
 ):
     """The flat config dataclass ``cls`` of a stage: defaults < --config < ``flags(cfg)`` < --set."""
+    import dataclasses
+
+    def build(d: dict, where: str):
+        return cls.from_dict(d, where) if hasattr(cls, "from_dict") else settings.from_dict(cls, d, where)
+
     doc, where = config_doc(args, section)
-    cfg = cls.from_dict(doc, where)
-    d = {k: v for k, v in cfg.to_dict().items() if k not in ignore}
+    cfg = build(doc, where)
+    d = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ignore}
     d.update(flags(cfg) if flags else {})
     sets = settings.strip_prefix(settings.parse_sets(getattr(args, "set", None)), section)
-    return cls.from_dict(settings.set_nested(d, sets, f"the {section} settings (--set)"), where)
+    return build(settings.set_nested(d, sets, f"the {section} settings (--set)"), where)

@@ -10,11 +10,11 @@ import argparse
 import json
 import os
 
-from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.datasets.settings import parse_sets
 from dogmflow.datasets.shards import store_grid
 
 from .argtypes import nonnegative_int, positive_float, positive_int
-from .config_args import add_config_args, stage_config
+from .config_args import add_config_args, config_doc, stage_config
 
 
 def dogm_config(args: argparse.Namespace):
@@ -107,28 +107,35 @@ def cmd_frames(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def _shards_grid(args: argparse.Namespace) -> GridSpec:
-    """--cells / --cell-m; neither given: the existing store's grid, else the paper's."""
-    if args.cells is None and args.cell_m is None:
-        return store_grid(args.out) if os.path.isdir(args.out) else SAMPLE_GRID
-    return GridSpec(
-        args.cells or SAMPLE_GRID.rows, args.cells or SAMPLE_GRID.cols, args.cell_m or SAMPLE_GRID.resolution
-    )
+def shards_settings(args: argparse.Namespace):
+    """(ShardsSettings, the sample grid): defaults < ``--config`` < the flags < ``--set``. Without
+    a grid from any of them, the existing store's grid, else the paper's."""
+    from .run_config import ShardsSettings
+
+    names = ("flow", "workers", "backend", "address", "cells", "cell_m")
+    flags = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
+    cfg = stage_config(args, "shards", ShardsSettings, lambda _: flags)
+    said = config_doc(args, "shards")[0]
+    overrides = {k.removeprefix("shards."): v for k, v in parse_sets(args.set).items()}
+    if not ({"cells", "cell_m"} & (set(flags) | set(said) | set(overrides))) and os.path.isdir(args.out):
+        return cfg, store_grid(args.out)
+    return cfg, cfg.grid
 
 
 def cmd_shards(args: argparse.Namespace) -> int:
     from .stages import run_shards
 
+    cfg, grid = shards_settings(args)
     report = run_shards(
         args.frames,
         args.out,
-        flow=args.flow,
-        workers=args.workers,
+        flow=cfg.flow,
+        workers=cfg.workers,
         rebuild=args.rebuild,
-        backend=args.backend,
-        address=args.address,
+        backend=cfg.backend,
+        address=cfg.address,
         s_source=args.s_source,
-        grid=_shards_grid(args),
+        grid=grid,
     )
     print(
         f"shards: {len(report.done)} scenes written, {len(report.skipped)} already complete, "
@@ -243,8 +250,7 @@ def add_commands(sub) -> None:
     p.add_argument(
         "--flow",
         choices=("centroid", "rigid"),
-        default="centroid",
-        help="backward flow of the boxes (paper: centroid)",
+        help="backward flow of the boxes (default: the paper's centroid)",
     )
     p.add_argument(
         "--s-source",
@@ -258,10 +264,11 @@ def add_commands(sub) -> None:
         "--cell-m",
         type=positive_float,
         help="cell edge, m (paper: 0.25 = 60 m; the CPU preset is --cells 120 --cell-m 0.5); "
-        "neither given: the existing store's grid, else the paper's",
+        "no grid given here or in --config / --set: the existing store's grid, else the paper's",
     )
     backend_args(p)
-    p.set_defaults(func=cmd_shards)
+    add_config_args(p, "shards", "shards")
+    p.set_defaults(func=cmd_shards, workers=None, backend=None)  # unset: from --config, else the defaults
 
     p = sub.add_parser(
         "verify", help="check a sample store: schema, shapes, ranges, sums, NaN, flow off agents, counts"

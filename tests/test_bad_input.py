@@ -479,3 +479,23 @@ def test_an_unknown_section_of_a_run_config_names_itself(tmp_path, capsys):
     assert main(argv + ["--config", str(config)]) == 2
     err = capsys.readouterr().err
     assert "unknown key 'extra' in config" in err and "'description'" not in err.split(";")[0]
+
+
+def test_shards_takes_config_and_set_as_every_stage_does(dataroot, tmp_path):
+    from dogmflow.datasets.shards import store_grid
+
+    frames, store = tmp_path / "frames", tmp_path / "store.zarr"
+    assert main(_frames_argv(dataroot, frames, *LIGHT)) == 0
+    argv = [
+        "shards",
+        "--frames",
+        str(frames),
+        "--out",
+        str(store),
+        "--config",
+        "tiny",
+        "--set",
+        "shards.cells=100",
+    ]
+    assert main(argv) in (0, 1)  # one keyframe makes no sample; the store and its grid exist
+    assert (store_grid(str(store)).rows, store_grid(str(store)).resolution) == (100, 0.5)
