@@ -6,8 +6,6 @@ The recording itself is :func:`pipeline.view.record.record_scene`; this module o
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import os
 
 from .argtypes import positive_int
@@ -26,7 +24,6 @@ for). Open the file with `rerun FILE.rrd` (the viewer comes with the install).""
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from dogmflow.datasets.publish import write_json
     from dogmflow.dogm_filter.config import DogmConfig
 
     from .view.record import ViewSources, record_scene
@@ -61,12 +58,6 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"serving {args.scene} ({what}) at {url}; Ctrl-C ends it")
         _wait_for_interrupt()
         return 0
-    doc = {"command": "view", **dataclasses.asdict(report.sources), "max_frames": args.max_frames}
-    doc["dogm_config"] = report.dogm_config.to_dict()
-    doc["report"] = {
-        k: v for k, v in dataclasses.asdict(report).items() if k not in ("sources", "dogm_config")
-    }
-    write_json(os.path.splitext(args.out)[0] + ".json", json.loads(json.dumps(doc, default=list)))
     print(f"wrote {report.path}: {what}; open it with: rerun {report.path}")
     return 0
 

@@ -54,6 +54,13 @@ def test_demo_generates_loads_summarises_and_draws(demo, capsys):
         assert cv2.imread(str(out / "evaluation" / "figures" / name)) is not None, name
     assert "demo done in" in printed and (out / "demo_timing.json").is_file()
     assert "[view] a Rerun recording" in printed and len(list((out / "view").glob("*.rrd"))) == 1
+    (saved,) = (out / "view").glob("*.json")  # its sources and settings beside it
+    saved = json.loads(saved.read_text())
+    assert (
+        saved["max_frames"] == 100
+        and saved["report"]["n_frames"] > 0
+        and saved["store"].endswith("store.zarr")
+    )
     # A second run reuses the world instead of regenerating it.
     mtime = os.path.getmtime(out / "world" / "v1.0-synthetic" / "scene.json")
     capsys.readouterr()

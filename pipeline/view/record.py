@@ -10,6 +10,7 @@ and backward flow, and a checkpoint the network's forecast of them. Entity paths
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -190,7 +191,7 @@ def record_scene(
     """
     import rerun as rr
 
-    from dogmflow.datasets.publish import temporary_path
+    from dogmflow.datasets.publish import temporary_path, write_json
 
     start = time.perf_counter()
     scene, src = open_scene(src, cfg, max_frames)
@@ -222,7 +223,7 @@ def record_scene(
             if os.path.exists(tmp):
                 os.remove(tmp)
         raise
-    return ViewReport(
+    report = ViewReport(
         path=out if tmp is not None else None,
         sources=src,
         dogm_config=scene.cfg,
@@ -230,6 +231,22 @@ def record_scene(
         seconds=time.perf_counter() - start,
         **counts,
     )
+    if report.path is not None:
+        write_json(settings_path(report.path), settings_doc(report, max_frames))
+    return report
+
+
+def settings_path(rrd: str) -> str:
+    """``FILE.json`` beside ``FILE.rrd``: what the recording was made from, and how."""
+    return os.path.splitext(rrd)[0] + ".json"
+
+
+def settings_doc(report: ViewReport, max_frames: int | None) -> dict:
+    """The resolved sources and DOGM settings of a recording, and what it holds."""
+    doc = {"command": "view", **dataclasses.asdict(report.sources), "max_frames": max_frames}
+    doc["dogm_config"] = report.dogm_config.to_dict()
+    held = {k: v for k, v in dataclasses.asdict(report).items() if k not in ("sources", "dogm_config")}
+    return json.loads(json.dumps({**doc, "report": held}, default=list))
 
 
 def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
