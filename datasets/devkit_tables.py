@@ -577,10 +577,17 @@ class DevkitTablesAdapter(DatasetAdapter):
         return f"{type(self).__name__}({self.dataroot!r}, {self.version!r}, {len(self._scenes)} scenes)"
 
 
+#: The longest side an annotated agent may have, metres: a road train is 50 m; a 1e30 m box would
+#: fill every grid it touches.
+MAX_BOX_SIDE_M = 100.0
+
+
 def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> str:
     """What is wrong with an annotation's geometry, in words ('' if nothing)."""
     if not np.isfinite(size_wlh).all() or not (size_wlh > 0).all():
         return f"size (w, l, h) {size_wlh.tolist()} m must be positive and finite"
+    if (size_wlh > MAX_BOX_SIDE_M).any():
+        return f"size (w, l, h) {size_wlh.tolist()} m: a side over {MAX_BOX_SIDE_M:g} m is no agent"
     if not np.isfinite(center).all():
         return f"centre {center.tolist()} is not finite"
     if not np.isfinite(rotation).all() or np.linalg.norm(rotation) < 1e-6:

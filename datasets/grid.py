@@ -136,7 +136,26 @@ SAMPLE_GRID = GridSpec(rows=240, cols=240, resolution=0.25)
 COARSE_SAMPLE_GRID = GridSpec(rows=120, cols=120, resolution=0.5)
 
 
+#: The largest side of a recorded sample grid, cells: a store's attribute claiming more (200 000
+#: cells: a 160 GB batch) is corrupt, and refused before anything is allocated for it.
+MAX_SAMPLE_CELLS = 4096
+
+
 def sample_grid_from(d: dict[str, Any] | None) -> GridSpec:
     """A recorded sample grid (a store's ``grid`` attribute, a config's ``grid``); None or empty:
-    :data:`SAMPLE_GRID`, which is what everything recorded before grids were recorded used."""
-    return GridSpec.from_dict(d) if d else SAMPLE_GRID
+    :data:`SAMPLE_GRID`, which is what everything recorded before grids were recorded used.
+
+    :raises ValueError: a grid that is not ``{rows, cols, resolution}`` of numbers, or is larger
+        than ``MAX_SAMPLE_CELLS`` a side.
+    """
+    if not d:
+        return SAMPLE_GRID
+    try:
+        grid = GridSpec.from_dict(d)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"a sample grid must be {{rows, cols, resolution}} of numbers, got {d!r}") from exc
+    if max(grid.shape) > MAX_SAMPLE_CELLS:
+        raise ValueError(
+            f"a sample grid of {grid.rows} x {grid.cols} cells is past {MAX_SAMPLE_CELLS} a side"
+        )
+    return grid

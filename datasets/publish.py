@@ -61,6 +61,14 @@ def write_json(path: str, doc: Any, indent: int | None = 1) -> str:
     return write_text(path, json.dumps(doc, indent=indent))
 
 
+def check_output_folder(path: str) -> str:
+    """``path`` if a stage may write its folder there: absent, or a folder. A file there is a
+    :class:`DatasetError` now, before the stage's work, not after it."""
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise DatasetError("the output exists and is not a folder", path=path)
+    return path
+
+
 def start_folder(final: str) -> str:
     """A fresh, empty temporary folder for ``final`` (a leftover of this PID is removed first)."""
     tmp = temporary_path(final)

@@ -83,6 +83,8 @@ def open_store(path: str):
 
     if not os.path.isdir(path):
         raise DatasetError("sample store does not exist", path=path)
+    if not os.path.isfile(os.path.join(path, "zarr.json")):
+        raise DatasetError("not a sample store (no zarr.json; build one with dogmflow shards)", path=path)
     root = zarr.open_group(path, mode="r")
     version = root.attrs.get("schema_version")
     if version in SCHEMA_CHANGES:
@@ -95,7 +97,27 @@ def open_store(path: str):
         raise DatasetError(
             f"unknown schema version {version!r}; this reader knows {SCHEMA_VERSION}", path=path
         )
+    _check_attributes(dict(root.attrs), path)
     return root
+
+
+def _check_attributes(attrs: dict, path: str) -> None:
+    """The root attributes every reader relies on have their types (``zarr.json`` is input too)."""
+    where = os.path.join(path, "zarr.json")
+    try:
+        sample_grid_from(attrs.get("grid"))
+    except ValueError as exc:
+        raise DatasetError(f"attribute grid: {exc}", path=where) from exc
+    manifest = attrs.get("manifest")
+    if manifest is not None and not (
+        isinstance(manifest, dict)
+        and all(isinstance(k, str) and k.count("/") == 1 for k in manifest)
+        and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in manifest.values())
+    ):
+        raise DatasetError('attribute manifest must be {"split/scene": n_samples >= 0, ...}', path=where)
+    for key in ("config", "failures"):
+        if attrs.get(key) is not None and not isinstance(attrs[key], dict):
+            raise DatasetError(f"attribute {key} must be a JSON object, got {attrs[key]!r:.60}", path=where)
 
 
 def store_grid(root) -> GridSpec:

@@ -117,20 +117,28 @@ class DogmFilter:
         self.timestamp_us: int | None = None
         self._now_from_past: list[np.ndarray] = []  # <3, 3> planar, newest first (states.four_states)
 
-    def _motion(self, global_from_ego: np.ndarray, timestamp_us: int) -> tuple[float, np.ndarray, bool]:
-        """(dt s, ego_new_from_ego_old <3, 3>, reset?) against the previous sweep."""
+    def _motion(
+        self, global_from_ego: np.ndarray, timestamp_us: int, where: str = ""
+    ) -> tuple[float, np.ndarray, bool]:
+        """(dt s, ego_new_from_ego_old <3, 3>, reset?) against the previous sweep.
+
+        :param where: the sweep's scene and record, for the warning of a reset.
+        """
+        at = f"{where}, " if where else ""
         if self.global_from_ego is None:
             return 0.0, np.eye(3), True
         dt = (timestamp_us - self.timestamp_us) * 1e-6
         new_from_old = geometry.se2_from_transform(geometry.invert(global_from_ego) @ self.global_from_ego)
         jump = float(np.hypot(new_from_old[0, 2], new_from_old[1, 2]))
         if dt <= 0:
-            log.warning("DOGM filter reset: time step %.3f s <= 0 at %d us", dt, timestamp_us)
+            log.warning("DOGM filter reset: %stime step %.3f s <= 0 at %d us", at, dt, timestamp_us)
             return 0.0, np.eye(3), True
         limit = self.cfg.max_speed_mps * dt + self.cfg.max_pose_jump_m
         if jump > limit:
             log.warning(
-                "DOGM filter reset: ego moved %.1f m in %.3f s at %d us (limit %.1f m)",
+                "DOGM filter reset: %sthe ego pose jumps %.1f m in %.3f s at %d us (limit %.1f m): "
+                "check that sweep's ego_pose record",
+                at,
                 jump,
                 dt,
                 timestamp_us,
@@ -147,6 +155,7 @@ class DogmFilter:
         timestamp_us: int,
         top_surface: np.ndarray | None = None,
         top_occ: np.ndarray | None = None,
+        where: str = "",
     ) -> Dogm:
         """One filter cycle on a measurement grid.
 
@@ -161,6 +170,7 @@ class DogmFilter:
             motion. The DOGM shows that mass, sweep by sweep, where it exceeds the filter's own:
             split as the filter's own mass in or beside the cell is (states.add_untracked_mass);
             the particles never see it.
+        :param where: the sweep's scene and record, named by the warning of a filter reset.
         """
         cfg, k = self.cfg, self._k
         H, W = cfg.grid.shape
@@ -177,7 +187,7 @@ class DogmFilter:
             raise ValueError("top_occ must be finite")
         if top.size and not (top.min() >= 0 and top.max() < H * W):
             raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
-        dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us))
+        dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us), where)
         if reset:
             self.reset()
         x0, y0, res = self._grid_args
@@ -296,4 +306,7 @@ class DogmFilter:
 
         sweep = frame.load_lidar() if sweep is None else sweep
         z = measurement_grid(sweep, self.cfg)
-        return self.update(z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface, z.top_occ)
+        where = f"scene {frame.scene!r}, sample_data {frame.token}"
+        return self.update(
+            z.occ, z.free, frame.global_from_ego, frame.timestamp_us, z.top_surface, z.top_occ, where=where
+        )

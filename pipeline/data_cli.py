@@ -111,13 +111,14 @@ def shards_settings(args: argparse.Namespace):
     """(ShardsSettings, the sample grid): defaults < ``--config`` < the flags < ``--set``. Without
     a grid from any of them, the existing store's grid, else the paper's."""
     from .run_config import ShardsSettings
+    from .shards import is_existing_store
 
     names = ("flow", "workers", "backend", "address", "cells", "cell_m")
     flags = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     cfg = stage_config(args, "shards", ShardsSettings, lambda _: flags)
     said = config_doc(args, "shards")[0]
     overrides = {k.removeprefix("shards."): v for k, v in parse_sets(args.set).items()}
-    if not ({"cells", "cell_m"} & (set(flags) | set(said) | set(overrides))) and os.path.isdir(args.out):
+    if not ({"cells", "cell_m"} & (set(flags) | set(said) | set(overrides))) and is_existing_store(args.out):
         return cfg, store_grid(args.out)
     return cfg, cfg.grid
 

@@ -22,7 +22,7 @@ from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import LSS_JSON, complete_scenes, lss_path, lss_scene_status
 from dogmflow.datasets.locks import exclusive_writer
 from dogmflow.datasets.open import cached_adapter
-from dogmflow.datasets.publish import publish_file, write_json
+from dogmflow.datasets.publish import check_output_folder, publish_file, write_json
 from dogmflow.datasets.threads import torch_threads
 
 from .stages import StageReport
@@ -119,6 +119,7 @@ def run_lss_train(
     from dogmflow.lss_seg.data import KeyframeDataset
     from dogmflow.lss_seg.train import train
 
+    check_output_folder(out)  # a file there fails now, not after the training
     cfg = resumed_lss_config(out, cfg, resume)
     train_recs, failed = frame_records(frames_dir, split=train_split, cameras=cfg.cameras)
     val_recs, failed_val = frame_records(frames_dir, split=val_split, cameras=cfg.cameras)

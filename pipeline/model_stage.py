@@ -11,6 +11,7 @@ import logging
 import os
 
 from dogmflow.datasets.errors import DatasetError
+from dogmflow.datasets.publish import check_output_folder
 from dogmflow.datasets.threads import torch_threads
 from dogmflow.model.config import ForecastConfig
 
@@ -27,8 +28,6 @@ def open_sample_store(path: str, verify: bool = False):
     """
     from dogmflow.datasets.shards import open_store
 
-    if os.path.isdir(path) and not os.path.isfile(os.path.join(path, "zarr.json")):
-        raise DatasetError("not a sample store (no zarr.json; build one with dogmflow shards)", path=path)
     root = open_store(path)
     if verify and os.environ.get("RANK", "0") == "0":
         from .shards import verify_store
@@ -64,6 +63,7 @@ def run_train(
     from dogmflow.model.checkpoint import check_resumable
     from dogmflow.model.train import train
 
+    check_output_folder(out)
     open_sample_store(store, verify)  # a foreign or bad store fails here, naming it, before any output
     if resume:
         check_resumable(out, cfg)
@@ -84,6 +84,7 @@ def run_predict(
     from dogmflow.model.predict import predict
 
     load_config(checkpoint)  # a missing or unreadable checkpoint fails before any output
+    check_output_folder(out)
     open_sample_store(store)
     try:
         return predict(checkpoint, store, out, split=split, scene=scene, index=index, samples=samples)
@@ -114,6 +115,7 @@ def run_evaluate(
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model
 
+    check_output_folder(out)  # a file there fails now, not after the scoring
     open_sample_store(store, verify)
     for checkpoint in checkpoints:  # every checkpoint is checked before the first is scored
         load_weights(build_model(load_config(checkpoint)), checkpoint)

@@ -66,6 +66,20 @@ def code_version() -> str:
         return version("dogmflow")
 
 
+def is_existing_store(path: str) -> bool:
+    """Whether ``path`` holds a store (``zarr.json``); absent or empty, False. A folder of other
+    files (a dataroot given as ``--out``) is a :class:`DatasetError`: no store is written into it."""
+    if os.path.isfile(os.path.join(path, "zarr.json")):
+        return True
+    if os.path.isdir(path) and os.listdir(path):
+        raise DatasetError(
+            "is a folder with other files and no zarr.json, not a sample store: refusing to write a "
+            "store into it (give a new --out)",
+            path=path,
+        )
+    return False
+
+
 def create_store(
     path: str,
     dataset: str,
@@ -81,7 +95,7 @@ def create_store(
     """
     import zarr
 
-    if os.path.isdir(path):
+    if is_existing_store(path):
         open_store(path)  # refuses a store of another schema
         if manifest is not None:
             begin_run(path, manifest)
@@ -180,7 +194,7 @@ def store_config_changes(
 
     import zarr
 
-    if not os.path.isdir(path):
+    if not is_existing_store(path):
         return set()
     root = zarr.open_group(path, mode="r")
     # the store's grid is its root attribute; a config without one means the paper's grid

@@ -499,3 +499,76 @@ def test_shards_takes_config_and_set_as_every_stage_does(dataroot, tmp_path):
     ]
     assert main(argv) in (0, 1)  # one keyframe makes no sample; the store and its grid exist
     assert (store_grid(str(store)).rows, store_grid(str(store)).resolution) == (100, 0.5)
+
+
+def test_shards_refuse_to_write_a_store_into_a_folder_of_other_files(dataroot, tmp_path, capsys):
+    frames = tmp_path / "frames"
+    assert main(_frames_argv(dataroot, frames, *LIGHT)) == 0
+    before = _tree(__import__("pathlib").Path(dataroot))
+    capsys.readouterr()
+    assert main(["shards", "--frames", str(frames), "--out", dataroot, "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "no zarr.json, not a sample store: refusing to write a store into it" in err
+    assert _tree(__import__("pathlib").Path(dataroot)) == before
+
+
+@pytest.mark.parametrize("command", ["train-lss", "evaluate", "train"])
+def test_an_output_that_is_a_file_is_refused_before_the_work(store_copy, tmp_path, capsys, command):
+    out = tmp_path / "out"
+    out.write_text("a file")
+    argv = {
+        "train-lss": ["train-lss", "--frames", str(tmp_path / "frames"), "--out", str(out)],
+        "evaluate": ["evaluate", str(tmp_path / "run"), "--store", store_copy, "--out", str(out)],
+        "train": ["train", "--store", store_copy, "--out", str(out), "--config", "tiny"],
+    }[command]
+    assert main(argv) == 2
+    assert f"{out}: the output exists and is not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("attribute", "value", "message"),
+    [
+        ("grid", {"rows": 200000, "cols": 200000, "resolution": 0.25}, "past 4096 a side"),
+        ("grid", "120x120", "a sample grid must be {rows, cols, resolution}"),
+        ("manifest", "everything", "attribute manifest must be"),
+        ("config", "paper", "attribute config must be a JSON object"),
+    ],
+)
+def test_a_store_whose_attributes_lie_is_refused_naming_its_zarr_json(store_copy, attribute, value, message):
+    from dogmflow.datasets.shards import ShardDataset
+
+    path = os.path.join(store_copy, "zarr.json")
+    doc = json.loads(open(path).read())
+    doc["attributes"][attribute] = value
+    with open(path, "w") as f:
+        json.dump(doc, f)
+    with pytest.raises(DatasetError, match=rf"zarr\.json: .*{__import__('re').escape(message)}"):
+        ShardDataset(store_copy, "train")
+
+
+def test_a_box_of_1e30_m_is_refused_naming_its_annotation(dataroot):
+    _edit_table(dataroot, "sample_annotation", lambda recs: recs[0].update(size=[1e30, 1e30, 1.7]))
+    with pytest.raises(DatasetError, match=r"sample_annotation.*a side over 100 m is no agent"):
+        NuScenesAdapter(dataroot, VERSION).load_scene("scene-0061")
+
+
+def test_a_jumping_ego_pose_is_a_warning_naming_the_scene_and_sweep(caplog):
+    import numpy as np
+
+    from dogmflow.datasets.records import Frame, LidarSweep
+    from dogmflow.dogm_filter.config import DogmConfig
+    from dogmflow.dogm_filter.filter import DogmFilter
+
+    cfg = DogmConfig(rows=50, cols=50, resolution=0.4, n_particles=2000, n_births=200)
+    sweep = LidarSweep(
+        points=np.zeros((3, 0), np.float32), intensity=np.zeros(0, np.float32), origin=np.zeros(3)
+    )
+    flt = DogmFilter(cfg)
+    for i, x in enumerate((0.0, 1.0, 51.0)):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        frame = Frame(f"sd-{i}", 1_000_000 + 100_000 * i, pose, np.eye(4), "", False, scene="scene-x")
+        with caplog.at_level("WARNING"):
+            dogm = flt.process(frame, sweep)
+    assert dogm.reset
+    assert "scene 'scene-x', sample_data sd-2, the ego pose jumps 50.0 m in 0.100 s" in caplog.text
