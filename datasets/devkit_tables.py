@@ -114,9 +114,11 @@ class DevkitTablesAdapter(DatasetAdapter):
         try:
             self.nusc = NuScenes(version=version, dataroot=self.dataroot, verbose=verbose)
         except Exception as exc:  # the devkit asserts and raises bare Exceptions on bad tables
-            bad = _unreadable_table(self.table_root) if isinstance(exc, ValueError) else None
+            bad = _unreadable_table(self.table_root)
             if bad is not None:  # name the table, not the folder
-                raise DatasetError(f"table is not valid JSON: {bad[1]}", path=bad[0]) from exc
+                raise DatasetError(
+                    f"table is {bad[1]}" if bad[1].startswith("not") else bad[1], path=bad[0]
+                ) from exc
             raise DatasetError(
                 f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
             ) from exc
@@ -486,6 +488,15 @@ class DevkitTablesAdapter(DatasetAdapter):
             raise DatasetError(
                 f"tables missing: {', '.join(t + '.json' for t in missing)}", path=self.table_root
             )
+        limit = max_table_bytes()
+        for table in TABLES:
+            size = os.path.getsize(self._table_path(table))
+            if size > limit:
+                raise DatasetError(
+                    f"table is {size} bytes, more than the {limit} a table may have (the devkit needs "
+                    f"about ten times that in memory; {MAX_TABLE_BYTES_ENV} raises the bound)",
+                    path=self._table_path(table),
+                )
 
     def available_cameras(self) -> list[str]:
         """Camera channels of the ``sensor`` table, sorted."""
@@ -582,6 +593,21 @@ class DevkitTablesAdapter(DatasetAdapter):
 MAX_BOX_SIDE_M = 100.0
 
 
+#: The largest table file, bytes (nuScenes trainval's largest is under 1 GB); the devkit's JSON
+#: parse needs about ten times a table's size in memory. The environment variable overrides it.
+MAX_TABLE_BYTES = 2 * 1024**3
+MAX_TABLE_BYTES_ENV = "DOGMFLOW_MAX_TABLE_BYTES"
+
+
+def max_table_bytes() -> int:
+    """``MAX_TABLE_BYTES``, or the value of ``$DOGMFLOW_MAX_TABLE_BYTES``."""
+    value = os.environ.get(MAX_TABLE_BYTES_ENV, "")
+    try:
+        return int(value) if value else MAX_TABLE_BYTES
+    except ValueError:
+        raise DatasetError(f"{MAX_TABLE_BYTES_ENV} must be a number of bytes, got {value!r}") from None
+
+
 def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> str:
     """What is wrong with an annotation's geometry, in words ('' if nothing)."""
     if not np.isfinite(size_wlh).all() or not (size_wlh > 0).all():
@@ -596,7 +622,8 @@ def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray)
 
 
 def _unreadable_table(table_root: str) -> tuple[str, str] | None:
-    """(path, reason) of the first table in ``table_root`` that is not valid JSON, else None.
+    """(path, reason) of the first table in ``table_root`` that is not a JSON list of records
+    with a token each, else None.
 
     Only called after the devkit failed to load (it names neither table nor reason), so the
     second read of the tables costs nothing on the good path.
@@ -605,12 +632,22 @@ def _unreadable_table(table_root: str) -> tuple[str, str] | None:
         path = os.path.join(table_root, f"{table}.json")
         try:
             with open(path) as f:
-                json.load(f)
+                records = json.load(f)
+        except RecursionError:
+            return path, "the JSON is nested too deeply to be a table"
         except ValueError as exc:
             size = os.path.getsize(path)
-            return path, f"{exc} ({'empty file' if size == 0 else f'{size} bytes'})"
+            return (
+                path,
+                f"the table is not valid JSON: {exc} ({'empty file' if size == 0 else f'{size} bytes'})",
+            )
         except OSError:
             continue  # a missing table is reported by _check_layout before the devkit runs
+        if not isinstance(records, list):
+            return path, f"the table must be a JSON list of records, not a {type(records).__name__}"
+        for k, record in enumerate(records):
+            if not isinstance(record, dict) or not isinstance(record.get("token"), str):
+                return path, f"record {k} of the table is not an object with a string token"
     return None
 
 

@@ -572,3 +572,30 @@ def test_a_jumping_ego_pose_is_a_warning_naming_the_scene_and_sweep(caplog):
             dogm = flt.process(frame, sweep)
     assert dogm.reset
     assert "scene 'scene-x', sample_data sd-2, the ego pose jumps 50.0 m in 0.100 s" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("table", "content", "message"),
+    [
+        ("sensor", '{"token": "a"}', "the table must be a JSON list of records, not a dict"),
+        (
+            "sensor",
+            '[{"channel": "LIDAR_TOP"}]',
+            "record 0 of the table is not an object with a string token",
+        ),
+        ("visibility", "[" * 100_000 + "]" * 100_000, "the JSON is nested too deeply to be a table"),
+    ],
+)
+def test_a_malformed_table_is_named_with_what_is_wrong(dataroot, table, content, message):
+    with open(os.path.join(dataroot, VERSION, f"{table}.json"), "w") as f:
+        f.write(content)
+    with pytest.raises(DatasetError, match=rf"{table}\.json: {message}"):
+        NuScenesAdapter(dataroot, VERSION)
+
+
+def test_a_table_past_the_size_bound_is_refused_before_it_is_parsed(dataroot, monkeypatch):
+    monkeypatch.setenv("DOGMFLOW_MAX_TABLE_BYTES", "30000")  # only sample_annotation.json is larger
+    with pytest.raises(
+        DatasetError, match=r"sample_annotation\.json: table is 36862 bytes, more than the 30000"
+    ):
+        NuScenesAdapter(dataroot, VERSION)
