@@ -75,6 +75,11 @@ class LssConfig:
             raise ValueError(f"encoder must be 'efficientnet-b0' or 'tiny', got {self.encoder!r}")
         if not self.cameras:
             raise ValueError("at least one camera is needed")
+        if self.encoder_weights and self.encoder != "efficientnet-b0":
+            raise ValueError(
+                f"encoder weights {self.encoder_weights!r} are EfficientNet-B0's, and the encoder is "
+                f"{self.encoder!r}: give --set lss.encoder=efficientnet-b0, or no weights"
+            )
 
     @property
     def bev_grid(self) -> GridSpec:

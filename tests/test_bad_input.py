@@ -599,3 +599,12 @@ def test_a_table_past_the_size_bound_is_refused_before_it_is_parsed(dataroot, mo
         DatasetError, match=r"sample_annotation\.json: table is 36862 bytes, more than the 30000"
     ):
         NuScenesAdapter(dataroot, VERSION)
+
+
+def test_encoder_weights_with_the_tiny_encoder_are_refused_not_ignored(tmp_path, capsys):
+    weights = tmp_path / "b0.safetensors"
+    weights.write_bytes(b"")
+    argv = ["train-lss", "--frames", str(tmp_path / "frames"), "--out", str(tmp_path / "lss")]
+    assert main(argv + ["--config", "tiny", "--encoder-weights", str(weights)]) == 2
+    err = capsys.readouterr().err
+    assert "are EfficientNet-B0's, and the encoder is 'tiny'" in err and not (tmp_path / "lss").exists()
