@@ -210,7 +210,7 @@ class DevkitTablesAdapter(DatasetAdapter):
         return {str(k): list(v) for k, v in raw.items()}
 
     # -- scenes ------------------------------------------------------------------------------------
-    def load_scene(self, name: str, check_files: bool = False) -> Scene:
+    def load_scene(self, name: str, check_files: bool = False, out_of_order: str = "raise") -> Scene:
         """Every ``LIDAR_TOP`` sweep of scene ``name`` as a :class:`Frame`, keyframes with cameras and boxes.
 
         The walk starts at the scene's first sample (or, in a cut-out whose first sample is not in
@@ -223,7 +223,10 @@ class DevkitTablesAdapter(DatasetAdapter):
             :class:`DatasetError` that lists the missing ones. Camera images are not checked
             here (the DOGM stages never read them): the camera stages check theirs with
             :func:`~datasets.adapter.require_cameras` (``check_files=True``).
-        :return: the scene, frames strictly increasing in time (else :class:`DatasetError`).
+        :param out_of_order: a sweep not later than the one before it is a :class:`DatasetError`
+            (``"raise"``: the stages, whose windows need time order) or is left out with a warning
+            naming it (``"skip"``: online replay, which goes on as a live stream would).
+        :return: the scene, frames strictly increasing in time.
         """
         records = self._scenes.get(name)
         if not records:
@@ -241,15 +244,7 @@ class DevkitTablesAdapter(DatasetAdapter):
         plain_name(name, f"scene record {scene['token']}", path=self._table_path("scene"))
         sample = self._first_sample(scene, name)
         frames = [self._frame(sd, smp, name) for sd, smp in self._walk_lidar(sample, scene["token"], name)]
-        for before, after in zip(frames, frames[1:]):
-            if after.timestamp_us <= before.timestamp_us:
-                raise DatasetError(
-                    "LiDAR sweeps not strictly increasing in time: "
-                    f"{before.token} at {before.timestamp_us} us "
-                    f"is followed by {after.token} at {after.timestamp_us} us",
-                    path=self._table_path("sample_data"),
-                    scene=name,
-                )
+        frames = self._in_time_order(frames, name, out_of_order)
         if check_files:
             self._check_files(frames, name)
         location = ""
@@ -264,6 +259,23 @@ class DevkitTablesAdapter(DatasetAdapter):
             location=location,
             description=str(scene.get("description", "")),
         )
+
+    def _in_time_order(self, frames: list[Frame], name: str, out_of_order: str) -> list[Frame]:
+        if out_of_order not in ("raise", "skip"):
+            raise ValueError(f"out_of_order must be 'raise' or 'skip', got {out_of_order!r}")
+        kept: list[Frame] = []
+        for frame in frames:
+            if kept and frame.timestamp_us <= kept[-1].timestamp_us:
+                said = (
+                    f"LiDAR sweeps not strictly increasing in time: {kept[-1].token} at "
+                    f"{kept[-1].timestamp_us} us is followed by {frame.token} at {frame.timestamp_us} us"
+                )
+                if out_of_order == "raise":
+                    raise DatasetError(said, path=self._table_path("sample_data"), scene=name)
+                log.warning("scene %r: %s: %s is left out", name, said, frame.token)
+                continue
+            kept.append(frame)
+        return kept
 
     def _first_sample(self, scene: dict, name: str) -> dict:
         sample = self._find("sample", scene.get("first_sample_token", ""))

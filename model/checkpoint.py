@@ -95,6 +95,23 @@ def load_config(checkpoint: str) -> ForecastConfig:
         raise CheckpointError(f"cannot read the checkpoint's config: {exc}", path=path) from exc
 
 
+def trained_store(checkpoint: str) -> str | None:
+    """The store a run trained on, as its run folder's ``config.json`` records it (None if not)."""
+    folder = resolve_checkpoint(checkpoint)
+    for run_config in (
+        os.path.join(checkpoint, publish.CONFIG),
+        os.path.join(folder, "..", "..", publish.CONFIG),
+    ):
+        try:
+            with open(run_config) as f:
+                store = json.load(f).get("store")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(store, str):
+            return store
+    return None
+
+
 def read_weights(checkpoint: str) -> dict[str, torch.Tensor]:
     """The weights of a checkpoint; a missing or truncated file is one :class:`CheckpointError`."""
     path = os.path.join(resolve_checkpoint(checkpoint), publish.WEIGHTS)

@@ -8,6 +8,7 @@ deadline misses). The Python API is :class:`pipeline.online.OnlineForecaster`.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 from .config_args import add_config_args, stage_config
@@ -40,8 +41,9 @@ def run_online(
     if threads:
         torch.set_num_threads(threads)
     adapter = open_adapter(dataset, dataroot, version)
-    scene = adapter.load_scene(scene_name)
+    scene = adapter.load_scene(scene_name, out_of_order="skip")  # a stream goes on past a bad sweep
     require_cameras(scene)  # at once: before any model is loaded or any output written
+    warn_if_other_dogm(model, dogm_cfg)
     forecaster = OnlineForecaster(dogm_cfg, lss, model, device=device)
     os.makedirs(out, exist_ok=True)
     panels = PanelWriter(out, scene.name, forecaster.grid, dogm_cfg)
@@ -78,6 +80,40 @@ def run_online(
     }
     write_json(os.path.join(out, "latency.json"), doc)
     return doc
+
+
+def warn_if_other_dogm(model_run: str, dogm_cfg) -> list[str]:
+    """Warn when the DOGM settings given differ from those of the store the network was trained
+    on (its inputs then come from another filter); returns the differing keys."""
+    import logging
+
+    from dogmflow.datasets.errors import DatasetError
+    from dogmflow.datasets.shards import open_store
+    from dogmflow.model.checkpoint import trained_store
+
+    log = logging.getLogger(__name__)
+    store = trained_store(model_run)
+    try:
+        trained = (open_store(store).attrs.get("config") or {}).get("dogm_config") if store else None
+    except DatasetError:
+        trained = None
+    if not trained:
+        log.warning(
+            "online: cannot tell the DOGM settings %s was trained with (no store %s)", model_run, store
+        )
+        return []
+    now = dogm_cfg.to_dict()
+    differ = sorted(
+        k for k in set(trained) | set(now) if json.dumps(trained.get(k)) != json.dumps(now.get(k))
+    )
+    if differ:
+        log.warning(
+            "online: the DOGM settings differ from those the network was trained on (%s: %s); give "
+            "them with --config (the run config of the frames stage)",
+            store,
+            ", ".join(differ),
+        )
+    return differ
 
 
 def cmd_online(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -364,3 +365,47 @@ def test_realtime_paces_the_sweeps_and_counts_the_late_ones(monkeypatch) -> None
     # paced: sweeps 1, 2 and 5 waited 80 ms each and sweep 4 waited 30 ms (sweep 3 started late)
     assert clock["slept"] == pytest.approx(0.08 * 3 + 0.03, abs=1e-9)
     assert replay_module.replay(FakeForecaster(), frames, realtime=False).deadline_misses is None
+
+
+@pytest.mark.slow
+def test_online_warns_when_its_dogm_settings_are_not_the_networks(offline, caplog) -> None:
+    import dataclasses
+
+    from dogmflow.pipeline.online_cli import warn_if_other_dogm
+
+    with caplog.at_level("WARNING"):
+        assert warn_if_other_dogm(offline["model"], offline["dogm"]) == []
+        assert "differ" not in caplog.text
+        other = dataclasses.replace(offline["dogm"], n_particles=offline["dogm"].n_particles + 1)
+        assert warn_if_other_dogm(offline["model"], other) == ["n_particles"]
+    assert "the DOGM settings differ from those the network was trained on" in caplog.text
+
+
+@pytest.mark.slow
+def test_a_sweep_out_of_order_is_left_out_of_an_online_replay_with_a_warning(
+    offline, tmp_path, caplog
+) -> None:
+    """The stages refuse such a scene (their windows need time order); online replay, as a live
+    stream would, leaves the sweep out and goes on."""
+    import shutil
+
+    from dogmflow.datasets.errors import DatasetError
+    from dogmflow.datasets.open import open_adapter
+
+    world = tmp_path / "world"
+    shutil.copytree(os.path.join(offline["world"], offline["version"]), world / offline["version"])
+    for name in ("samples", "sweeps", "maps"):
+        os.symlink(os.path.join(offline["world"], name), world / name)
+    path = world / offline["version"] / "sample_data.json"
+    records = json.loads(path.read_text())
+    lidar = sorted((r for r in records if "LIDAR_TOP" in r["filename"]), key=lambda r: r["timestamp"])
+    lidar[7]["timestamp"] = lidar[6]["timestamp"]  # a repeated timestamp
+    path.write_text(json.dumps(records))
+    adapter = open_adapter("nuscenes", str(world), offline["version"])
+    name = adapter.scene_names("train")[0]
+    with pytest.raises(DatasetError, match="LiDAR sweeps not strictly increasing in time"):
+        adapter.load_scene(name)
+    with caplog.at_level("WARNING"):
+        scene = adapter.load_scene(name, out_of_order="skip")
+    assert len(scene.frames) == len(_scene(offline).frames) - 1
+    assert f"{lidar[7]['token']} is left out" in caplog.text
