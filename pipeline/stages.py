@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -294,6 +295,9 @@ def _write_shards(
     )
     report.done = [r.name for r in results if r.ok]
     report.failed = {r.name: r.detail for r in results if not r.ok}
+    for scene in report.failed if rebuild else ():
+        # its old group holds the old settings' samples: a store of one configuration drops it
+        shutil.rmtree(os.path.join(out, scenes[scene]["split"], scene), ignore_errors=True)
     attrs = zarr.open_group(out, mode="r+").attrs  # written by this process alone
     attrs["manifest"] = manifest
     attrs["failures"] = report.failed

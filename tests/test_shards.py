@@ -280,6 +280,16 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     assert report.counts == manifest  # no loss, no duplicates
     assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
 
+    # A --rebuild in which one scene fails: its old group (the old settings') goes, so the run's
+    # verify and a standalone one agree, and the scene is recorded as failed.
+    (frames / "scene-0002" / "kf_003.npz").write_bytes(b"not a zip")
+    rebuild = ["shards", "--frames", str(frames), "--out", str(store), "--workers", "1", "--rebuild"]
+    assert main(rebuild) == 1
+    root = zarr.open_group(str(store), mode="r")
+    assert "scene-0002" in root.attrs["failures"]
+    assert all("scene-0002" not in root[split] for split in ("train", "val"))
+    assert verify_store(str(store)).ok
+
 
 @pytest.mark.slow  # starts Ray
 def test_the_ray_backend_on_a_local_instance(tmp_path):
