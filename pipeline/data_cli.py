@@ -58,8 +58,12 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from .overview import inspect_split
 
     adapter = open_adapter(args.dataset, args.dataroot, args.version)
-    split = args.split or adapter.splits()[0]
-    _, failures = inspect_split(adapter, split, args.out)
+    failures = []
+    for split in [args.split] if args.split else adapter.splits():
+        if not adapter.scene_names(split):
+            print(f"split {split}: no scene")
+            continue
+        failures += inspect_split(adapter, split, args.out)[1]
     return 1 if failures and not args.allow_failures else 0
 
 
@@ -217,7 +221,7 @@ def add_commands(sub) -> None:
         "inspect", help="load a dataset through dogmflow's adapters; print a summary and draw overviews"
     )
     dataset_args(p)
-    p.add_argument("--split", help="split to read (default: the adapter's first)")
+    p.add_argument("--split", help="split to read (default: every split)")
     p.add_argument("--out", help="folder for overview PNGs")
     p.add_argument("--allow-failures", action="store_true", help="exit 0 even if some scenes were skipped")
     p.set_defaults(func=cmd_inspect)

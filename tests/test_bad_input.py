@@ -608,3 +608,26 @@ def test_encoder_weights_with_the_tiny_encoder_are_refused_not_ignored(tmp_path,
     assert main(argv + ["--config", "tiny", "--encoder-weights", str(weights)]) == 2
     err = capsys.readouterr().err
     assert "are EfficientNet-B0's, and the encoder is 'tiny'" in err and not (tmp_path / "lss").exists()
+
+
+def test_inspect_and_online_refuse_a_scene_named_as_a_path(dataroot, tmp_path, capsys):
+    """The other commands that write per scene: inspect names the record and skips the scene,
+    online refuses it; neither writes outside its --out."""
+    _edit_table(dataroot, "scene", lambda recs: recs[0].update(name="../../x/evil"))
+    before = _tree(tmp_path)
+    pictures = tmp_path / "pictures"
+    assert main(["inspect", "--dataroot", dataroot, "--version", VERSION, "--out", str(pictures)]) == 1
+    assert "SKIPPED ../../x/evil: " in capsys.readouterr().out  # every split is read, so it is found
+    argv = ["online", "--dataroot", dataroot, "--version", VERSION, "--scene", "../../x/evil"]
+    argv += [
+        "--lss",
+        str(tmp_path / "lss"),
+        "--model",
+        str(tmp_path / "model"),
+        "--out",
+        str(tmp_path / "on"),
+    ]
+    assert main(argv) == 2
+    assert "scene.json: scene record" in capsys.readouterr().err
+    written = {p for p in _tree(tmp_path) if p not in before}
+    assert all(p.startswith((str(pictures), str(tmp_path / "on"))) for p in written), written
