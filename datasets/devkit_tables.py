@@ -605,9 +605,10 @@ class DevkitTablesAdapter(DatasetAdapter):
 MAX_BOX_SIDE_M = 100.0
 
 
-#: The largest table file, bytes (nuScenes trainval's largest is under 1 GB); the devkit's JSON
-#: parse needs about ten times a table's size in memory. The environment variable overrides it.
-MAX_TABLE_BYTES = 2 * 1024**3
+#: The largest table file, bytes: the devkit's JSON parse needs about eleven times a table's size
+#: in memory, so 1 GiB is about 11 GB, while the largest real table (nuScenes trainval's
+#: sample_annotation.json, 1.2 M records) is about half of it. The environment variable overrides it.
+MAX_TABLE_BYTES = 1024**3
 MAX_TABLE_BYTES_ENV = "DOGMFLOW_MAX_TABLE_BYTES"
 
 
