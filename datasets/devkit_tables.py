@@ -20,7 +20,6 @@ relative to ``<dataroot>``. Two optional files extend the schema:
 from __future__ import annotations
 
 import abc
-import collections
 import dataclasses
 import json
 import logging
@@ -38,6 +37,7 @@ from .categories import AgentClass
 from .errors import DatasetError
 from .names import path_inside, plain_name
 from .records import Box, Camera, Frame, Scene
+from .table_checks import check_table_sizes, check_unique_tokens, unreadable_table
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ class DevkitTablesAdapter(DatasetAdapter):
         try:
             self.nusc = NuScenes(version=version, dataroot=self.dataroot, verbose=verbose)
         except Exception as exc:  # the devkit asserts and raises bare Exceptions on bad tables
-            bad = _unreadable_table(self.table_root)
+            bad = unreadable_table(self.table_root, TABLES)
             if bad is not None:  # name the table, not the folder
                 raise DatasetError(
                     f"table is {bad[1]}" if bad[1].startswith("not") else bad[1], path=bad[0]
@@ -122,7 +122,7 @@ class DevkitTablesAdapter(DatasetAdapter):
             raise DatasetError(
                 f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
             ) from exc
-        self._check_duplicate_tokens()
+        check_unique_tokens(self.nusc, self._table_path)
         self._scenes: dict[str, list[dict]] = {}
         for rec in self.nusc.scene:
             self._scenes.setdefault(rec["name"], []).append(rec)
@@ -357,34 +357,6 @@ class DevkitTablesAdapter(DatasetAdapter):
         boxes = tuple(self._box(token, name) for token in dict.fromkeys(sample["anns"]))
         return dataclasses.replace(frame, cameras=cameras, boxes=boxes)
 
-    def _check_duplicate_tokens(self) -> None:
-        """A token twice in a table: the devkit keeps the last record, silently. Two records that
-        differ are a :class:`DatasetError` naming the table and the token; copies, a warning."""
-        for table in self.nusc.table_names:
-            records = getattr(self.nusc, table)
-            counts = collections.Counter(r["token"] for r in records)
-            repeated = {t for t, n in counts.items() if n > 1}
-            if not repeated:
-                continue
-            by_token: dict[str, list[dict]] = collections.defaultdict(list)
-            for r in records:
-                if r["token"] in repeated:
-                    by_token[r["token"]].append(r)
-            for token, copies in by_token.items():
-                # Only the fields every copy has: the devkit's reverse index adds fields to one of them.
-                shared = set.intersection(*(set(c) for c in copies))
-                if any({k: c[k] for k in shared} != {k: copies[0][k] for k in shared} for c in copies[1:]):
-                    raise DatasetError(
-                        f"token {token} names {len(copies)} different records; a token must be unique",
-                        path=self._table_path(table),
-                    )
-            log.warning(
-                "%s: %d tokens appear more than once with the same record (e.g. %s): one copy is used",
-                self._table_path(table),
-                len(repeated),
-                sorted(repeated)[0],
-            )
-
     def _file(self, sd: dict, name: str) -> str:
         """The sensor file of a ``sample_data`` record, refused if its filename leaves the dataroot."""
         what = f"sample_data {sd['token']} filename"
@@ -500,15 +472,7 @@ class DevkitTablesAdapter(DatasetAdapter):
             raise DatasetError(
                 f"tables missing: {', '.join(t + '.json' for t in missing)}", path=self.table_root
             )
-        limit = max_table_bytes()
-        for table in TABLES:
-            size = os.path.getsize(self._table_path(table))
-            if size > limit:
-                raise DatasetError(
-                    f"table is {size} bytes, more than the {limit} a table may have (the devkit needs "
-                    f"about ten times that in memory; {MAX_TABLE_BYTES_ENV} raises the bound)",
-                    path=self._table_path(table),
-                )
+        check_table_sizes([self._table_path(t) for t in TABLES])
 
     def available_cameras(self) -> list[str]:
         """Camera channels of the ``sensor`` table, sorted."""
@@ -605,22 +569,6 @@ class DevkitTablesAdapter(DatasetAdapter):
 MAX_BOX_SIDE_M = 100.0
 
 
-#: The largest table file, bytes: the devkit's JSON parse needs about eleven times a table's size
-#: in memory, so 1 GiB is about 11 GB, while the largest real table (nuScenes trainval's
-#: sample_annotation.json, 1.2 M records) is about half of it. The environment variable overrides it.
-MAX_TABLE_BYTES = 1024**3
-MAX_TABLE_BYTES_ENV = "DOGMFLOW_MAX_TABLE_BYTES"
-
-
-def max_table_bytes() -> int:
-    """``MAX_TABLE_BYTES``, or the value of ``$DOGMFLOW_MAX_TABLE_BYTES``."""
-    value = os.environ.get(MAX_TABLE_BYTES_ENV, "")
-    try:
-        return int(value) if value else MAX_TABLE_BYTES
-    except ValueError:
-        raise DatasetError(f"{MAX_TABLE_BYTES_ENV} must be a number of bytes, got {value!r}") from None
-
-
 def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> str:
     """What is wrong with an annotation's geometry, in words ('' if nothing)."""
     if not np.isfinite(size_wlh).all() or not (size_wlh > 0).all():
@@ -632,36 +580,6 @@ def _box_problem(center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray)
     if not np.isfinite(rotation).all() or np.linalg.norm(rotation) < 1e-6:
         return f"rotation quaternion {rotation.tolist()} is not a finite, non-zero quaternion"
     return ""
-
-
-def _unreadable_table(table_root: str) -> tuple[str, str] | None:
-    """(path, reason) of the first table in ``table_root`` that is not a JSON list of records
-    with a token each, else None.
-
-    Only called after the devkit failed to load (it names neither table nor reason), so the
-    second read of the tables costs nothing on the good path.
-    """
-    for table in TABLES:
-        path = os.path.join(table_root, f"{table}.json")
-        try:
-            with open(path) as f:
-                records = json.load(f)
-        except RecursionError:
-            return path, "the JSON is nested too deeply to be a table"
-        except ValueError as exc:
-            size = os.path.getsize(path)
-            return (
-                path,
-                f"the table is not valid JSON: {exc} ({'empty file' if size == 0 else f'{size} bytes'})",
-            )
-        except OSError:
-            continue  # a missing table is reported by _check_layout before the devkit runs
-        if not isinstance(records, list):
-            return path, f"the table must be a JSON list of records, not a {type(records).__name__}"
-        for k, record in enumerate(records):
-            if not isinstance(record, dict) or not isinstance(record.get("token"), str):
-                return path, f"record {k} of the table is not an object with a string token"
-    return None
 
 
 def _timestamp_us(value: float | int) -> int:

@@ -372,7 +372,7 @@ def test_time_going_back_or_a_pose_jump_resets_with_a_warning(world, caplog):
         jumped = frames[3].global_from_ego.copy()
         jumped[0, 3] += 50.0
         assert flt.update(z_occ, z_free, jumped, frames[3].timestamp_us).reset
-    assert "time step" in caplog.text and "ego moved" in caplog.text
+    assert "time step" in caplog.text and "the ego pose jumps" in caplog.text
 
 
 def test_nan_points_are_dropped_and_counted(world, tmp_path):
