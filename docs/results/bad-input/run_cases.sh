@@ -74,7 +74,7 @@ cp c5/out/frames_config.json c5/before.json
 $D frames --dataroot c5 --version v1.0-synthetic --out c5/out 2>&1 | tail -1; echo "rc=${PIPESTATUS[0]}"
 cmp c5/before.json c5/out/frames_config.json && echo "frames_config.json unchanged"; ls c5/out
 
-say "case 6: a 61 KB zstd chunk that inflates to 1e9 bytes"
+say "case 6: a 30 KB zstd chunk that inflates to 1e9 bytes"
 cp -r c2 c6
 rm -rf c6/run c6/store.zarr
 $D shards --frames c6/frames --out c6/store.zarr --config tiny > /dev/null 2>&1
