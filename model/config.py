@@ -82,7 +82,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ForecastConfig:
-    arch: str = "dogmflow"  # dogmflow | prednet | predrnn (issue 7's baselines)
+    arch: str = "dogmflow"  # dogmflow | prednet | predrnn (the paper's baselines)
     dataset: str = "nuscenes"  # chooses lambda_flow; read from the store's attributes by `train`
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)

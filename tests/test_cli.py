@@ -101,7 +101,7 @@ def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
     assert "scene-0001" in printed.split("SKIPPED")[0]  # the other scene was summarised
 
 
-# --- validated arguments and one-line errors (issue 15, items 3, 4 and 7) ---------------------------
+# --- validated arguments and one-line errors ---------------------------------------------------
 
 
 @pytest.mark.parametrize(
