@@ -48,8 +48,12 @@ class DatasetAdapter(abc.ABC):
         """
 
     @abc.abstractmethod
-    def load_scene(self, name: str) -> Scene:
+    def load_scene(self, name: str, check_files: bool = False, out_of_order: str = "raise") -> Scene:
         """Build the :class:`Scene` ``name``; sensor files are read lazily, later.
+
+        :param check_files: verify that every LiDAR file exists.
+        :param out_of_order: a sweep not later than the one before it: ``"raise"`` a
+            :class:`DatasetError`, or ``"skip"`` it with a warning (online replay).
 
         Raises :class:`DatasetError` naming the scene (and the file or record) on bad input.
         """

@@ -113,12 +113,12 @@ class DevkitTablesAdapter(DatasetAdapter):
 
         try:
             self.nusc = NuScenes(version=version, dataroot=self.dataroot, verbose=verbose)
+        except MemoryError:  # reading the tables again to say which would only make it worse
+            raise
         except Exception as exc:  # the devkit asserts and raises bare Exceptions on bad tables
             bad = unreadable_table(self.table_root, TABLES)
             if bad is not None:  # name the table, not the folder
-                raise DatasetError(
-                    f"table is {bad[1]}" if bad[1].startswith("not") else bad[1], path=bad[0]
-                ) from exc
+                raise DatasetError(bad[1], path=bad[0]) from exc
             raise DatasetError(
                 f"nuscenes-devkit cannot load the tables: {type(exc).__name__}: {exc}", path=self.table_root
             ) from exc

@@ -117,7 +117,10 @@ def complete_scenes(frames_dir: str) -> dict[str, dict]:
         raise DatasetError("frames store does not exist", path=frames_dir)
     out = {}
     for name in sorted(os.listdir(frames_dir)):
-        if name.startswith(".") or not is_complete(frames_dir, name):
+        try:
+            if not is_complete(frames_dir, name):
+                continue
+        except DatasetError:  # a temporary ('.') or foreign name: no scene of this store
             continue
         doc = _read_scene_json(frames_dir, name)
         out[name] = {

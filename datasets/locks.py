@@ -32,6 +32,11 @@ def exclusive_writer(lock_path: str, what: str) -> Iterator[None]:
             f"another process (pid {holder}) is writing {what}; wait for it to end, or use another output",
             path=lock_path,
         ) from None
+    except OSError as exc:  # a file system without locks (some network mounts)
+        os.close(fd)
+        raise DatasetError(
+            f"cannot lock {what} ({exc.strerror or exc}): put the output on a local disk", path=lock_path
+        ) from exc
     try:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import threading
 
 import cv2
 import numpy as np
@@ -166,9 +167,12 @@ def read_image_rgb(path: str, scene: str | None = None) -> np.ndarray:
     bgr, warning = _decode_catching_stderr(path)
     if bgr is None:
         raise DatasetError("camera image cannot be decoded (corrupt or not an image)", path=path, scene=scene)
-    if kind == "JPEG" and warning:
+    if kind == "JPEG" and "premature end" in warning.lower():  # libjpeg's word for a stream cut short
         raise DatasetError(f"camera image is corrupt: libjpeg says {warning!r}", path=path, scene=scene)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+_STDERR_LOCK = threading.Lock()
 
 
 def _decode_catching_stderr(path: str) -> tuple[np.ndarray | None, str]:
@@ -176,9 +180,9 @@ def _decode_catching_stderr(path: str) -> tuple[np.ndarray | None, str]:
     data there (file descriptor 2), not to Python."""
     import tempfile
 
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile() as caught:
+    with _STDERR_LOCK, tempfile.TemporaryFile() as caught:  # one redirect of fd 2 at a time
+        sys.stderr.flush()
+        saved = os.dup(2)
         os.dup2(caught.fileno(), 2)
         try:
             bgr = cv2.imread(path, cv2.IMREAD_COLOR)
@@ -187,6 +191,8 @@ def _decode_catching_stderr(path: str) -> tuple[np.ndarray | None, str]:
             os.close(saved)
         caught.seek(0)
         text = caught.read().decode(errors="replace").strip()
+    if text and "premature end" not in text.lower():
+        sys.stderr.write(text + "\n")  # what was not the decoder's: another thread's line, given back
     return bgr, text.splitlines()[0] if text else ""
 
 

@@ -14,10 +14,11 @@ from .errors import DatasetError
 
 log = logging.getLogger(__name__)
 
-#: The largest table file, bytes: the devkit's JSON parse needs about eleven times a table's size
-#: in memory, so 1 GiB is about 11 GB, while the largest real table (nuScenes trainval's
-#: sample_annotation.json, 1.2 M records) is about half of it. The environment variable overrides it.
-MAX_TABLE_BYTES = 1024**3
+#: The largest table file, bytes. The largest real one, nuScenes trainval's sample_data.json (2.6 M
+#: records), is over 1 GB, and the devkit's JSON parse needs about eleven times a table's size in
+#: memory: 4 GiB admits every real table and refuses one that would exhaust any ordinary machine.
+#: The environment variable overrides it.
+MAX_TABLE_BYTES = 4 * 1024**3
 MAX_TABLE_BYTES_ENV = "DOGMFLOW_MAX_TABLE_BYTES"
 
 

@@ -18,13 +18,14 @@ from dogmflow.model.config import ForecastConfig
 log = logging.getLogger(__name__)
 
 
-def open_sample_store(path: str, verify: bool = False):
+def open_sample_store(path: str, verify: bool | None = None):
     """The root group of a sample store; an empty or foreign folder is one error naming it.
 
-    :param verify: read every chunk first (:func:`pipeline.shards.verify_store`): a store that
-        fails, incomplete or with a missing or corrupt chunk, is a :class:`DatasetError` naming its
-        first problems, before anything is trained or scored on it. Under torchrun, rank 0 alone
-        reads it (the others read the same files).
+    :param verify: True: read every chunk first (:func:`pipeline.shards.verify_store`): a store
+        that fails, incomplete or with a missing or corrupt chunk, is a :class:`DatasetError`
+        naming its first problems, before anything is trained or scored on it. Under torchrun,
+        rank 0 alone reads it (the others read the same files). False: the user said
+        ``--no-verify``, which is logged. None: the caller verified it, or reads one sample.
     """
     from dogmflow.datasets.shards import open_store
 
@@ -40,7 +41,7 @@ def open_sample_store(path: str, verify: bool = False):
                 "(dogmflow shards), see dogmflow verify, or pass --no-verify to use it as it is",
                 path=path,
             )
-    elif not verify:
+    elif verify is False:
         log.warning("%s: the store is used unverified (--no-verify): a bad chunk fails its batch only", path)
     return root
 
@@ -51,7 +52,7 @@ def run_train(
     out: str,
     resume: bool = False,
     progress: bool = True,
-    verify: bool = True,
+    verify: bool | None = True,
 ):
     """Train ``cfg.arch`` on ``store`` into the run folder ``out``; returns :class:`model.train.TrainResult`.
 
@@ -106,7 +107,7 @@ def run_evaluate(
     workers: int = 0,
     progress: bool = True,
     allow_gt_s: bool = False,
-    verify: bool = True,
+    verify: bool | None = True,
 ) -> dict:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
     ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths).

@@ -95,7 +95,7 @@ def warn_if_other_dogm(model_run: str, dogm_cfg) -> list[str]:
     store = trained_store(model_run)
     try:
         trained = (open_store(store).attrs.get("config") or {}).get("dogm_config") if store else None
-    except DatasetError:
+    except (DatasetError, ValueError, OSError):  # a store gone or broken: the check is only a warning
         trained = None
     if not trained:
         log.warning(

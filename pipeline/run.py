@@ -164,8 +164,8 @@ def run_pipeline(
         if net.train.max_minutes:
             length += f" or {net.train.max_minutes:g} min"
         say(f"[train] {name} ({net.arch}, up to {length}) -> {run_dir}")
-        # verify=False: the shards stage has just verified the store (its problems fail the run)
-        trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress, verify=False)
+        # verify=None: the shards stage has just verified the store (its problems fail the run)
+        trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress, verify=None)
         say(f"         {trained.steps} steps; checkpoint {trained.checkpoint}")
         runs[name] = {"steps": trained.steps, "checkpoint": trained.checkpoint, "run_dir": run_dir}
     done("train", runs)
@@ -194,7 +194,7 @@ def run_pipeline(
             figures=e.figures,
             threads=e.threads,
             progress=progress,
-            verify=False,
+            verify=None,
         )
         write_json(key_path, key)
         done(

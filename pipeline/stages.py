@@ -220,7 +220,9 @@ def run_shards(
     if not scenes:
         raise DatasetError("no complete scenes in the frames store (run dogmflow frames)", path=frames_dir)
     _check_one_dogm_config(frames_dir, scenes)
-    with exclusive_writer(out.rstrip(os.sep) + ".lock", "this sample store"):
+    store = os.path.realpath(out)  # one lock for one store, however its path is spelled
+    os.makedirs(os.path.dirname(store), exist_ok=True)
+    with exclusive_writer(store + ".lock", "this sample store"):
         return _write_shards(
             frames_dir, out, scenes, flow, workers, rebuild, backend, address, on_result, s_source, grid
         )
@@ -295,13 +297,18 @@ def _write_shards(
     )
     report.done = [r.name for r in results if r.ok]
     report.failed = {r.name: r.detail for r in results if not r.ok}
-    for scene in report.failed if rebuild else ():
-        # its old group holds the old settings' samples: a store of one configuration drops it
-        shutil.rmtree(os.path.join(out, scenes[scene]["split"], scene), ignore_errors=True)
+    expected = {k: v for k, v in manifest.items() if k.split("/")[1] not in report.failed}
+    for scene in report.failed:
+        group = os.path.join(out, scenes[scene]["split"], scene)
+        if rebuild and changed:  # its old group holds another configuration's samples: it goes
+            shutil.rmtree(group, ignore_errors=True)
+        elif os.path.isdir(group):  # the same settings' samples from before: they stay, and count
+            key = f"{scenes[scene]['split']}/{scene}"
+            expected[key] = int(zarr.open_group(group, mode="r").attrs.get("n_samples", 0))
     attrs = zarr.open_group(out, mode="r+").attrs  # written by this process alone
     attrs["manifest"] = manifest
     attrs["failures"] = report.failed
-    verified = verify_store(out, {k: v for k, v in manifest.items() if k.split("/")[1] not in report.failed})
+    verified = verify_store(out, expected)
     report.samples = sum(verified.counts.values())
     if verified.skipped_at_resets:
         log.info("shards: %d windows span a DOGM filter reset and were skipped", verified.skipped_at_resets)

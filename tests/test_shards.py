@@ -213,7 +213,7 @@ def test_an_old_schema_store_gives_a_clear_error(store):
 
 
 @pytest.mark.slow  # synth + frames + shards of 3 scenes: about 25 s
-def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
+def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path, capsys):
     import signal
     import subprocess
     import sys
@@ -280,15 +280,19 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path):
     assert report.counts == manifest  # no loss, no duplicates
     assert len(ShardDataset(str(store), "train")) + len(ShardDataset(str(store), "val")) == 18
 
-    # A --rebuild in which one scene fails: its old group (the old settings') goes, so the run's
-    # verify and a standalone one agree, and the scene is recorded as failed.
+    # A --rebuild in which one scene fails, the run's verify and a standalone one agree, and the
+    # scene is recorded as failed. With the same settings its old group is still good and stays;
+    # with other settings (here the flow) it holds another configuration's samples and goes.
     (frames / "scene-0002" / "kf_003.npz").write_bytes(b"not a zip")
     rebuild = ["shards", "--frames", str(frames), "--out", str(store), "--workers", "1", "--rebuild"]
-    assert main(rebuild) == 1
-    root = zarr.open_group(str(store), mode="r")
-    assert "scene-0002" in root.attrs["failures"]
-    assert all("scene-0002" not in root[split] for split in ("train", "val"))
-    assert verify_store(str(store)).ok
+    for extra, kept in (([], True), (["--flow", "rigid"], False)):
+        capsys.readouterr()
+        assert main(rebuild + extra) == 1
+        assert "verify OK" in capsys.readouterr().out
+        root = zarr.open_group(str(store), mode="r")
+        assert "scene-0002" in root.attrs["failures"]
+        assert any("scene-0002" in root[split] for split in ("train", "val")) == kept
+        assert verify_store(str(store)).ok
 
 
 @pytest.mark.slow  # starts Ray

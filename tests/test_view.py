@@ -184,3 +184,21 @@ def test_serve_hosts_the_web_viewer_on_a_local_port(realdata_dir):
         assert proc.wait(timeout=30) == 0
     finally:
         proc.kill()
+
+
+def test_a_scene_without_samples_in_the_store_is_recorded_without_forecasts(
+    realdata_dir, tmp_path, read_recording, caplog
+):
+    """One keyframe makes no window: the store holds the scene with no sample."""
+    root = str(realdata_dir / "nuscenes-scene0061-kf0")
+    frames, store = tmp_path / "frames", tmp_path / "store.zarr"
+    light = ["--extent", "20", "--resolution", "0.2", "--particles", "10000", "--births", "1000"]
+    assert main(["frames", "--dataroot", root, "--version", VERSION, "--out", str(frames), *light]) == 0
+    main(["shards", "--frames", str(frames), "--out", str(store), "--workers", "1"])
+    rrd = tmp_path / "v.rrd"
+    with caplog.at_level("WARNING"):
+        argv = ["view", "--frames", str(frames), "--store", str(store), "--scene", "scene-0061"]
+        assert main(argv + ["--out", str(rrd)]) == 0
+    assert "has no samples in the store" in caplog.text
+    rec = read_recording(str(rrd))
+    assert layout.LIDAR in rec.entities and not any(p.startswith(layout.FORECAST) for p in rec.entities)

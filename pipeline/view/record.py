@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +26,8 @@ from dogmflow.dogm_filter.config import DogmConfig
 
 from . import layout
 from . import log as vlog
+
+log = logging.getLogger(__name__)
 
 #: Seconds between the horizons of a sample (docs/design.md: 0.5 s steps).
 HORIZON_STEP_S = 0.5
@@ -147,10 +151,14 @@ class _Samples:
         if not splits:
             raise DatasetError(f"scene {src.scene!r} is not in the sample store", path=src.store)
         self.data = ShardDataset(src.store, splits[0])
-        first = next(k for k, entry in enumerate(self.data._index) if entry.scene == src.scene)
-        meta = np.asarray(zarr.open_group(src.store, mode="r")[splits[0]][src.scene]["meta"][:])
+        first = next((k for k, entry in enumerate(self.data._index) if entry.scene == src.scene), None)
         #: keyframe index of t -> the sample's index in the split
-        self.at = {int(m[0]): first + i for i, m in enumerate(meta)}
+        self.at: dict[int, int] = {}
+        if first is None:  # failed in shards, or too short for one window: nothing to forecast
+            log.warning("scene %r has no samples in the store %s: no forecasts", src.scene, src.store)
+        else:
+            meta = np.asarray(zarr.open_group(src.store, mode="r")[splits[0]][src.scene]["meta"][:])
+            self.at = {int(m[0]): first + i for i, m in enumerate(meta)}
         self.horizons = N_FUTURE
         self.model = None
         if src.checkpoint:
@@ -198,7 +206,7 @@ def record_scene(
     cameras = tuple(sorted({c for f in scene.frames if f.is_keyframe for c in f.cameras}))
     horizons = scene.samples.horizons if scene.samples else 0
     bp = layout.blueprint(cameras, scene.lss, horizons)
-    rec = rr.new_recording("dogmflow", recording_id=f"{src.scene}", make_default=False)
+    rec = rr.new_recording("dogmflow", recording_id=uuid.uuid4(), make_default=False)
     tmp = None
     if serve_port is not None:
         rr.serve_web(
