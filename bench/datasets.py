@@ -19,29 +19,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import tempfile
 import time
 
 import numpy as np
+from nuscenes.utils.data_classes import LidarPointCloud
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from nuscenes.utils.data_classes import LidarPointCloud  # noqa: E402
-
-from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogmflow.datasets.synthetic.layout import build_scene  # noqa: E402
-from dogmflow.datasets.synthetic.render import render_camera  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.datasets.synthetic.layout import build_scene
+from dogmflow.datasets.synthetic.render import render_camera
 from dogmflow.datasets.synthetic.sensors import (
     CAMERAS,
     boxes_at,
     image_size,
     layout_from_ego_at,
     simulate_sweep,
-)  # noqa: E402
+)
 
 
 def timed(fn, repeats: int) -> list[float]:

@@ -25,34 +25,31 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dogmflow.datasets import geometry  # noqa: E402
-from dogmflow.datasets.categories import AgentClass  # noqa: E402
-from dogmflow.datasets.grid import GridSpec  # noqa: E402
-from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from dogmflow.datasets.records import Box  # noqa: E402
-from dogmflow.datasets.shards import N_FUTURE, N_PAST, OGM_CHANNELS, complete_scenes, open_store  # noqa: E402
-from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
-from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box  # noqa: E402
-from dogmflow.pipeline.sequences import FUTURE_S, windows  # noqa: E402
+from dogmflow.datasets import geometry
+from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.records import Box
+from dogmflow.datasets.shards import N_FUTURE, N_PAST, OGM_CHANNELS, complete_scenes, open_store
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box
+from dogmflow.pipeline.sequences import FUTURE_S, windows
 
 try:  # windows that never span a filter reset (engineer D); older trees have no resets
-    from dogmflow.pipeline.sequences import scene_resets  # noqa: E402
+    from dogmflow.pipeline.sequences import scene_resets
 except ImportError:  # pragma: no cover - older tree
     scene_resets = None
 
 try:  # the frames store's reader moved into datasets/ (engineer C); older trees keep it in pipeline/
-    from dogmflow.datasets.frames_store import load_frames_scene  # noqa: E402
+    from dogmflow.datasets.frames_store import load_frames_scene
 except ImportError:  # pragma: no cover - older tree
-    from dogmflow.pipeline.frames import load_frames_scene  # noqa: E402
+    from dogmflow.pipeline.frames import load_frames_scene
 
 #: A footprint cell counts as "seen" when its centre is within this distance (m) of a return.
 NEAR_M = 0.2

@@ -35,13 +35,11 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
-from dogmflow.dogm_filter.filter import DogmFilter  # noqa: E402
-from dogmflow.dogm_filter.measurement import measurement_grid  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.dogm_filter.measurement import measurement_grid
 
 # Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
 # int32 cells, starts and order), counted from the kernels in dogm_filter/particles.py and states.py.

@@ -253,10 +253,14 @@ del train_net, opt
 t_phase = phase("train", t_phase)
 
 # -- LSS on 6 cameras -----------------------------------------------------------------------------------
-sys.path.insert(0, "bench")
+import importlib.util  # noqa: E402
 from dataclasses import replace  # noqa: E402
 
-from lss import inputs as lss_inputs  # noqa: E402  (bench/lss.py: 6 cameras with a real calibration)
+# bench/lss.py's inputs: 6 cameras with a real calibration (a script of bench/, not of the package)
+_spec = importlib.util.spec_from_file_location("bench_lss", "bench/lss.py")
+_bench_lss = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_bench_lss)
+lss_inputs = _bench_lss.inputs
 
 from dogmflow.lss_seg.config import LssConfig  # noqa: E402
 from dogmflow.lss_seg.model import LiftSplatShoot  # noqa: E402

@@ -16,20 +16,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
-import sys
 import time
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dogmflow.datasets import geometry  # noqa: E402
-from dogmflow.lss_seg.config import LssConfig  # noqa: E402
-from dogmflow.lss_seg.geometry.frustum import ImageAug, aug_affine  # noqa: E402
-from dogmflow.lss_seg.model import LiftSplatShoot, count_parameters  # noqa: E402
+from dogmflow.datasets import geometry
+from dogmflow.lss_seg.config import LssConfig
+from dogmflow.lss_seg.geometry.frustum import ImageAug, aug_affine
+from dogmflow.lss_seg.model import LiftSplatShoot, count_parameters
 
 K = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
 CAM_FROM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # optical axis = ego +x

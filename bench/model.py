@@ -33,20 +33,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import torch
 
-import torch  # noqa: E402
-
-from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec  # noqa: E402
-from dogmflow.model.config import ForecastConfig  # noqa: E402
-from dogmflow.model.network import DogmFlowNet  # noqa: E402
-from dogmflow.model.registry import count_parameters  # noqa: E402
+from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
+from dogmflow.model.config import ForecastConfig
+from dogmflow.model.network import DogmFlowNet
+from dogmflow.model.registry import count_parameters
 
 
 def random_batch(B: int, device: torch.device, n: int = 240) -> dict:

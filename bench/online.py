@@ -25,10 +25,7 @@ import argparse
 import json
 import os
 import resource
-import sys
 import tempfile
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 GOALS_MS = {"dogm_ms_p50": 100.0, "forecast_ms_p50": 1000.0}  # 2 cores: a sweep at 10 Hz; a 0.5 s step
 GPU_GOAL_TOTAL_MS = 80.0  # the paper's system on one V100; the goal on one H100

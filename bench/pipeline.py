@@ -20,18 +20,15 @@ import argparse
 import json
 import os
 import resource
-import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter  # noqa: E402
-from dogmflow.datasets.synthetic import SynthConfig, generate_world  # noqa: E402
-from dogmflow.dogm_filter.config import DogmConfig  # noqa: E402
-from dogmflow.pipeline.runner import run_units  # noqa: E402
-from dogmflow.pipeline.shards import create_store  # noqa: E402
-from dogmflow.pipeline.stages import frames_job, frames_scenes, shards_job  # noqa: E402
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.pipeline.runner import run_units
+from dogmflow.pipeline.shards import create_store
+from dogmflow.pipeline.stages import frames_job, frames_scenes, shards_job
 
 
 def timed_frames(*args) -> tuple[float, float]:
