@@ -29,7 +29,7 @@ def plain_name(name: object, what: str, path: str | None = None, scene: str | No
     problem = None
     if not isinstance(name, str) or not name:
         problem = "is empty or not a string"
-    elif any(sep in name for sep in ("/", "\\", os.sep, os.altsep or "/")):
+    elif "/" in name or "\\" in name:  # and Windows' separator, where a store may be copied to
         problem = "holds a path separator"
     elif name.startswith("."):
         problem = "starts with '.'"
