@@ -55,7 +55,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"warning: {report.missing_images} camera images were missing and left out")
     if report.path is None:
         url = f"http://localhost:{args.serve}?url=ws://localhost:{args.serve + 1}"
-        print(f"serving {args.scene} ({what}) at {url}; Ctrl-C ends it")
+        print(f"serving {args.scene} ({what}) at {url}; Ctrl-C ends it", flush=True)
         _wait_for_interrupt()
         return 0
     print(f"wrote {report.path}: {what}; open it with: rerun {report.path}")

@@ -159,31 +159,38 @@ def _free_port_pair() -> int:
 
 
 def test_serve_hosts_the_web_viewer_on_a_local_port(realdata_dir):
-    """``--serve PORT``: the page answers on localhost, and the process ends on an interrupt."""
+    """``--serve PORT``: once the scene is logged the command says where, the page answers on
+    localhost, and the process ends on an interrupt. Every wait is bounded in time."""
+    import queue
     import signal
     import subprocess
     import sys
-    import time
+    import threading
     import urllib.request
 
     port = _free_port_pair()
     root = str(realdata_dir / "nuscenes-scene0061-kf0")
     argv = [sys.executable, "-m", "dogmflow.pipeline.cli", "view", "--dataroot", root, "--version", VERSION]
     proc = subprocess.Popen(
-        argv + ["--scene", "scene-0061", "--serve", str(port)], stdout=subprocess.PIPE, text=True
+        argv + ["--scene", "scene-0061", "--serve", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
     try:
-        line = ""
-        deadline = time.monotonic() + 120
-        while "serving" not in line and time.monotonic() < deadline and proc.poll() is None:
-            line = proc.stdout.readline()
-        assert f"http://localhost:{port}?url=ws://localhost:{port + 1}" in line, line
+        said = ""
+        while "Ctrl-C ends it" not in said:
+            said = lines.get(timeout=120)  # queue.Empty fails the test if it never comes
+        assert f"at http://localhost:{port}?url=ws://localhost:{port + 1}; Ctrl-C ends it" in said
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as page:
             assert page.status == 200 and "Rerun" in page.read().decode()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=60) == 0
     finally:
         proc.kill()
+        proc.wait(timeout=10)
 
 
 def test_a_scene_without_samples_in_the_store_is_recorded_without_forecasts(
