@@ -146,7 +146,9 @@ def test_a_sparse_2gb_sweep_is_refused_by_its_size_without_reading_it(tmp_path):
         "    print(exc)\n"
         "print(peak_mb())\n"
     )
-    lines = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    lines = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout
     message, peak_mb = lines.strip().splitlines()
     assert str(path) in message and "100000000 points" in message and "more than the 2000000" in message
     assert int(peak_mb) < 1024
@@ -334,7 +336,9 @@ def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
         "    print(exc)\n"
         "print(peak_mb())\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout
     verified, read, peak_mb = out.strip().splitlines()
     assert "claims 1000000000 bytes" in verified and "refused before inflating" in verified
     assert "cannot read fut_flow of sample 0 of train/scene-a" in read and "claims 1000000000 bytes" in read
