@@ -10,6 +10,7 @@ prefix: ``--set n_particles=200000`` or ``--set dogm.n_particles=200000``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -61,7 +62,6 @@ def stage_config(
     ignore: tuple[str, ...] = (),
 ):
     """The flat config dataclass ``cls`` of a stage: defaults < --config < ``flags(cfg)`` < --set."""
-    import dataclasses
 
     def build(d: dict, where: str):
         return cls.from_dict(d, where) if hasattr(cls, "from_dict") else settings.from_dict(cls, d, where)

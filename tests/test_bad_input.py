@@ -19,13 +19,24 @@ from dogmflow.datasets.publish import publish_folder, start_folder
 from dogmflow.pipeline.cli import main
 
 VERSION = "v1.0-derived"
-#: The peak RSS of the process itself, in MB: VmHWM, since ru_maxrss carries over from the parent.
-PEAK_MB = (
-    "def peak_mb():\n"
-    "    for line in open('/proc/self/status'):\n"
-    "        if line.startswith('VmHWM:'):\n"
-    "            return int(line.split()[1]) // 1024\n"
-)
+
+
+def _in_a_process_of_its_own(body: str) -> tuple[list[str], int]:
+    """(the lines ``body`` printed, its peak RSS in MB) from a fresh interpreter: the peak of the
+    read alone. VmHWM, since ru_maxrss carries over from the parent."""
+    import subprocess
+    import sys
+
+    peak = (
+        "print([int(l.split()[1]) // 1024 for l in open('/proc/self/status') if l.startswith('VmHWM:')][0])\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", body + peak], capture_output=True, text=True, check=True, timeout=120
+    )
+    *lines, peak_mb = done.stdout.strip().splitlines()
+    return lines, int(peak_mb)
+
+
 #: A small, quick filter: the cases are about names and paths, not the DOGM.
 LIGHT = ["--extent", "20", "--resolution", "0.2", "--particles", "10000", "--births", "1000"]
 
@@ -131,27 +142,20 @@ def test_publish_replaces_only_a_folder_it_wrote(tmp_path):
 
 def test_a_sparse_2gb_sweep_is_refused_by_its_size_without_reading_it(tmp_path):
     """A 2 GB file that takes a few kB on disk: refused with its name, at a peak RSS under 1 GB."""
-    import subprocess
-    import sys
 
     path = tmp_path / "sparse.pcd.bin"
     with open(path, "wb") as f:
         f.truncate(2_000_000_000)  # 100 M points of zeros, none of them on disk
-    code = (
-        PEAK_MB + "from dogmflow.datasets.errors import DatasetError\n"
+    (message,), peak_mb = _in_a_process_of_its_own(
+        "from dogmflow.datasets.errors import DatasetError\n"
         "from dogmflow.datasets.sensor_io import read_lidar_bin\n"
         "try:\n"
         f"    read_lidar_bin({str(path)!r}, scene='s')\n"
         "except DatasetError as exc:\n"
         "    print(exc)\n"
-        "print(peak_mb())\n"
     )
-    lines = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
-    ).stdout
-    message, peak_mb = lines.strip().splitlines()
     assert str(path) in message and "100000000 points" in message and "more than the 2000000" in message
-    assert int(peak_mb) < 1024
+    assert peak_mb < 1024
 
 
 def _duplicate_first_annotation(root: str, shift_m: float) -> str:
@@ -312,8 +316,6 @@ def _bomb_shard(path: str, claimed: int) -> None:
 def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
     """A 30 KB chunk that inflates to 1e9 bytes: verify and the reader name it, at a peak RSS
     under 1 GB (they read it in a process of their own here, to measure that)."""
-    import subprocess
-    import sys
 
     from conftest import moving_car_samples
 
@@ -325,8 +327,8 @@ def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
     (shard,) = _shard_files(store, "train", "scene-a", "fut_flow")
     _bomb_shard(shard, 10**9)
     assert os.path.getsize(shard) < 64_000
-    code = (
-        PEAK_MB + "from dogmflow.datasets.errors import DatasetError\n"
+    (verified, read), peak_mb = _in_a_process_of_its_own(
+        "from dogmflow.datasets.errors import DatasetError\n"
         "from dogmflow.datasets.shards import ShardDataset\n"
         "from dogmflow.pipeline.shards import verify_store\n"
         f"print([p for p in verify_store({store!r}).problems if 'fut_flow' in p][0])\n"
@@ -334,15 +336,10 @@ def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
         f"    ShardDataset({store!r}, 'train')[0]\n"
         "except DatasetError as exc:\n"
         "    print(exc)\n"
-        "print(peak_mb())\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
-    ).stdout
-    verified, read, peak_mb = out.strip().splitlines()
     assert "claims 1000000000 bytes" in verified and "refused before inflating" in verified
     assert "cannot read fut_flow of sample 0 of train/scene-a" in read and "claims 1000000000 bytes" in read
-    assert int(peak_mb) < 1024
+    assert peak_mb < 1024
 
 
 class _Payload:

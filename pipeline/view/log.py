@@ -155,25 +155,20 @@ def _grid_arrows(rows, cols, dx_m, dy_m, grid: GridSpec, colour):
 def agent_raster(grids: dict[str, np.ndarray]) -> np.ndarray:
     """<np.uint8: H, W> layout.AGENT_CLASSES of the frames store's agent masks (vehicle, ...)."""
     out = np.zeros(np.shape(grids["vehicle"]), np.uint8)
-    for name, base in (("vehicle", 1), ("pedestrian", 3), ("cyclist", 5)):
-        out[np.asarray(grids[name]) > 0] = base
-        out[np.asarray(grids[f"{name}_dynamic"]) > 0] = base + 1
+    for kind in (AgentClass.VEHICLE, AgentClass.PEDESTRIAN, AgentClass.CYCLIST):
+        base = layout.AGENT_CLASS_ID[kind]
+        out[np.asarray(grids[kind.value]) > 0] = base
+        out[np.asarray(grids[f"{kind.value}_dynamic"]) > 0] = base + 1
     return out
 
 
 def log_agents(rec, agents: np.ndarray, flow: np.ndarray | None, grid: GridSpec) -> None:
-    """The ground-truth agent raster and, where given, its backward flow <np.float: 2, H, W> (m)."""
+    """The ground-truth agent raster and, where given, its backward flow <np.float: 2, H, W> (m):
+    one arrow per metre, at the cell of longest flow."""
     rec.log(layout.BEV_AGENTS, rr.SegmentationImage(agents, opacity=0.5))
-    if flow is None:
-        return
-    length = np.hypot(flow[0], flow[1])
-    rows, cols = block_peaks(
-        np.where(length > 0, length, -1.0), max(1, int(round(1.0 / grid.resolution))), 1e-6
-    )
-    rec.log(
-        layout.BEV_FLOW,
-        _grid_arrows(rows, cols, flow[0, rows, cols], flow[1, rows, cols], grid, (255, 80, 80)),
-    )
+    if flow is not None:
+        length = np.hypot(flow[0], flow[1])
+        _log_flow(rec, layout.BEV_FLOW, np.where(length > 0, length, -1.0), flow, grid, every_m=1.0)
 
 
 def log_probability(rec, path: str, p: np.ndarray) -> None:
@@ -188,15 +183,22 @@ def log_forecast(rec, tau: int, truth: dict, pred: dict | None, grid: GridSpec) 
     :param pred: ``veh`` <H, W> and ``flow`` <2, H, W> of the network, or None.
     """
     log_probability(rec, layout.forecast_path(tau, "truth"), truth["fut_veh"])
-    _log_flow(rec, layout.forecast_path(tau, "truth/flow"), truth["fut_veh"], truth["fut_flow"], grid)
+    _log_flow(rec, layout.forecast_path(tau, "truth/flow"), _on(truth["fut_veh"]), truth["fut_flow"], grid)
     if pred is None:
         return
     log_probability(rec, layout.forecast_path(tau, "predicted"), pred["veh"])
     if "flow" in pred:
-        _log_flow(rec, layout.forecast_path(tau, "predicted/flow"), pred["veh"] > 0.5, pred["flow"], grid)
+        _log_flow(rec, layout.forecast_path(tau, "predicted/flow"), _on(pred["veh"]), pred["flow"], grid)
 
 
-def _log_flow(rec, path: str, where: np.ndarray, flow: np.ndarray, grid: GridSpec) -> None:
-    step = max(1, int(round(ARROW_EVERY_M / grid.resolution)))
-    rows, cols = block_peaks(np.where(np.asarray(where) > 0.5, 1.0, -1.0), step, 0.5)
+def _on(p: np.ndarray) -> np.ndarray:
+    """1 where a grid's probability passes 0.5, else -1: the arrow weight of a vehicle cell."""
+    return np.where(np.asarray(p) > 0.5, 1.0, -1.0)
+
+
+def _log_flow(
+    rec, path: str, weight: np.ndarray, flow: np.ndarray, grid: GridSpec, every_m: float = ARROW_EVERY_M
+) -> None:
+    """Arrows of ``flow`` <2, H, W> (m) at the cell of largest positive ``weight`` per block."""
+    rows, cols = block_peaks(weight, max(1, int(round(every_m / grid.resolution))), 1e-6)
     rec.log(path, _grid_arrows(rows, cols, flow[0, rows, cols], flow[1, rows, cols], grid, (255, 80, 80)))
