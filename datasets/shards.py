@@ -54,7 +54,7 @@ INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
 OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
 UNITS = {
     "O_*": "probability",
-    "vx, vy": "m/s (ego(t) frame)",
+    "vx, vy": "m/s (ego(t) frame), the velocity of the dynamic mass (0 where there is none)",
     "S": "probability",
     "fut_flow": "m (ego(t) frame)",
 }

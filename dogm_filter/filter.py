@@ -34,7 +34,8 @@ class Dogm:
     """One DOGM, in the ego frame of its sweep (grid of ``DogmConfig.grid``).
 
     :param P: <np.float32: 4, H, W> probabilities [free, stat, dyn, unk], summing to 1 per cell.
-    :param V: <np.float32: 2, H, W> mean velocity (vx, vy) in m/s, ego frame; 0 without occupied mass.
+    :param V: <np.float32: 2, H, W> velocity (vx, vy) of the cell's dynamic mass in m/s, ego frame;
+        0 where the cell holds no dynamic mass.
     :param V_cov: <np.float32: 3, H, W> velocity covariance (var_x, cov_xy, var_y), (m/s)^2.
     :param m_occ: <np.float32: H, W> occupied mass (the filter's, and the untracked top-surface
         mass it shows), ``m_free`` the free mass (before the split).

@@ -33,9 +33,9 @@ How, and why that way:
 
 - ``free + stat + dyn + unk = 1`` by construction.
 
-``V`` is the segment's fused velocity in moving segments, the cell's own particle mean
-elsewhere (0 without persistent mass), in m/s in the ego frame; ``V_cov`` the cell's particle
-covariance ``(var_x, cov_xy, var_y)``.
+``V`` is the velocity of the cell's dynamic mass: the segment's fused velocity where the cell
+holds dynamic mass, 0 elsewhere (a static cell reports no motion, however its particles drift), in
+m/s in the ego frame; ``V_cov`` the cell's particle covariance ``(var_x, cov_xy, var_y)``.
 """
 
 from __future__ import annotations
@@ -133,7 +133,8 @@ def four_states(
     :param P: <np.float32: 4, C> [free, occupied, 0, unknown]: every occupied cell static. The
         moving segments' dynamic mass is moved from its second row to its third, in place.
     :param V: <np.float32: 2, C> the cells' own particle mean velocity (m/s, ego frame), 0
-        without persistent mass; moving segments get their fused velocity, in place.
+        without persistent mass; replaced in place by the dynamic mass's velocity (the segment's
+        fused velocity where a cell holds dynamic mass, else 0).
     :param cov: <np.float32: 3, C> (var_x, cov_xy, var_y) of the cells' particle velocities.
     :param rho_p: <np.float32: C> persistent occupied mass; ``fast`` and ``aged`` <np.float32: C>
         the share of it that is aged and faster than ``dynamic_min_speed_mps``, and aged at all.
@@ -205,8 +206,13 @@ def four_states(
     dyn = np.minimum(rho_p[dyn_idx] * fast[dyn_idx], m_occ[dyn_idx])
     P[1, dyn_idx] -= dyn
     P[2, dyn_idx] = dyn
-    V[0, dyn_idx] = vx_f[lab[seg_moving]]
-    V[1, dyn_idx] = vy_f[lab[seg_moving]]
+    # V is the velocity of the cell's dynamic mass: a static cell's particles drift (the aperture
+    # problem, newborn spread), and a reader that moves cells by V (constant velocity, the network)
+    # must not see that drift as motion.
+    V[:] = 0.0
+    has_dyn = dyn > 0
+    V[0, dyn_idx[has_dyn]] = vx_f[lab[seg_moving]][has_dyn]
+    V[1, dyn_idx[has_dyn]] = vy_f[lab[seg_moving]][has_dyn]
     return P.reshape(4, H, W), V.reshape(2, H, W), cov.reshape(3, H, W)
 
 

@@ -233,16 +233,17 @@ def build_scene_samples(
         if k not in cache:
             raw = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
             P = raw["P"].astype(np.float32)
-            cache[k] = {"P": P, "V": raw["V"].astype(np.float32), "m_occ": P[1] + P[2]}
+            cache[k] = {"P": P, "V": raw["V"].astype(np.float32)}
         return cache[k]
 
     def P_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
         return resample_probabilities(grids(k)["P"], t_from_k, dogm_grid, grid, fill=UNKNOWN_FILL)
 
     def V_of(k: int, t_from_k: np.ndarray, P_k: np.ndarray) -> np.ndarray:
-        """V of keyframe k weighted by its occupied mass (stat + dyn); ``P_k`` its resampled P."""
+        """V of keyframe k weighted by its dynamic mass (V is that mass's velocity); ``P_k`` its
+        resampled P."""
         return resample_vectors(
-            grids(k)["V"], t_from_k, dogm_grid, grid, mass=grids(k)["m_occ"], target_mass=P_k[1] + P_k[2]
+            grids(k)["V"], t_from_k, dogm_grid, grid, mass=grids(k)["P"][2], target_mass=P_k[2]
         )
 
     def S_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
@@ -272,12 +273,12 @@ def build_scene_samples(
             Ps = mix(ref, t_from, P_of)
             P = sum(w * p for w, p in Ps)
             if slot < N_PAST:
-                # V weighted by occupied mass, within each keyframe (resample_vectors) and across two
+                # V weighted by dynamic mass, within each keyframe (resample_vectors) and across two
                 Vs = [(w, V_of(k, t_from[k], p)) for (w, p), k in zip(Ps, ref.keyframes)]
                 if len(Vs) == 1:
                     V = Vs[0][1]
                 else:
-                    masses = [w * (p[1] + p[2]) for w, p in Ps]
+                    masses = [w * p[2] for w, p in Ps]
                     total = sum(masses)
                     V = sum(m * v for m, (_, v) in zip(masses, Vs)) / np.maximum(total, 1e-6)
                     V = np.where(total > 1e-6, V, 0.0)

@@ -342,7 +342,8 @@ def test_a_top_surface_sliding_with_the_ego_reads_static_occupied():
             else:
                 dogm = flt.update(tracked, nothing, pose, 100_000 * k)
         if not shown:
-            assert dogm.P[2][band].mean() > 0.3 and abs(dogm.V[0][band].mean() - 8.0) < 0.5
+            moving_v = np.average(dogm.V[0][band], weights=dogm.P[2][band])  # V is the dynamic mass's
+            assert dogm.P[2][band].mean() > 0.3 and abs(moving_v - 8.0) < 0.5
             continue
         assert dogm.P[1][band].min() > 0.85 and dogm.P[2][band].max() < 0.01
         assert np.all(dogm.V[:, band] == 0.0) and dogm.m_occ[band].min() > 0.85

@@ -89,6 +89,7 @@ def test_a_wall_whose_particles_slide_along_it_is_static():
     P, V, _ = cells.states()
     assert P[2][wall].max() == 0.0
     np.testing.assert_allclose(P[1][wall], 0.9, atol=1e-6)
+    assert np.all(V[:, wall] == 0.0)  # the drift is not reported as motion: V is the dynamic mass's
 
 
 def test_a_parked_car_is_static():
@@ -97,8 +98,10 @@ def test_a_parked_car_is_static():
     # the two faces the LiDAR sees of a 4.5 x 1.8 m car parked ahead-right: rear and left side
     car = cells.polyline([(3.0, -2.0), (3.0, -3.8), (7.5, -3.8)])
     cells.paint(car, lambda x, y: (rng.normal(0, 0.25, x.shape), rng.normal(0, 0.25, x.shape)))
-    P, _, _ = cells.states()
+    P, V, _ = cells.states()
     assert (P[1][car] > P[2][car]).mean() >= 0.98
+    static = car[P[2][car] == 0]
+    assert static.size and np.all(V[:, static] == 0.0)
 
 
 def test_an_l_shaped_building_with_edge_drift_is_static():

@@ -30,13 +30,13 @@ def past_frame_into(
 
     :param out: <np.float32: 6, H, W> on ``grid`` (the sample grid), written in place.
     :param P: <np.float32: 4, h, w> [free, stat, dyn, unk] on ``dogm_grid``, ego(k) frame.
-    :param V: <np.float32: 2, h, w> velocity (m/s), ego(k) frame.
+    :param V: <np.float32: 2, h, w> velocity of the dynamic mass (m/s), ego(k) frame.
     :param S: <np.float32: h', w'> LSS vehicle probability on ``s_grid``, ego(k) frame.
     :param t_from_k: <np.float64: 4, 4> ego(t)_from_ego(k).
     """
-    # as build_scene_samples: P of one keyframe is sum([(1.0, p)]); V mass-weighted (O_stat + O_dyn)
+    # as build_scene_samples: P of one keyframe is sum([(1.0, p)]); V weighted by the dynamic mass
     P_t = sum([1.0 * resample_probabilities(P, t_from_k, dogm_grid, grid, fill=UNKNOWN_FILL)])
-    V_t = resample_vectors(V, t_from_k, dogm_grid, grid, mass=P[1] + P[2])
+    V_t = resample_vectors(V, t_from_k, dogm_grid, grid, mass=P[2])
     S_t = sum([1.0 * resample_probabilities(S[None], t_from_k, s_grid, grid, fill=(0.0,))[0]])
     out[0], out[1], out[2] = P_t[3], P_t[1], P_t[2]
     out[3], out[4] = V_t[0], V_t[1]
