@@ -1,6 +1,6 @@
 """The training-sample store: Zarr v3 schema and its reader (the data contract; docs/design.md "Shards").
 
-Layout (``SCHEMA_VERSION`` 2)::
+Layout (``SCHEMA_VERSION`` 3)::
 
     STORE.zarr/                      root group; attrs: schema_version, grid, channels, units, ...,
                                      manifest {"split/scene": n_samples} (every scene the run
@@ -15,6 +15,8 @@ Layout (``SCHEMA_VERSION`` 2)::
           fut_veh  [N, 5, H, W]      uint8    vehicle grids at t+0.5 .. t+2.5
           fut_veh_dyn [N, 5, H, W]   uint8    dynamic vehicles (annotated speed > dynamic_speed_mps)
           fut_flow [N, 5, 2, H, W]   float16  backward flow (x, y), metres
+          fut_flow_valid [N, 5, H, W] uint8   vehicle cells whose flow is defined (the vehicle has
+                                     a box at tau - 1 too; one that first appears at tau has none)
           fut_ogm  [N, 5, 3, H, W]   float16  annotation-corrected [O_unk, O_stat, O_dyn]
           fut_ped  [N, 5, 2, H, W]   uint8    pedestrian, dynamic pedestrian
           fut_cyc  [N, 5, 2, H, W]   uint8    cyclist, dynamic cyclist
@@ -28,7 +30,8 @@ that chunk instead of returning wrong values. Grids are drawn in ego(t)'s frame 
 1 cm/s at these magnitudes, at half the bytes.
 
 Schema history: 1 had no ``det_dyn_class``/``fut_veh_dyn`` and no chunk checksums, and wrote no
-file for an all-zero shard (so a deleted file could not be told from an empty one).
+file for an all-zero shard (so a deleted file could not be told from an empty one); 2 had no
+``fut_flow_valid`` (a vehicle first seen at tau had flow 0 there, scored as if it stood still).
 """
 
 from __future__ import annotations
@@ -46,9 +49,12 @@ from .grid import SAMPLE_GRID, GridSpec, sample_grid_from
 # here zstd becomes the codec that inflates no chunk past its shape.
 use_bounded_zstd()
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: What changed since each older schema: said when a reader refuses an old store.
-SCHEMA_CHANGES = {1: "no det_dyn_class / fut_veh_dyn arrays and no chunk checksums"}
+SCHEMA_CHANGES = {
+    1: "no det_dyn_class / fut_veh_dyn arrays and no chunk checksums",
+    2: "no fut_flow_valid array (where the backward flow is defined)",
+}
 N_PAST, N_FUTURE = 3, 5
 INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
 OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
@@ -70,6 +76,7 @@ def array_specs(grid: GridSpec = SAMPLE_GRID) -> dict[str, tuple[tuple[int, ...]
         "fut_veh": ((N_FUTURE, H, W), "uint8"),
         "fut_veh_dyn": ((N_FUTURE, H, W), "uint8"),
         "fut_flow": ((N_FUTURE, 2, H, W), "float16"),
+        "fut_flow_valid": ((N_FUTURE, H, W), "uint8"),
         "fut_ogm": ((N_FUTURE, len(OGM_CHANNELS), H, W), "float16"),
         "fut_ped": ((N_FUTURE, 2, H, W), "uint8"),
         "fut_cyc": ((N_FUTURE, 2, H, W), "uint8"),

@@ -22,7 +22,8 @@ from dogmflow.datasets.grid import sample_grid_from
 from dogmflow.datasets.shards import store_grid
 
 from .config import ABLATIONS, ForecastConfig
-from .evaluate import Table, check_s_source, grid_label, metric, s_source_label
+from .evaluate import check_s_source
+from .tables import Table, grid_label, metric, s_source_label
 
 CHECK = "✓"
 #: Table III's metric columns: (header, metric name, scale).
@@ -151,6 +152,7 @@ def ablate(
         base_cfg = base_cfg.with_overrides({"dataset": dataset_of_store(store)}).resolve()
     # the store's grid, as train() records it: a row trained on another grid is not reused
     base_cfg = dataclasses.replace(base_cfg, grid=store_grid(store).to_dict())
+    base_cfg = base_cfg.with_overrides({"train.allow_gt_s": allow_gt_s})  # train() checks it too
     os.makedirs(out_dir, exist_ok=True)
     done: dict[str, dict] = {}
     for name in rows:

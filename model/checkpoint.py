@@ -44,6 +44,8 @@ class TrainerState:
     batch_in_epoch: int = 0  # batches of that epoch already consumed
     metrics: dict | None = None  # the last validation figures
     seconds: float = 0.0  # wall time spent in training (and validation) so far, across resumes
+    projected_steps: int = 0  # with a time budget, the run length that PredRNN's schedule follows
+    #                           (kept so that a resumed run keeps the same schedule)
 
 
 def save_checkpoint(

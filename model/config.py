@@ -78,6 +78,11 @@ class TrainConfig:
     keep_checkpoints: int = 3  # newest checkpoints kept on disk
     val_every_epoch: bool = True  # validation loss and metrics after each epoch
     val_max_batches: int | None = None  # cap on validation batches (None: the whole split)
+    train_split: str = "train"  # the store split trained on ("val" with val_split "val": the
+    #                             overfit check of one split, scored on what it learnt)
+    val_split: str = "val"  # the store split validated on after each epoch
+    allow_gt_s: bool = False  # train on a store whose S is the ground-truth raster (gt / mixed),
+    #                           which makes D^veh trivial: the ablation "S = GT" only
 
 
 @dataclass(frozen=True)

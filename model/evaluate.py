@@ -1,21 +1,22 @@
 """``dogmflow evaluate``: the paper's Tables I and II (and more) for trained checkpoints.
 
-Every checkpoint, a persistence reference and the ground truth's own flow are scored in one pass
-over a split with :class:`model.metrics.MetricAccumulator`; horizon figures are each metric's
-``mean`` (the mean of its defined per-tau values, as the paper averages over 2.5 s). Output::
+Every checkpoint, the references and the ground truth's own flow are scored in one pass over a
+split with :class:`model.metrics.MetricAccumulator`, one accumulator per scene; horizon figures are
+each metric's ``mean`` (the mean of its defined per-tau values, as the paper averages over 2.5 s),
+and the headline metrics carry per-scene bootstrap intervals (:mod:`model.bootstrap`), with every
+difference "Ours - other" and its interval. Output::
 
-    OUT/metrics.json   everything: per network the accumulator's result (per tau, support),
-                       its checkpoint and config; the store, split and tau in seconds
-    OUT/tables.md      Table I, Table II, "beyond the paper" and per-tau tables
+    OUT/metrics.json   everything: per forecaster (``networks``, each with a short ``key``) the
+                       accumulator's result (per tau, support), its checkpoint and config; the
+                       ``bootstrap`` intervals; the store, split, tau in seconds and ``provenance``
+                       (the commit, the store and the store's own commit)
+    OUT/tables.md      Table I, Table II, the intervals, "beyond the paper" and per-tau tables
     OUT/table_1.csv    Table I  (MSE columns x 1e-2, as printed)
     OUT/table_2.csv    Table II
 
-References (``kind: "reference"`` in metrics.json):
-
-* **Persistence**: the present repeated, from the inputs alone: ``veh_tau = S_t``,
-  ``ogm_tau = O_t`` (the input DOGM at t), ``flow_tau = 0``; the score any forecaster must beat.
-* **Ground truth**: the true vehicles and flow scored as a prediction; only its kinematic
-  infeasibility is shown (how often real, annotated motion breaks the limits).
+References (``kind: "reference"``; :mod:`model.references`): persistence, thresholded persistence
+and constant velocity from the DOGM. The ground truth (``kind: "ground_truth"``) is scored as a
+prediction only for its kinematic infeasibility (how often real, annotated motion breaks the limits).
 
 **The S source.** The input channel S is the LSS vehicle segmentation in the paper. A store whose S
 is the ground-truth vehicle raster (``s_source`` ``gt``, or ``mixed`` when some scenes lacked LSS
@@ -25,23 +26,47 @@ unless ``allow_gt_s`` (``--allow-gt-s``), and every table's title names the S so
 
 from __future__ import annotations
 
-import csv
 import json
 import os
-from dataclasses import dataclass, field
+import re
+from collections.abc import Callable
 
 import torch
 
-from dogmflow.datasets.grid import SAMPLE_GRID, sample_grid_from
+from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.provenance import provenance
 from dogmflow.datasets.shards import store_grid
 
+from .bootstrap import bootstrap_report
 from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
 from .config import ForecastConfig
 from .metrics import MetricAccumulator, MetricConfig
+from .references import constant_velocity_forecast, persistence_forecast
+from .tables import GROUND_TRUTH_KIND, NETWORK, REFERENCE, all_tables, grid_label, s_source_label
 
 PERSISTENCE = "Persistence (reference)"
+PERSISTENCE_THRESHOLDED = "Persistence, S > 0.5 (reference)"
+CONSTANT_VELOCITY = "Constant velocity (reference)"
 GROUND_TRUTH = "Ground truth (reference)"
-DASH = "–"
+#: the reference forecasts: label -> (key, what it predicts, forecast(batch, n_future, grid))
+REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = {
+    PERSISTENCE: (
+        "persistence",
+        "veh = S at t, ogm = input O at t, flow = 0, for every tau",
+        lambda batch, n, grid: persistence_forecast(batch, n),
+    ),
+    PERSISTENCE_THRESHOLDED: (
+        "persistence_thresholded",
+        "veh = [S > 0.5] at t, ogm = input O at t, flow = 0, for every tau",
+        lambda batch, n, grid: persistence_forecast(batch, n, threshold=0.5),
+    ),
+    CONSTANT_VELOCITY: (
+        "constant_velocity",
+        "S (where O_dyn > O_stat) and O_dyn at t moved by the DOGM's V for tau x 0.5 s, bilinear "
+        "splatting; O_unk, O_stat kept; flow = -V x 0.5 s where the moved vehicle mass lands",
+        lambda batch, n, grid: constant_velocity_forecast(batch, n, grid),
+    ),
+}
 REFUSED_S = ("gt", "mixed")
 
 
@@ -66,16 +91,6 @@ def store_s_source(store: str) -> dict:
     return {"kind": kind, "recorded": recorded}
 
 
-def s_source_label(info: dict | None) -> str:
-    """'S from LSS' / 'S = ground-truth vehicles' / ... for table titles."""
-    kind = (info or {}).get("kind", "unknown")
-    return {
-        "lss": "S from LSS",
-        "gt": "S = ground-truth vehicle raster (--allow-gt-s)",
-        "mixed": "S mixed: LSS and ground-truth scenes (--allow-gt-s)",
-    }.get(kind, "S source not recorded by the store")
-
-
 def check_s_source(store: str, allow_gt_s: bool) -> dict:
     """The store's S source (:func:`store_s_source`); raises for ``gt`` / ``mixed`` unless allowed."""
     info = store_s_source(store)
@@ -96,257 +111,6 @@ def metric_config_for(store: str) -> MetricConfig:
     cell = store_grid(store).resolution
     base = MetricConfig()
     return replace(base, cell_m=cell, limits=replace(base.limits, resolution_m=cell))
-
-
-# -- tables ---------------------------------------------------------------------------------------
-@dataclass
-class Table:
-    """A table of rows ``(label, cells)``; a cell is a float, ``None`` (printed ``–``) or text."""
-
-    title: str
-    columns: list[str]  # header, the row label's column first
-    rows: list[tuple[str, list]] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-    digits: int = 3
-
-    def _text(self, v) -> str:
-        if v is None:
-            return DASH
-        return f"{v:.{self.digits}f}" if isinstance(v, float) else str(v)
-
-    def markdown(self) -> str:
-        lines = [
-            f"### {self.title}",
-            "",
-            "| " + " | ".join(self.columns) + " |",
-            "|" + "|".join(["---"] + [":---:"] * (len(self.columns) - 1)) + "|",
-        ]
-        lines += [
-            "| " + " | ".join([label] + [self._text(v) for v in cells]) + " |" for label, cells in self.rows
-        ]
-        if self.notes:
-            lines += [""] + [f"*{n}*  " for n in self.notes]
-        return "\n".join(lines) + "\n"
-
-    def write_csv(self, path: str) -> None:
-        """Full-precision numbers; a null is an empty field."""
-        with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.columns)
-            for label, cells in self.rows:
-                w.writerow(
-                    [label] + ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in cells]
-                )
-
-
-def metric(result: dict, name: str, scale: float = 1.0, which: str = "mean") -> float | None:
-    """The horizon figure (``mean``) of metric ``name`` in an accumulator result, or None."""
-    entry = result["metrics"].get(name)
-    if entry is None or entry[which] is None:
-        return None
-    return float(entry[which]) * scale
-
-
-def _null_note(table: Table, undefined: list[str]) -> None:
-    text = f"{DASH}: not predicted by that network"
-    if undefined:
-        text += (
-            "; or undefined because the split has no ground-truth cells of that kind (support 0 at every "
-            f"tau; see metrics.json): {', '.join(sorted(set(undefined)))}"
-        )
-    table.notes.append(text + ".")
-
-
-def _cells(result: dict, names: list[tuple[str, float]], undefined: list[str]) -> list:
-    cells = []
-    for name, scale in names:
-        v = metric(result, name, scale)
-        if v is None and name in result["metrics"]:
-            undefined.append(name)
-        cells.append(v)
-    return cells
-
-
-TABLE_1 = [
-    ("veh/soft_iou", 1.0),
-    ("veh/soft_recall", 1.0),
-    ("veh/soft_recall_dyn", 1.0),
-    ("flow/epe", 1.0),
-    ("flow/epe_cells", 1.0),
-    ("ogm/mse_unk", 100.0),
-    ("ogm/mse_dyn", 100.0),
-    ("ogm/mse_stat", 100.0),
-]
-BINARY = ["iou", "recall", "recall_dyn"]
-VEHICLE_GRIDS = [("veh", "P^veh"), ("w_veh_p_veh", "W^veh·P^veh"), ("w_veh", "W^veh")]
-BEYOND = [
-    ("ped_dyn/recall_o_dyn", 1.0),
-    ("ped_dyn/recall_w_dyn", 1.0),
-    ("cyc_dyn/recall_o_dyn", 1.0),
-    ("cyc_dyn/recall_w_dyn", 1.0),
-    ("kinematic_pred/any", 1.0),
-    ("kinematic_gt/any", 1.0),
-    ("diversity/veh_1_minus_iou", 1.0),
-    ("diversity/veh_std_occupied", 1.0),
-]
-PER_TAU = [
-    "veh/soft_iou",
-    "veh/soft_recall",
-    "veh/soft_recall_dyn",
-    "veh/recall",
-    "w_veh/recall",
-    "w_veh/recall_dyn",
-    "flow/epe",
-    "flow/epe_cells",
-    "ogm/mse_unk",
-    "ogm/mse_dyn",
-    "ogm/mse_stat",
-    "ped_dyn/recall_o_dyn",
-    "ped_dyn/recall_w_dyn",
-]
-
-
-def epe_cells_header(cell_m: float) -> str:
-    return f"EPE (cells of {cell_m:g} m) ↓"
-
-
-def table_1(networks: dict, s_label: str = "", cell_m: float = 0.25) -> Table:
-    """Table I: vehicles (soft), dynamic vehicles, EPE (m and cells) and DOGM MSE x 1e-2, horizon means."""
-    t = Table(
-        _titled("Table I: vehicle, flow and DOGM prediction (mean over the horizon)", s_label),
-        [
-            "Network",
-            "soft-IoU ↑",
-            "soft-recall ↑",
-            "soft-recall dynamic ↑",
-            "EPE (m) ↓",
-            epe_cells_header(cell_m),
-            "MSE unknown ×1e-2 ↓",
-            "MSE dynamic ×1e-2 ↓",
-            "MSE static ×1e-2 ↓",
-        ],
-    )
-    undefined: list[str] = []
-    for label, net in networks.items():
-        if net["kind"] == "network" or label == PERSISTENCE:
-            t.rows.append((label, _cells(net["result"], TABLE_1, undefined)))
-    _null_note(t, undefined)
-    return t
-
-
-def table_2(networks: dict, s_label: str = "") -> Table:
-    """Table II: binary IoU / recall / recall-dynamic (p > 0.5); Ours: P^veh, W^veh P^veh, W^veh."""
-    t = Table(
-        _titled(
-            "Table II: vehicle prediction as binary classification (p > 0.5, mean over the horizon)", s_label
-        ),
-        ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"],
-    )
-    undefined: list[str] = []
-    for label, net in networks.items():
-        if not (net["kind"] == "network" or label == PERSISTENCE):
-            continue
-        grids = [(k, name) for k, name in VEHICLE_GRIDS if f"{k}/iou" in net["result"]["metrics"]]
-        for key, name in grids:
-            row = f"{label} {name}" if net.get("arch") == "dogmflow" else label
-            t.rows.append((row, _cells(net["result"], [(f"{key}/{m}", 1.0) for m in BINARY], undefined)))
-    _null_note(t, undefined)
-    return t
-
-
-def table_beyond(networks: dict, s_label: str = "") -> Table:
-    """Agent-agnostic recall, kinematic infeasibility and diversity (not in the paper's tables)."""
-    t = Table(
-        _titled("Beyond the paper: agent-agnostic recall, kinematic infeasibility, diversity", s_label),
-        [
-            "Network",
-            "Ped R-dyn O^dyn ↑",
-            "Ped R-dyn W^dyn ↑",
-            "Cyc R-dyn O^dyn ↑",
-            "Cyc R-dyn W^dyn ↑",
-            "infeasible flow, predicted moving cells ↓",
-            "infeasible flow, true dynamic cells ↓",
-            "diversity 1-IoU (K samples)",
-            "diversity std (occupied)",
-        ],
-    )
-    undefined: list[str] = []
-    for label, net in networks.items():
-        t.rows.append((label, _cells(net["result"], BEYOND, undefined)))
-    _null_note(t, undefined)
-    t.notes.append(
-        "Infeasible: share of cells whose implied speed, acceleration or curvature exceeds the vehicle "
-        "limits (model.kinematics); the ground-truth row scores the annotated flow itself. Diversity: over "
-        "K draws of z (evaluate --samples K), pairwise 1 - IoU of P^veh > 0.5 and the per-cell std."
-    )
-    return t
-
-
-#: the unit of each per-tau metric, printed with its name
-PER_TAU_UNITS = {"flow/epe": "m", "flow/epe_cells": "cells"}
-
-
-def _with_unit(name: str) -> str:
-    unit = "×1e-2" if name.startswith("ogm/") else PER_TAU_UNITS.get(name)
-    return f"{name} ({unit})" if unit else name
-
-
-def table_per_tau(networks: dict, tau_s: list[float], s_label: str = "") -> Table:
-    """The main metrics at each future step (MSE x 1e-2; each metric's unit beside its name)."""
-    t = Table(
-        _titled("Per future step tau (MSE ×1e-2)", s_label),
-        ["Network", "metric (unit)"] + [f"τ={s:.1f} s" for s in tau_s] + ["mean"],
-    )
-    for label, net in networks.items():
-        if net["kind"] != "network" and label != PERSISTENCE:
-            continue
-        for name in PER_TAU:
-            entry = net["result"]["metrics"].get(name)
-            if entry is None:
-                continue
-            scale = 100.0 if name.startswith("ogm/") else 1.0
-            values = [None if v is None else v * scale for v in entry["per_tau"]]
-            t.rows.append((label, [_with_unit(name)] + values + [metric(net["result"], name, scale)]))
-    t.notes.append(f"{DASH}: no ground-truth cells of that kind at that tau (support 0).")
-    return t
-
-
-def _titled(title: str, s_label: str) -> str:
-    return f"{title}; {s_label}" if s_label else title
-
-
-def grid_label(grid: dict | None) -> str:
-    """'grid 120 x 120 at 0.5 m (60 m)' for table titles: a preset's figures are not the paper's."""
-    g = sample_grid_from(grid)
-    preset = "" if g == SAMPLE_GRID else ", not the paper's 240 x 240 at 0.25 m"
-    return f"grid {g.rows} x {g.cols} at {g.resolution:g} m ({g.rows * g.resolution:g} m{preset})"
-
-
-def all_tables(report: dict) -> dict[str, Table]:
-    nets = report["networks"]
-    s_label = s_source_label(report.get("s_source")) + "; " + grid_label(report.get("grid"))
-    cell_m = float(report.get("metric_config", {}).get("cell_m", 0.25))
-    return {
-        "table_1": table_1(nets, s_label, cell_m),
-        "table_2": table_2(nets, s_label),
-        "beyond": table_beyond(nets, s_label),
-        "per_tau": table_per_tau(nets, report["tau_s"], s_label),
-        "training": table_training(nets, s_label),
-    }
-
-
-def table_training(networks: dict, s_label: str = "") -> Table:
-    """What each network's checkpoint trained: optimizer steps, epochs and wall minutes."""
-    t = Table(
-        _titled("Training of each evaluated checkpoint", s_label),
-        ["Network", "steps", "epochs done", "wall time (min)"],
-    )
-    for label, net in networks.items():
-        if net["kind"] == "network":
-            trained = net.get("trained") or {}
-            t.rows.append((label, [trained.get("steps"), trained.get("epoch"), trained.get("minutes")]))
-    t.notes.append("Minutes of training and validation, counted across resumes (trainer_state.json).")
-    return t
 
 
 # -- networks and references ----------------------------------------------------------------------
@@ -389,16 +153,42 @@ def _trained(folder: str) -> dict:
     }
 
 
-def persistence_forecast(batch: dict, n_future: int) -> dict[str, torch.Tensor]:
-    """The present repeated: ``veh <B, T, H, W>`` = S at t, ``ogm <B, T, 3, H, W>`` = input O at t,
-    ``flow <B, T, 2, H, W>`` = 0 (metres), from ``inputs <B, 3, 6, H, W>`` alone."""
-    x = batch["inputs"][:, -1]
-    B, _, H, W = x.shape
+def forecaster_key(label: str) -> str:
+    """The short key of a forecaster's label: "Ours" -> "ours", "PredNet (4 ch)" -> "prednet_4ch"."""
+    return re.sub(r"_+", "_", re.sub(r"[^a-z0-9]+", "_", label.lower().replace(" ch)", "ch)"))).strip("_")
+
+
+def _rows(tensors: dict, idx: list[int], batch_size: int) -> dict[str, torch.Tensor]:
+    """The per-sample tensors (first dimension ``batch_size``) at sample indices ``idx``; others
+    (names, scalars) are dropped."""
     return {
-        "veh": x[:, 5:6].expand(B, n_future, H, W).clamp(0, 1),
-        "ogm": x[:, None, :3].expand(B, n_future, 3, H, W).clamp(0, 1),
-        "flow": torch.zeros(B, n_future, 2, H, W, dtype=x.dtype, device=x.device),
+        k: v[idx] for k, v in tensors.items() if torch.is_tensor(v) and v.ndim and v.shape[0] == batch_size
     }
+
+
+class SceneScores:
+    """One :class:`MetricAccumulator` per (forecaster, scene): the split's totals and the bootstrap's
+    per-scene sums from the same batches."""
+
+    def __init__(self, config: MetricConfig) -> None:
+        self.config = config
+        self.accs: dict[str, dict[str, MetricAccumulator]] = {}
+
+    def update(self, label: str, out: dict, batch: dict, diversity: list[dict] | None = None) -> None:
+        """Add ``out`` (a whole batch's forecast), split by the batch's ``scene`` names."""
+        scenes = batch["scene"]
+        for scene in sorted(set(scenes)):
+            idx = [k for k, s in enumerate(scenes) if s == scene]
+            acc = self.accs.setdefault(label, {}).setdefault(scene, MetricAccumulator(self.config))
+            acc.update(_rows(out, idx, len(scenes)), _rows(batch, idx, len(scenes)))
+            if diversity is not None:
+                acc.update_diversity([_rows(d, idx, len(scenes)) for d in diversity], "veh")
+
+    def total(self, label: str) -> MetricAccumulator:
+        merged = MetricAccumulator(self.config)
+        for acc in self.accs[label].values():
+            merged.merge(acc)
+        return merged
 
 
 @torch.no_grad()
@@ -416,20 +206,22 @@ def evaluate(
     device: str | None = None,
     seed: int = 0,
     allow_gt_s: bool = False,
+    n_resamples: int = 2000,
 ) -> dict:
     """Score ``checkpoints`` (run or checkpoint folders) on ``store``'s ``split``; write the report.
 
     :param samples: K >= 2: also draw K futures per batch from the present distribution (Ours only)
         and score their diversity; 0: none.
     :param max_batches: stop after this many batches (None: the whole split).
-    :param persistence: add the persistence and ground-truth references.
+    :param persistence: add the references (:data:`REFERENCES`) and the ground truth.
     :param allow_gt_s: score a store whose S is the ground-truth raster (``gt`` / ``mixed``);
         refused otherwise (:func:`check_s_source`).
+    :param n_resamples: bootstrap replicates of the per-scene intervals (seeded by ``seed``).
     :return: the content of ``metrics.json``, plus ``files`` (the paths written).
     """
     from tqdm import tqdm
 
-    from dogmflow.datasets.shards import ShardDataset
+    from dogmflow.datasets.shards import ShardDataset, open_store
 
     from .data import make_loader, to_device
     from .predict import load_forecaster
@@ -453,12 +245,7 @@ def evaluate(
     if len(data) == 0:
         raise ValueError(f"split {split!r} of {store} has no samples")
     n_future = int(data[0]["fut_veh"].shape[0])
-    accs = {lab: MetricAccumulator(metric_config) for lab in labels}
-    if persistence:
-        accs[PERSISTENCE], accs[GROUND_TRUTH] = (
-            MetricAccumulator(metric_config),
-            MetricAccumulator(metric_config),
-        )
+    scores = SceneScores(metric_config)
     torch.manual_seed(seed)  # the latent draws of --samples
     loader = make_loader(data, batch_size, workers)
     total = len(loader) if max_batches is None else min(len(loader), max_batches)
@@ -469,44 +256,60 @@ def evaluate(
             break
         batch = to_device(batch, device)
         for lab, model in zip(labels, models):
-            accs[lab].update(model(batch), batch)
+            draws = None
             if samples >= 2 and getattr(model, "arch", "") == "dogmflow":
-                accs[lab].update_diversity(model.draw_futures(batch, samples), "veh")
+                draws = model.draw_futures(batch, samples)
+            scores.update(lab, model(batch), batch, draws)
         if persistence:
-            accs[PERSISTENCE].update(persistence_forecast(batch, n_future), batch)
-            accs[GROUND_TRUTH].update({"veh": batch["fut_veh"], "flow": batch["fut_flow"]}, batch)
+            for lab, (_, _, forecast) in REFERENCES.items():
+                scores.update(lab, forecast(batch, n_future, grid), batch)
+            scores.update(GROUND_TRUTH, {"veh": batch["fut_veh"], "flow": batch["fut_flow"]}, batch)
 
     networks: dict[str, dict] = {}
     for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
         folder = resolve_checkpoint(ckpt)
         networks[lab] = {
-            "kind": "network",
+            "kind": NETWORK,
+            "key": forecaster_key(lab),
             "arch": cfg.arch,
             "checkpoint": os.path.abspath(folder),
             "trained": _trained(folder),
             "config": cfg.to_dict(),
-            "result": accs[lab].result(),
+            "result": scores.total(lab).result(),
         }
     if persistence:
-        networks[PERSISTENCE] = {
-            "kind": "reference",
-            "arch": "persistence",
-            "result": accs[PERSISTENCE].result(),
-            "description": "veh = S at t, ogm = input O at t, flow = 0, for every tau",
-        }
+        for lab, (key, description, _) in REFERENCES.items():
+            networks[lab] = {
+                "kind": REFERENCE,
+                "key": key,
+                "arch": key,
+                "result": scores.total(lab).result(),
+                "description": description,
+            }
         networks[GROUND_TRUTH] = {
-            "kind": "reference",
+            "kind": GROUND_TRUTH_KIND,
+            "key": "ground_truth",
             "arch": "ground_truth",
-            "result": accs[GROUND_TRUTH].result(),
+            "result": scores.total(GROUND_TRUTH).result(),
             "description": "the true vehicles and flow scored as a prediction",
         }
+    forecasters = {
+        n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND
+    }
+    ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
+    subject = (ours or [networks[lab]["key"] for lab in labels] or [None])[0]
     first = next(iter(networks.values()))["result"]
     report = {
+        "provenance": provenance(
+            store=os.path.abspath(store), store_code_version=open_store(store).attrs.get("code_version")
+        ),
         "store": os.path.abspath(store),
         "split": split,
+        "scenes": sorted(next(iter(scores.accs.values()))),
         "s_source": s_source,
         "grid": grid.to_dict(),
         "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
+        "flow_mask": first.get("flow_mask"),
         "checkpoints": [os.path.abspath(c) for c in checkpoints],
         "batches": total,
         "samples": samples,
@@ -514,7 +317,9 @@ def evaluate(
         "tau_s": first["tau_s"],
         "metric_config": first["config"],
         "networks": networks,
+        "bootstrap": bootstrap_report(forecasters, subject, n_resamples=n_resamples, seed=seed),
     }
+    report["bootstrap"]["subject"] = subject
     report["files"] = write_report(report, out_dir)
     return report
 
@@ -531,12 +336,16 @@ def write_report(report: dict, out_dir: str) -> dict[str, str]:
     with open(files["metrics"], "w") as f:
         json.dump({k: v for k, v in report.items() if k != "files"}, f, indent=1)
     tables = all_tables(report)
+    made = report.get("provenance") or {}
+    n_scenes = f", {len(report['scenes'])} scenes" if report.get("scenes") else ""
     head = (
-        f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples)\n\n"
+        f"# Evaluation on {report['store']} ({report['split']}, {report['n_samples']} samples{n_scenes})\n\n"
+        f"Made at commit `{made.get('commit')}` ({made.get('made_utc')}) from a store written at "
+        f"`{made.get('store_code_version')}`.\n\n"
         f"**{s_source_label(report.get('s_source'))}; {grid_label(report.get('grid'))}** "
         "(store config s_source: "
         f"{(report.get('s_source') or {}).get('recorded')!r}). "
-        f"Dynamic vehicles: {report.get('dynamic_vehicle_mask')}. "
+        f"Dynamic vehicles: {report.get('dynamic_vehicle_mask')}; EPE on: {report.get('flow_mask')}. "
         "EPE in metres and in grid cells, as each column says. "
         "Horizon figures are the mean of the per-tau values over t+0.5 .. t+2.5 s.\n\n"
     )

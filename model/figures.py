@@ -24,8 +24,15 @@ import os
 import numpy as np
 import torch
 
-from .evaluate import PERSISTENCE
 from .metrics import dynamic_vehicle_mask
+from .tables import NETWORK, REFERENCE, is_forecaster
+
+#: line styles of the references, by their report key
+REFERENCE_STYLES = {
+    "persistence": {"color": "0.5", "linestyle": ":"},
+    "persistence_thresholded": {"color": "0.3", "linestyle": ":"},
+    "constant_velocity": {"color": "tab:brown", "linestyle": "-."},
+}
 
 
 def _pyplot():
@@ -149,8 +156,8 @@ def _curve(
 
 
 def _style(net: dict, label: str) -> dict:
-    if label == PERSISTENCE:
-        return {"color": "0.5", "linestyle": ":"}
+    if net["kind"] == REFERENCE:
+        return REFERENCE_STYLES.get(net.get("key"), {"color": "0.5", "linestyle": ":"})
     return {} if net.get("arch") == "dogmflow" else {"linestyle": "--"}
 
 
@@ -187,11 +194,11 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
             )
         else:
             ax.legend(fontsize=8)
-        support = [
-            e["support"]
+        support = [  # the horizon's cells (recall_d_dyn_t0 counts those at t = 0)
+            n["result"]["metrics"][key]["support"]
             for n in report["networks"].values()
-            for key, e in n["result"]["metrics"].items()
-            if key.startswith(f"{agent}_dyn/")
+            for key in (f"{agent}_dyn/recall_o_dyn", f"{agent}_dyn/recall_w_dyn")
+            if key in n["result"]["metrics"]
         ][:1]
         cells = (
             f" ({int(min(support[0]))}-{int(max(support[0]))} true cells per τ)"
@@ -221,7 +228,7 @@ def vehicle_recall_curve(report: dict, path: str) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     for ax, which, title in zip(axes, ("recall", "recall_dyn"), ("all vehicles", "dynamic vehicles")):
         for label, net in report["networks"].items():
-            if net["kind"] != "network" and label != PERSISTENCE:
+            if not is_forecaster(net):
                 continue
             m = net["result"]["metrics"]
             style = _style(net, label)
@@ -256,7 +263,7 @@ def draw_figures(report: dict, out_dir: str) -> list[str]:
         fig7_dynamic_recall(report, os.path.join(out_dir, "fig7_dynamic_recall.png")),
         vehicle_recall_curve(report, os.path.join(out_dir, "vehicle_recall.png")),
     ]
-    nets = [(label, n) for label, n in report["networks"].items() if n["kind"] == "network"]
+    nets = [(label, n) for label, n in report["networks"].items() if n["kind"] == NETWORK]
     if not nets:
         return written
     ours = [x for x in nets if x[1]["arch"] == "dogmflow"]

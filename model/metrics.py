@@ -16,8 +16,10 @@ soft_recall_dyn            sum p g_dyn                      sum g_dyn
 iou (binary, p > 0.5)      TP                               TP + FP + FN
 recall / recall_dyn        TP / TP on g_dyn                 positives / dynamic positives
 precision                  TP                               TP + FP
-flow/epe (metres)          sum |f - f_gt| on g_dyn          cells of g_dyn
-flow/epe_cells (cells)     the same sum / cell edge         cells of g_dyn
+flow/epe (metres)          sum |f - f_gt| on g_flow         cells of g_flow (dynamic vehicles
+                                                            whose flow is defined, see below)
+flow/epe_cells (cells)     the same sum / cell edge         cells of g_flow
+flow/undefined_share       cells of g_dyn, not of g_flow    cells of g_dyn
 ogm/mse_{unk,stat,dyn}     sum (o - o_gt)^2                 all cells
 ped_dyn, cyc_dyn recall    TP of O^dyn or W^dyn > 0.5       dynamic pedestrian / cyclist cells
 *_dyn/recall_d_dyn_t0      TP of D^dyn > 0.5 at t (one      dynamic vehicle / pedestrian / cyclist
@@ -34,13 +36,20 @@ batches; every readable store has it) falls back to ``|fut_flow| > 0.25 m`` (doc
 0.5 m/s times the 0.5 s step), which calls such a vehicle static; the result's
 ``dynamic_vehicle_mask`` says which mask was used.
 
+**Where the flow is scored** (``g_flow``): the dynamic-vehicle cells whose backward flow is
+defined, ``g_dyn`` and ``fut_flow_valid`` (the vehicle also has a box at tau - 1). A vehicle that
+first appears at tau has no origin and its stored flow is 0: scoring it there would punish a right
+prediction. ``flow/undefined_share`` gives the share (and, as its support, the count) of the
+dynamic-vehicle cells left out. A batch without ``fut_flow_valid`` scores all of ``g_dyn``; the
+result's ``flow_mask`` says which was used.
+
 **EPE units**: ``flow/epe`` is in metres, ``flow/epe_cells`` in cells of the grid (``cell_m``,
 0.25 m on the paper's grid): the paper's 0.030-0.085 has no unit and is implausibly small in
 metres, so both are reported and every table names its unit.
 
 **Kinematic feasibility** (:mod:`model.kinematics`) of the predicted flow is judged on two sets of
-cells: ``kinematic_gt``, the ground-truth dynamic vehicles (one denominator for every architecture,
-the cells whose flow the EPE scores), and ``kinematic_pred``, the cells the model itself calls a
+cells: ``kinematic_gt``, the cells whose flow the EPE scores (``g_flow``: one denominator for every
+architecture), and ``kinematic_pred``, the cells the model itself calls a
 moving vehicle (``P^veh > 0.5`` and ``|flow| > 0.25 m``; needs ``veh``), where an infeasible vector
 is a claim the model makes. Acceleration and curvature follow a cell to its origin at tau - 1, which
 must be in the same set.
@@ -62,6 +71,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from itertools import combinations
 
+import numpy as np
 import torch
 
 from .kinematics import KinematicLimits, planar_norm, violations
@@ -87,6 +97,8 @@ class MetricConfig:
 
 DYNAMIC_FROM_RASTER = "fut_veh_dyn"
 DYNAMIC_FROM_FLOW = "|fut_flow| > dynamic_flow_m (no fut_veh_dyn in the batch)"
+FLOW_DEFINED = "fut_flow_valid"
+FLOW_ON_ALL_DYNAMIC = "every dynamic vehicle cell (no fut_flow_valid in the batch)"
 
 
 def dynamic_vehicle_mask(batch: Mapping[str, torch.Tensor], dynamic_flow_m: float = 0.25) -> torch.Tensor:
@@ -100,6 +112,14 @@ def dynamic_vehicle_mask(batch: Mapping[str, torch.Tensor], dynamic_flow_m: floa
     if DYNAMIC_FROM_RASTER in batch:
         return veh & (batch[DYNAMIC_FROM_RASTER] > 0.5)
     return veh & (planar_norm(batch["fut_flow"], 2) > dynamic_flow_m)
+
+
+def flow_scored_mask(batch: Mapping[str, torch.Tensor], gt_dyn: torch.Tensor) -> torch.Tensor:
+    """<torch.bool: B, T, H, W> the cells whose flow is scored: ``gt_dyn`` where the flow is defined
+    (``fut_flow_valid``), all of ``gt_dyn`` in a batch without it."""
+    if FLOW_DEFINED in batch:
+        return gt_dyn & (batch[FLOW_DEFINED] > 0.5)
+    return gt_dyn
 
 
 def _ratio(num: float, den: float) -> float | None:
@@ -124,6 +144,7 @@ class MetricAccumulator:
         self.n_samples = 0
         self.n_diversity_batches = 0
         self.dynamic_masks: set[str] = set()  # which dynamic-vehicle mask the batches had
+        self.flow_masks: set[str] = set()  # and which flow mask
 
     # -- accumulation ---------------------------------------------------------------------------
     def _add(self, name: str, num: torch.Tensor, den: torch.Tensor) -> None:
@@ -190,10 +211,13 @@ class MetricAccumulator:
             if "veh" in keys:
                 self._binary("w_veh_p_veh", out["w_veh"] * out["veh"], gt, gt_dyn)
         if "flow" in keys:
+            scored = flow_scored_mask(batch, gt_dyn)
+            self.flow_masks.add(FLOW_DEFINED if FLOW_DEFINED in batch else FLOW_ON_ALL_DYNAMIC)
             epe = planar_norm(out["flow"] - batch["fut_flow"], 2)
-            self._add("flow/epe", (epe * gt_dyn).sum(dim=red), gt_dyn.sum(dim=red))
-            self._add("flow/epe_cells", (epe * gt_dyn).sum(dim=red) / cfg.cell_m, gt_dyn.sum(dim=red))
-            self._kinematic("kinematic_gt", out["flow"], gt_dyn)
+            self._add("flow/epe", (epe * scored).sum(dim=red), scored.sum(dim=red))
+            self._add("flow/epe_cells", (epe * scored).sum(dim=red) / cfg.cell_m, scored.sum(dim=red))
+            self._add("flow/undefined_share", (gt_dyn & ~scored).sum(dim=red), gt_dyn.sum(dim=red))
+            self._kinematic("kinematic_gt", out["flow"], scored)
             if "veh" in keys:
                 moving = (out["veh"] > cfg.threshold) & (planar_norm(out["flow"], 2) > cfg.dynamic_flow_m)
                 self._kinematic("kinematic_pred", out["flow"], moving)
@@ -267,8 +291,15 @@ class MetricAccumulator:
         self.n_samples += other.n_samples
         self.n_diversity_batches += other.n_diversity_batches
         self.dynamic_masks |= other.dynamic_masks
+        self.flow_masks |= other.flow_masks
 
     # -- results --------------------------------------------------------------------------------
+    def sums(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(num, den) <np.float64: T> of metric ``name`` (copies), None if it was never added."""
+        if name not in self._num:
+            return None
+        return self._num[name].numpy().copy(), self._den[name].numpy().copy()
+
     def result(self) -> dict:
         """JSON-serialisable results:
         ``metrics[name] = {mean, pooled, per_tau, support, n_tau_undefined}``."""
@@ -291,6 +322,7 @@ class MetricAccumulator:
             "tau_s": [self.config.dt_s * (k + 1) for k in range(n_tau)],
             "config": self.config.to_dict(),
             "dynamic_vehicle_mask": " + ".join(sorted(self.dynamic_masks)) or None,
+            "flow_mask": " + ".join(sorted(self.flow_masks)) or None,
             "metrics": metrics,
         }
 
@@ -317,8 +349,9 @@ def _checked(
     device = out[next(iter(sorted(keys)))].device
     dtype = torch.float32 if device.type == "mps" else torch.float64  # exact-enough sums everywhere else
     need = {"fut_veh": (B, T, H, W), "fut_flow": (B, T, 2, H, W)}
-    if DYNAMIC_FROM_RASTER in batch:
-        need[DYNAMIC_FROM_RASTER] = (B, T, H, W)
+    for optional in (DYNAMIC_FROM_RASTER, FLOW_DEFINED):
+        if optional in batch:
+            need[optional] = (B, T, H, W)
     if "ogm" in keys:
         need["fut_ogm"] = (B, T, 3, H, W)
     if "ogm" in keys or "w_dyn" in keys:

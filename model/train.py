@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 import torch
 import torch.distributed as dist
 
+from dogmflow.datasets.provenance import provenance
 from dogmflow.datasets.shards import ShardDataset, open_store, store_grid
 
 from .checkpoint import (
@@ -33,7 +34,7 @@ from .checkpoint import (
 )
 from .config import ForecastConfig
 from .data import EpochBatches, describe_batch, loss_weight, make_loader, rank_share, to_device
-from .evaluate import metric_config_for
+from .evaluate import check_s_source, metric_config_for
 from .registry import build_model
 
 log = logging.getLogger("dogmflow.train")
@@ -137,13 +138,23 @@ def train(
         raise ValueError(f"the config's grid {cfg.grid} is not the store's {grid.to_dict()} ({store})")
     cfg = replace(cfg, grid=grid.to_dict()).resolve()
     tc = cfg.train
+    s_source = check_s_source(store, tc.allow_gt_s)
     per_rank = rank_share(tc.batch_size, world, rank)[1]  # raises when a process would get none
+    use_bf16 = device.type == "cuda" and tc.bf16
     os.makedirs(run_dir, exist_ok=True)
     if rank == 0:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             shares = [rank_share(tc.batch_size, world, r)[1] for r in range(world)]
             doc = {**cfg.to_dict(), "store": os.path.abspath(store), "world_size": world}
             doc["rank_batches"] = shares  # each process's part of the global batch
+            # what actually ran: bf16 is a request that only CUDA honours
+            doc["ran"] = {
+                "device": device.type,
+                "bf16_autocast": use_bf16,
+                "torch_threads": torch.get_num_threads(),
+                "s_source": s_source,
+            }
+            doc["provenance"] = provenance(store=os.path.abspath(store))
             json.dump(doc, f, indent=1)
 
     torch.manual_seed(tc.seed)  # the same initial weights in every process
@@ -163,8 +174,8 @@ def train(
             device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=cfg.arch != "dogmflow",
         )
-    train_set = ShardDataset(store, "train")
-    val_set = ShardDataset(store, "val") if tc.val_every_epoch else None
+    train_set = ShardDataset(store, tc.train_split)
+    val_set = ShardDataset(store, tc.val_split) if tc.val_every_epoch else None
     per_epoch = len(EpochBatches(len(train_set), tc.seed, 0, tc.batch_size, rank, world))
     total = min(tc.max_steps or tc.epochs * per_epoch, tc.epochs * per_epoch)
     curriculum = hasattr(unwrap(model), "set_total_steps")  # PredRNN's follows the run's length
@@ -175,16 +186,15 @@ def train(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(os.path.join(run_dir, "tb"))
-    use_bf16 = device.type == "cuda" and tc.bf16
     start, terms, val, last_ckpt = time.perf_counter(), {}, None, None
     spent_before, first_step = state.seconds, state.step  # earlier sessions of this run (resume)
     budget_s = tc.max_minutes * 60.0 if tc.max_minutes else None
-    projected = 0  # with a budget, PredRNN's run length: projected from the steps per second
+    if curriculum and state.projected_steps:  # a resumed budgeted run keeps its schedule
+        unwrap(model).set_total_steps(max(1, min(total, state.projected_steps)))
 
     def spend() -> bool:
         """Count the wall time into ``state.seconds``; True when the budget is spent (the same
         answer in every process: rank 0's clock decides, or DDP would wait on a stopped process)."""
-        nonlocal projected
         state.seconds = spent_before + time.perf_counter() - start
         if budget_s is None:
             return False
@@ -193,8 +203,9 @@ def train(
             dist.broadcast(spent, 0)
         if curriculum and state.step > first_step:  # the rate of this session, never shrinking
             rate = (state.step - first_step) / max(state.seconds - spent_before, 1e-9)
-            projected = max(projected, state.step + round(rate * max(budget_s - state.seconds, 0.0)))
-            unwrap(model).set_total_steps(max(1, min(total, projected)))
+            projected = state.step + round(rate * max(budget_s - state.seconds, 0.0))
+            state.projected_steps = max(state.projected_steps, projected)
+            unwrap(model).set_total_steps(max(1, min(total, state.projected_steps)))
         return bool(spent.item())
 
     out_of_time = spend()  # True on a rerun of a finished race

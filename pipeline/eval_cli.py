@@ -25,7 +25,7 @@ def cmd_curves(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from dogmflow.model.evaluate import all_tables
+    from dogmflow.model.tables import all_tables
 
     from .model_stage import run_evaluate
 

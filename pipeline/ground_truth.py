@@ -118,6 +118,37 @@ def rasterise_agents(
     return AgentRasters(instance=instance, instance_tokens=tuple(tokens), **masks)
 
 
+def tracked_pairs(
+    boxes_now: list[Box] | tuple[Box, ...],
+    boxes_before: list[Box] | tuple[Box, ...],
+    classes: tuple[AgentClass, ...] = (AgentClass.VEHICLE,),
+) -> list[tuple[Box, Box]]:
+    """(box at tau, the same instance's box at tau - 1) of every agent of ``classes`` seen at both."""
+    before = {b.instance_token: b for b in boxes_before}
+    return [
+        (box, before[box.instance_token])
+        for box in boxes_now
+        if box.agent_class in classes and box.instance_token in before
+    ]
+
+
+def flow_defined(
+    boxes_now: list[Box] | tuple[Box, ...],
+    boxes_before: list[Box] | tuple[Box, ...],
+    target_from_global: np.ndarray,
+    grid: GridSpec,
+    classes: tuple[AgentClass, ...] = (AgentClass.VEHICLE,),
+) -> np.ndarray:
+    """<np.uint8: H, W> 1 on the cells where :func:`backward_flow` is defined: the footprints of the
+    agents seen at both tau - 1 and tau. An agent that first appears at tau has no origin, so its
+    flow (0 there) is no target."""
+    defined = np.zeros(grid.shape, np.uint8)
+    for box, _ in tracked_pairs(boxes_now, boxes_before, classes):
+        rows, cols = footprint_cells(target_from_box(box, target_from_global), box.size_wlh, grid)
+        defined[rows, cols] = 1
+    return defined
+
+
 def backward_flow(
     boxes_now: list[Box] | tuple[Box, ...],
     boxes_before: list[Box] | tuple[Box, ...],
@@ -135,13 +166,9 @@ def backward_flow(
     """
     if mode not in ("centroid", "rigid"):
         raise ValueError(f"mode must be 'centroid' or 'rigid', got {mode!r}")
-    before = {b.instance_token: b for b in boxes_before}
     flow = np.zeros((2,) + grid.shape, np.float32)
     x, y = grid.cell_centres()
-    for box in boxes_now:
-        prev = before.get(box.instance_token)
-        if prev is None or box.agent_class not in classes:
-            continue
+    for box, prev in tracked_pairs(boxes_now, boxes_before, classes):
         pose_now = target_from_box(box, target_from_global)
         pose_prev = target_from_box(prev, target_from_global)
         cells = footprint_cells(pose_now, box.size_wlh, grid)

@@ -50,7 +50,7 @@ from dogmflow.dogm_filter.config import DogmConfig
 
 from .allocentric import resample_probabilities, resample_vectors
 from .frames import ego_footprint
-from .ground_truth import backward_flow, correct_dogm, rasterise_agents
+from .ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
@@ -300,6 +300,7 @@ def build_scene_samples(
             out["fut_veh"][n, f] = gt.vehicle
             out["fut_veh_dyn"][n, f] = gt.vehicle_dynamic
             out["fut_flow"][n, f] = backward_flow(boxes, previous_boxes, t_from_global, grid, mode=flow_mode)
+            out["fut_flow_valid"][n, f] = flow_defined(boxes, previous_boxes, t_from_global, grid)
             moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
             still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
             corrected = correct_dogm(P, moving, still)
@@ -310,4 +311,5 @@ def build_scene_samples(
         out["meta"][n] = (refs[N_PAST - 1].a, t["timestamp_us"], n)
     # Flow lives on vehicle cells only (the schema's invariant): the ego's cleared footprint too.
     out["fut_flow"][np.broadcast_to((out["fut_veh"] == 0)[:, :, None], out["fut_flow"].shape)] = 0
+    out["fut_flow_valid"] &= out["fut_veh"]
     return out

@@ -18,7 +18,6 @@ import os
 import re
 import shutil
 import socket
-import subprocess
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +25,7 @@ import numpy as np
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.names import plain_name
+from dogmflow.datasets.provenance import code_version
 from dogmflow.datasets.publish import publish_folder
 from dogmflow.datasets.shards import (
     INPUT_CHANNELS,
@@ -46,24 +46,6 @@ _PARTIAL_NAME = re.compile(r"^\.(?P<scene>.+)\.partial-(?P<pid>\d+)(?:@(?P<host>
 #: Sharding index of one shard: (offset, nbytes) uint64 per inner chunk, then its CRC32C (4 bytes);
 #: both all-ones for a chunk that was never written (Zarr v3 sharding codec, index at the end).
 _INDEX_ENTRY_BYTES, _INDEX_CRC_BYTES, _EMPTY = 16, 4, np.uint64(2**64 - 1)
-
-
-def code_version() -> str:
-    """``git describe`` of the checkout if there is one, else the package version."""
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        return subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=here,
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=5,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import version
-
-        return version("dogmflow")
 
 
 def is_existing_store(path: str) -> bool:
@@ -420,15 +402,16 @@ def _verify_scene(
         )
         if bad.any():
             problems.append(f"{key}/fut_ogm: not probabilities (range or sum) in {_samples(bad)}")
-    for name in ("det", "det_dyn_class", "fut_veh", "fut_veh_dyn", "fut_ped", "fut_cyc"):
+    for name in ("det", "det_dyn_class", "fut_veh", "fut_veh_dyn", "fut_flow_valid", "fut_ped", "fut_cyc"):
         if name in data:
             bad = per_sample(data[name], np.max) > 1
             if bad.any():
                 problems.append(f"{key}/{name}: labels other than 0/1 in {_samples(bad)}")
-    if "fut_veh_dyn" in data and "fut_veh" in data:
-        bad = per_sample(data["fut_veh_dyn"] > data["fut_veh"], np.any)
-        if bad.any():
-            problems.append(f"{key}/fut_veh_dyn: dynamic vehicle cells off vehicles in {_samples(bad)}")
+    for name, what in (("fut_veh_dyn", "dynamic vehicle cells"), ("fut_flow_valid", "defined-flow cells")):
+        if name in data and "fut_veh" in data:
+            bad = per_sample(data[name] > data["fut_veh"], np.any)
+            if bad.any():
+                problems.append(f"{key}/{name}: {what} off vehicles in {_samples(bad)}")
     if "fut_flow" in data and "fut_veh" in data:
         off = np.broadcast_to((data["fut_veh"] == 0)[:, :, None], data["fut_flow"].shape)
         bad = per_sample(np.where(off, np.abs(data["fut_flow"].astype(np.float32)), 0), np.max) > 0

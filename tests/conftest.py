@@ -87,6 +87,7 @@ def moving_car_samples(n: int, seed: int = 0):
             f = slot - 3
             out["fut_veh"][i, f, r : r + 16, c0 : c0 + 8] = 1
             out["fut_veh_dyn"][i, f, r : r + 16, c0 : c0 + 8] = 1  # 2 m/s: dynamic
+            out["fut_flow_valid"][i, f, r : r + 16, c0 : c0 + 8] = 1  # seen at every step
             out["fut_flow"][i, f, 0, r : r + 16, c0 : c0 + 8] = -1.0  # origin 1 m behind (-x)
             out["fut_ogm"][i, f] = np.stack([unk_now, stat, dyn])
         out["meta"][i] = (i, 1_000_000 * i, i)

@@ -4,7 +4,6 @@ leakage at evaluation, overfitting one tiny batch, and a real batch from the dem
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -21,7 +20,6 @@ from dogmflow.model.baselines import (
 from dogmflow.model.metrics import MetricAccumulator
 
 torch.set_num_threads(1)
-DEMO_STORE = Path(__file__).resolve().parents[1] / "runs" / "demo" / "store.zarr"
 TINY_PREDNET = PredNetConfig(layer_channels=(8, 8))
 TINY_PREDRNN = PredRNNConfig(hidden=8, layers=2, kernel=3, patch=2)
 FUTURE_KEYS = ("fut_veh", "fut_flow", "fut_ogm", "fut_ped", "fut_cyc")
@@ -145,10 +143,11 @@ def test_overfits_one_tiny_batch(name):
 
 
 def test_baselines_run_on_a_real_batch_and_feed_the_metrics(forecast_store):
-    """A batch read back from Zarr shards (the demo's store when it exists, else the test store)."""
+    """A batch read back from Zarr shards (the session's test store: never a local run's, which
+    would make the test depend on what the checkout happens to hold)."""
     from dogmflow.datasets.shards import ShardDataset
 
-    data = ShardDataset(str(DEMO_STORE) if DEMO_STORE.is_dir() else forecast_store, "val")
+    data = ShardDataset(forecast_store, "val")
     batch = {k: v.unsqueeze(0) for k, v in data[0].items() if k != "scene"}
     models = {
         "prednet": build_prednet(PredNetConfig(layer_channels=(8, 8, 8))),

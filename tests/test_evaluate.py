@@ -14,8 +14,10 @@ from test_model import tiny_config  # the same tiny network as the model tests
 
 from dogmflow.model.config import ForecastConfig
 from dogmflow.model.evaluate import (
+    CONSTANT_VELOCITY,
     GROUND_TRUTH,
     PERSISTENCE,
+    PERSISTENCE_THRESHOLDED,
     _unique_labels,
     evaluate,
     network_label,
@@ -95,6 +97,31 @@ def test_persistence_matches_the_hand_computed_moving_car(forecast_store, tmp_pa
     assert gt["kinematic_gt/any"]["mean"] == 0.0
 
 
+def test_constant_velocity_is_exact_on_the_car_at_constant_speed(forecast_store, tmp_path):
+    """The store's car reads vx = 2 m/s in the DOGM and moves 4 cells of 0.25 m per 0.5 s: constant
+    velocity puts it exactly where it goes, with its exact backward flow (-1 m along x)."""
+    report = evaluate([], forecast_store, str(tmp_path), progress=False, n_resamples=200)
+    m = report["networks"][CONSTANT_VELOCITY]["result"]["metrics"]
+    np.testing.assert_allclose(m["veh/iou"]["per_tau"], 1.0, atol=1e-12)
+    np.testing.assert_allclose(m["veh/recall_dyn"]["per_tau"], 1.0, atol=1e-12)
+    np.testing.assert_allclose(m["flow/epe"]["per_tau"], 0.0, atol=1e-6)
+    assert m["flow/undefined_share"]["mean"] == 0.0  # the store's car is seen at every step
+    thresholded = report["networks"][PERSISTENCE_THRESHOLDED]["result"]["metrics"]
+    persistence = report["networks"][PERSISTENCE]["result"]["metrics"]
+    assert thresholded["veh/iou"]["per_tau"] == persistence["veh/iou"]["per_tau"]  # S is {0, 1} here
+    # the bootstrap (one val scene: every interval is its point) and where the result came from
+    boot = report["bootstrap"]
+    assert boot["n_scenes"] == 1 and boot["subject"] is None and boot["diff_ci"] == {}  # no checkpoint
+    cv = boot["metrics"]["constant_velocity"]["soft_iou"]
+    assert cv["value"] == pytest.approx(1.0) and cv["ci"] == pytest.approx([1.0, 1.0])
+    assert report["provenance"]["commit"] and report["provenance"]["store"] == os.path.abspath(forecast_store)
+    assert report["scenes"] == ["scene-b"]
+    with open(os.path.join(tmp_path, "tables.md")) as f:
+        md = f.read()
+    assert "Headline metrics with intervals" in md
+    assert f"Made at commit `{report['provenance']['commit']}`" in md
+
+
 # -- labels ---------------------------------------------------------------------------------------
 def test_networks_are_labelled_like_the_paper():
     assert network_label(ForecastConfig()) == "Ours"
@@ -144,7 +171,7 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         "MSE dynamic ×1e-2 ↓",
         "MSE static ×1e-2 ↓",
     ]
-    assert list(rows) == ["Ours", "PredRNN (4 ch)", PERSISTENCE]
+    assert list(rows) == ["Ours", "PredRNN (4 ch)", PERSISTENCE, PERSISTENCE_THRESHOLDED, CONSTANT_VELOCITY]
     names = [
         ("veh/soft_iou", 1),
         ("veh/soft_recall", 1),
@@ -163,7 +190,15 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
 
     header, rows = _csv(os.path.join(folder, "table_2.csv"))
     assert header == ["Network", "IoU ↑", "Recall ↑", "Recall-Dynamic ↑"]
-    assert list(rows) == ["Ours P^veh", "Ours W^veh·P^veh", "Ours W^veh", "PredRNN (4 ch)", PERSISTENCE]
+    assert list(rows) == [
+        "Ours P^veh",
+        "Ours W^veh·P^veh",
+        "Ours W^veh",
+        "PredRNN (4 ch)",
+        PERSISTENCE,
+        PERSISTENCE_THRESHOLDED,
+        CONSTANT_VELOCITY,
+    ]
     for label, key in (("Ours P^veh", "veh"), ("Ours W^veh·P^veh", "w_veh_p_veh"), ("Ours W^veh", "w_veh")):
         for cell, m in zip(rows[label], ("iou", "recall", "recall_dyn")):
             assert _num(cell) == pytest.approx(mean("Ours", f"{key}/{m}"), rel=1e-12)
@@ -176,10 +211,23 @@ def test_tables_have_the_papers_rows_and_columns_and_equal_metrics_json(report):
         # the test store says nothing of its S; its grid is the paper's
         assert title_line.endswith("S source not recorded by the store; grid 240 x 240 at 0.25 m (60 m)")
     assert "flow/epe (m)" in md and "flow/epe_cells (cells)" in md
-    ours_beyond = next(line for line in md.splitlines() if line.startswith("| Ours |") and "–" in line)
+    beyond = md[md.index("### Beyond the paper") :].splitlines()
+    ours_beyond = next(line for line in beyond if line.startswith("| Ours |"))
     assert "–" in ours_beyond  # no pedestrians in the store
     assert "undefined because the split has no ground-truth cells" in md and "ped_dyn/recall_w_dyn" in md
     assert f"| {mean('Ours', 'diversity/veh_std_occupied'):.3f} |" in ours_beyond
+    # Ours is the subject of the differences, each the difference of the two rows' point values
+    boot = saved["bootstrap"]
+    assert boot["subject"] == "ours" and set(boot["diff_ci"]) == {
+        "predrnn_4ch",
+        "persistence",
+        "persistence_thresholded",
+        "constant_velocity",
+    }
+    diff = boot["diff_ci"]["constant_velocity"]["soft_iou"]["diff"]
+    assert diff == pytest.approx(mean("Ours", "veh/soft_iou") - mean(CONSTANT_VELOCITY, "veh/soft_iou"))
+    assert "epe_m" not in boot["diff_ci"]["predrnn_4ch"]  # 4 channels predict no flow
+    assert "Differences: Ours minus each other forecaster" in md
 
 
 @pytest.mark.slow

@@ -17,8 +17,9 @@ from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.flow import backward_warp
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.records import Box
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
-from dogmflow.pipeline.ground_truth import backward_flow, correct_dogm, rasterise_agents
+from dogmflow.pipeline.ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
 
 ARTIFACTS = (
     Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
@@ -116,6 +117,34 @@ def test_flow_is_zero_off_agents_and_static_agents_do_not_flow(synth):
     assert parked
     still = rasterise_agents(parked, target, SAMPLE_GRID).vehicle.astype(bool)
     assert np.abs(flow[:, still]).max() < 1e-3  # a parked car's cells came from where they are
+
+
+def _car(instance: str, x: float, y: float) -> Box:
+    return Box(
+        token=f"{instance}@{x}",
+        instance_token=instance,
+        category="vehicle.car",
+        agent_class=AgentClass.VEHICLE,
+        center=np.array([x, y, 0.0]),
+        size_wlh=np.array([2.0, 4.0, 1.5]),
+        rotation=np.array([1.0, 0.0, 0.0, 0.0]),
+        velocity=np.array([4.0, 0.0]),
+    )
+
+
+def test_flow_is_defined_only_on_agents_seen_at_both_steps():
+    """A car tracked from tau - 1 has its backward flow defined; one that first appears at tau has
+    no origin: its cells carry flow 0 and are no target."""
+    tracked_before, tracked_now, newcomer = _car("a", 8.0, 0.0), _car("a", 10.0, 0.0), _car("b", -10.0, 5.0)
+    target = np.eye(4)  # the grid is drawn in the global frame here
+    flow = backward_flow([tracked_now, newcomer], [tracked_before], target, SAMPLE_GRID)
+    defined = flow_defined([tracked_now, newcomer], [tracked_before], target, SAMPLE_GRID)
+    cars = rasterise_agents([tracked_now, newcomer], target, SAMPLE_GRID).vehicle.astype(bool)
+    only_tracked = rasterise_agents([tracked_now], target, SAMPLE_GRID).vehicle.astype(bool)
+    assert defined.dtype == np.uint8 and only_tracked.sum() > 0
+    np.testing.assert_array_equal(defined.astype(bool), only_tracked)
+    np.testing.assert_allclose(flow[0][only_tracked], -2.0)  # it came from 2 m behind (-x)
+    assert np.all(flow[:, cars & ~only_tracked] == 0)  # the newcomer: flow 0, and not defined
 
 
 def test_correct_dogm_moves_occupied_mass_by_box_and_keeps_a_distribution():

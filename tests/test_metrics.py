@@ -296,7 +296,8 @@ def test_diversity_by_hand():
 
 def test_a_vehicle_that_appears_at_tau_counts_in_recall_dynamic_through_fut_veh_dyn():
     """A moving car enters the grid at tau = 2: no backward flow there (its origin is off the grid),
-    but the stored raster calls it dynamic, so recall-dynamic and the EPE score it."""
+    but the stored raster calls it dynamic, so recall-dynamic scores it; the EPE leaves it out when
+    the batch says where the flow is defined (fut_flow_valid), and counts it as undefined."""
     batch = empty_batch(T=2)
     batch["fut_veh"][0, 1, 0, :2] = 1  # appears at tau = 2, 2 cells
     batch["fut_veh_dyn"] = batch["fut_veh"].clone()
@@ -310,7 +311,18 @@ def test_a_vehicle_that_appears_at_tau_counts_in_recall_dynamic_through_fut_veh_
     assert res["dynamic_vehicle_mask"] == "fut_veh_dyn"
     assert m["veh/recall_dyn"]["per_tau"] == [None, 0.5]
     assert m["veh/recall_dyn"]["support"] == [0.0, 2.0]
-    assert m["flow/epe"]["per_tau"][1] == pytest.approx(0.5)
+    assert m["flow/epe"]["per_tau"][1] == pytest.approx(0.5)  # no fut_flow_valid: scored as if flow 0
+    assert res["flow_mask"].startswith("every dynamic vehicle cell")
+    batch["fut_flow_valid"] = torch.zeros_like(batch["fut_veh"])  # its flow is defined nowhere
+    defined = MetricAccumulator()
+    defined.update(out, batch)
+    d = defined.result()
+    assert d["flow_mask"] == "fut_flow_valid"
+    assert d["metrics"]["flow/epe"]["per_tau"] == [None, None]  # nothing left to score
+    assert d["metrics"]["flow/undefined_share"]["per_tau"] == [None, 1.0]
+    assert d["metrics"]["flow/undefined_share"]["support"] == [0.0, 2.0]
+    assert d["metrics"]["veh/recall_dyn"]["per_tau"] == [None, 0.5]  # recall still counts it
+    del batch["fut_flow_valid"]
     # the flow-threshold mask of stores without the raster misses it entirely
     del batch["fut_veh_dyn"]
     old = MetricAccumulator()

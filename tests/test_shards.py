@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dogmflow.datasets.errors import DatasetError
-from dogmflow.datasets.shards import ShardDataset, array_specs, open_store
+from dogmflow.datasets.shards import SCHEMA_VERSION, ShardDataset, array_specs, open_store
 from dogmflow.pipeline.cli import main
 from dogmflow.pipeline.shards import create_store, verify_store, write_scene
 
@@ -61,7 +61,11 @@ def test_a_valid_store_verifies_and_reads_back(store):
     expected = valid_samples(2, seed=1)["inputs"][1].astype(np.float32)
     np.testing.assert_array_equal(item["inputs"].numpy(), expected)
     attrs = open_store(store).attrs
-    assert attrs["schema_version"] == 2 and attrs["grid"]["rows"] == 240 and attrs["code_version"]
+    assert (
+        attrs["schema_version"] == SCHEMA_VERSION == 3
+        and attrs["grid"]["rows"] == 240
+        and attrs["code_version"]
+    )
 
 
 def test_counts_against_the_manifest(store):
@@ -203,13 +207,16 @@ def test_leftover_partials_of_dead_writers_are_cleaned_with_a_log_line(store, ca
     assert verify_store(store).ok
 
 
-def test_an_old_schema_store_gives_a_clear_error(store):
+@pytest.mark.parametrize(
+    "version, change", [(1, r"no det_dyn_class / fut_veh_dyn"), (2, r"no fut_flow_valid array")]
+)
+def test_an_old_schema_store_gives_a_clear_error(store, version, change):
     import zarr
 
-    zarr.open_group(store, mode="r+").attrs["schema_version"] = 1
-    with pytest.raises(DatasetError, match=r"schema version 1 \(no det_dyn_class / fut_veh_dyn.*--rebuild"):
+    zarr.open_group(store, mode="r+").attrs["schema_version"] = version
+    with pytest.raises(DatasetError, match=rf"schema version {version} \({change}.*--rebuild"):
         ShardDataset(store, "train")
-    assert any("schema version 1" in p for p in verify_store(store).problems)
+    assert any(f"schema version {version}" in p for p in verify_store(store).problems)
 
 
 @pytest.mark.slow  # synth + frames + shards of 3 scenes: about 25 s
