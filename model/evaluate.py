@@ -62,8 +62,8 @@ REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = 
     ),
     CONSTANT_VELOCITY: (
         "constant_velocity",
-        "S (where O_dyn > O_stat) and O_dyn at t moved by the DOGM's V for tau x 0.5 s, bilinear "
-        "splatting; O_unk, O_stat kept; flow = -V x 0.5 s where the moved vehicle mass lands",
+        "O_dyn at t moved by the DOGM's V for tau x 0.5 s, S by the local dynamic velocity (bilinear "
+        "splatting); O_unk, O_stat kept; flow = -(local velocity of the landed dynamic mass) x 0.5 s",
         lambda batch, n, grid: constant_velocity_forecast(batch, n, grid),
     ),
 }

@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from dogmflow.datasets.grid import GridSpec
-from dogmflow.model.references import constant_velocity_forecast, persistence_forecast, splat
+from dogmflow.model.references import (
+    ConstantVelocity,
+    constant_velocity_forecast,
+    persistence_forecast,
+    splat,
+)
 
 GRID = GridSpec(rows=40, cols=40, resolution=0.25)
 
@@ -35,7 +40,10 @@ def test_a_block_at_two_cells_a_step_lands_where_constant_velocity_puts_it():
         torch.testing.assert_close(dyn, 0.9 * want)
         flow = out["flow"][0, k]
         torch.testing.assert_close(flow[0][want > 0], torch.full((8,), -0.5))  # it came from 0.5 m behind
-        assert flow[1].abs().max() == 0 and flow[0][want == 0].abs().max() == 0
+        assert flow[1].abs().max() < 1e-6
+        # one velocity in the scene: the spread flow is that motion or nothing, never a blend
+        values = set(torch.unique(flow[0].round(decimals=5)).tolist())
+        assert values <= {-0.5, 0.0}
         torch.testing.assert_close(out["ogm"][0, k, 1], present()[0, -1, 1])  # the wall stays
         torch.testing.assert_close(out["ogm"][0, k, 0], present()[0, -1, 0])  # unknown stays
 
@@ -49,6 +57,24 @@ def test_a_sideways_half_cell_splits_the_mass_and_keeps_it():
     torch.testing.assert_close(veh[20:24, 11], torch.full((4,), 1.0))  # half in, half out
     torch.testing.assert_close(veh[20:24, 12], torch.full((4,), 0.5))
     torch.testing.assert_close(out["flow"][0, 0, 1][20:24, 10:13], torch.full((4, 3), 0.125))
+
+
+def test_the_whole_car_moves_with_its_seen_faces():
+    """The LiDAR marks only the car's rear face dynamic: S moves as a whole with that face's
+    velocity, and its unseen cells get the flow of the seen ones."""
+    x = present(vx=1.0)
+    x[:, :, 2, 20:23, 10:12] = 0.0  # only the rear row (row 23) is dynamic, with velocity
+    x[:, :, 3, 20:23, 10:12] = 0.0
+    x[:, :, 0, 20:23, 10:12] = 1.0  # the rest is hidden behind it (unknown): S is still the whole car
+    out = constant_velocity_forecast({"inputs": x}, 1, GRID)
+    want = torch.zeros(40, 40)
+    want[18:22, 10:12] = 1.0
+    torch.testing.assert_close(out["veh"][0, 0], want)
+    torch.testing.assert_close(out["flow"][0, 0, 0][want > 0], torch.full((8,), -0.5))
+    plain = constant_velocity_forecast(
+        {"inputs": x}, 1, GRID, ConstantVelocity(motion_spread_m=0, flow_spread_m=0)
+    )
+    assert plain["veh"][0, 0][20:22, 10:12].min() == 1.0  # per cell, the static-reading cells stay
 
 
 def test_static_vehicles_stay_and_mass_leaving_the_grid_is_dropped():
