@@ -54,8 +54,8 @@ class ConstantVelocity:
     """The constant-velocity reference's settings (see the module docstring)."""
 
     dt_s: float = 0.5  # one future step, seconds
-    motion_spread_m: float = 1.0  # sigma of the Gaussian that says which S moves, and how (0: per
-    #                               cell); wider, a wall a few metres ahead holds a car back
+    motion_spread_m: float = 2.0  # sigma of the Gaussian that says which S moves, and how (0: per
+    #                               cell); a wall within about this holds a car's front back
     flow_spread_m: float = 2.0  # sigma of the Gaussian that spreads the landed velocity (the flow)
     min_density: float = 1e-3  # local dynamic density (Gaussian mean of O^dyn) below which
     #                            nothing moves there and the flow is 0
