@@ -7,11 +7,13 @@ stages themselves live in :mod:`pipeline.stages`, :mod:`pipeline.overview`, :mod
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 
 from dogmflow.datasets.settings import parse_sets
 from dogmflow.datasets.shards import store_grid
+from dogmflow.datasets.synthetic.config import TOPOLOGIES
 
 from .argtypes import nonnegative_int, positive_float, positive_int
 from .config_args import add_config_args, config_doc, stage_config
@@ -43,6 +45,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from dogmflow.datasets.synthetic import SynthConfig, generate_world
 
     cfg = SynthConfig.small() if args.small else SynthConfig()
+    if args.topologies:
+        names = [t for name in args.topologies for t in (TOPOLOGIES if name == "all" else (name,))]
+        cfg = dataclasses.replace(cfg, topologies=tuple(names))
     summary = generate_world(args.out, n_scenes=args.scenes, seed=args.seed, cfg=cfg, workers=args.workers)
     print(
         f"wrote {len(summary.scenes)} scenes to {summary.dataroot} (version "
@@ -215,6 +220,13 @@ def add_commands(sub) -> None:
     p.add_argument("--seed", type=nonnegative_int, default=0, help="the same seed gives the same bytes")
     p.add_argument("--workers", type=positive_int, default=2, help="worker processes (one scene each)")
     p.add_argument("--small", action="store_true", help="6 s scenes, 360 rays per ring: for quick tests")
+    p.add_argument(
+        "--topologies",
+        nargs="+",
+        choices=("crossing", *TOPOLOGIES, "all"),
+        help="street topologies, scene i takes the (i mod n)-th (default: crossing, the four-way "
+        "intersection with the street cases); 'all' is every procedural one",
+    )
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser(

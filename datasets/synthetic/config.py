@@ -16,6 +16,10 @@ def _hdl32_elevations() -> tuple[float, ...]:
     return tuple(float(v) for v in np.linspace(-30.67, 10.67, 32))
 
 
+#: The procedural street topologies (streets.py); "crossing" is the street-case intersection.
+TOPOLOGIES = ("straight", "bend", "t_junction", "four_way", "roundabout", "arterial", "parking_lot")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     version: str = "v1.0-synthetic"  # table folder name; unofficial, so splits come from splits.json
@@ -41,6 +45,11 @@ class SynthConfig:
     annotation_range_m: float = 60.0  # agents annotated within this distance of the ego at a keyframe
 
     # --- world --------------------------------------------------------------------------------
+    # Street topologies, scene i takes topologies[i % len]: "crossing" is the four-way intersection
+    # with the street cases (layout.py); the others are drawn per scene (streets.py): straight,
+    # bend, t_junction, four_way, roundabout, arterial, parking_lot.
+    topologies: tuple[str, ...] = ("crossing",)
+    traffic_density: tuple[float, float] = (1.0, 3.0)  # procedural streets: vehicles per 100 m of lane
     n_parked: tuple[int, int] = (4, 8)  # parked cars per scene, [min, max]
     n_pedestrians: tuple[int, int] = (4, 8)
     n_cyclists: tuple[int, int] = (1, 3)

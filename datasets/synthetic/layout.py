@@ -116,6 +116,8 @@ class SceneLayout:
     solids: list[Solid] = field(default_factory=list)
     ground: list[GroundPatch] = field(default_factory=list)
     terrain: Terrain = field(default_factory=Terrain)
+    street: dict = field(default_factory=lambda: {"topology": "crossing"})  # topology and dimensions
+    drivable: list = field(default_factory=list)  # procedural streets: the carriageway's polygons
 
 
 def _rect(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:

@@ -20,7 +20,9 @@ from pyquaternion import Quaternion
 
 from .. import geometry
 from .config import SynthConfig
-from .layout import ANNOTATION_Z0, BODY_MARGIN, WORLD_OFFSET, SceneLayout, build_scene
+from .layout import ANNOTATION_Z0, BODY_MARGIN, WORLD_HALF, WORLD_OFFSET, SceneLayout, build_scene
+from .maps import write_drivable_map
+from .procedural import build_procedural_scene
 from .render import render_camera
 from .sensors import (
     CAMERAS,
@@ -77,10 +79,18 @@ def _devkit_box(center, size_wlh, yaw) -> DevkitBox:
     return DevkitBox(list(center), list(size_wlh), Quaternion(geometry.quaternion_from_yaw(yaw)))
 
 
+def build_layout(name: str, scene_index: int, rng: np.random.Generator, cfg: SynthConfig) -> SceneLayout:
+    """Scene ``scene_index``'s layout: topology ``cfg.topologies[scene_index % len]``."""
+    topology = cfg.topologies[scene_index % len(cfg.topologies)]
+    if topology == "crossing":
+        return build_scene(name, rng, cfg)
+    return build_procedural_scene(name, topology, rng, cfg, WORLD_HALF)
+
+
 def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
     """Simulate and write one scene. Returns {table name: rows} for this scene's records."""
     cfg, seed, name = job.cfg, job.seed, job.name
-    layout = build_scene(name, np.random.default_rng([seed, job.scene_index, 0]), cfg)
+    layout = build_layout(name, job.scene_index, np.random.default_rng([seed, job.scene_index, 0]), cfg)
     logfile = f"synth-s{seed}-{name}"
     tables: dict[str, list[dict]] = {
         k: []
@@ -102,9 +112,26 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             "logfile": logfile,
             "vehicle": "synth-ego",
             "date_captured": "2020-09-13",
-            "location": "synthetic-crossing",
+            "location": f"synthetic-{layout.street['topology']}",
         }
     )
+    if layout.drivable:  # a procedural street: its own map
+        rel = write_drivable_map(
+            job.dataroot,
+            f"maps/synthetic-{name}.png",
+            [
+                (np.asarray(p.exterior.coords).T, [np.asarray(h.coords).T for h in p.interiors])
+                for p in layout.drivable
+            ],
+        )
+        tables["map"] = [
+            {
+                "token": token(seed, name, "map"),
+                "log_tokens": [log_token],
+                "category": "semantic_prior",
+                "filename": rel,
+            }
+        ]
 
     # Calibration, one set per log as in nuScenes.
     g_from_l = global_from_layout()
@@ -291,7 +318,7 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
             "first_sample_token": samples[0]["token"],
             "last_sample_token": samples[-1]["token"],
             "name": name,
-            "description": f"synthetic crossing, ego {layout.ego_plan}, seed {seed}",
+            "description": f"synthetic {layout.street['topology']}, ego {layout.ego_plan}, seed {seed}",
         }
     )
     _write_truth(job, layout, agent_tokens, truth_sweeps)
@@ -336,6 +363,7 @@ def _write_truth(job: SceneJob, layout: SceneLayout, agent_tokens: list[str], sw
         "scene": job.name,
         "seed": job.seed,
         "ego_plan": layout.ego_plan,
+        "street": layout.street,
         "units": "metres, m/s, rad, rad/s; global frame; agent x, y, z = box centre; timestamps in us",
         "hits": "lidar_hits: returns on the agent's body; lidar_hits_over_obstacle: of them, those whose "
         "beam passed over another box (a parked car, a hedge, a wall) first; seen_over_obstacle: any such",

@@ -20,12 +20,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
-import cv2
-import numpy as np
 from tqdm import tqdm
 
 from .config import SynthConfig
 from .layout import WORLD_OFFSET, carriageways
+from .maps import write_drivable_map
 from .scene_writer import SceneJob, generate_scene, sensor_token, token
 from .sensors import CAMERAS
 
@@ -50,7 +49,6 @@ ATTRIBUTES = (
     "pedestrian.sitting_lying_down",
 )
 VISIBILITY = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
-MAP_RESOLUTION = 0.1  # m/px, nuScenes' MapMask default
 
 
 @dataclass(frozen=True)
@@ -98,7 +96,7 @@ def generate_world(
     for rows in results:
         for name, recs in rows.items():
             tables.setdefault(name, []).extend(recs)
-    map_file = _write_map(out)
+    crossing_logs = [r["token"] for r in tables["log"] if r["location"] == "synthetic-crossing"]
     tables["sensor"] = [
         {"token": sensor_token(seed, "LIDAR_TOP"), "channel": "LIDAR_TOP", "modality": "lidar"}
     ] + [
@@ -115,14 +113,20 @@ def generate_world(
     tables["visibility"] = [
         {"token": t, "level": lvl, "description": f"visible share {lvl}"} for t, lvl in VISIBILITY
     ]
-    tables["map"] = [
-        {
-            "token": token(seed, "map"),
-            "log_tokens": [r["token"] for r in tables["log"]],
-            "category": "semantic_prior",
-            "filename": map_file,
-        }
-    ]
+    shared = []  # the crossing's map, shared by its scenes; each procedural scene has its own
+    if crossing_logs:
+        rel = write_drivable_map(
+            out, "maps/synthetic-crossing.png", [(p, []) for p in carriageways(world_half=WORLD_OFFSET[0])]
+        )
+        shared = [
+            {
+                "token": token(seed, "map"),
+                "log_tokens": crossing_logs,
+                "category": "semantic_prior",
+                "filename": rel,
+            }
+        ]
+    tables["map"] = shared + tables.get("map", [])
     for name, recs in tables.items():
         with open(os.path.join(table_dir, f"{name}.json"), "w") as f:
             json.dump(recs, f, indent=0)
@@ -137,15 +141,20 @@ def generate_world(
     return WorldSummary(out, cfg.version, names, splits, time.perf_counter() - start, size)
 
 
-def _write_map(out: str) -> str:
-    """Drivable-area raster in the devkit's MapMask layout: row 0 is the largest y, 255 = drivable."""
-    side_px = int(round(2 * WORLD_OFFSET[0] / MAP_RESOLUTION))
-    mask = np.zeros((side_px, side_px), dtype=np.uint8)
-    for polygon in carriageways(world_half=WORLD_OFFSET[0]):
-        x = (polygon[0] + WORLD_OFFSET[0]) / MAP_RESOLUTION
-        y = side_px - (polygon[1] + WORLD_OFFSET[1]) / MAP_RESOLUTION
-        cv2.fillConvexPoly(mask, np.round(np.stack([x, y], axis=1)).astype(np.int32), 255)
-    rel = "maps/synthetic-crossing.png"
-    os.makedirs(os.path.join(out, "maps"), exist_ok=True)
-    cv2.imwrite(os.path.join(out, rel), mask)
-    return rel
+def scene_streets(dataroot: str, version: str) -> dict[str, dict]:
+    """``{scene: {"topology", "params"}}`` from the truth sidecars of a generated world."""
+    folder = os.path.join(dataroot, version, "truth")
+    out = {}
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".json"):
+            with open(os.path.join(folder, name)) as f:
+                out[name[: -len(".json")]] = json.load(f).get("street", {"topology": "crossing"})
+    return out
+
+
+def held_out_by_layout(streets: dict[str, dict], splits: dict[str, list[str]]) -> bool:
+    """True when no val scene's street (topology and every drawn dimension) is a train scene's.
+    The crossing has one fixed geometry: a world with crossing scenes in both splits is not."""
+    key = lambda street: json.dumps(street, sort_keys=True)  # noqa: E731
+    train = {key(streets[s]) for s in splits.get("train", [])}
+    return all(key(streets[s]) not in train for s in splits.get("val", []))
