@@ -6,19 +6,25 @@
 against those minutes, so that runs that raced for the same wall-time budget
 (``train.max_minutes``) share one x axis; their steps differ.
 
-``dogmflow curves --run Ours=runs/x/runs/dogmflow --run PredNet=... --out curves.png``.
+``dogmflow curves --run Ours=runs/x/runs/dogmflow --run PredNet=... --out curves.png`` also writes
+``curves.json`` beside the picture: the commit, and each run's folder, store and last step.
 """
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
 
+from dogmflow.datasets.provenance import provenance
+
 #: (panel title, tag, y label): what a learning run is judged by. A panel no run has is left out.
 PANELS = (
-    ("training loss (total, smoothed)", "loss/total", "loss"),
-    ("validation loss (total, without KL)", "val_loss/total", "loss"),
+    # the two losses are not one quantity: training decodes z from the posterior (it sees the
+    # future) and adds the KL; validation decodes the prior's mean and has no KL
+    ("training loss (posterior z, with KL; smoothed)", "loss/total", "loss"),
+    ("validation loss (prior z, without KL)", "val_loss/total", "loss"),
     ("validation vehicle soft-IoU (mean over tau)", "val/veh/soft_iou/mean", "soft-IoU"),
     ("validation flow EPE", "val/flow/epe/mean", "m"),
 )
@@ -91,4 +97,19 @@ def plot_curves(runs: dict[str, str], path: str, title: str = "") -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    with open(os.path.splitext(path)[0] + ".json", "w") as f:  # where the picture came from
+        json.dump(provenance(runs={label: _run_record(d) for label, d in runs.items()}), f, indent=1)
     return path
+
+
+def _run_record(run_dir: str) -> dict:
+    """A run's folder, the store it trained on and its last logged step."""
+    record = {"run": os.path.abspath(run_dir)}
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            record["store"] = json.load(f).get("store")
+    except (OSError, ValueError):
+        record["store"] = None
+    steps = read_scalars(run_dir).get("loss/total")
+    record["last_step"] = int(steps[0][-1]) if steps is not None and len(steps[0]) else None
+    return record

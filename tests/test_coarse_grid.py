@@ -116,6 +116,10 @@ def test_train_builds_the_network_for_the_stores_grid_and_stops_on_its_time_budg
     picture = cv2.imread(png)
     assert picture is not None and picture.shape[1] > 4.5 * picture.shape[0]  # 4 panels side by side
     assert (picture < 200).any(axis=2).mean() > 0.02  # lines and text, not a blank canvas
+    with open(tmp_path / "curves.json") as f:  # where the picture came from
+        made = json.load(f)
+    assert made["commit"] and made["runs"]["Ours"]["store"] == os.path.abspath(coarse_store)
+    assert made["runs"]["Ours"]["last_step"] == 4
 
     report = evaluate([run], coarse_store, str(tmp_path / "eval"), progress=False)
     assert report["grid"] == COARSE_SAMPLE_GRID.to_dict()
