@@ -77,6 +77,8 @@ class TrainConfig:
     checkpoint_every: int = 200  # steps between checkpoints (and one at the end of each epoch)
     keep_checkpoints: int = 3  # newest checkpoints kept on disk
     val_every_epoch: bool = True  # validation loss and metrics after each epoch
+    val_every_steps: int = 0  # also every this many steps (0: only after epochs): a long epoch
+    #                           still gets a validation curve with points
     val_max_batches: int | None = None  # cap on validation batches (None: the whole split)
     train_split: str = "train"  # the store split trained on ("val" with val_split "val": the
     #                             overfit check of one split, scored on what it learnt)

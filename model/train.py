@@ -110,6 +110,22 @@ def validate(
     return {"loss": {k: v / max(n, 1) for k, v in sums.items()}, "metrics": acc.result(), "batches": n}
 
 
+def validate_and_log(model, val_set, batch_size, tc, device, metric_config, run_dir, writer, state) -> dict:
+    """:func:`validate` on ``val_set``; the result into ``state.metrics``, a line of
+    ``metrics.jsonl`` and the TensorBoard scalars ``val_loss/*``, ``val/*`` at ``state.step``."""
+    val = validate(
+        model, make_loader(val_set, batch_size, tc.workers), device, tc.val_max_batches, metric_config
+    )
+    state.metrics = val
+    with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
+        f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
+    for name, value in val["loss"].items():
+        writer.add_scalar(f"val_loss/{name}", value, state.step)
+    for name, value in _flat_numbers(val["metrics"]["metrics"]).items():  # not its config
+        writer.add_scalar(f"val/{name}", value, state.step)
+    return val
+
+
 def _log_images(writer, net: torch.nn.Module, batch: dict, step: int) -> None:
     import numpy as np
 
@@ -175,7 +191,7 @@ def train(
             find_unused_parameters=cfg.arch != "dogmflow",
         )
     train_set = ShardDataset(store, tc.train_split)
-    val_set = ShardDataset(store, tc.val_split) if tc.val_every_epoch else None
+    val_set = ShardDataset(store, tc.val_split) if tc.val_every_epoch or tc.val_every_steps else None
     per_epoch = len(EpochBatches(len(train_set), tc.seed, 0, tc.batch_size, rank, world))
     total = min(tc.max_steps or tc.epochs * per_epoch, tc.epochs * per_epoch)
     curriculum = hasattr(unwrap(model), "set_total_steps")  # PredRNN's follows the run's length
@@ -253,21 +269,25 @@ def train(
                 and state.step < total
             ):
                 last_ckpt = save_checkpoint(run_dir, model, optimizer, state, cfg, tc.keep_checkpoints)
+            if (
+                val_set is not None
+                and rank == 0
+                and tc.val_every_steps
+                and state.step % tc.val_every_steps == 0
+            ):
+                val = validate_and_log(
+                    model, val_set, per_rank, tc, device, metric_config, run_dir, writer, state
+                )
+                model.train()
             if state.step >= total or out_of_time:
                 break
         if (state.step >= total or out_of_time) and state.batch_in_epoch < per_epoch:
             break  # stopped mid-epoch by max_steps or max_minutes: the checkpoint below resumes inside it
         state.epoch, state.batch_in_epoch = state.epoch + 1, 0
-        if val_set is not None and rank == 0:
-            loader = make_loader(val_set, per_rank, tc.workers)
-            val = validate(model, loader, device, tc.val_max_batches, metric_config)
-            state.metrics = val
-            with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
-                f.write(json.dumps({"epoch": state.epoch, "step": state.step, **val}) + "\n")
-            for name, value in val["loss"].items():
-                writer.add_scalar(f"val_loss/{name}", value, state.step)
-            for name, value in _flat_numbers(val["metrics"]["metrics"]).items():  # not its config
-                writer.add_scalar(f"val/{name}", value, state.step)
+        if val_set is not None and tc.val_every_epoch and rank == 0:
+            val = validate_and_log(
+                model, val_set, per_rank, tc, device, metric_config, run_dir, writer, state
+            )
         out_of_time = spend()  # validation counts too
         if writer is not None:
             writer.add_scalar("time/minutes", state.seconds / 60.0, state.step)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -358,6 +359,23 @@ def test_checkpoints_hold_weights_optimizer_rng_state_and_config_and_load_withou
     load_weights(net, folder)
     assert os.path.isdir(tmp_path / "run" / "tb") and os.path.isfile(tmp_path / "run" / "metrics.jsonl")
     assert "veh" in result.val_metrics["metrics"] or result.val_metrics["metrics"]
+
+
+def test_validation_every_n_steps_gives_points_inside_an_epoch_and_trains_on_the_split_asked(
+    forecast_store, tmp_path
+):
+    from dogmflow.model.train import train
+
+    cfg = tiny_config(batch_size=1, epochs=1, val_every_epoch=False, val_every_steps=2)
+    cfg = cfg.with_overrides({"train.train_split": "val"})  # the 2 val samples: one epoch of 2 steps
+    result = train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
+    assert result.steps == 2
+    with open(tmp_path / "run" / "metrics.jsonl") as f:
+        lines = [json.loads(line) for line in f]
+    assert [line["step"] for line in lines] == [2] and lines[0]["epoch"] == 0  # mid-epoch, not its end
+    with open(tmp_path / "run" / "config.json") as f:
+        ran = json.load(f)["ran"]
+    assert ran["device"] == "cpu" and ran["bf16_autocast"] is False  # the config asks bf16; CPU ignores it
 
 
 def test_a_non_finite_loss_stops_the_run_and_names_the_batch(forecast_store, tmp_path, monkeypatch):
