@@ -177,129 +177,137 @@ def _crossing_speed(length: float, v: float, t_go: float) -> SpeedProfile:
     return SpeedProfile(0.0, ((t_go, a), (t_go + v / a, 0.0), (t_cruise_end, -a)))
 
 
+def _pedestrian(key: str, traj: Trajectory, rng: np.random.Generator) -> Agent:
+    return Agent(
+        key,
+        "human.pedestrian.adult",
+        SIZES["pedestrian"],
+        traj,
+        _color(rng),
+        "pedestrian.moving",
+        "pedestrian.standing",
+    )
+
+
+class Population:
+    """The agents of one plan, placed kind by kind (module docstring), none overlapping."""
+
+    def __init__(self, plan: StreetPlan, rng: np.random.Generator, cfg: SynthConfig) -> None:
+        self.plan, self.rng, self.cfg, self.T = plan, rng, cfg, cfg.scene_duration_s
+        self.occupancy = Occupancy(self.T)
+        self.agents: list[Agent] = []
+        self.ego_route = int(rng.choice(plan.ego_routes))
+        route = plan.routes[self.ego_route]
+        v = float(rng.uniform(*route.speed))
+        if route.bounded:
+            s0, v = _start(route.length, v, self.T, rng)
+        else:  # the ego reaches the street's feature (at REACH_M along every route) mid-scene
+            s0 = float(max(0.0, route.length / 2 - v * self.T * rng.uniform(0.35, 0.65)))
+        self.ego = Trajectory(route.path, SpeedProfile(v), s_offset=s0)
+        self.occupancy.fits(self.ego, SIZES["car"])
+
+    def add(self, agent: Agent) -> bool:
+        if self.occupancy.fits(agent.trajectory, agent.size_wlh):
+            self.agents.append(agent)
+            return True
+        return False
+
+    def crossers(self) -> None:
+        for k, (path, length) in enumerate(self.plan.crossings):
+            for _ in range(4):  # a few start times: the first may meet a car
+                go = float(self.rng.uniform(0, 0.6 * self.T))
+                speed = _crossing_speed(length, float(self.rng.uniform(1.1, 1.6)), go)
+                if self.add(_pedestrian(f"ped-cross-{k}", Trajectory(path, speed), self.rng)):
+                    break
+
+    def cyclists(self) -> None:
+        cfg, rng = self.cfg, self.rng
+        drive = [
+            r for i, r in enumerate(self.plan.routes) if not r.bounded and i != self.ego_route
+        ]  # the ego overtakes no one
+        for k in range(int(rng.integers(cfg.n_cyclists[0], cfg.n_cyclists[1] + 1)) if drive else 0):
+            r = drive[int(rng.integers(0, len(drive)))]
+            s, v = _start(r.length, float(rng.uniform(4.0, 6.0)), self.T, rng)
+            path = offset_path(r.path, -(r.width / 2 - 0.6))  # at the lane's right edge
+            traj = Trajectory(path, SpeedProfile(v), s_offset=s)
+            self.add(
+                Agent(
+                    f"cyclist-{k}",
+                    "vehicle.bicycle",
+                    SIZES["cyclist"],
+                    traj,
+                    (40, 170, 40),
+                    "cycle.with_rider",
+                    "cycle.with_rider",
+                )
+            )
+
+    def parked(self) -> None:
+        fill = float(np.clip(self.plan.params.density / 4.0, 0.3, 0.9))  # share of parking slots taken
+        for k, (x, y, yaw) in enumerate(self.plan.parking):
+            if self.rng.random() < fill:
+                self.add(
+                    Agent(
+                        f"car-parked-{k}",
+                        "vehicle.car",
+                        SIZES["car"],
+                        stationary(x, y, yaw),
+                        _color(self.rng),
+                        attribute_still="vehicle.parked",
+                    )
+                )
+
+    def traffic(self) -> None:
+        rng = self.rng
+        for i, r in enumerate(self.plan.routes):
+            # one speed per lane, as traffic flows: cars in a lane do not run into each other
+            lane_v = self.ego.speed.v0 if i == self.ego_route else float(rng.uniform(*r.speed))
+            for k in range(int(rng.poisson(self.plan.params.density * r.length / 100.0))):
+                kind, category = _vehicle_kind(rng)
+                s, v = _start(r.length, lane_v * float(rng.uniform(0.97, 1.03)), self.T, rng)
+                phases = ()
+                if rng.random() < 0.15 and not r.bounded:  # brakes to a stop, waits, drives on
+                    t_brake, decel = float(rng.uniform(0.1, 0.5) * self.T), float(rng.uniform(2.0, 3.5))
+                    t_go = t_brake + v / decel + float(rng.uniform(1.0, 4.0))
+                    phases = ((t_brake, -decel), (t_go, 2.0), (t_go + v / 2.0, 0.0))
+                color = (0, 200, 230) if kind == "bus" else _color(rng)
+                traj = Trajectory(r.path, SpeedProfile(v, phases), s_offset=s)
+                self.add(Agent(f"{kind}-{i}-{k}", category, SIZES[kind], traj, color))
+
+    def walkers(self) -> None:
+        """Pedestrians on the sidewalks within 40 m of where the ego is mid-scene."""
+        rng, plan = self.rng, self.plan
+        mid = self.ego.state(self.T / 2)
+        wanted = 2 * int(rng.integers(self.cfg.n_pedestrians[0], self.cfg.n_pedestrians[1] + 1))
+        placed = 0
+        for k in range(4 * wanted if plan.walkways else 0):  # some do not fit
+            if placed >= wanted:
+                break
+            path, length = plan.walkways[int(rng.integers(0, len(plan.walkways)))]
+            s = float(np.clip(_nearest_s(path, length, mid["x"], mid["y"]) + rng.uniform(-40, 40), 0, length))
+            if rng.random() < 0.5:  # against the path's direction
+                path, s = reverse_path(path, length), length - s
+            # anywhere across the sidewalk: people pass each other side by side
+            path = offset_path(path, float(rng.uniform(-0.5, 0.5) * max(plan.params.sidewalk_w - 0.8, 0.0)))
+            if rng.random() < 0.25:
+                x, y, h, _ = path.pose(s)
+                traj = stationary(x, y, h)
+            else:
+                traj = Trajectory(path, SpeedProfile(float(rng.uniform(1.0, 1.6))), s_offset=s)
+            placed += self.add(_pedestrian(f"ped-{k}", traj, rng))
+
+
 def populate(
     plan: StreetPlan, rng: np.random.Generator, cfg: SynthConfig
 ) -> tuple[Trajectory, int, list[Agent]]:
     """The ego, the index of the route it drives, and the agents of ``plan`` (module docstring)."""
-    T = cfg.scene_duration_s
-    occ = Occupancy(T)
-    ego_route = int(rng.choice(plan.ego_routes))
-    route = plan.routes[ego_route]
-    v = float(rng.uniform(*route.speed))
-    if route.bounded:
-        s0, v = _start(route.length, v, T, rng)
-    else:  # the ego reaches the street's feature (at REACH_M along every route) mid-scene
-        s0 = float(max(0.0, route.length / 2 - v * T * rng.uniform(0.35, 0.65)))
-    ego = Trajectory(route.path, SpeedProfile(v), s_offset=s0)
-    occ.fits(ego, SIZES["car"])
-    agents: list[Agent] = []
-
-    def add(agent: Agent) -> None:
-        if occ.fits(agent.trajectory, agent.size_wlh):
-            agents.append(agent)
-
-    ped = SIZES["pedestrian"]
-    for k, (path, length) in enumerate(plan.crossings):
-        for _ in range(4):  # a few start times: the first may meet a car
-            speed = _crossing_speed(length, float(rng.uniform(1.1, 1.6)), float(rng.uniform(0, 0.6 * T)))
-            before = len(agents)
-            add(
-                Agent(
-                    f"ped-cross-{k}",
-                    "human.pedestrian.adult",
-                    ped,
-                    Trajectory(path, speed),
-                    _color(rng),
-                    "pedestrian.moving",
-                    "pedestrian.standing",
-                )
-            )
-            if len(agents) > before:
-                break
-    drive = [
-        r for i, r in enumerate(plan.routes) if not r.bounded and i != ego_route
-    ]  # the ego overtakes no one
-    for k in range(int(rng.integers(cfg.n_cyclists[0], cfg.n_cyclists[1] + 1))):
-        if not drive:
-            break
-        r = drive[int(rng.integers(0, len(drive)))]
-        s, v = _start(r.length, float(rng.uniform(4.0, 6.0)), T, rng)
-        path = offset_path(r.path, -(r.width / 2 - 0.6))
-        add(
-            Agent(
-                f"cyclist-{k}",
-                "vehicle.bicycle",
-                SIZES["cyclist"],
-                Trajectory(path, SpeedProfile(v), s_offset=s),
-                (40, 170, 40),
-                "cycle.with_rider",
-                "cycle.with_rider",
-            )
-        )
-    fill = float(np.clip(plan.params.density / 4.0, 0.3, 0.9))  # share of parking slots taken
-    for k, (x, y, yaw) in enumerate(plan.parking):
-        if rng.random() < fill:
-            add(
-                Agent(
-                    f"car-parked-{k}",
-                    "vehicle.car",
-                    SIZES["car"],
-                    stationary(x, y, yaw),
-                    _color(rng),
-                    attribute_still="vehicle.parked",
-                )
-            )
-    for i, r in enumerate(plan.routes):
-        # one speed per lane, as traffic flows: cars in a lane do not run into each other
-        lane_v = ego.speed.v0 if i == ego_route else float(rng.uniform(*r.speed))
-        for k in range(int(rng.poisson(plan.params.density * r.length / 100.0))):
-            kind, category = _vehicle_kind(rng)
-            s, v = _start(r.length, lane_v * float(rng.uniform(0.97, 1.03)), T, rng)
-            phases = ()
-            if rng.random() < 0.15 and not r.bounded:  # brakes to a stop, waits, drives on
-                t_brake, decel = float(rng.uniform(0.1, 0.5) * T), float(rng.uniform(2.0, 3.5))
-                t_go = t_brake + v / decel + float(rng.uniform(1.0, 4.0))
-                phases = ((t_brake, -decel), (t_go, 2.0), (t_go + v / 2.0, 0.0))
-            color = (0, 200, 230) if kind == "bus" else _color(rng)
-            add(
-                Agent(
-                    f"{kind}-{i}-{k}",
-                    category,
-                    SIZES[kind],
-                    Trajectory(r.path, SpeedProfile(v, phases), s_offset=s),
-                    color,
-                )
-            )
-    ego_x, ego_y = ego.state(T / 2)["x"], ego.state(T / 2)["y"]
-    wanted = 2 * int(rng.integers(cfg.n_pedestrians[0], cfg.n_pedestrians[1] + 1))
-    placed_before = len(agents)
-    for k in range(4 * wanted):  # some do not fit
-        if not plan.walkways or len(agents) - placed_before >= wanted:
-            break
-        path, length = plan.walkways[int(rng.integers(0, len(plan.walkways)))]
-        s = _nearest_s(path, length, ego_x, ego_y) + float(rng.uniform(-40, 40))
-        s = float(np.clip(s, 0, length))
-        if rng.random() < 0.5:  # against the path's direction
-            path, s = reverse_path(path, length), length - s
-        # anywhere across the sidewalk: people pass each other side by side
-        path = offset_path(path, float(rng.uniform(-0.5, 0.5) * max(plan.params.sidewalk_w - 0.8, 0.0)))
-        if rng.random() < 0.25:
-            x, y, h, _ = path.pose(s)
-            traj = stationary(x, y, h)
-        else:
-            traj = Trajectory(path, SpeedProfile(float(rng.uniform(1.0, 1.6))), s_offset=s)
-        add(
-            Agent(
-                f"ped-{k}",
-                "human.pedestrian.adult",
-                ped,
-                traj,
-                _color(rng),
-                "pedestrian.moving",
-                "pedestrian.standing",
-            )
-        )
-    return ego, ego_route, agents
+    pop = Population(plan, rng, cfg)
+    pop.crossers()
+    pop.cyclists()
+    pop.parked()
+    pop.traffic()
+    pop.walkers()
+    return pop.ego, pop.ego_route, pop.agents
 
 
 def _nearest_s(path: Path, length: float, x: float, y: float) -> float:
