@@ -120,6 +120,13 @@ class SceneLayout:
     drivable: list = field(default_factory=list)  # procedural streets: the carriageway's polygons
 
 
+def cyclist(key: str, traj: Trajectory) -> Agent:
+    """A bicycle with its rider (nuScenes annotates the pair as one vehicle.bicycle box)."""
+    return Agent(
+        key, "vehicle.bicycle", SIZES["cyclist"], traj, (40, 170, 40), "cycle.with_rider", "cycle.with_rider"
+    )
+
+
 def _rect(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
     return np.array([[x0, x1, x1, x0], [y0, y0, y1, y1]], dtype=np.float64)
 
@@ -371,17 +378,7 @@ def build_scene(
         v = rng.uniform(4, 6)
         y0 = (-1 if north else 1) * rng.uniform(40, 90)
         traj = _lane_drive(6.3 if north else -6.3, y0, np.pi / 2 if north else -np.pi / 2, v)
-        agents.append(
-            Agent(
-                f"cyclist-{i}",
-                "vehicle.bicycle",
-                SIZES["cyclist"],
-                traj,
-                (40, 170, 40),
-                "cycle.with_rider",
-                "cycle.with_rider",
-            )
-        )
+        agents.append(cyclist(f"cyclist-{i}", traj))
     agents.extend(_street_cases(rng))
     layout.solids.extend(_low_obstacles())
     layout.terrain = _terrain(rng, cfg)

@@ -19,7 +19,7 @@ import shapely.affinity
 from shapely.geometry import box
 
 from .config import SynthConfig
-from .layout import SIZES, Agent, GroundPatch, SceneLayout, Solid, _color
+from .layout import SIZES, Agent, GroundPatch, SceneLayout, Solid, _color, cyclist
 from .motion import Path, SpeedProfile, Trajectory, stationary
 from .streets import (
     StreetPlan,
@@ -230,17 +230,7 @@ class Population:
             s, v = _start(r.length, float(rng.uniform(4.0, 6.0)), self.T, rng)
             path = offset_path(r.path, -(r.width / 2 - 0.6))  # at the lane's right edge
             traj = Trajectory(path, SpeedProfile(v), s_offset=s)
-            self.add(
-                Agent(
-                    f"cyclist-{k}",
-                    "vehicle.bicycle",
-                    SIZES["cyclist"],
-                    traj,
-                    (40, 170, 40),
-                    "cycle.with_rider",
-                    "cycle.with_rider",
-                )
-            )
+            self.add(cyclist(f"cyclist-{k}", traj))
 
     def parked(self) -> None:
         fill = float(np.clip(self.plan.params.density / 4.0, 0.3, 0.9))  # share of parking slots taken
