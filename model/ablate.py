@@ -62,7 +62,7 @@ def _comparable(d: dict) -> dict:
     """A config dict as saved (JSON lists, not tuples), without what train() adds."""
     return json.loads(
         json.dumps(
-            {k: v for k, v in d.items() if k not in ("store", "world_size", "rank_batches", "dataset")}
+            {k: v for k, v in d.items() if k not in ForecastConfig.RUN_KEYS and k != "dataset"}
         )
     )
 

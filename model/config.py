@@ -118,7 +118,7 @@ class ForecastConfig:
         return asdict(self)
 
     #: Keys a run folder's config.json adds beside the config (where it trained); not settings.
-    RUN_KEYS = ("store", "world_size", "rank_batches")
+    RUN_KEYS = ("store", "world_size", "rank_batches", "ran", "provenance")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "the model config") -> ForecastConfig:
