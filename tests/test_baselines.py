@@ -218,3 +218,37 @@ def test_train_sets_the_predrnn_run_length(forecast_store, tmp_path):
         PredRNN.forward = original
     assert [s for s in seen if s[0] is not None] == [(0, 2), (1, 2)]
     assert json.load(open(tmp_path / "run" / "config.json"))["train"]["max_steps"] == 2
+
+
+@pytest.mark.slow
+def test_a_budgeted_predrnn_run_keeps_its_projected_length_across_a_resume(
+    forecast_store, tmp_path, monkeypatch
+):
+    """With train.max_minutes, PredRNN's schedule follows the run length projected from the step
+    rate, shorter than max_steps; the checkpoint keeps it, so the resumed run is on that schedule,
+    not on max_steps'."""
+    import json
+
+    from dogmflow.model.config import ForecastConfig
+    from dogmflow.model.train import train
+
+    cfg = ForecastConfig(arch="predrnn", baseline={"hidden": 4, "layers": 1}).with_overrides(
+        {
+            "train.batch_size": 2,
+            "train.workers": 0,
+            "train.val_every_epoch": False,
+            "train.max_minutes": 0.05,  # 3 s of a 100 000-step run
+            "train.max_steps": 100_000,
+            "train.epochs": 100_000,
+        }
+    )
+    train(cfg, forecast_store, str(tmp_path / "run"), progress=False)
+    with open(tmp_path / "run" / "checkpoints" / "latest") as f:
+        latest = f.read().strip()
+    state = json.load(open(tmp_path / "run" / "checkpoints" / latest / "trainer_state.json"))
+    assert 0 < state["projected_steps"] < 100_000
+    lengths = []
+    original = PredRNN.set_total_steps
+    monkeypatch.setattr(PredRNN, "set_total_steps", lambda self, n: (lengths.append(n), original(self, n))[1])
+    train(cfg, forecast_store, str(tmp_path / "run"), resume=True, progress=False)
+    assert lengths == [100_000, state["projected_steps"]]  # built for max_steps, then the kept length
