@@ -48,16 +48,15 @@ from dogmflow.datasets.records import Box
 from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
-from .allocentric import resample_probabilities, resample_vectors
 from .frames import ego_footprint
 from .ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
+from .network_input import KeyframePart, crop_probabilities, frame_input, mix
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
 
 log = logging.getLogger(__name__)
 PAST_S = (-1.0, -0.5, 0.0)
 FUTURE_S = (0.5, 1.0, 1.5, 2.0, 2.5)
-UNKNOWN_FILL = (0.0, 0.0, 0.0, 1.0)  # [free, stat, dyn, unk] outside the DOGM grid: unknown
 S_SOURCES = ("auto", "lss", "gt")
 
 
@@ -229,32 +228,17 @@ def build_scene_samples(
     cache: dict[int, dict[str, np.ndarray]] = {}
 
     def grids(k: int) -> dict[str, np.ndarray]:
-        """P and V of keyframe k as float32, read and converted once per scene."""
+        """P, V (and the LSS S) of keyframe k as float32, read and converted once per scene."""
         if k not in cache:
             raw = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
-            P = raw["P"].astype(np.float32)
-            cache[k] = {"P": P, "V": raw["V"].astype(np.float32)}
+            cache[k] = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
+            cache[k]["S"] = load_lss_s(frames_dir, scene, k) if s_grid is not None else None
         return cache[k]
 
-    def P_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
-        return resample_probabilities(grids(k)["P"], t_from_k, dogm_grid, grid, fill=UNKNOWN_FILL)
-
-    def V_of(k: int, t_from_k: np.ndarray, P_k: np.ndarray) -> np.ndarray:
-        """V of keyframe k weighted by its dynamic mass (V is that mass's velocity); ``P_k`` its
-        resampled P."""
-        return resample_vectors(
-            grids(k)["V"], t_from_k, dogm_grid, grid, mass=grids(k)["P"][2], target_mass=P_k[2]
-        )
-
-    def S_of(k: int, t_from_k: np.ndarray) -> np.ndarray:
-        S = load_lss_s(frames_dir, scene, k)[None]
-        return resample_probabilities(S, t_from_k, s_grid, grid, fill=(0.0,))[0]
-
-    def mix(ref: FrameRef, t_from: dict, one) -> list[tuple[float, np.ndarray]]:
-        """``one(k, ego(t)_from_k)`` of each keyframe of ``ref``, with its weight."""
-        if ref.w == 0:
-            return [(1.0, one(ref.a, t_from[ref.a]))]
-        return [(1.0 - ref.w, one(ref.a, t_from[ref.a])), (ref.w, one(ref.b, t_from[ref.b]))]
+    def parts(ref: FrameRef, t_from: dict) -> list[KeyframePart]:
+        """The keyframes of ``ref`` with their weights, each with its ego(t)_from_k."""
+        shares = [(1.0, ref.a)] if ref.w == 0 else [(1.0 - ref.w, ref.a), (ref.w, ref.b)]
+        return [KeyframePart(w, grids(k)["P"], grids(k)["V"], t_from[k], grids(k)["S"]) for w, k in shares]
 
     for n, refs in enumerate(picks):
         first = min(r.a for r in refs)
@@ -270,23 +254,10 @@ def build_scene_samples(
             t_from_tau = t_from[ref.a] if ref.w == 0 else _lerp_pose(t_from[ref.a], t_from[ref.b], ref.w)
             ego_here = geometry.transform_points(t_from_tau, ego_body)[:2]
             gt = rasterise_agents(boxes, t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
-            Ps = mix(ref, t_from, P_of)
-            P = sum(w * p for w, p in Ps)
+            frame = parts(ref, t_from)
             if slot < N_PAST:
-                # V weighted by dynamic mass, within each keyframe (resample_vectors) and across two
-                Vs = [(w, V_of(k, t_from[k], p)) for (w, p), k in zip(Ps, ref.keyframes)]
-                if len(Vs) == 1:
-                    V = Vs[0][1]
-                else:
-                    masses = [w * p[2] for w, p in Ps]
-                    total = sum(masses)
-                    V = sum(m * v for m, (_, v) in zip(masses, Vs)) / np.maximum(total, 1e-6)
-                    V = np.where(total > 1e-6, V, 0.0)
-                if s_grid is not None:  # the LSS S of each keyframe, from its own grid into ego(t)'s crop
-                    S = sum(w * s for w, s in mix(ref, t_from, S_of))
-                else:
-                    S = gt.vehicle.astype(np.float32)
-                out["inputs"][n, slot] = np.stack([P[3], P[1], P[2], V[0], V[1], S])
+                S = None if s_grid is not None else gt.vehicle.astype(np.float32)
+                out["inputs"][n, slot], _ = frame_input(frame, dogm_grid, s_grid, grid, S=S)
                 if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
                     out["det"][n] = np.stack(
                         [gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic]
@@ -303,7 +274,7 @@ def build_scene_samples(
             out["fut_flow_valid"][n, f] = flow_defined(boxes, previous_boxes, t_from_global, grid)
             moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
             still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
-            corrected = correct_dogm(P, moving, still)
+            corrected = correct_dogm(mix(frame, crop_probabilities(frame, dogm_grid, grid)), moving, still)
             out["fut_ogm"][n, f] = np.stack([corrected[3], corrected[1], corrected[2]])
             out["fut_ped"][n, f] = np.stack([gt.pedestrian, gt.pedestrian_dynamic])
             out["fut_cyc"][n, f] = np.stack([gt.cyclist, gt.cyclist_dynamic])

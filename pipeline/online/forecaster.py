@@ -4,7 +4,7 @@
 the keyframe's cameras and keeps (P, V, S, pose) in a preallocated ring of past keyframes; when
 the ring holds the keyframes at t - 1.0 s and t - 0.5 s (within 25 ms, as the shards stage's
 windows), it assembles the 6-channel input of the three past frames in ego(t)'s frame
-(:mod:`pipeline.online.assembly`: the shards stage's functions) and runs the predictor. Nothing
+(:func:`pipeline.network_input.frame_input`, the shards stage's own) and runs the predictor. Nothing
 goes through a frames store or Zarr, and no buffer grows with the log.
 
 The assembled input is rounded to float16 before the predictor, as the sample store keeps it:
@@ -38,8 +38,8 @@ from dogmflow.datasets.records import Frame, LidarSweep
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import Dogm, DogmFilter
 
+from ..network_input import KeyframePart, frame_input
 from ..sequences import PAST_S
-from .assembly import past_frame_into
 from .latency import LatencyLog
 from .lss import load_lss, missing_cameras, s_of_keyframe
 
@@ -243,16 +243,8 @@ class OnlineForecaster:
         h = self.history
         t_from_global = geometry.invert(frame.global_from_ego)
         for slot, k in enumerate(slots):
-            past_frame_into(
-                self.inputs[slot],
-                h.P[k],
-                h.V[k],
-                h.S[k],
-                t_from_global @ h.pose[k],
-                self.cfg.grid,
-                self.lss_cfg.bev_grid,
-                self.grid,
-            )
+            part = KeyframePart(1.0, h.P[k], h.V[k], t_from_global @ h.pose[k], h.S[k])
+            self.inputs[slot], _ = frame_input([part], self.cfg.grid, self.lss_cfg.bev_grid, self.grid)
         stored = torch.from_numpy(self.inputs.astype(np.float16).astype(np.float32))
         self._stored[0].copy_(stored)
         res.timings_ms["assembly"] = _ms(tick)

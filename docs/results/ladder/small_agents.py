@@ -32,7 +32,7 @@ from dogmflow.datasets.provenance import provenance
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.pipeline.allocentric import resample_probabilities
 from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box
-from dogmflow.pipeline.sequences import UNKNOWN_FILL
+from dogmflow.pipeline.network_input import UNKNOWN_FILL
 
 RANGE_M = 25.0
 GROW_M = 0.2
