@@ -61,9 +61,7 @@ def decoder_marks(cfg: ForecastConfig) -> list[str]:
 def _comparable(d: dict) -> dict:
     """A config dict as saved (JSON lists, not tuples), without what train() adds."""
     return json.loads(
-        json.dumps(
-            {k: v for k, v in d.items() if k not in ForecastConfig.RUN_KEYS and k != "dataset"}
-        )
+        json.dumps({k: v for k, v in d.items() if k not in ForecastConfig.RUN_KEYS and k != "dataset"})
     )
 
 

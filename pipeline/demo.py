@@ -21,11 +21,16 @@ from dogmflow.datasets.publish import write_json
 from .run_config import RunConfig
 
 
+#: The demo's streets: a small draw of the procedural world, scene i on the (i mod 4)-th; with 4
+#: scenes the val scene (the last) is the T-junction, a layout the train scenes never show.
+DEMO_TOPOLOGIES = ("four_way", "roundabout", "arterial", "t_junction")
+
+
 def write_world(world: str, scenes: int, seed: int, small: bool, workers: int, say=print):
     """The synthetic world in ``world`` (reused when its seed and config match); its SynthConfig."""
     from dogmflow.datasets.synthetic import SynthConfig, generate_world
 
-    cfg = SynthConfig.small() if small else SynthConfig()
+    cfg = SynthConfig.small(topologies=DEMO_TOPOLOGIES) if small else SynthConfig(topologies=DEMO_TOPOLOGIES)
     wanted = {"seed": seed, "scenes": scenes, "config": json.loads(json.dumps(cfg.to_dict()))}
     config_path = os.path.join(world, "synth_config.json")
     if os.path.exists(config_path):
