@@ -14,9 +14,9 @@ from dogmflow.lss_seg.config import LssConfig
 from dogmflow.model.config import ForecastConfig
 from dogmflow.model.registry import build_model
 from dogmflow.pipeline.cli import build_parser
-from dogmflow.pipeline.data_cli import dogm_config
-from dogmflow.pipeline.lss_cli import lss_config
-from dogmflow.pipeline.model_cli import forecast_config
+from dogmflow.pipeline.cli.data import dogm_config
+from dogmflow.pipeline.cli.lss import lss_config
+from dogmflow.pipeline.cli.model import forecast_config
 from dogmflow.pipeline.run_config import RunConfig
 
 

@@ -61,5 +61,5 @@ def test_the_package_has_no_import_circles() -> None:
     known = set(files)
     graph = {name: imported_modules(name, path, known) for name, path in files.items()}
     assert len(graph) > 80 and sum(map(len, graph.values())) > 150  # the scan does see the imports
-    assert graph["dogmflow.pipeline.cli"] >= {"dogmflow.pipeline.run_cli"}
+    assert graph["dogmflow.pipeline.cli"] >= {"dogmflow.pipeline.cli.orchestrate"}
     assert circles(graph) == []

@@ -371,7 +371,7 @@ def test_realtime_paces_the_sweeps_and_counts_the_late_ones(monkeypatch) -> None
 def test_online_warns_when_its_dogm_settings_are_not_the_networks(offline, caplog) -> None:
     import dataclasses
 
-    from dogmflow.pipeline.online_cli import warn_if_other_dogm
+    from dogmflow.pipeline.cli.online import warn_if_other_dogm
 
     with caplog.at_level("WARNING"):
         assert warn_if_other_dogm(offline["model"], offline["dogm"]) == []

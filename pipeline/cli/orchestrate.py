@@ -11,8 +11,8 @@ from .argtypes import nonnegative_int, positive_int
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .run import run_pipeline
-    from .run_config import RunConfig
+    from ..run import run_pipeline
+    from ..run_config import RunConfig
 
     overrides = settings.parse_sets(args.set)
     if args.workers is not None:
@@ -29,7 +29,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import demo_config, run_demo
+    from ..demo import demo_config, run_demo
 
     cfg = demo_config(
         args.small,

@@ -60,7 +60,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_inspect(args: argparse.Namespace) -> int:
     from dogmflow.datasets.open import open_adapter
 
-    from .overview import inspect_split
+    from ..overview import inspect_split
 
     adapter = open_adapter(args.dataset, args.dataroot, args.version)
     failures = []
@@ -95,7 +95,7 @@ def print_stage(report) -> None:
 
 
 def cmd_frames(args: argparse.Namespace) -> int:
-    from .stages import run_frames
+    from ..stages import run_frames
 
     report = run_frames(
         args.dataset,
@@ -119,8 +119,8 @@ def cmd_frames(args: argparse.Namespace) -> int:
 def shards_settings(args: argparse.Namespace):
     """(ShardsSettings, the sample grid): defaults < ``--config`` < the flags < ``--set``. Without
     a grid from any of them, the existing store's grid, else the paper's."""
-    from .run_config import ShardsSettings
-    from .shards import is_existing_store
+    from ..run_config import ShardsSettings
+    from ..shards import is_existing_store
 
     names = ("flow", "workers", "backend", "address", "cells", "cell_m")
     flags = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
@@ -133,7 +133,7 @@ def shards_settings(args: argparse.Namespace):
 
 
 def cmd_shards(args: argparse.Namespace) -> int:
-    from .stages import run_shards
+    from ..stages import run_shards
 
     cfg, grid = shards_settings(args)
     report = run_shards(
@@ -159,8 +159,8 @@ def cmd_shards(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     import zarr
 
-    from .model_stage import open_sample_store
-    from .shards import verify_store
+    from ..model_stage import open_sample_store
+    from ..shards import verify_store
 
     expected = None
     if args.expected:

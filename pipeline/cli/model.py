@@ -42,7 +42,7 @@ def forecast_config(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     from dogmflow.model.train import NonFiniteLoss
 
-    from .model_stage import run_train
+    from ..model_stage import run_train
 
     cfg = forecast_config(args)
     try:
@@ -73,7 +73,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from .model_stage import run_predict
+    from ..model_stage import run_predict
 
     written = run_predict(
         args.checkpoint,

@@ -11,10 +11,10 @@ import argparse
 import logging
 import sys
 
-from . import data_cli, eval_cli, lss_cli, model_cli, online_cli, run_cli, view_cli
+from . import data, evaluate, lss, model, online, orchestrate, view
 
 #: The areas, in the order ``dogmflow --help`` lists their commands.
-AREAS = (data_cli, run_cli, lss_cli, model_cli, eval_cli, online_cli, view_cli)
+AREAS = (data, orchestrate, lss, model, evaluate, online, view)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +58,3 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {line}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

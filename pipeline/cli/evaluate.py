@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 from .argtypes import nonnegative_int, positive_float, positive_int
-from .model_cli import NO_VERIFY_HELP
+from .model import NO_VERIFY_HELP
 
 ALLOW_GT_S = "score a store whose S is the ground-truth vehicle raster (its s_source gt or mixed)"
 
@@ -27,7 +27,7 @@ def cmd_curves(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dogmflow.model.tables import all_tables
 
-    from .model_stage import run_evaluate
+    from ..model_stage import run_evaluate
 
     report = run_evaluate(
         args.checkpoint,
@@ -58,7 +58,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     import torch
 
     from dogmflow.model.ablate import ablate
-    from dogmflow.pipeline.model_cli import forecast_config
+
+    from .model import forecast_config
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -41,7 +41,7 @@ def lss_config(args: argparse.Namespace):
 
 
 def cmd_train_lss(args: argparse.Namespace) -> int:
-    from .lss_stage import run_lss_train
+    from ..lss_stage import run_lss_train
 
     summary = run_lss_train(
         args.frames,
@@ -67,7 +67,7 @@ def cmd_train_lss(args: argparse.Namespace) -> int:
 def cmd_infer_lss(args: argparse.Namespace) -> int:
     from dogmflow.datasets.grid import GridSpec
 
-    from .lss_stage import run_lss_infer
+    from ..lss_stage import run_lss_infer
 
     report = run_lss_infer(
         args.checkpoint,

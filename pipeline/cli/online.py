@@ -35,8 +35,8 @@ def run_online(
     from dogmflow.datasets.open import open_adapter
     from dogmflow.datasets.publish import write_json
 
-    from .online import OnlineForecaster
-    from .online.replay import PanelWriter, replay, require_cameras
+    from ..online import OnlineForecaster
+    from ..online.replay import PanelWriter, replay, require_cameras
 
     if threads:
         torch.set_num_threads(threads)

@@ -16,7 +16,7 @@ from typing import Any
 
 from dogmflow.datasets import settings
 
-from .run_config import SECTIONS
+from ..run_config import SECTIONS
 
 
 def add_config_args(p: argparse.ArgumentParser, section: str, what: str) -> None:

@@ -26,7 +26,7 @@ for). Open the file with `rerun FILE.rrd` (the viewer comes with the install).""
 def cmd_view(args: argparse.Namespace) -> int:
     from dogmflow.dogm_filter.config import DogmConfig
 
-    from .view.record import ViewSources, record_scene
+    from ..view.record import ViewSources, record_scene
 
     if args.checkpoint and not args.store:
         raise ValueError("--checkpoint needs --store: the forecast is made from the store's samples")
