@@ -37,7 +37,7 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
-from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box
+from dogmflow.pipeline.labels.ground_truth import footprint_cells, target_from_box
 
 MOVING_MPS = 0.5
 WARM_UP_S = 1.0  # keyframes before this are not measured: the filter is still learning

@@ -20,14 +20,7 @@ from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.run import save_npz
 
-from .ground_truth import rasterise_agents
-
-
-def ego_footprint(cfg: DogmConfig) -> np.ndarray:
-    """<np.float64: 2, 4> the ego's body in its own frame, counter-clockwise (the same box the
-    DOGM filter removes its own returns with), metres."""
-    (x0, x1), (y0, y1) = cfg.ego_box_x, cfg.ego_box_y
-    return np.array([[x1, x0, x0, x1], [y1, y1, y0, y0]], dtype=np.float64)
+from .labels.ground_truth import ego_footprint, rasterise_agents
 
 
 def run_frames_scene(

@@ -155,7 +155,7 @@ def shards_job(
     s_source: str = "auto",
     grid: GridSpec = SAMPLE_GRID,
 ) -> int:
-    from .sequences import build_scene_samples
+    from .labels.windows import build_scene_samples
     from .shards import write_scene
 
     skipped: dict = {}  # windows across a filter reset, kept in the scene's attributes
@@ -259,7 +259,7 @@ def _write_shards(
     """:func:`run_shards` after its checks, while it holds the store's lock."""
     import zarr
 
-    from .sequences import expected_samples, s_source_config
+    from .labels.windows import expected_samples, s_source_config
     from .shards import create_store, store_config_changes, verify_store
 
     first = next(iter(scenes.values()))

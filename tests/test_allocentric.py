@@ -9,8 +9,8 @@ from dogmflow.datasets import geometry
 from dogmflow.datasets.grid import DOGM_GRID, SAMPLE_GRID
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
-from dogmflow.pipeline.allocentric import resample_labels, resample_probabilities, resample_vectors
-from dogmflow.pipeline.ground_truth import polygon_cells
+from dogmflow.pipeline.labels.allocentric import resample_labels, resample_probabilities, resample_vectors
+from dogmflow.pipeline.labels.ground_truth import polygon_cells
 
 
 def iou(a, b):

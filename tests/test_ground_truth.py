@@ -19,7 +19,7 @@ from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.records import Box
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
-from dogmflow.pipeline.ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
+from dogmflow.pipeline.labels.ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
 
 ARTIFACTS = (
     Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"

@@ -19,7 +19,7 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.run import save_npz
 from dogmflow.pipeline.cli import main
-from dogmflow.pipeline.sequences import build_scene_samples
+from dogmflow.pipeline.labels.windows import build_scene_samples
 
 SCENE = "scene-0061"
 N_KF = 9  # 0.5 s apart: two complete windows (3 past + 5 future)

@@ -129,7 +129,7 @@ def _forecaster(offline):
 
 @pytest.mark.slow
 def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path, monkeypatch) -> None:
-    import dogmflow.pipeline.sequences as seq
+    import dogmflow.pipeline.labels.windows as seq
     from dogmflow.datasets.shards import ShardDataset, array_specs
     from dogmflow.pipeline.model_stage import run_predict
 

@@ -14,7 +14,7 @@ from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.records import Box
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.run import save_npz
-from dogmflow.pipeline.sequences import (
+from dogmflow.pipeline.labels.windows import (
     FUTURE_S,
     PAST_S,
     build_scene_samples,
@@ -232,7 +232,7 @@ def test_the_s_source_is_what_was_asked_for(tmp_path):
     """``dogmflow shards --s-source``: gt is recorded as gt; lss refuses scenes without LSS output."""
     from dogmflow.datasets.errors import DatasetError
     from dogmflow.pipeline.cli import build_parser
-    from dogmflow.pipeline.sequences import s_source_config
+    from dogmflow.pipeline.labels.windows import s_source_config
 
     mixed = {"source": "mixed", "lss_scenes": ["a"], "ground_truth_scenes": ["b"], "checkpoints": ["c"]}
     lss = {"source": "lss", "checkpoints": ["c"], "grid": {}}

@@ -31,7 +31,7 @@ from dogmflow.datasets.synthetic.terrain import Terrain
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.ground import classify_returns
-from dogmflow.pipeline.ground_truth import polygon_cells
+from dogmflow.pipeline.labels.ground_truth import polygon_cells
 
 pytestmark = pytest.mark.slow
 #: Static shares with the filter's seed 0 (the tests'): walls 98.5 %, parked cars 99.5 %; over

@@ -4,7 +4,7 @@
 the keyframe's cameras and keeps (P, V, S, pose) in a preallocated ring of past keyframes; when
 the ring holds the keyframes at t - 1.0 s and t - 0.5 s (within 25 ms, as the shards stage's
 windows), it assembles the 6-channel input of the three past frames in ego(t)'s frame
-(:func:`pipeline.network_input.frame_input`, the shards stage's own) and runs the predictor. Nothing
+(:func:`pipeline.labels.network_input.frame_input`, the shards stage's own) and runs the predictor. Nothing
 goes through a frames store or Zarr, and no buffer grows with the log.
 
 The assembled input is rounded to float16 before the predictor, as the sample store keeps it:
@@ -38,8 +38,8 @@ from dogmflow.datasets.records import Frame, LidarSweep
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import Dogm, DogmFilter
 
-from ..network_input import KeyframePart, frame_input
-from ..sequences import PAST_S
+from ..labels.network_input import KeyframePart, frame_input
+from ..labels.windows import PAST_S
 from .latency import LatencyLog
 from .lss import load_lss, missing_cameras, s_of_keyframe
 

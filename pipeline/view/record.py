@@ -263,8 +263,7 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
     from dogmflow.datasets import frames_store as fs
     from dogmflow.dogm_filter.filter import DogmFilter
 
-    from ..frames import ego_footprint
-    from ..ground_truth import backward_flow, rasterise_agents
+    from ..labels.ground_truth import backward_flow, ego_footprint, rasterise_agents
 
     vlog.log_static(rec)
     flt = DogmFilter(scene.cfg) if scene.stored_keyframes is None else None

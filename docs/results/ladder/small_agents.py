@@ -7,7 +7,7 @@ near face, the box is drawn around the body):
 - ``dogm_dyn_mass``: the sum of P_dyn over its cells on the filter's own grid (0.1 m), in m^2
   (mass times cell area), and ``dogm_max_dyn``: the largest P_dyn there;
 - ``crop_dyn_mass`` and ``crop_max_dyn``: the same on the sample grid after the crop's
-  resampling (:func:`pipeline.allocentric.resample_probabilities`, as the shards stage does);
+  resampling (:func:`pipeline.labels.allocentric.resample_probabilities`, as the shards stage does);
 - ``dogm_cells_over`` / ``crop_cells_over``: its cells with P_dyn > 0.5 on each grid (the metric's
   threshold).
 
@@ -30,9 +30,9 @@ from dogmflow.datasets.frames_store import load_frames_scene, load_keyframe_grid
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.provenance import provenance
 from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.pipeline.allocentric import resample_probabilities
-from dogmflow.pipeline.ground_truth import footprint_cells, target_from_box
-from dogmflow.pipeline.network_input import UNKNOWN_FILL
+from dogmflow.pipeline.labels.allocentric import resample_probabilities
+from dogmflow.pipeline.labels.ground_truth import footprint_cells, target_from_box
+from dogmflow.pipeline.labels.network_input import UNKNOWN_FILL
 
 RANGE_M = 25.0
 GROW_M = 0.2

@@ -16,6 +16,7 @@ from dogmflow.datasets import geometry
 from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import Box
+from dogmflow.dogm_filter.config import DogmConfig
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,13 @@ class AgentRasters:
     cyclist_dynamic: np.ndarray
     instance: np.ndarray
     instance_tokens: tuple[str, ...]
+
+
+def ego_footprint(cfg: DogmConfig) -> np.ndarray:
+    """<np.float64: 2, 4> the ego's body in its own frame, counter-clockwise (the same box the
+    DOGM filter removes its own returns with), metres."""
+    (x0, x1), (y0, y1) = cfg.ego_box_x, cfg.ego_box_y
+    return np.array([[x1, x0, x0, x1], [y1, y1, y0, y0]], dtype=np.float64)
 
 
 def target_from_box(box: Box, target_from_global: np.ndarray) -> np.ndarray:

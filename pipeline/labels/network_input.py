@@ -2,10 +2,10 @@
 
 A past frame is one keyframe, or two keyframes around an offset with interpolation weights (5 Hz
 logs): its :class:`KeyframePart` list. :func:`frame_input` brings each part's DOGM P, velocity V
-and LSS S from its own ego frame into ego(t)'s crop (:mod:`pipeline.allocentric`), mixes the parts
+and LSS S from its own ego frame into ego(t)'s crop (:mod:`pipeline.labels.allocentric`), mixes the parts
 (P and S linearly, V weighted by the dynamic mass it is the velocity of) and stacks
 ``X = [O_unk, O_stat, O_dyn, vx, vy, S]`` (:data:`datasets.shards.INPUT_CHANNELS`). Since the
-shards stage (:func:`pipeline.sequences.build_scene_samples`) and the online loop
+shards stage (:func:`pipeline.labels.windows.build_scene_samples`) and the online loop
 (:mod:`pipeline.online.forecaster`) both build X here, an online input equals the stored sample's
 float32 input bit for bit by construction (``tests/test_online.py`` checks it).
 """

@@ -1,4 +1,4 @@
-"""The sequences stage (``dogmflow shards``): windows of keyframes -> training samples in ego(t)'s frame.
+"""A scene's windows of keyframes -> its training samples in ego(t)'s frame (the shards stage's labels).
 
 A sample at keyframe t takes the past frames t-1.0, t-0.5, t and the futures t+0.5 ... t+2.5 s
 of the same scene, at exact 0.5 s steps (:func:`windows`): a keyframe at the offset (within
@@ -14,8 +14,8 @@ A window never spans a reset of the DOGM filter (a pose or time jump: ``resets_u
 frames scene.json): its inputs would mix two filter histories and its frames two localisations.
 Such windows are skipped and counted (scene attribute ``windows_skipped_at_resets``).
 
-Every grid is brought into ego(t)'s frame and the 60 m crop (:mod:`pipeline.allocentric`);
-ground truth is rasterised in that frame directly (:mod:`pipeline.ground_truth`).
+Every grid is brought into ego(t)'s frame and the 60 m crop (:mod:`pipeline.labels.allocentric`);
+ground truth is rasterised in that frame directly (:mod:`pipeline.labels.ground_truth`).
 
 The S channel (vehicle probability) of each past frame is the LSS output (``dogmflow infer-lss``:
 ``lss_<k>.npz`` on its own BEV grid, resampled here into ego(t)'s sample grid) when the frames
@@ -48,8 +48,7 @@ from dogmflow.datasets.records import Box
 from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
-from .frames import ego_footprint
-from .ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
+from .ground_truth import backward_flow, correct_dogm, ego_footprint, flow_defined, rasterise_agents
 from .network_input import KeyframePart, crop_probabilities, frame_input, mix
 
 assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
