@@ -49,7 +49,7 @@ except ImportError:  # pragma: no cover - older tree
 try:  # the frames store's reader moved into datasets/ (engineer C); older trees keep it in pipeline/
     from dogmflow.datasets.frames_store import load_frames_scene
 except ImportError:  # pragma: no cover - older tree
-    from dogmflow.pipeline.frames import load_frames_scene
+    from dogmflow.datasets.frames_store import load_frames_scene
 
 #: A footprint cell counts as "seen" when its centre is within this distance (m) of a return.
 NEAR_M = 0.2
@@ -59,7 +59,7 @@ CLASSES = {AgentClass.PEDESTRIAN: "fut_ped", AgentClass.CYCLIST: "fut_cyc"}
 def build(workdir: str, n_scenes: int, seed: int, cfg: SynthConfig, workers: int) -> dict:
     """World -> frames (val scenes) -> shards. Returns paths and timings."""
     from dogmflow.pipeline.cli import main as cli_main
-    from dogmflow.pipeline.frames import run_frames_scene
+    from dogmflow.pipeline.stages.frames import run_frames_scene
 
     world, frames_dir = os.path.join(workdir, "world"), os.path.join(workdir, "frames")
     store = os.path.join(workdir, "store.zarr")

@@ -78,7 +78,7 @@ def synthetic_samples(n: int, grid: GridSpec, seed: int) -> dict[str, np.ndarray
 
 
 def write_store(path: str, grid: GridSpec, scenes: int, per_scene: int) -> None:
-    from dogmflow.pipeline.shards import create_store, write_scene
+    from dogmflow.pipeline.sample_store import create_store, write_scene
 
     manifest = {f"train/scene-{k:04d}": per_scene for k in range(scenes)}
     create_store(path, dataset="synthetic", config={"bench": "loader"}, grid=grid, manifest=manifest)

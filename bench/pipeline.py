@@ -23,12 +23,14 @@ import resource
 import tempfile
 import time
 
+from dogmflow.datasets.frames_store import complete_scenes
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.pipeline.runner import run_units
-from dogmflow.pipeline.shards import create_store
-from dogmflow.pipeline.stages import frames_job, frames_scenes, shards_job
+from dogmflow.pipeline.executor import run_units
+from dogmflow.pipeline.sample_store import create_store
+from dogmflow.pipeline.stages.frames import frames_job
+from dogmflow.pipeline.stages.shards import shards_job
 
 
 def timed_frames(*args) -> tuple[float, float]:
@@ -55,7 +57,7 @@ def run(world: str, version: str, out: str, workers: int, cfg: DogmConfig) -> di
         desc=f"frames x{workers}",
     )
     create_store(store, dataset="synthetic", config={"bench": True})
-    heads = frames_scenes(frames_dir)
+    heads = complete_scenes(frames_dir)
     sh = run_units(
         timed_shards,
         [(s, (frames_dir, store, s, heads[s]["split"], "centroid")) for s in heads],

@@ -1,7 +1,7 @@
 """The frames store: the on-disk contract between the frames stage and every later stage.
 
 It mirrors :mod:`datasets.shards` (the sample store's contract). The frames stage
-(:mod:`pipeline.frames`) writes it, ``infer-lss`` adds the S files, and the LSS and shards stages
+(:mod:`pipeline.stages.frames`) writes it, ``infer-lss`` adds the S files, and the LSS and shards stages
 read it, all through this module::
 
     FRAMES/

@@ -7,5 +7,6 @@
 - :mod:`.data`: one keyframe's network inputs from camera records and the keyframe's grids file;
 - :mod:`.train`, :mod:`.infer`: training with checkpoints / resume, S for a keyframe.
 
-Imports only ``datasets`` of dogmflow (docs/design.md); the CLI lives in ``pipeline.lss_stage``.
+Imports only ``datasets`` of dogmflow (docs/design.md); the stage lives in
+``pipeline.stages.lss``, its commands in ``pipeline.cli.lss``.
 """

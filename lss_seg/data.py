@@ -1,7 +1,7 @@
 """Training / inference inputs of one keyframe: six augmented camera images with their geometry,
 the DOGM states and the ground-truth vehicle grid, all on the LSS BEV grid.
 
-The LSS stage (``pipeline.lss_stage``) lists the keyframes as :class:`KeyframeRecord` s: camera
+The LSS stage (``pipeline.stages.lss``) lists the keyframes as :class:`KeyframeRecord` s: camera
 records from the dataset adapter and the path of the keyframe's grids file in the frames store,
 read through :mod:`datasets.frames_store` (``kf_<k>.npz``: ``P <float16: 4, H, W>`` = [free, stat,
 dyn, unk] and ``vehicle <uint8: H, W>`` on the DOGM grid, ego frame of the keyframe).

@@ -2,7 +2,7 @@
 
 The demo writes the synthetic world (a nuScenes-format dataroot with exact truth), loads it back
 with the official nuscenes-devkit, summarises it and draws overviews through dogmflow's adapter,
-and then runs exactly what a user runs on their own data: :func:`pipeline.run.run_pipeline`
+and then runs exactly what a user runs on their own data: :func:`pipeline.orchestrate.run_pipeline`
 (``dogmflow run``) with ``configs/demo.json`` (``--small``: ``configs/tiny.json``), plus a DOGM GIF
 of one scene's keyframes. Every step reuses what a previous run completed (the world if its seed
 and config match, complete frames/shard scenes, finished trainings), so a second run only redoes
@@ -77,7 +77,7 @@ VIEW_FRAMES = 100
 
 def demo_recording(out: str, world: str, version: str, scene: str, progress: bool) -> str:
     """``dogmflow view`` of ``scene`` over the run's frames store, sample store and network."""
-    from .run import run_paths
+    from .orchestrate import run_paths
     from .view.record import ViewSources, record_scene
 
     paths = run_paths(out)
@@ -136,8 +136,8 @@ def run_demo(
 
     from dogmflow.datasets.open import open_adapter
 
+    from .orchestrate import run_pipeline
     from .overview import inspect_split
-    from .run import run_pipeline
 
     cfg = cfg or demo_config(small)
     start = time.perf_counter()

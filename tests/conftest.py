@@ -97,7 +97,7 @@ def moving_car_samples(n: int, seed: int = 0):
 @pytest.fixture(scope="session")
 def forecast_store(tmp_path_factory) -> str:
     """A small sample store of moving-car scenes: 4 training and 2 validation samples."""
-    from dogmflow.pipeline.shards import create_store, write_scene
+    from dogmflow.pipeline.sample_store import create_store, write_scene
 
     path = str(tmp_path_factory.mktemp("forecast") / "store.zarr")
     create_store(

@@ -318,7 +318,7 @@ def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store
 def _store_with_s(tmp_path, s_source) -> str:
     from conftest import moving_car_samples
 
-    from dogmflow.pipeline.shards import create_store, write_scene
+    from dogmflow.pipeline.sample_store import create_store, write_scene
 
     path = str(tmp_path / "store.zarr")
     create_store(

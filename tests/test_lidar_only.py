@@ -73,7 +73,7 @@ def test_lidar_only_world_runs_the_dogm_stages_and_the_lss_stages_refuse_it(tmp_
     assert not os.path.isdir(tmp_path / "lss" / "checkpoints")
     # infer-lss reads its keyframes through the same door (frame_records with the model's cameras)
     from dogmflow.datasets.errors import DatasetError
-    from dogmflow.pipeline.lss_stage import frame_records
+    from dogmflow.pipeline.stages.lss import frame_records
 
     with pytest.raises(DatasetError, match="no camera CAM_BACK"):
         frame_records(frames, cameras=("CAM_BACK",))

@@ -203,7 +203,7 @@ def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path
     from dogmflow.datasets.errors import DatasetError
     from dogmflow.lss_seg.config import LssConfig
     from dogmflow.lss_seg.data import ImageCache, camera_inputs
-    from dogmflow.pipeline.lss_stage import frame_records
+    from dogmflow.pipeline.stages.lss import frame_records
 
     assert main(["infer-lss", str(tmp_path / "nothing"), "--frames", frames]) == 2
     err = capsys.readouterr().err

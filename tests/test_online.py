@@ -29,7 +29,7 @@ SCENE_S = 12.0  # 121 sweeps at 10 Hz, 25 keyframes at 2 Hz: 18 samples of 3 pas
 
 def _float32_frames(monkeypatch) -> None:
     """The frames stage writes the filter's float32 P and V instead of its float16 copies."""
-    from dogmflow.pipeline import frames as frames_mod
+    from dogmflow.pipeline.stages import frames as frames_mod
 
     last = {}
 
@@ -73,10 +73,11 @@ def build_offline(world: str, version: str, out: Path, monkeypatch) -> dict:
     """The offline pipeline on ``world`` (train split only) with the tiny configs, into ``out``."""
     import torch
 
-    from dogmflow.pipeline.lss_stage import run_lss_infer, run_lss_train
-    from dogmflow.pipeline.model_stage import run_train
     from dogmflow.pipeline.run_config import RunConfig
-    from dogmflow.pipeline.stages import run_frames, run_shards
+    from dogmflow.pipeline.stages.frames import run_frames
+    from dogmflow.pipeline.stages.lss import run_lss_infer, run_lss_train
+    from dogmflow.pipeline.stages.shards import run_shards
+    from dogmflow.pipeline.stages.train import run_train
 
     torch.manual_seed(0)
     cfg = RunConfig.load("tiny")
@@ -131,7 +132,7 @@ def _forecaster(offline):
 def test_online_inputs_and_forecast_equal_the_offline_pipeline(offline, tmp_path, monkeypatch) -> None:
     import dogmflow.pipeline.labels.windows as seq
     from dogmflow.datasets.shards import ShardDataset, array_specs
-    from dogmflow.pipeline.model_stage import run_predict
+    from dogmflow.pipeline.stages.evaluate import run_predict
 
     scene = _scene(offline)
     online = {}

@@ -2,7 +2,7 @@
 ``configs/tiny.json`` (a module fixture, made once).
 
 The demo is ``run`` on the synthetic world it writes first, so the fixture goes from raw nuScenes
-tables to ``metrics.json`` through :func:`pipeline.run.run_pipeline`. ``dogmflow run`` is then given
+tables to ``metrics.json`` through :func:`pipeline.orchestrate.run_pipeline`. ``dogmflow run`` is then given
 that world as if it were the user's own dataroot, with the same settings: it must find every stage
 complete and redo nothing.
 """

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from dogmflow.pipeline.cli import main
-from dogmflow.pipeline.runner import KILL_AFTER_ENV, run_units
+from dogmflow.pipeline.executor import KILL_AFTER_ENV, run_units
 
 SCENE = "scene-0061"
 TINY_DOGM = ["--extent", "20", "--resolution", "0.2", "--particles", "4000", "--births", "400"]
@@ -42,7 +42,7 @@ def test_workers_must_be_positive():
 def test_the_kill_hook_stops_the_process_right_after_unit_n(tmp_path):
     code = (
         "import pathlib, sys\n"
-        "from dogmflow.pipeline.runner import run_units\n"
+        "from dogmflow.pipeline.executor import run_units\n"
         "d = pathlib.Path(sys.argv[1])\n"
         "run_units(pathlib.Path.touch, [(n, (d / n,)) for n in 'abc'])\n"
     )
@@ -97,8 +97,7 @@ def test_frames_resume_skips_complete_scenes_and_a_broken_scene_is_reported(data
 
 @pytest.mark.slow
 def test_a_full_disk_keeps_what_was_written_and_exits_non_zero(dataroot, tmp_path, monkeypatch, capsys):
-    from dogmflow.pipeline import frames as frames_module
-    from dogmflow.pipeline import stages
+    from dogmflow.pipeline.stages import frames as frames_module
 
     out = tmp_path / "frames"
     assert _frames(dataroot, out) == 0
@@ -109,9 +108,11 @@ def test_a_full_disk_keeps_what_was_written_and_exits_non_zero(dataroot, tmp_pat
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
     monkeypatch.setattr(frames_module, "save_npz", full)  # the scene's keyframe files
-    real_write_json = stages.write_json
+    real_write_json = frames_module.write_json
     monkeypatch.setattr(
-        stages, "write_json", lambda p, d: full(p) if p.endswith("failures.json") else real_write_json(p, d)
+        frames_module,
+        "write_json",
+        lambda p, d: full(p) if p.endswith("failures.json") else real_write_json(p, d),
     )
     assert _frames(dataroot, out, "--rebuild") == 1
     printed = capsys.readouterr().out
@@ -121,7 +122,7 @@ def test_a_full_disk_keeps_what_was_written_and_exits_non_zero(dataroot, tmp_pat
     assert not [p for p in os.listdir(out) if ".partial-" in p]  # no half-written scene left behind
 
     # A full disk on the first write of the stage: one error line naming the file.
-    monkeypatch.setattr(stages, "write_json", full)
+    monkeypatch.setattr(frames_module, "write_json", full)
     assert _frames(dataroot, tmp_path / "other") == 2
     err = capsys.readouterr().err
     assert err.strip() == f"error: {tmp_path / 'other' / 'frames_config.json'}: No space left on device"
@@ -155,7 +156,7 @@ def test_the_workers_die_with_a_killed_stage(tmp_path):
     marker = f"DOGMFLOW_TEST_RUN={uuid.uuid4().hex}"
     code = (
         "import time\n"
-        "from dogmflow.pipeline.runner import run_units\n"
+        "from dogmflow.pipeline.executor import run_units\n"
         "run_units(time.sleep, [('a', (0.5,)), ('b', (120.0,)), ('c', (120.0,))], workers=2)\n"
     )
     key, value = marker.split("=")

@@ -10,7 +10,7 @@ import pytest
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.shards import SCHEMA_VERSION, ShardDataset, array_specs, open_store
 from dogmflow.pipeline.cli import main
-from dogmflow.pipeline.shards import create_store, verify_store, write_scene
+from dogmflow.pipeline.sample_store import create_store, verify_store, write_scene
 
 
 def valid_samples(n, seed=0):
@@ -185,7 +185,7 @@ def test_leftover_partials_of_dead_writers_are_cleaned_with_a_log_line(store, ca
     import subprocess
     import sys
 
-    from dogmflow.pipeline.shards import begin_run
+    from dogmflow.pipeline.sample_store import begin_run
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True)
     dead_pid = int(dead.stdout)  # that process has exited
@@ -197,7 +197,7 @@ def test_leftover_partials_of_dead_writers_are_cleaned_with_a_log_line(store, ca
     for folder in (left, live, elsewhere):
         os.makedirs(folder)
     assert any(f"writer PID {dead_pid}, which is gone" in p for p in verify_store(store).problems)
-    with caplog.at_level(logging.INFO, logger="dogmflow.pipeline.shards"):
+    with caplog.at_level(logging.INFO, logger="dogmflow.pipeline.sample_store"):
         removed = begin_run(store, MANIFEST)
     assert removed == [left] and not os.path.exists(left)
     assert os.path.isdir(live) and os.path.isdir(elsewhere)
@@ -335,7 +335,7 @@ def test_the_ray_backend_on_a_local_instance(tmp_path):
 
 def test_a_store_made_another_way_is_detected(tmp_path):
     """The shards stage refuses to mix scenes whose S (or flow) came from another source."""
-    from dogmflow.pipeline.shards import store_config_changes
+    from dogmflow.pipeline.sample_store import store_config_changes
 
     path = str(tmp_path / "s.zarr")
     config = {"flow_mode": "centroid", "s_source": {"source": "lss", "checkpoints": ["a/step_1"]}}

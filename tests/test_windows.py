@@ -199,7 +199,7 @@ def test_a_1km_pose_jump_resets_the_filter_and_no_window_spans_it(tmp_path):
 
     from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
     from dogmflow.datasets.synthetic import SynthConfig, generate_world
-    from dogmflow.pipeline.frames import run_frames_scene
+    from dogmflow.pipeline.stages.frames import run_frames_scene
 
     world = str(tmp_path / "world")
     generate_world(world, n_scenes=1, seed=21, cfg=SynthConfig.small(), workers=1)

@@ -1,7 +1,8 @@
 """Commands of the data stages: ``synth``, ``inspect``, ``dogm``, ``frames``, ``shards``, ``verify``.
 
 Each command parses its arguments, calls its stage function and prints what it returned; the
-stages themselves live in :mod:`pipeline.stages`, :mod:`pipeline.overview`, :mod:`dogm_filter.run`.
+stages themselves live in :mod:`pipeline.stages.frames`, :mod:`pipeline.stages.shards`,
+:mod:`pipeline.sample_store` (verify), :mod:`pipeline.overview`, :mod:`dogm_filter.run`.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def print_stage(report) -> None:
 
 
 def cmd_frames(args: argparse.Namespace) -> int:
-    from ..stages import run_frames
+    from ..stages.frames import run_frames
 
     report = run_frames(
         args.dataset,
@@ -120,7 +121,7 @@ def shards_settings(args: argparse.Namespace):
     """(ShardsSettings, the sample grid): defaults < ``--config`` < the flags < ``--set``. Without
     a grid from any of them, the existing store's grid, else the paper's."""
     from ..run_config import ShardsSettings
-    from ..shards import is_existing_store
+    from ..sample_store import is_existing_store
 
     names = ("flow", "workers", "backend", "address", "cells", "cell_m")
     flags = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
@@ -133,7 +134,7 @@ def shards_settings(args: argparse.Namespace):
 
 
 def cmd_shards(args: argparse.Namespace) -> int:
-    from ..stages import run_shards
+    from ..stages.shards import run_shards
 
     cfg, grid = shards_settings(args)
     report = run_shards(
@@ -149,7 +150,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
     )
     print(
         f"shards: {len(report.done)} scenes written, {len(report.skipped)} already complete, "
-        f"{len(report.failed)} failed; {report.samples} samples in {args.out}; "
+        f"{len(report.failed)} failed; {report.summary['samples']} samples in {args.out}; "
         f"verify {'OK' if not report.problems else 'FAILED'}"
     )
     print_stage(report)
@@ -159,8 +160,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     import zarr
 
-    from ..model_stage import open_sample_store
-    from ..shards import verify_store
+    from ..sample_store import open_sample_store, verify_store
 
     expected = None
     if args.expected:

@@ -27,7 +27,7 @@ def cmd_curves(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dogmflow.model.tables import all_tables
 
-    from ..model_stage import run_evaluate
+    from ..stages.evaluate import run_evaluate
 
     report = run_evaluate(
         args.checkpoint,

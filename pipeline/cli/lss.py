@@ -1,4 +1,4 @@
-"""Commands of the LSS stage: ``train-lss`` and ``infer-lss`` (the stage: :mod:`pipeline.lss_stage`)."""
+"""Commands of the LSS stage: ``train-lss`` and ``infer-lss`` (the stage: :mod:`pipeline.stages.lss`)."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def lss_config(args: argparse.Namespace):
 
 
 def cmd_train_lss(args: argparse.Namespace) -> int:
-    from ..lss_stage import run_lss_train
+    from ..stages.lss import run_lss_train
 
     summary = run_lss_train(
         args.frames,
@@ -67,7 +67,7 @@ def cmd_train_lss(args: argparse.Namespace) -> int:
 def cmd_infer_lss(args: argparse.Namespace) -> int:
     from dogmflow.datasets.grid import GridSpec
 
-    from ..lss_stage import run_lss_infer
+    from ..stages.lss import run_lss_infer
 
     report = run_lss_infer(
         args.checkpoint,
@@ -77,11 +77,11 @@ def cmd_infer_lss(args: argparse.Namespace) -> int:
         threads=args.threads,
         progress=not args.no_progress,
     )
-    for scene, n in report.written.items():
+    for scene, n in report.summary["written"].items():
         print(f"infer-lss: {scene}: {n} keyframes written")
     for scene, why in report.failed.items():
         print(f"FAILED {scene}: {why}", file=sys.stderr)
-    grid = GridSpec.from_dict(report.grid)
+    grid = GridSpec.from_dict(report.summary["grid"])
     print(
         f"infer-lss: {len(report.done)} scenes done, {len(report.skipped)} already complete, "
         f"{len(report.failed)} failed; S grid {grid.rows}x{grid.cols} @ {grid.resolution} m -> {args.frames}"

@@ -1,5 +1,5 @@
 """``dogmflow train``, ``predict`` and ``model-summary``: the forecasting network's commands (the
-stages: :mod:`pipeline.model_stage`)."""
+stages: :mod:`pipeline.stages.train`, :mod:`pipeline.stages.evaluate`)."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def forecast_config(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     from dogmflow.model.train import NonFiniteLoss
 
-    from ..model_stage import run_train
+    from ..stages.train import run_train
 
     cfg = forecast_config(args)
     try:
@@ -73,7 +73,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from ..model_stage import run_predict
+    from ..stages.evaluate import run_predict
 
     written = run_predict(
         args.checkpoint,

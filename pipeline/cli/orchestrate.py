@@ -1,5 +1,5 @@
 """``dogmflow run`` (every stage on the user's dataset) and ``dogmflow demo`` (the same on the
-synthetic world): :mod:`pipeline.run`, :mod:`pipeline.demo`."""
+synthetic world): :mod:`pipeline.orchestrate`, :mod:`pipeline.demo`."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from .argtypes import nonnegative_int, positive_int
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from ..run import run_pipeline
+    from ..orchestrate import run_pipeline
     from ..run_config import RunConfig
 
     overrides = settings.parse_sets(args.set)

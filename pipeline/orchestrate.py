@@ -94,9 +94,11 @@ def run_pipeline(
     :param say: where the one-line progress reports go.
     :param on_stage: called with (stage, its report) after each stage (the demo draws its GIF there).
     """
-    from .lss_stage import run_lss_infer, run_lss_train
-    from .model_stage import run_evaluate, run_train
-    from .stages import run_frames, run_shards, shards_need_rebuild
+    from .stages.evaluate import run_evaluate
+    from .stages.frames import run_frames
+    from .stages.lss import run_lss_infer, run_lss_train
+    from .stages.shards import run_shards, shards_need_rebuild
+    from .stages.train import run_train
 
     paths = run_paths(out)
     os.makedirs(out, exist_ok=True)
@@ -152,7 +154,8 @@ def run_pipeline(
         address=s.address,
         grid=s.grid,
     )
-    say(f"{_counts(shards)}; {shards.samples} samples; verify {'OK' if not shards.problems else 'FAILED'}")
+    verified = "OK" if not shards.problems else "FAILED"
+    say(f"{_counts(shards)}; {shards.summary['samples']} samples; verify {verified}")
     for problem in shards.problems:
         result.failed[f"shards/{problem}"] = "verify"
     done("shards", shards)

@@ -1,5 +1,6 @@
-"""The stage runner: scenes are independent units, run by worker processes; a bad scene never
-stops the others, and each scene's output appears only when complete (see frames.py, shards.py).
+"""The stage executor: a stage's scenes are independent units, run here or on Ray by worker
+processes; a bad scene never stops the others, and each scene's output appears only when complete
+(see :mod:`pipeline.stages.frames`, :mod:`pipeline.stages.shards`).
 
 Hooks: ``on_result(result)`` is called in the calling process after each unit has finished (its
 output published), in completion order. ``DOGMFLOW_KILL_AFTER_UNITS=N`` in the environment makes

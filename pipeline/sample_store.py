@@ -1,4 +1,5 @@
-"""Writing the Zarr v3 sample store (schema: :mod:`datasets.shards`), and ``dogmflow verify``.
+"""Writing the Zarr v3 sample store (schema: :mod:`datasets.shards`), ``dogmflow verify``, and
+opening a store for training and scoring (:func:`open_sample_store`: verified first).
 
 A scene's samples are written by one worker into ``<split>/.<scene>.partial-<pid>`` and renamed
 to ``<split>/<scene>`` only when every array is complete, so a killed run leaves nothing that a
@@ -60,6 +61,30 @@ def is_existing_store(path: str) -> bool:
             path=path,
         )
     return False
+
+
+def open_sample_store(path: str, verify: bool | None = None):
+    """The root group of a sample store; an empty or foreign folder is one error naming it.
+
+    :param verify: True: read every chunk first (:func:`verify_store`): a store that fails,
+        incomplete or with a missing or corrupt chunk, is a :class:`DatasetError` naming its first
+        problems, before anything is trained or scored on it. Under torchrun,
+        rank 0 alone reads it (the others read the same files). False: the user said
+        ``--no-verify``, which is logged. None: the caller verified it, or reads one sample.
+    """
+    root = open_store(path)
+    if verify and os.environ.get("RANK", "0") == "0":
+        problems = verify_store(path).problems
+        if problems:
+            more = f" (and {len(problems) - 2} more)" if len(problems) > 2 else ""
+            raise DatasetError(
+                f"the store fails verification: {'; '.join(problems[:2])}{more}. Rebuild it "
+                "(dogmflow shards), see dogmflow verify, or pass --no-verify to use it as it is",
+                path=path,
+            )
+    elif verify is False:
+        log.warning("%s: the store is used unverified (--no-verify): a bad chunk fails its batch only", path)
+    return root
 
 
 def create_store(

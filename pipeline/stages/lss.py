@@ -1,5 +1,5 @@
-"""The LSS stage as functions: train the camera -> BEV segmentation on a frames store, and write its
-S channel into that store (``dogmflow train-lss``, ``dogmflow infer-lss``: :mod:`pipeline.lss_cli`).
+"""The LSS stage: train the camera -> BEV segmentation on a frames store, and write its S channel
+into that store (``dogmflow train-lss``, ``dogmflow infer-lss``: :mod:`pipeline.cli.lss`).
 
 Per frames scene, inference adds ``lss_<k>.npz`` and ``lss.json`` (layout and readers:
 :mod:`datasets.frames_store`; the existing files stay untouched). Each S file is published
@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,7 +24,7 @@ from dogmflow.datasets.open import cached_adapter
 from dogmflow.datasets.publish import check_output_folder, publish_file, write_json
 from dogmflow.datasets.threads import torch_threads
 
-from .stages import StageReport
+from .report import StageReport
 
 log = logging.getLogger(__name__)
 
@@ -197,12 +196,6 @@ def infer_scene(
     return done
 
 
-@dataclass
-class InferReport(StageReport):
-    written: dict[str, int] = field(default_factory=dict)  # scene -> keyframes computed now
-    grid: dict | None = None  # the S GridSpec
-
-
 def run_lss_infer(
     checkpoint: str,
     frames_dir: str,
@@ -210,15 +203,25 @@ def run_lss_infer(
     rebuild: bool = False,
     threads: int = 1,
     progress: bool = True,
-) -> InferReport:
+) -> StageReport:
     """S for every keyframe of the complete frames scenes (or ``scenes``), from an LSS checkpoint
     (a ``step_*`` folder or a run folder: its latest). A scene already complete with this
-    checkpoint is skipped unless ``rebuild``."""
+    checkpoint is skipped unless ``rebuild``.
+
+    :return: the report; its ``summary``: ``written`` ({scene: keyframes computed now}) and
+        ``grid`` (the S grid).
+    """
     from dogmflow.lss_seg.train import load_checkpoint
 
     model, cfg, state = load_checkpoint(checkpoint)
     records, failed = frame_records(frames_dir, scenes=scenes, cameras=cfg.cameras)
-    report = InferReport("infer-lss", frames_dir, failed=dict(failed), grid=cfg.bev_grid.to_dict())
+    written: dict[str, int] = {}
+    report = StageReport(
+        "infer-lss",
+        frames_dir,
+        failed=dict(failed),
+        summary={"written": written, "grid": cfg.bev_grid.to_dict()},
+    )
     lock = os.path.join(frames_dir, frames_store.LOCK)
     with exclusive_writer(lock, "this frames store"), torch_threads(threads):
         for scene, recs in records.items():
@@ -227,7 +230,7 @@ def run_lss_infer(
                 report.skipped.append(scene)
                 continue
             try:
-                report.written[scene] = infer_scene(
+                written[scene] = infer_scene(
                     model, recs, frames_dir, scene, state["path"], rebuild=rebuild, progress=progress
                 )
                 report.done.append(scene)

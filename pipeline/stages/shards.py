@@ -1,10 +1,11 @@
-"""The frames and shards stages as functions: typed arguments in, a :class:`StageReport` out.
+"""The shards stage (``dogmflow shards``): windows of the complete frames scenes -> the sample store.
 
-Each stage lists its scenes, skips the complete ones (resumption), runs the rest as independent
-units (:func:`pipeline.runner.run_units`: a failing scene is reported and the others go on),
-records its config and its failures, and returns what happened. The command line
-(:mod:`pipeline.data_cli`), ``dogmflow run`` and the demo (:mod:`pipeline.run`) call these.
-The per-scene jobs are top-level functions: they go to worker processes.
+:func:`run_shards` skips the scenes already in the store (resumption), builds each of the others
+(:func:`pipeline.labels.windows.build_scene_samples`) and writes it (:mod:`pipeline.sample_store`)
+as an independent unit (:func:`pipeline.executor.run_units`: a failing scene is reported and the
+others go on), then verifies the store, and returns a :class:`StageReport` (its ``summary``:
+``samples`` in the verified store). The per-scene job is a top-level function: it goes to worker
+processes.
 """
 
 from __future__ import annotations
@@ -13,137 +14,16 @@ import logging
 import os
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
-from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import complete_scenes, describe_s_source
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.locks import exclusive_writer
-from dogmflow.datasets.names import plain_name
-from dogmflow.datasets.open import cached_adapter
-from dogmflow.datasets.publish import write_json
-from dogmflow.dogm_filter.config import DogmConfig
 
-from .runner import UnitResult, run_units
+from ..executor import UnitResult, run_units
+from .report import StageReport
 
 log = logging.getLogger(__name__)
-
-#: The old names of the frames-store readers, for callers of this module (bench/pipeline.py).
-frames_scenes = complete_scenes
-
-
-@dataclass
-class StageReport:
-    """What one run of a stage did: scenes done now, skipped as complete, failed (with why)."""
-
-    stage: str
-    out: str
-    done: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    failed: dict[str, str] = field(default_factory=dict)
-    problems: list[str] = field(default_factory=list)  # whole-stage problems (verify, a failed write)
-    samples: int | None = None  # shards: samples in the store
-
-    @property
-    def ok(self) -> bool:
-        return not self.failed and not self.problems
-
-
-def _record_failures(path: str, report: StageReport) -> None:
-    """This run's per-scene report; a failed write (a full disk) becomes a problem of the stage,
-    so that what was written stays and the stage still says what happened."""
-    try:
-        write_json(path, report.failed)
-    except OSError as exc:
-        report.problems.append(f"cannot write {path}: {exc.strerror or exc}")
-
-
-# --- frames -------------------------------------------------------------------------------------
-
-
-def frames_job(
-    dataset: str, dataroot: str, version: str, scene: str, split: str, frames_dir: str, cfg: dict
-) -> str:
-    from .frames import run_frames_scene
-
-    adapter = cached_adapter(dataset, dataroot, version)
-    return run_frames_scene(
-        adapter.load_scene(scene, check_files=True), frames_dir, DogmConfig.from_dict(cfg), dataset, split
-    )
-
-
-def run_frames(
-    dataset: str,
-    dataroot: str,
-    version: str,
-    out: str,
-    cfg: DogmConfig,
-    workers: int = 2,
-    rebuild: bool = False,
-    backend: str = "local",
-    address: str | None = None,
-    on_result: Callable[[UnitResult], None] | None = None,
-) -> StageReport:
-    """The DOGM filter over every scene of every split of ``dataroot`` -> the frames store ``out``.
-
-    Complete scenes are skipped unless ``rebuild``; ``out/frames_config.json`` records the dataset
-    and ``cfg``; ``out/failures.json`` this run's failed scenes.
-    """
-    adapter = cached_adapter(dataset, dataroot, version)  # a missing dataroot fails here, clearly
-    os.makedirs(out, exist_ok=True)
-    with exclusive_writer(os.path.join(out, frames_store.LOCK), "this frames store"):
-        head = {"dataset": dataset, "version": version, "dogm_config": cfg.to_dict()}
-        changed = frames_store.settings_changes(out, head)
-        if changed and not rebuild:
-            raise DatasetError(
-                f"this frames store was built with other settings ({', '.join(changed)}); run with "
-                "those, or --rebuild to rebuild every scene, or give another --out",
-                path=out,
-            )
-        write_json(
-            os.path.join(out, frames_store.FRAMES_CONFIG), {**head, "dataroot": os.path.abspath(dataroot)}
-        )
-        report = StageReport("frames", out)
-        units = _frames_units(adapter, dataset, dataroot, version, out, cfg, rebuild, report)
-        results = run_units(
-            frames_job,
-            units,
-            workers=workers,
-            desc="frames",
-            backend=backend,
-            address=address,
-            on_result=on_result,
-        )
-        report.done = [r.name for r in results if r.ok]
-        report.failed.update({r.name: r.detail for r in results if not r.ok})
-        _record_failures(os.path.join(out, frames_store.FAILURES), report)
-    return report
-
-
-def _frames_units(adapter, dataset, dataroot, version, out, cfg, rebuild, report) -> list[tuple[str, tuple]]:
-    """The scenes to filter: every scene not complete (all with ``rebuild``); complete ones are
-    reported skipped, and a scene whose name is a path fails alone."""
-    units = []
-    scene_table = os.path.join(getattr(adapter, "table_root", dataroot), "scene.json")
-    for split in adapter.splits():
-        for scene in adapter.scene_names(split):
-            try:  # a scene name becomes a folder: one that is a path fails that scene alone
-                plain_name(scene, "a scene record", path=scene_table)
-            except DatasetError as exc:
-                log.error("%s", exc)
-                report.failed[scene] = str(exc)
-                continue
-            if frames_store.is_complete(out, scene) and not rebuild:
-                report.skipped.append(scene)
-                continue
-            units.append(
-                (scene, (dataset, os.path.abspath(dataroot), version, scene, split, out, cfg.to_dict()))
-            )
-    return units
-
-
-# --- shards -------------------------------------------------------------------------------------
 
 
 def shards_job(
@@ -155,8 +35,8 @@ def shards_job(
     s_source: str = "auto",
     grid: GridSpec = SAMPLE_GRID,
 ) -> int:
-    from .labels.windows import build_scene_samples
-    from .shards import write_scene
+    from ..labels.windows import build_scene_samples
+    from ..sample_store import write_scene
 
     skipped: dict = {}  # windows across a filter reset, kept in the scene's attributes
     samples = build_scene_samples(
@@ -183,7 +63,7 @@ def shards_need_rebuild(
 ) -> bool:
     """Whether ``store`` was built from another S source, flow or grid than ``frames_dir`` and the
     settings give now (e.g. the LSS output arrived after the store was built)."""
-    from .shards import store_config_changes
+    from ..sample_store import store_config_changes
 
     scenes = complete_scenes(frames_dir)
     config = shards_config(frames_dir, scenes, flow_mode, grid) if scenes else {}
@@ -259,8 +139,8 @@ def _write_shards(
     """:func:`run_shards` after its checks, while it holds the store's lock."""
     import zarr
 
-    from .labels.windows import expected_samples, s_source_config
-    from .shards import create_store, store_config_changes, verify_store
+    from ..labels.windows import expected_samples, s_source_config
+    from ..sample_store import create_store, store_config_changes, verify_store
 
     first = next(iter(scenes.values()))
     config = shards_config(frames_dir, scenes, flow, grid)
@@ -309,7 +189,7 @@ def _write_shards(
     attrs["manifest"] = manifest
     attrs["failures"] = report.failed
     verified = verify_store(out, expected)
-    report.samples = sum(verified.counts.values())
+    report.summary["samples"] = sum(verified.counts.values())
     if verified.skipped_at_resets:
         log.info("shards: %d windows span a DOGM filter reset and were skipped", verified.skipped_at_resets)
     report.problems.extend(verified.problems)
