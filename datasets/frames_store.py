@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -43,7 +45,7 @@ LSS_JSON = "lss.json"
 LOCK = ".dogmflow.lock"
 #: The settings that shape every scene of a store: one store, one value of each.
 SHAPING_KEYS = ("dataset", "version", "dogm_config")
-#: The arrays of a keyframe file, in the order the frames stage writes them.
+#: The arrays of a keyframe file (``kf_<k>.npz``), in the order :func:`write_keyframe` writes them.
 KEYFRAME_ARRAYS = (
     "P",
     "V",
@@ -186,14 +188,32 @@ def load_frames_scene(frames_dir: str, scene: str) -> dict:
     return doc
 
 
+def write_npz(path: str, **arrays: np.ndarray) -> None:
+    """An ``.npz`` that ``np.load`` reads as usual, deflated at zlib level 1 (``np.savez_compressed``
+    takes the default level, 6): the grids are mostly runs of equal values, which the fastest level
+    already packs to within about 10 % of the default's size, at a fraction of its CPU time."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+
+
+def write_keyframe(path: str, arrays: Mapping[str, np.ndarray]) -> None:
+    """One ``kf_<k>.npz``: exactly the :data:`KEYFRAME_ARRAYS`, in that order (see the module doc
+    for their shapes and dtypes; the caller casts them)."""
+    if set(arrays) != set(KEYFRAME_ARRAYS):
+        raise ValueError(f"a keyframe file holds {KEYFRAME_ARRAYS}, got {tuple(arrays)}")
+    write_npz(path, **{name: arrays[name] for name in KEYFRAME_ARRAYS})
+
+
 def load_keyframe_grids(
     frames_dir: str, scene: str, k: int, names: tuple[str, ...] | None = None
 ) -> dict[str, np.ndarray]:
     """The arrays of keyframe ``k`` (only ``names`` if given: each member is decompressed on read)."""
-    return read_keyframe_file(keyframe_path(frames_dir, scene, k), names, scene=scene)
+    return read_keyframe(keyframe_path(frames_dir, scene, k), names, scene=scene)
 
 
-def read_keyframe_file(
+def read_keyframe(
     path: str, names: tuple[str, ...] | None = None, scene: str | None = None
 ) -> dict[str, np.ndarray]:
     """The arrays of one ``kf_<k>.npz`` (see the module doc); a :class:`DatasetError` naming the
@@ -216,6 +236,11 @@ def lss_scene_status(frames_dir: str, scene: str) -> dict | None:
     with open(path) as f:
         doc = json.load(f)
     return doc if doc.get("complete") else None
+
+
+def write_lss_s(path: str, s: np.ndarray) -> None:
+    """One ``lss_<k>.npz``: S <float16: H', W'> (the caller casts it) under the name ``S``."""
+    write_npz(path, S=s)
 
 
 def load_lss_s(frames_dir: str, scene: str, k: int) -> np.ndarray:

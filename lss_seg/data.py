@@ -17,7 +17,7 @@ import torch
 
 from dogmflow.datasets import geometry
 from dogmflow.datasets.errors import DatasetError
-from dogmflow.datasets.frames_store import read_keyframe_file
+from dogmflow.datasets.frames_store import read_keyframe
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import Camera
 
@@ -91,7 +91,7 @@ def load_bev_grids(record: KeyframeRecord, cfg: LssConfig) -> tuple[np.ndarray, 
     """
     if record.dogm_grid is None or not record.grids_path:
         raise ValueError(f"keyframe {record.index} of {record.scene} has no grids file")
-    grids = read_keyframe_file(record.grids_path, names=("P", "vehicle"), scene=record.scene)
+    grids = read_keyframe(record.grids_path, names=("P", "vehicle"), scene=record.scene)
     P, vehicle = grids["P"].astype(np.float32), grids["vehicle"].astype(np.float32)
     if P.shape != (4,) + record.dogm_grid.shape or vehicle.shape != record.dogm_grid.shape:
         raise DatasetError(

@@ -13,11 +13,16 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dogmflow.datasets.frames_store import describe_s_source, lss_path, lss_scene_status
+from dogmflow.datasets.frames_store import (
+    describe_s_source,
+    lss_path,
+    lss_scene_status,
+    write_keyframe,
+    write_lss_s,
+)
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.dogm_filter.run import save_npz
 from dogmflow.pipeline.cli import main
 from dogmflow.pipeline.labels.windows import build_scene_samples
 
@@ -84,17 +89,19 @@ def frames(realdata_dir: Path, tmp_path_factory) -> str:
     vehicle[40:80, 90:110] = 1  # a 4 x 2 m "car" 2-6 m ahead of the ego
     P[1][40:80, 90:110], P[3][40:80, 90:110] = 1.0, 0.0
     for k in range(N_KF):
-        save_npz(
+        write_keyframe(
             str(out / SCENE / f"kf_{k:03d}.npz"),
-            P=P,
-            V=np.zeros((2,) + DOGM.grid.shape, np.float16),
-            vehicle=vehicle,
-            vehicle_dynamic=vehicle * 0,
-            pedestrian=vehicle * 0,
-            pedestrian_dynamic=vehicle * 0,
-            cyclist=vehicle * 0,
-            cyclist_dynamic=vehicle * 0,
-            instance=np.zeros(DOGM.grid.shape, np.int32),
+            {
+                "P": P,
+                "V": np.zeros((2,) + DOGM.grid.shape, np.float16),
+                "vehicle": vehicle,
+                "vehicle_dynamic": vehicle * 0,
+                "pedestrian": vehicle * 0,
+                "pedestrian_dynamic": vehicle * 0,
+                "cyclist": vehicle * 0,
+                "cyclist_dynamic": vehicle * 0,
+                "instance": np.zeros(DOGM.grid.shape, np.int32),
+            },
         )
     (out / SCENE / "COMPLETE").write_text("")
     return str(out)
@@ -159,7 +166,7 @@ def test_train_resume_infer_and_sequences_take_the_lss_s(frames: str, tmp_path: 
     known = np.zeros((24, 24), np.float16)
     known[6, 8] = 1.0  # cell centre x = (12 - 6 - 0.5) * 1 = 5.5, y = (12 - 8 - 0.5) * 1 = 3.5
     for k in range(N_KF):
-        save_npz(lss_path(frames, SCENE, k), S=known)
+        write_lss_s(lss_path(frames, SCENE, k), known)
     lss = build_scene_samples(frames, SCENE, s_source="auto")["inputs"][:, :, 5]
     assert lss.shape == (2, 3, 240, 240)
     sample = GridSpec(240, 240, 0.25)

@@ -38,35 +38,32 @@ def _float32_frames(monkeypatch) -> None:
             last["dogm"] = super().process(frame, sweep)
             return last["dogm"]
 
-    real_save = frames_mod.save_npz
+    real_save = frames_mod.write_keyframe
 
-    def save(path, **arrays):
-        arrays.update(P=last["dogm"].P, V=last["dogm"].V)  # float32, as the filter made them
-        real_save(path, **arrays)
+    def save(path, arrays):  # P and V in float32, as the filter made them
+        real_save(path, {**arrays, "P": last["dogm"].P, "V": last["dogm"].V})
 
     monkeypatch.setattr(frames_mod, "DogmFilter", Remembering)
-    monkeypatch.setattr(frames_mod, "save_npz", save)
+    monkeypatch.setattr(frames_mod, "write_keyframe", save)
 
 
 def _float32_lss(monkeypatch) -> None:
     """infer-lss writes the network's float32 S instead of its float16 copy."""
-    import dogmflow.dogm_filter.run as run_mod
+    import dogmflow.datasets.frames_store as frames_store
     import dogmflow.lss_seg.infer as infer_mod
 
     last = {}
-    real_predict, real_save = infer_mod.predict_keyframe, run_mod.save_npz
+    real_predict, real_save = infer_mod.predict_keyframe, frames_store.write_lss_s
 
     def predict(model, record, cache):
         last["S"] = real_predict(model, record, cache)
         return last["S"]
 
-    def save(path, **arrays):
-        if set(arrays) == {"S"}:
-            arrays = {"S": last["S"]}
-        real_save(path, **arrays)
+    def save(path, s):
+        real_save(path, last["S"])
 
     monkeypatch.setattr(infer_mod, "predict_keyframe", predict)
-    monkeypatch.setattr(run_mod, "save_npz", save)
+    monkeypatch.setattr(frames_store, "write_lss_s", save)
 
 
 def build_offline(world: str, version: str, out: Path, monkeypatch) -> dict:

@@ -107,7 +107,7 @@ def test_a_full_disk_keeps_what_was_written_and_exits_non_zero(dataroot, tmp_pat
     def full(path, *args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(frames_module, "save_npz", full)  # the scene's keyframe files
+    monkeypatch.setattr(frames_module, "write_keyframe", full)  # the scene's keyframe files
     real_write_json = frames_module.write_json
     monkeypatch.setattr(
         frames_module,

@@ -11,9 +11,9 @@ import pytest
 
 from dogmflow.datasets import geometry
 from dogmflow.datasets.categories import AgentClass
+from dogmflow.datasets.frames_store import write_npz
 from dogmflow.datasets.records import Box
 from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.dogm_filter.run import save_npz
 from dogmflow.pipeline.labels.windows import (
     FUTURE_S,
     PAST_S,
@@ -119,7 +119,7 @@ def write_frames_scene(root, name="scene-x", hz=2.0, n=13, appear_at=9, resets_u
     keyframes = []
     for k in range(n):
         t = k / hz
-        save_npz(os.path.join(folder, f"kf_{k:03d}.npz"), P=P, V=np.zeros((2, 300, 300), np.float16))
+        write_npz(os.path.join(folder, f"kf_{k:03d}.npz"), P=P, V=np.zeros((2, 300, 300), np.float16))
         boxes = [_car_json("parked", 20.0, -6.0, 0.0)]
         if k >= appear_at:
             boxes.append(_car_json("mover", mover_x0 + 10.0 * t, 3.5, 10.0))

@@ -2,7 +2,7 @@
 
 Each command parses its arguments, calls its stage function and prints what it returned; the
 stages themselves live in :mod:`pipeline.stages.frames`, :mod:`pipeline.stages.shards`,
-:mod:`pipeline.sample_store` (verify), :mod:`pipeline.overview`, :mod:`dogm_filter.run`.
+:mod:`pipeline.sample_store` (verify), :mod:`pipeline.overview`, :mod:`dogm_filter.filter_scene`.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 def cmd_dogm(args: argparse.Namespace) -> int:
     from dogmflow.datasets.open import open_adapter
-    from dogmflow.dogm_filter.run import run_scene
+    from dogmflow.dogm_filter.filter_scene import run_scene
 
     cfg = dogm_config(args)
     scene = open_adapter(args.dataset, args.dataroot, args.version).load_scene(args.scene)

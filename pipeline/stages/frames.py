@@ -22,7 +22,14 @@ import numpy as np
 
 from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
-from dogmflow.datasets.frames_store import COMPLETE, SCENE_JSON, box_to_json, keyframe_name, scene_dir
+from dogmflow.datasets.frames_store import (
+    COMPLETE,
+    SCENE_JSON,
+    box_to_json,
+    keyframe_name,
+    scene_dir,
+    write_keyframe,
+)
 from dogmflow.datasets.locks import exclusive_writer
 from dogmflow.datasets.names import plain_name
 from dogmflow.datasets.open import cached_adapter
@@ -30,7 +37,6 @@ from dogmflow.datasets.publish import publish_folder, start_folder, write_json
 from dogmflow.datasets.records import Scene
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
-from dogmflow.dogm_filter.run import save_npz
 
 from ..executor import UnitResult, run_units
 from ..labels.ground_truth import ego_footprint, rasterise_agents
@@ -159,17 +165,19 @@ def run_frames_scene(
             gt = rasterise_agents(
                 frame.boxes, ego_from_global, cfg.grid, dynamic_speed_mps, ego_footprints=[ego_footprint(cfg)]
             )
-            save_npz(
+            write_keyframe(
                 os.path.join(tmp, keyframe_name(k)),
-                P=dogm.P.astype(np.float16),
-                V=dogm.V.astype(np.float16),
-                vehicle=gt.vehicle,
-                vehicle_dynamic=gt.vehicle_dynamic,
-                pedestrian=gt.pedestrian,
-                pedestrian_dynamic=gt.pedestrian_dynamic,
-                cyclist=gt.cyclist,
-                cyclist_dynamic=gt.cyclist_dynamic,
-                instance=gt.instance,
+                {
+                    "P": dogm.P.astype(np.float16),
+                    "V": dogm.V.astype(np.float16),
+                    "vehicle": gt.vehicle,
+                    "vehicle_dynamic": gt.vehicle_dynamic,
+                    "pedestrian": gt.pedestrian,
+                    "pedestrian_dynamic": gt.pedestrian_dynamic,
+                    "cyclist": gt.cyclist,
+                    "cyclist_dynamic": gt.cyclist_dynamic,
+                    "instance": gt.instance,
+                },
             )
             keyframes.append(
                 {

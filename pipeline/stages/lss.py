@@ -165,7 +165,6 @@ def infer_scene(
     """Write S for every keyframe of one scene; returns how many were computed (not skipped)."""
     from tqdm import tqdm
 
-    from dogmflow.dogm_filter.run import save_npz
     from dogmflow.lss_seg.data import ImageCache
     from dogmflow.lss_seg.infer import predict_keyframe
 
@@ -190,7 +189,7 @@ def infer_scene(
         if not redo and os.path.isfile(out):
             continue
         s = predict_keyframe(model, rec, cache).astype(np.float16)
-        publish_file(out, lambda tmp, s=s: save_npz(tmp, S=s), suffix=".npz")
+        publish_file(out, lambda tmp, s=s: frames_store.write_lss_s(tmp, s), suffix=".npz")
         done += 1
     write_json(path, {**head, "complete": True})
     return done

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dogmflow.datasets.frames_store import write_npz
 from dogmflow.datasets.records import Scene
 
 from .config import DogmConfig
@@ -39,21 +40,10 @@ class SceneRun:
     seconds: float
 
 
-def save_npz(path: str, **arrays: np.ndarray) -> None:
-    """``np.savez_compressed`` at zlib level 1: a third of the time (the default level was 15 %
-    of the frames stage), files about 10 % larger; ``np.load`` reads them as usual."""
-    import zipfile
-
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for name, array in arrays.items():
-            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
-
-
 def save_dogm(path: str, dogm: Dogm) -> None:
     """One DOGM as a compressed .npz (float16 grids: 3 significant digits are plenty for pictures
     and inspection)."""
-    save_npz(
+    write_npz(
         path,
         P=dogm.P.astype(np.float16),
         V=dogm.V.astype(np.float16),
