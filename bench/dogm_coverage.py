@@ -35,11 +35,11 @@ from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.records import Box
-from dogmflow.datasets.shards import N_FUTURE, N_PAST, OGM_CHANNELS, complete_scenes, open_store
+from dogmflow.datasets.shards import FUTURE_S, N_FUTURE, N_PAST, OGM_CHANNELS, complete_scenes, open_store
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.pipeline.labels.ground_truth import footprint_cells, target_from_box
-from dogmflow.pipeline.labels.windows import FUTURE_S, windows
+from dogmflow.pipeline.labels.windows import windows
 
 try:  # windows that never span a filter reset (engineer D); older trees have no resets
     from dogmflow.pipeline.labels.windows import scene_resets

@@ -55,7 +55,14 @@ SCHEMA_CHANGES = {
     1: "no det_dyn_class / fut_veh_dyn arrays and no chunk checksums",
     2: "no fut_flow_valid array (where the backward flow is defined)",
 }
-N_PAST, N_FUTURE = 3, 5
+#: The one definition of a sample's time axis and channels; every other module imports these
+#: (tests/test_contracts.py fails on a second definition).
+N_PAST = 3  # input frames t - 1.0, t - 0.5, t
+N_FUTURE = 5  # future frames t + 0.5 ... t + 2.5
+STEP_S = 0.5  # seconds between two frames of a sample
+#: Offsets of the past and future frames from t, seconds.
+PAST_S = tuple(STEP_S * (k - N_PAST + 1) for k in range(N_PAST))
+FUTURE_S = tuple(STEP_S * (k + 1) for k in range(N_FUTURE))
 INPUT_CHANNELS = ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
 OGM_CHANNELS = ("O_unk", "O_stat", "O_dyn")
 UNITS = {

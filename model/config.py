@@ -12,13 +12,14 @@ from typing import Any
 
 from dogmflow.datasets import settings
 from dogmflow.datasets.grid import GridSpec, sample_grid_from
+from dogmflow.datasets.shards import INPUT_CHANNELS, N_FUTURE, N_PAST
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    in_channels: int = 6  # X = [O_unk, O_stat, O_dyn, vx, vy, S] (paper eq. 2)
-    n_past: int = 3  # input frames t-1.0, t-0.5, t
-    n_future: int = 5  # T: futures t+0.5 .. t+2.5
+    in_channels: int = len(INPUT_CHANNELS)  # X = [O_unk, O_stat, O_dyn, vx, vy, S] (paper eq. 2)
+    n_past: int = N_PAST  # input frames t-1.0, t-0.5, t
+    n_future: int = N_FUTURE  # T: futures t+0.5 .. t+2.5
     encoder_channels: tuple[int, ...] = (32, 64, 96, 128)  # E_phi per scale 1, 1/2, 1/4, 1/8; the
     #                          last is the temporal core's input (240 -> 30 x 30 cells of 2 m)
     lstm_layers: int = 4  # "a block of four ConvLSTM units" (§IV-B.1)

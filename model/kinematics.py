@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from dogmflow.datasets.grid import GridSpec
+from dogmflow.datasets.shards import STEP_S
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class KinematicLimits:
     max_accel_mps2: float = 8.0
     max_curvature_per_m: float = 0.3
     curvature_min_speed_mps: float = 2.0  # curvature is judged only above this speed (both steps)
-    dt_s: float = 0.5  # one future step
+    dt_s: float = STEP_S  # one future step
     resolution_m: float = 0.25  # cell edge of the grid the flow lives on
 
     def to_dict(self) -> dict:

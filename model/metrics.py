@@ -74,6 +74,8 @@ from itertools import combinations
 import numpy as np
 import torch
 
+from dogmflow.datasets.shards import STEP_S
+
 from .kinematics import KinematicLimits, planar_norm, violations
 
 PROB_KEYS = ("veh", "ogm", "w_veh", "w_dyn", "det")
@@ -87,7 +89,7 @@ class MetricConfig:
     threshold: float = 0.5  # binary metrics: a prediction is positive when > threshold (paper §V-C)
     dynamic_flow_m: float = 0.25  # only for batches without fut_veh_dyn: a GT vehicle cell is then
     #                               dynamic when |fut_flow| exceeds this (0.5 m/s x 0.5 s per step)
-    dt_s: float = 0.5  # one future step
+    dt_s: float = STEP_S  # one future step
     cell_m: float = 0.25  # cell edge of the grid, metres: flow/epe_cells = flow/epe / cell_m
     limits: KinematicLimits = field(default_factory=KinematicLimits)
 

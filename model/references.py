@@ -42,18 +42,22 @@ import torch
 import torch.nn.functional as F
 
 from dogmflow.datasets.grid import GridSpec
-from dogmflow.datasets.shards import INPUT_CHANNELS
+from dogmflow.datasets.shards import INPUT_CHANNELS, STEP_S
 
-_UNK, _STAT, _DYN, _VX, _VY, _S = (
-    INPUT_CHANNELS.index(c) for c in ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")
-)
+#: Where each channel of X sits, looked up by name.
+_UNK = INPUT_CHANNELS.index("O_unk")
+_STAT = INPUT_CHANNELS.index("O_stat")
+_DYN = INPUT_CHANNELS.index("O_dyn")
+_VX = INPUT_CHANNELS.index("vx")
+_VY = INPUT_CHANNELS.index("vy")
+_S = INPUT_CHANNELS.index("S")
 
 
 @dataclass(frozen=True)
 class ConstantVelocity:
     """The constant-velocity reference's settings (see the module docstring)."""
 
-    dt_s: float = 0.5  # one future step, seconds
+    dt_s: float = STEP_S  # one future step, seconds
     motion_spread_m: float = 2.0  # sigma of the Gaussian that says which S moves, and how (0: per
     #                               cell); a wall within about this holds a car's front back
     flow_spread_m: float = 2.0  # sigma of the Gaussian that spreads the landed velocity (the flow)

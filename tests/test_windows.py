@@ -13,10 +13,9 @@ from dogmflow.datasets import geometry
 from dogmflow.datasets.categories import AgentClass
 from dogmflow.datasets.frames_store import write_npz
 from dogmflow.datasets.records import Box
+from dogmflow.datasets.shards import FUTURE_S, PAST_S
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.pipeline.labels.windows import (
-    FUTURE_S,
-    PAST_S,
     build_scene_samples,
     expected_samples,
     interpolate_boxes,

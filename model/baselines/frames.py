@@ -26,6 +26,8 @@ from collections.abc import Mapping
 
 import torch
 
+from dogmflow.datasets.shards import INPUT_CHANNELS
+
 PROB_CHANNELS = 4  # veh, O_unk, O_stat, O_dyn: squashed to [0, 1]; flow channels stay linear
 
 
@@ -34,8 +36,10 @@ def check_batch(batch: Mapping[str, torch.Tensor], n_past: int, divisor: int) ->
     if "inputs" not in batch:
         raise ValueError(f"batch has no 'inputs' (keys: {sorted(batch)})")
     x = batch["inputs"]
-    if x.dim() != 5 or x.shape[1] != n_past or x.shape[2] != 6:
-        raise ValueError(f"batch['inputs'] must be <B, {n_past}, 6, H, W>, got {tuple(x.shape)}")
+    if x.dim() != 5 or x.shape[1] != n_past or x.shape[2] != len(INPUT_CHANNELS):
+        raise ValueError(
+            f"batch['inputs'] must be <B, {n_past}, {len(INPUT_CHANNELS)}, H, W>, got {tuple(x.shape)}"
+        )
     B, _, _, H, W = x.shape
     if H % divisor or W % divisor:
         raise ValueError(f"grid {H}x{W} must be a multiple of {divisor} (pooling levels / patch size)")

@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dogmflow.datasets.shards import N_FUTURE, N_PAST, STEP_S
+
 from .frames import check_batch, contract_outputs, frame_mse, past_frames, squash
 
 
@@ -32,9 +34,9 @@ class PredNetConfig:
     layer_channels: tuple[int, ...] = (48, 96, 192)  # A_l = R_l channels of layers 1..L-1 (Lotter
     #                          et al.'s KITTI model: 3, 48, 96, 192); 240 -> 120 -> 60 -> 30 cells
     kernel: int = 3  # every convolution, ConvLSTM included (Lotter et al.)
-    n_past: int = 3  # observed frames t-1, t-0.5, t
-    n_future: int = 5  # predicted frames t+0.5 .. t+2.5
-    dt_s: float = 0.5  # frame step
+    n_past: int = N_PAST  # observed frames t-1, t-0.5, t
+    n_future: int = N_FUTURE  # predicted frames t+0.5 .. t+2.5
+    dt_s: float = STEP_S  # frame step
     flow_scale_m: float = 2.0  # 6-channel frames carry flow / this (model.baselines.frames)
 
     def __post_init__(self) -> None:

@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dogmflow.datasets.shards import N_FUTURE, N_PAST, STEP_S
+
 from .frames import check_batch, contract_outputs, frame_mse, future_frames, past_frames, squash
 
 
@@ -51,9 +53,9 @@ class PredRNNConfig:
     rss_alpha: float = 5000.0  # time constant (iterations) of r_eta's exponential rise
     rss_reference_steps: int = 80000  # the run length the three points above belong to (the
     #                          reference's max_iterations); a run of N steps scales them by N / this
-    n_past: int = 3  # observed frames t-1, t-0.5, t
-    n_future: int = 5  # predicted frames t+0.5 .. t+2.5
-    dt_s: float = 0.5  # frame step
+    n_past: int = N_PAST  # observed frames t-1, t-0.5, t
+    n_future: int = N_FUTURE  # predicted frames t+0.5 .. t+2.5
+    dt_s: float = STEP_S  # frame step
     flow_scale_m: float = 2.0  # 6-channel frames carry flow / this (model.baselines.frames)
 
     def __post_init__(self) -> None:

@@ -24,9 +24,8 @@ from .allocentric import resample_probabilities, resample_vectors
 
 #: [free, stat, dyn, unk] outside the DOGM grid: unknown.
 UNKNOWN_FILL = (0.0, 0.0, 0.0, 1.0)
-#: Rows of P ([free, stat, dyn, unk]) that make the O channels of X, in INPUT_CHANNELS' order.
+#: Rows of P ([free, stat, dyn, unk]) that make the O channels of X.
 _O_ROWS = {"O_unk": 3, "O_stat": 1, "O_dyn": 2}
-assert INPUT_CHANNELS == ("O_unk", "O_stat", "O_dyn", "vx", "vy", "S")  # the stacking below
 
 
 @dataclass(frozen=True)
@@ -104,5 +103,5 @@ def frame_input(
             raise ValueError("no S given and a keyframe part without its LSS S (or no LSS grid)")
         cropped_S = [resample_probabilities(p.S[None], p.t_from_k, s_grid, grid, fill=(0.0,)) for p in parts]
         S = mix(parts, cropped_S)[0]
-    O = [P[_O_ROWS[c]] for c in INPUT_CHANNELS[:3]]
-    return np.stack([*O, V[0], V[1], S]), P
+    channels = {**{c: P[row] for c, row in _O_ROWS.items()}, "vx": V[0], "vy": V[1], "S": S}
+    return np.stack([channels[c] for c in INPUT_CHANNELS]), P

@@ -45,17 +45,13 @@ from dogmflow.datasets.frames_store import (
 )
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.records import Box
-from dogmflow.datasets.shards import N_FUTURE, N_PAST, array_specs
+from dogmflow.datasets.shards import FUTURE_S, N_PAST, PAST_S, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
 from .ground_truth import backward_flow, correct_dogm, ego_footprint, flow_defined, rasterise_agents
 from .network_input import KeyframePart, crop_probabilities, frame_input, mix
 
-assert N_FUTURE == 5 and N_PAST == 3  # the windows below are the schema's
-
 log = logging.getLogger(__name__)
-PAST_S = (-1.0, -0.5, 0.0)
-FUTURE_S = (0.5, 1.0, 1.5, 2.0, 2.5)
 S_SOURCES = ("auto", "lss", "gt")
 
 

@@ -35,11 +35,11 @@ from dogmflow.datasets import geometry
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 from dogmflow.datasets.records import Frame, LidarSweep
+from dogmflow.datasets.shards import INPUT_CHANNELS, N_PAST, PAST_S
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import Dogm, DogmFilter
 
 from ..labels.network_input import KeyframePart, frame_input
-from ..labels.windows import PAST_S
 from .latency import LatencyLog
 from .lss import load_lss, missing_cameras, s_of_keyframe
 
@@ -152,8 +152,9 @@ class OnlineForecaster:
         self.model = self._load_model(model_run)
         self.grid = grid = grid or self._trained_grid(model_run)
         self.history = KeyframeHistory(history_slots, dogm_cfg.grid, self.lss_cfg.bev_grid)
-        self.inputs = np.zeros((len(PAST_S), 6) + grid.shape, np.float32)
-        self._stored = torch.zeros((1, len(PAST_S), 6) + grid.shape, dtype=torch.float32, device=self.device)
+        shape = (N_PAST, len(INPUT_CHANNELS)) + grid.shape
+        self.inputs = np.zeros(shape, np.float32)
+        self._stored = torch.zeros((1,) + shape, dtype=torch.float32, device=self.device)
         self.latency = LatencyLog()
         self.last_timestamp_us: int | None = None
 

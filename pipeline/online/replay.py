@@ -23,9 +23,9 @@ from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.pictures import fit_side, ogm_rgb, write_gif
 from dogmflow.datasets.records import Frame, Scene
+from dogmflow.datasets.shards import FUTURE_S
 
 from ..labels.ground_truth import ego_footprint, rasterise_agents
-from ..labels.windows import FUTURE_S
 from .forecaster import EXACT_S, Forecast, OnlineForecaster, StepResult
 
 log = logging.getLogger(__name__)

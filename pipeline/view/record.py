@@ -29,9 +29,6 @@ from . import log as vlog
 
 log = logging.getLogger(__name__)
 
-#: Seconds between the horizons of a sample (docs/design.md: 0.5 s steps).
-HORIZON_STEP_S = 0.5
-
 
 @dataclass(frozen=True)
 class ViewSources:
@@ -320,9 +317,11 @@ def _log_frames(rec, scene: _Scene, src: ViewSources, progress: bool) -> dict:
 
 def _log_sample(rec, sample: dict, t_us: int, grid) -> None:
     """Every horizon of the sample at t, on the sensor timeline at t and at the time it predicts."""
+    from dogmflow.datasets.shards import STEP_S
+
     pred = sample.get("pred")
     for tau in range(1, sample["fut_veh"].shape[0] + 1):
-        rec.set_time_nanos(layout.FORECAST_TIME, int(t_us + tau * HORIZON_STEP_S * 1e6) * 1000)
+        rec.set_time_nanos(layout.FORECAST_TIME, int(t_us + tau * STEP_S * 1e6) * 1000)
         truth = {"fut_veh": sample["fut_veh"][tau - 1], "fut_flow": sample["fut_flow"][tau - 1]}
         horizon = None if pred is None else {key: v[tau - 1] for key, v in pred.items()}
         vlog.log_forecast(rec, tau, truth, horizon, grid)
