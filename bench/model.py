@@ -11,8 +11,8 @@ Figures (the last line is one JSON object):
 - per-stage forward times (encoder + ConvLSTMs, sGRU rollout, heads + warps) to see where it goes;
 - ``peak_matmul_gflop_per_s``, ``peak_conv_gflop_per_s``: the same torch on a 2048^2 matmul and a
   large 3x3 convolution, in the same run, and ``train_share_of_conv_peak``: the training step's
-  GFLOP/s against the latter. This host's speed changes from day to day (a shared VM: the same
-  forward took 525 ms one day and 1457 ms another), so compare figures of one run, or ratios.
+  GFLOP/s against the latter. A shared VM's speed changes from day to day, so compare figures
+  of one run, or ratios.
 
 On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torch.compile`` and
 ``--channels-last`` switches the memory format, so that each can be reported against the plain run.
@@ -21,10 +21,8 @@ On a GPU, forwards run in bf16 autocast; ``--compile`` wraps the model in ``torc
 convolution then covers a quarter of the cells, so about a quarter of the work): a CPU-sized
 variant, reported under its own ``grid``; the paper's 240 x 240 at 0.25 m is the default.
 ``flops_*`` count the multiply-adds x 2 of one forward at batch 1 and one training step
-(torch.utils.flop_counter), so that a time can be read against the machine's peak: on the project's
-2-core AVX2 VM the paper-size network is FLOP-bound (80.7 GFLOP forward at batch 1, 495 GFLOP per
-training step at batch 2), and its training step runs at about 0.7 of ``peak_conv_gflop_per_s``
-(docs/results/model-throughput/).
+(torch.utils.flop_counter), so that a time can be read against the machine's peak (the figures
+measured on the project's machines: docs/results/model-throughput/).
 
 Usage: ``python bench/model.py [--quick] [--device cuda] [--compile] [--channels-last] [--grid N]``.
 """

@@ -9,9 +9,8 @@ import os
 
 # Numba's parallel kernels run on OpenMP (libgomp), whose idle threads spin for a while after
 # every parallel loop by default. Between the kernels, OpenCV's and NumPy's own work (the
-# states step's morphology and connected components) then shares the 2 cores with spinning
-# threads: on the benchmark's sweeps (4 runs each, alternated) the states step took 23-27 ms
-# with the default policy and 17-21 ms with passive threads, which sleep at once (a wake-up
-# costs microseconds, a few per parallel loop). Only if the user set no policy, and only where
-# OpenMP is not yet running in this process (it reads the variable once, when it starts).
+# states step's morphology and connected components) would then share the cores with spinning
+# threads. Passive threads sleep at once, and waking them costs microseconds, a few per parallel
+# loop. Only if the user set no policy, and only where OpenMP is not yet running in this process
+# (it reads the variable once, when it starts).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

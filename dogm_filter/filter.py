@@ -56,10 +56,10 @@ def _keep_freed_memory() -> None:
     """Let glibc keep freed blocks in the heap instead of returning them to the OS.
 
     Every cycle allocates tens of MB of fresh arrays. Above glibc's mmap threshold (128 kB) each
-    is a new mapping whose pages fault in on first write: 5-10x the cost of the work itself
-    (measured: the states pass took 32 ms instead of 4 ms). Raising the threshold and the trim
-    threshold makes later cycles reuse warm memory. The price: the process keeps its peak heap
-    (which the filter reaches every cycle anyway). No-op off glibc.
+    is a new mapping whose pages fault in on first write, which costs several times the work
+    itself. Raising the threshold and the trim threshold makes later cycles reuse warm memory. The
+    price: the process keeps its peak heap (which the filter reaches every cycle anyway). No-op off
+    glibc.
     """
     try:
         libc = ctypes.CDLL("libc.so.6")
