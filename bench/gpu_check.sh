@@ -157,7 +157,7 @@ for B in (1, big_batch):
 # -- training throughput on a store ---------------------------------------------------------------------
 def synthetic_store(path: str, n_scenes: int, per_scene: int) -> str:
     """Moving boxes in every array of the schema, written with the pipeline's own writer."""
-    from dogmflow.pipeline.shards import create_store, write_scene
+    from dogmflow.pipeline.sample_store import create_store, write_scene
 
     rng = np.random.default_rng(0)
     manifest = {f"{'train' if k < n_scenes - 1 else 'val'}/scene-{k}": per_scene for k in range(n_scenes)}
