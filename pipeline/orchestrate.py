@@ -94,11 +94,9 @@ def run_pipeline(
     :param say: where the one-line progress reports go.
     :param on_stage: called with (stage, its report) after each stage (the demo draws its GIF there).
     """
-    from .stages.evaluate import run_evaluate
     from .stages.frames import run_frames
     from .stages.lss import run_lss_infer, run_lss_train
     from .stages.shards import run_shards, shards_need_rebuild
-    from .stages.train import run_train
 
     paths = run_paths(out)
     os.makedirs(out, exist_ok=True)
@@ -160,6 +158,20 @@ def run_pipeline(
         result.failed[f"shards/{problem}"] = "verify"
     done("shards", shards)
 
+    runs = _train_networks(cfg, paths, progress, say)
+    done("train", runs)
+    done("evaluate", _evaluate(cfg, paths, [r["run_dir"] for r in runs.values()], progress, say))
+    result.metrics = os.path.join(paths["evaluation"], "metrics.json")
+    write_json(os.path.join(out, "run_report.json"), _report_doc(result))
+    return result
+
+
+def _train_networks(
+    cfg: RunConfig, paths: dict[str, str], progress: bool, say: Callable[[str], None]
+) -> dict[str, dict]:
+    """Train (or resume) every network of ``cfg`` on the store; {name: steps, checkpoint, run_dir}."""
+    from .stages.train import run_train
+
     runs = {}
     for name, net in cfg.networks.items():
         run_dir = os.path.join(paths["runs"], name)
@@ -171,10 +183,18 @@ def run_pipeline(
         trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress, verify=None)
         say(f"         {trained.steps} steps; checkpoint {trained.checkpoint}")
         runs[name] = {"steps": trained.steps, "checkpoint": trained.checkpoint, "run_dir": run_dir}
-    done("train", runs)
+    return runs
+
+
+def _evaluate(
+    cfg: RunConfig, paths: dict[str, str], checkpoints: list[str], progress: bool, say: Callable[[str], None]
+) -> dict:
+    """Score ``checkpoints`` on the store into ``OUT/evaluation``, unless the checkpoints, the store
+    and the settings are those of the last evaluation there; returns the stage's run-report entry
+    (``skipped``, ``metrics``: the metrics.json path, and ``figures`` when it scored)."""
+    from .stages.evaluate import run_evaluate
 
     e = cfg.evaluate
-    checkpoints = [r["run_dir"] for r in runs.values()]
     key = _evaluation_key(checkpoints, paths["store"], cfg)
     key_path = os.path.join(paths["evaluation"], "evaluated.json")
     metrics = os.path.join(paths["evaluation"], "metrics.json")
@@ -184,29 +204,22 @@ def run_pipeline(
             previous = json.load(f)
     if previous == key:
         say(f"[evaluate] unchanged checkpoints, store and settings: keeping {metrics}")
-        done("evaluate", {"skipped": True, "metrics": metrics})
-    else:
-        say(f"[evaluate] the paper's tables and figures on the validation split -> {paths['evaluation']}")
-        report = run_evaluate(
-            checkpoints,
-            paths["store"],
-            paths["evaluation"],
-            batch_size=e.batch_size,
-            samples=e.samples,
-            max_batches=e.max_batches,
-            figures=e.figures,
-            threads=e.threads,
-            progress=progress,
-            verify=None,
-        )
-        write_json(key_path, key)
-        done(
-            "evaluate",
-            {"skipped": False, "metrics": report["files"]["metrics"], "figures": report["figures"]},
-        )
-    result.metrics = metrics
-    write_json(os.path.join(out, "run_report.json"), _report_doc(result))
-    return result
+        return {"skipped": True, "metrics": metrics}
+    say(f"[evaluate] the paper's tables and figures on the validation split -> {paths['evaluation']}")
+    report = run_evaluate(
+        checkpoints,
+        paths["store"],
+        paths["evaluation"],
+        batch_size=e.batch_size,
+        samples=e.samples,
+        max_batches=e.max_batches,
+        figures=e.figures,
+        threads=e.threads,
+        progress=progress,
+        verify=None,
+    )
+    write_json(key_path, key)
+    return {"skipped": False, "metrics": report["files"]["metrics"], "figures": report["figures"]}
 
 
 def _counts(report) -> str:
