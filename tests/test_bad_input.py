@@ -281,7 +281,7 @@ def test_a_corrupt_chunk_names_its_array_scene_and_sample(store_copy):
 
 
 def test_verify_says_which_scene_is_missing_in_words(store_copy):
-    from dogmflow.pipeline.sample_store import verify_store
+    from dogmflow.pipeline.verify import verify_store
 
     shutil.rmtree(os.path.join(store_copy, "val", "scene-b"))
     problems = verify_store(store_copy, {"train/scene-a": 4, "val/scene-b": 2}).problems
@@ -330,7 +330,7 @@ def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
     (verified, read), peak_mb = _in_a_process_of_its_own(
         "from dogmflow.datasets.errors import DatasetError\n"
         "from dogmflow.datasets.shards import ShardDataset\n"
-        "from dogmflow.pipeline.sample_store import verify_store\n"
+        "from dogmflow.pipeline.verify import verify_store\n"
         f"print([p for p in verify_store({store!r}).problems if 'fut_flow' in p][0])\n"
         "try:\n"
         f"    ShardDataset({store!r}, 'train')[0]\n"

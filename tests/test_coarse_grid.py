@@ -20,7 +20,8 @@ from test_model import tiny_config
 
 from dogmflow.datasets.grid import COARSE_SAMPLE_GRID, SAMPLE_GRID
 from dogmflow.datasets.shards import ShardDataset, store_grid
-from dogmflow.pipeline.sample_store import create_store, store_config_changes, verify_store, write_scene
+from dogmflow.pipeline.sample_store import create_store, store_config_changes, write_scene
+from dogmflow.pipeline.verify import verify_store
 
 
 def coarse_samples(n: int, seed: int) -> dict:

@@ -1,8 +1,8 @@
 """One owner per contract: a sample's time axis and channels, and the keyframe file's arrays, are
 defined in one module each and imported everywhere else.
 
-The source is read with ``ast``: a second assignment to an owned name anywhere in the repository
-fails, and so does a literal that restates an owned value (a hard-coded channel tuple or offset
+The source is read with ``ast``: a second assignment to an owned name anywhere in the sources or
+the tests fails, and so does a literal that restates an owned value (a hard-coded channel tuple or offset
 list) in the packages, ``bench/`` or ``docs/results/`` scripts, and a config field whose default
 restates a count as a number. Tests may spell values out: they check the owner.
 """
@@ -33,12 +33,9 @@ SOURCE_FOLDERS = ("datasets", "dogm_filter", "lss_seg", "model", "pipeline", "be
 COUNT_FIELDS = {"n_past", "n_future", "in_channels", "dt_s"}
 
 
-def _python_files(folders: tuple[str, ...] | None = None) -> list[Path]:
-    roots = [REPO_ROOT / f for f in folders] if folders else [REPO_ROOT]
-    skip = {".venv", ".git", "runs", "__pycache__"}
-    return sorted(
-        p for root in roots for p in root.rglob("*.py") if not skip & set(p.relative_to(REPO_ROOT).parts)
-    )
+def _python_files(folders: tuple[str, ...] = (*SOURCE_FOLDERS, "tests")) -> list[Path]:
+    """The repository's own Python files (not a build's copies of them)."""
+    return sorted(p for f in folders for p in (REPO_ROOT / f).rglob("*.py") if "__pycache__" not in p.parts)
 
 
 def _assigned_names(tree: ast.AST) -> list[tuple[str, int]]:

@@ -10,7 +10,8 @@ import pytest
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.shards import SCHEMA_VERSION, ShardDataset, array_specs, open_store
 from dogmflow.pipeline.cli import main
-from dogmflow.pipeline.sample_store import create_store, verify_store, write_scene
+from dogmflow.pipeline.sample_store import create_store, write_scene
+from dogmflow.pipeline.verify import verify_store
 
 
 def valid_samples(n, seed=0):

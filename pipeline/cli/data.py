@@ -2,7 +2,7 @@
 
 Each command parses its arguments, calls its stage function and prints what it returned; the
 stages themselves live in :mod:`pipeline.stages.frames`, :mod:`pipeline.stages.shards`,
-:mod:`pipeline.sample_store` (verify), :mod:`pipeline.overview`, :mod:`dogm_filter.filter_scene`.
+:mod:`pipeline.verify`, :mod:`pipeline.overview`, :mod:`dogm_filter.filter_scene`.
 """
 
 from __future__ import annotations
@@ -160,7 +160,7 @@ def cmd_shards(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     import zarr
 
-    from ..sample_store import open_sample_store, verify_store
+    from ..verify import open_sample_store, verify_store
 
     expected = None
     if args.expected:

@@ -13,7 +13,7 @@ from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.publish import check_output_folder
 from dogmflow.datasets.threads import torch_threads
 
-from ..sample_store import open_sample_store
+from ..verify import open_sample_store
 
 
 def run_evaluate(
@@ -35,7 +35,7 @@ def run_evaluate(
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
     ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths).
     ``verify``: refuse a store that fails verification (see
-    :func:`pipeline.sample_store.open_sample_store`)."""
+    :func:`pipeline.verify.open_sample_store`)."""
     from dogmflow.model.checkpoint import load_config, load_weights
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model

@@ -3,9 +3,9 @@
 :func:`run_shards` skips the scenes already in the store (resumption), builds each of the others
 (:func:`pipeline.labels.windows.build_scene_samples`) and writes it (:mod:`pipeline.sample_store`)
 as an independent unit (:func:`pipeline.executor.run_units`: a failing scene is reported and the
-others go on), then verifies the store, and returns a :class:`StageReport` (its ``summary``:
-``samples`` in the verified store). The per-scene job is a top-level function: it goes to worker
-processes.
+others go on), then verifies the store (:func:`pipeline.verify.verify_store`), and returns a
+:class:`StageReport` (its ``summary``: ``samples`` in the verified store). The per-scene job is a
+top-level function: it goes to worker processes.
 """
 
 from __future__ import annotations
@@ -140,7 +140,8 @@ def _write_shards(
     import zarr
 
     from ..labels.windows import expected_samples, s_source_config
-    from ..sample_store import create_store, store_config_changes, verify_store
+    from ..sample_store import create_store, store_config_changes
+    from ..verify import verify_store
 
     first = next(iter(scenes.values()))
     config = shards_config(frames_dir, scenes, flow, grid)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dogmflow.datasets.publish import check_output_folder
 from dogmflow.model.config import ForecastConfig
 
-from ..sample_store import open_sample_store
+from ..verify import open_sample_store
 
 
 def run_train(
@@ -23,7 +23,7 @@ def run_train(
     """Train ``cfg.arch`` on ``store`` into the run folder ``out``; returns :class:`model.train.TrainResult`.
 
     :param verify: refuse a store that fails verification (see
-        :func:`pipeline.sample_store.open_sample_store`).
+        :func:`pipeline.verify.open_sample_store`).
 
     :raises model.checkpoint.CheckpointError: with ``resume``, when the run's checkpoint is of
         another architecture or does not fit ``cfg`` (nothing written).
