@@ -1,6 +1,6 @@
 """Benchmark of the DOGM filter: Numba against the plain-NumPy reference, in one run.
 
-The case (issue 3): nuScenes-like sweeps of ~35 k points (the synthetic world's HDL-32E model,
+The case: nuScenes-like sweeps of ~35 k points (the synthetic world's HDL-32E model,
 34,688 rays), 1000 x 1000 cells at 0.1 m, 10^6 particles and 10^5 births per sweep.
 
 Prints the per-step breakdown and, as its last line, one JSON object:

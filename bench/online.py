@@ -1,4 +1,4 @@
-"""Benchmark of the online loop (issue 14): per-stage latency of sweep in -> forecast out.
+"""Benchmark of the online loop: per-stage latency of sweep in -> forecast out.
 
 A synthetic scene at nuScenes size (34,688 LiDAR rays per sweep, six cameras) is replayed through
 :class:`pipeline.online.OnlineForecaster` with a run config's DOGM filter, LSS and network

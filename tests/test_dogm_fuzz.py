@@ -1,8 +1,8 @@
 """Hostile sweeps: the filter never crashes, never corrupts memory, and its outputs stay valid.
 
-Issue 15: ``int()`` of a 1e37 m range became INT64_MIN in ``ground._bin_candidates`` and wrote
-out of bounds (``malloc(): unaligned tcache chunk detected``). Every kernel that turns a float
-into an index now range-checks it first; ``read_lidar_bin`` drops points beyond 1e4 m and
+``int()`` of a 1e37 m range is INT64_MIN, and in ``ground._bin_candidates`` such an index would
+write out of bounds (``malloc(): unaligned tcache chunk detected``). So every kernel that turns a
+float into an index range-checks it first, and ``read_lidar_bin`` drops points beyond 1e4 m and
 warns about empty and degenerate sweeps, naming the file.
 """
 

@@ -551,8 +551,8 @@ def test_a_head_seen_over_a_parked_car_by_one_ring_is_occupied():
     """A pedestrian (1.75 m) 0.4 m behind a parked car (1.45 m, 4 m long) 9 m ahead: one ring
     passes over the roof and hits the head, 4.4 m behind the car's face. Those returns are lone
     (one ring, one height: just like a roof stripe), so their mass is top-surface mass, which
-    the filter shows static without tracking; but it is there (it had no mass at all when lone
-    returns were dropped: the real keyframe's pedestrians at 18-29 m, issue 11)."""
+    the filter shows static without tracking; but it is there (dropping lone returns would leave
+    it no mass at all, as for the real keyframe's pedestrians at 18-29 m)."""
     cfg = DogmConfig(rows=800, cols=800)
 
     def flat(x, y):

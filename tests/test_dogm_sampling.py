@@ -1,4 +1,4 @@
-"""What one ring or one azimuth sample leaves out, on ray-cast HDL-32E sweeps (issue 11).
+"""What one ring or one azimuth sample leaves out, on ray-cast HDL-32E sweeps.
 
 The street world showed three ways for free space to reach into an agent, each now a case here:
 a cyclist seen by one ring past the last road ring passing as a rise of the road; a car face

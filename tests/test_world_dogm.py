@@ -1,4 +1,4 @@
-"""The DOGM filter (as it is in the tree) on the synthetic world's street cases (issue 11).
+"""The DOGM filter (as it is in the tree) on the synthetic world's street cases.
 
 One scene of 4 s at the full LIDAR_TOP resolution (1084 azimuths) runs through
 ``DogmFilter(DogmConfig())`` once per session; the truth sidecar says, per agent and sweep, how

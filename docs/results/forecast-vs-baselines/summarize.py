@@ -1,4 +1,5 @@
-"""The forecast-vs-baselines summary: ``dogmflow evaluate``'s report cut to the issue's claim.
+"""The forecast-vs-baselines summary: ``dogmflow evaluate``'s report cut to the claim
+it checks (the forecaster against the baselines).
 
     python docs/results/forecast-vs-baselines/summarize.py EVAL/metrics.json --world DATAROOT \
         --out docs/results/forecast-vs-baselines/metrics.json
