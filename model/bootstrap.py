@@ -26,6 +26,9 @@ HEADLINE = {
     "epe_m": ("flow/epe", False),
     "ped_recall": ("ped_dyn/recall_o_dyn", True),
     "cyc_recall": ("cyc_dyn/recall_o_dyn", True),
+    # the paper's second small-agent column: D^dyn warped by the flow (networks with a warp only)
+    "ped_recall_w": ("ped_dyn/recall_w_dyn", True),
+    "cyc_recall_w": ("cyc_dyn/recall_w_dyn", True),
 }
 
 

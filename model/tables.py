@@ -309,6 +309,8 @@ HEADLINE_COLUMNS = [
     ("epe_m", "EPE (m) ↓"),
     ("ped_recall", "ped R-dyn O^dyn ↑"),
     ("cyc_recall", "cyc R-dyn O^dyn ↑"),
+    ("ped_recall_w", "ped R-dyn W^dyn ↑"),
+    ("cyc_recall_w", "cyc R-dyn W^dyn ↑"),
 ]
 
 

@@ -20,7 +20,6 @@ from dogmflow.datasets.publish import write_json
 
 from .run_config import RunConfig
 
-
 #: The demo's streets: a small draw of the procedural world, scene i on the (i mod 4)-th; with 4
 #: scenes the val scene (the last) is the T-junction, a layout the train scenes never show.
 DEMO_TOPOLOGIES = ("four_way", "roundabout", "arterial", "t_junction")

@@ -69,3 +69,30 @@ def test_one_scene_that_disagrees_widens_the_interval():
 def test_forecasters_on_different_scenes_are_refused():
     with pytest.raises(ValueError, match="same scenes"):
         bootstrap_report({"a": _per_scene([0.5, 0.6]), "b": _per_scene([0.5])}, "a")
+
+
+def test_the_warped_small_agent_recall_is_scored_only_for_forecasters_that_warp():
+    """W^dyn exists only for a network with a warp: the references get None there, and no difference."""
+    batch = {"fut_veh": torch.zeros(1, 2, 4, 4), "fut_flow": torch.zeros(1, 2, 2, 4, 4)}
+    batch["fut_veh_dyn"] = batch["fut_veh"].clone()
+    batch["fut_ogm"] = torch.zeros(1, 2, 3, 4, 4)
+    batch["fut_ped"] = torch.zeros(1, 2, 2, 4, 4)
+    batch["fut_ped"][0, :, :, 0, :2] = 1  # one walking pedestrian: 2 dynamic cells per step
+    batch["fut_cyc"] = torch.zeros(1, 2, 2, 4, 4)
+    ogm = torch.zeros(1, 2, 3, 4, 4)
+    warped = torch.zeros(1, 2, 4, 4)
+    warped[0, :, 0, 0] = 0.9  # W^dyn finds one of the two cells; O^dyn finds none
+    outs = {
+        "net": {"veh": batch["fut_veh"], "flow": batch["fut_flow"], "ogm": ogm, "w_dyn": warped},
+        "ref": {"veh": batch["fut_veh"], "flow": batch["fut_flow"], "ogm": ogm},
+    }
+    per_scene = {}
+    for key, out in outs.items():
+        per_scene[key] = {"scene-0": MetricAccumulator(), "scene-1": MetricAccumulator()}
+        for acc in per_scene[key].values():
+            acc.update(out, batch)
+    report = bootstrap_report(per_scene, "net", n_resamples=50)
+    net, ref = report["metrics"]["net"], report["metrics"]["ref"]
+    assert net["ped_recall_w"]["value"] == pytest.approx(0.5) and net["ped_recall"]["value"] == 0.0
+    assert ref["ped_recall_w"] is None and ref["ped_recall"]["value"] == 0.0
+    assert "ped_recall_w" not in report["diff_ci"]["ref"] and "ped_recall" in report["diff_ci"]["ref"]
