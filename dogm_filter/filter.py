@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from dogmflow.datasets.records import Frame, LidarSweep
 
 from . import particles, reference, rng, states
 from .config import DogmConfig
+from .kernel_params import BirthModel, GridGeometry, MassUpdate, MotionModel, VelocityMoments
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,35 @@ class _StepTimer:
         self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - start
 
 
+def _checked_inputs(
+    z_occ: np.ndarray,
+    z_free: np.ndarray,
+    top_surface: np.ndarray | None,
+    top_occ: np.ndarray | None,
+    shape: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The top-surface cells and masses of :meth:`DogmFilter.update` as arrays (empty if None),
+    once the measurement grids are ``shape`` and the top surface lies on them, finite.
+
+    :return: (top_surface <int: k>, top_occ <np.float32: k>).
+    """
+    H, W = shape
+    if z_occ.shape != (H, W) or z_free.shape != (H, W):
+        raise ValueError(f"measurement grids must be {(H, W)}, got {z_occ.shape} and {z_free.shape}")
+    top = np.zeros(0, np.int64) if top_surface is None else np.asarray(top_surface)
+    top_occ = np.zeros(0, np.float32) if top_occ is None else np.asarray(top_occ, np.float32)
+    if top.ndim != 1 or top.dtype.kind not in "iu" or top_occ.shape != top.shape:
+        raise ValueError(
+            f"top_surface must be <int: k> flat cells and top_occ <float: k> their masses, got "
+            f"{top.dtype} {top.shape} and {top_occ.shape}"
+        )
+    if not np.isfinite(top_occ).all():
+        raise ValueError("top_occ must be finite")
+    if top.size and not (top.min() >= 0 and top.max() < H * W):
+        raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
+    return top, top_occ
+
+
 class DogmFilter:
     """Particle DOGM filter (Nuss et al., IJRR 2018) on a fixed ego-centric grid."""
 
@@ -98,9 +127,9 @@ class DogmFilter:
             )
         _keep_freed_memory()
         self._k = particles if backend == "numba" else reference
-        grid = self.cfg.grid
-        x0, y0 = grid.metres_from_cell(0, 0)
-        self._grid_args = (float(x0), float(y0), float(grid.resolution))
+        self._grid = GridGeometry.of(self.cfg.grid)
+        self._birth = BirthModel.of(self.cfg)
+        self._moments = VelocityMoments.of(self.cfg)
         #: seconds spent in each step, summed over updates (for bench/dogm_filter.py)
         self.timings: dict[str, float] = {}
         self.reset()
@@ -175,54 +204,24 @@ class DogmFilter:
         """
         cfg, k = self.cfg, self._k
         H, W = cfg.grid.shape
-        if z_occ.shape != (H, W) or z_free.shape != (H, W):
-            raise ValueError(f"measurement grids must be {(H, W)}, got {z_occ.shape} and {z_free.shape}")
-        top = np.zeros(0, np.int64) if top_surface is None else np.asarray(top_surface)
-        top_occ = np.zeros(0, np.float32) if top_occ is None else np.asarray(top_occ, np.float32)
-        if top.ndim != 1 or top.dtype.kind not in "iu" or top_occ.shape != top.shape:
-            raise ValueError(
-                f"top_surface must be <int: k> flat cells and top_occ <float: k> their masses, got "
-                f"{top.dtype} {top.shape} and {top_occ.shape}"
-            )
-        if not np.isfinite(top_occ).all():
-            raise ValueError("top_occ must be finite")
-        if top.size and not (top.min() >= 0 and top.max() < H * W):
-            raise ValueError(f"top_surface cells must lie in [0, {H * W}), got {top.min()}..{top.max()}")
+        top, top_occ = _checked_inputs(z_occ, z_free, top_surface, top_occ, (H, W))
         dt, new_from_old, reset = self._motion(global_from_ego, int(timestamp_us), where)
         if reset:
             self.reset()
-        x0, y0, res = self._grid_args
-        step = self._step
+        grid, step = self._grid, self._step
 
         def keys(*streams):
             return np.array([rng.stream_key(cfg.seed, step, s) for s in streams], dtype=np.uint64)
 
         timer = _StepTimer(self.timings)
+        state = (self.px, self.py, self.vx, self.vy, self.w, self.age)  # predict updates them in place
         with timer("predict"):
-            cell = k.predict(
-                self.px,
-                self.py,
-                self.vx,
-                self.vy,
-                self.w,
-                self.age,
-                new_from_old,
-                dt,
-                cfg.sigma_pos_m * math.sqrt(dt),
-                cfg.sigma_accel_mps2 * dt,
-                cfg.p_survival,
-                cfg.max_speed_mps,
-                keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1),
-                x0,
-                y0,
-                res,
-                H,
-                W,
-            )
+            noise = keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1)
+            cell = k.predict(*state, new_from_old, noise, MotionModel.of(cfg, dt), grid)
         with timer("sort"):
             starts, order = k.counting_sort(cell, H * W)
         with timer("warp_free"):
-            free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), x0, y0, res, H, W).reshape(-1)
+            free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), grid).reshape(-1)
         with timer("update"):
             P, V, cov, rho_b, rho_p, fast, aged = k.update_cells(
                 starts,
@@ -234,14 +233,8 @@ class DogmFilter:
                 free_prev,
                 np.ascontiguousarray(z_occ, np.float32).reshape(-1),
                 np.ascontiguousarray(z_free, np.float32).reshape(-1),
-                cfg.free_decay_per_s**dt,
-                cfg.unobserved_decay_per_s**dt,
-                cfg.unseen_free_decay_per_s**dt,
-                cfg.unobserved_mass,
-                cfg.p_birth,
-                cfg.max_cell_mass,
-                cfg.dynamic_min_speed_mps,
-                cfg.velocity_min_age,
+                MassUpdate.of(cfg, dt),
+                self._moments,
             )
         offsets = [
             float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0])
@@ -255,33 +248,16 @@ class DogmFilter:
                 cfg.n_particles if reset else cfg.n_births,
                 keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1),
                 offsets[0],
-                cfg.sigma_birth_vel_mps,
-                cfg.max_speed_mps,
-                x0,
-                y0,
-                res,
-                W,
+                self._birth,
+                grid,
             )
         with timer("states"):
-            if not reset:  # the ego frames of the last velocity_min_age + 1 sweeps, seen from this
-                # one: a cell that came into the grid since then holds no particle from inside it
-                now_from_past = [new_from_old] + [new_from_old @ m for m in self._now_from_past]
-                self._now_from_past = now_from_past[: cfg.velocity_min_age + 1]
-            past_from_now = [np.linalg.inv(m) for m in self._now_from_past]
+            past_from_now = self._past_from_now(new_from_old, reset)
             m_occ = P[1].copy()  # before the dynamic mass is split off
             P, V, cov = states.four_states(P, V, cov, rho_p, fast, aged, cfg, past_from_now)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
-                self.px,
-                self.py,
-                self.vx,
-                self.vy,
-                self.w,
-                self.age,
-                order,
-                *born,
-                cfg.n_particles,
-                offsets[1],
+                *state, order, *born, cfg.n_particles, offsets[1]
             )
 
         self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller
@@ -291,15 +267,17 @@ class DogmFilter:
         self.timestamp_us = int(timestamp_us)
         self._step += 1
         return Dogm(
-            int(timestamp_us),
-            self.global_from_ego,
-            P,
-            V,
-            cov,
-            m_occ.reshape(H, W),
-            self.m_free,
-            reset,
+            int(timestamp_us), self.global_from_ego, P, V, cov, m_occ.reshape(H, W), self.m_free, reset
         )
+
+    def _past_from_now(self, new_from_old: np.ndarray, reset: bool) -> list[np.ndarray]:
+        """<np.float64: 3, 3> planar transforms from this sweep's ego frame to those of the last
+        ``velocity_min_age + 1`` sweeps (none after a reset), remembered for the next sweep: a
+        cell that came into the grid since then holds no particle from inside it."""
+        if not reset:
+            now_from_past = [new_from_old] + [new_from_old @ m for m in self._now_from_past]
+            self._now_from_past = now_from_past[: self.cfg.velocity_min_age + 1]
+        return [np.linalg.inv(m) for m in self._now_from_past]
 
     def process(self, frame: Frame, sweep: LidarSweep | None = None) -> Dogm:
         """Load (unless given) the frame's sweep, build its measurement grid, and update."""

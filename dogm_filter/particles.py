@@ -3,14 +3,17 @@
 Layout: particles are structure-of-arrays, state ``px, py`` (m) and ``vx, vy`` (m/s) as
 <np.float32: n> in the ego frame of the current sweep, weights ``w`` <np.float64: n> (0 = dead).
 Cells are flattened ``r * W + c`` on the :class:`~datasets.grid.GridSpec`; kernels take the
-grid as (x0, y0, res, H, W) where (x0, y0) is the metric centre of cell (0, 0), both read off
-``GridSpec.metres_from_cell(0, 0)``, so that x = x0 - r * res, y = y0 - c * res, and a point's
-cell is floor(H / 2 - 0.5 - x / res + 0.5), ``GridSpec.cell_index``'s arithmetic to the last bit
-(tests/test_dogm_kernels.py checks both on random points and cell borders). A float becomes an
-index only after a range check, so any finite or non-finite input is safe.
+grid as a :class:`~dogm_filter.kernel_params.GridGeometry` (x0, y0, res, rows H, cols W) where
+(x0, y0) is the metric centre of cell (0, 0), read off ``GridSpec.metres_from_cell(0, 0)``, so
+that x = x0 - r * res, y = y0 - c * res, and a point's cell is floor(H / 2 - 0.5 - x / res +
+0.5), ``GridSpec.cell_index``'s arithmetic to the last bit (tests/test_dogm_kernels.py checks
+both on random points and cell borders). A float becomes an index only after a range check, so
+any finite or non-finite input is safe.
 
-Every kernel is deterministic whatever the thread count: parallel loops write disjoint
-outputs, reductions run in a fixed order, and draws come from :mod:`dogm_filter.rng`.
+The filter's settings come grouped by meaning, as the NamedTuples of
+:mod:`dogm_filter.kernel_params` (grid, motion, mass update, velocity moments, births). Every
+kernel is deterministic whatever the thread count: parallel loops write disjoint outputs,
+reductions run in a fixed order, and draws come from :mod:`dogm_filter.rng`.
 :mod:`dogm_filter.reference` is the same algorithm in plain NumPy.
 """
 
@@ -54,40 +57,28 @@ def near_normal_nb(key, index):  # pragma: no cover - compiled
 
 
 @nb.njit(parallel=True, cache=True)
-def predict(
-    px,
-    py,
-    vx,
-    vy,
-    w,
-    age,
-    new_from_old,
-    dt,
-    sigma_pos,
-    sigma_vel,
-    p_survival,
-    max_speed,
-    keys,
-    x0,
-    y0,
-    res,
-    H,
-    W,
-):  # pragma: no cover
+def predict(px, py, vx, vy, w, age, new_from_old, keys, motion, grid):  # pragma: no cover
     """Constant-velocity prediction with noise, then the SE(2) ego motion; returns each particle's cell.
 
-    :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
+    :param px, py, vx, vy: <np.float32: n> particle state (m, m/s), updated in place; ``w``
+        <np.float64: n> weights, times p_survival (0 once a particle leaves the grid).
     :param age: <np.uint8: n> sweeps each particle has been predicted (0 = newborn), incremented.
+    :param new_from_old: <np.float64: 3, 3> planar transform from the previous ego frame to the new one.
     :param keys: <np.uint64: 4> stream keys of the noise on x, y, vx, vy (near-normals, see rng).
+    :param motion: :class:`~dogm_filter.kernel_params.MotionModel` (dt, noise, survival, speed cap).
+    :param grid: :class:`~dogm_filter.kernel_params.GridGeometry`.
     :return: <np.int32: n> flat cell index, -1 for dead particles and those that left the grid
         (int32: half the memory traffic of the sort that reads it twice; grids hold < 2^31 cells).
     """
+    dt, sigma_pos, sigma_vel = motion.dt, motion.sigma_pos, motion.sigma_vel
+    p_survival, max_speed = motion.p_survival, motion.max_speed
+    res, H, W = grid.res, grid.rows, grid.cols
     n = px.shape[0]
     cell = np.empty(n, dtype=np.int32)
     c00, c01, c10, c11 = new_from_old[0, 0], new_from_old[0, 1], new_from_old[1, 0], new_from_old[1, 1]
     t0, t1 = new_from_old[0, 2], new_from_old[1, 2]
-    # Branch-free (selects, every store made): LLVM vectorises the loop, 1.6x faster than with
-    # an early exit for dead particles and conditional stores, and bit-identical to it.
+    # Branch-free (selects, every store made) so that LLVM vectorises the loop; the result is
+    # bit-identical to an early exit for dead particles with conditional stores.
     for i in nb.prange(n):
         alive = w[i] > 0.0
         ax = vx[i] + sigma_vel * near_normal_nb(keys[2], i)
@@ -135,7 +126,7 @@ def counting_sort(cell, n_cells):  # pragma: no cover
         and the resampling read both twice; a population holds < 2^31 particles).
     """
     n = cell.shape[0]
-    n_chunks = 2  # one per core here; more chunks only lengthen the pass over cells
+    n_chunks = 2  # each chunk's histogram spans every cell: more chunks lengthen the pass over cells
     bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
     counts = np.zeros((n_chunks, n_cells), dtype=np.int32)  # counts, then write positions (< 2^31)
     for k in nb.prange(n_chunks):
@@ -172,41 +163,99 @@ def counting_sort(cell, n_cells):  # pragma: no cover
     return starts, order
 
 
+@nb.njit(cache=True, inline="always")
+def _weight_sum(w, order, lo, hi):  # pragma: no cover - compiled
+    """Sum of the weights of particles ``order[lo:hi]`` (one cell's), in that order."""
+    w_sum = 0.0
+    for j in range(lo, hi):
+        w_sum += w[order[j]]
+    return w_sum
+
+
+@nb.njit(cache=True, inline="always")
+def _updated_masses(w_sum, zo, zf, free_prev, mass):  # pragma: no cover - compiled
+    """One cell's predicted masses, combined with its measurement (Dempster's rule), and the
+    newborn share of the posterior occupied mass.
+
+    :param w_sum: the cell's predicted particle weight; ``zo``, ``zf`` its measured occupied and
+        free mass (float64); ``free_prev`` its last posterior free mass, warped (float32).
+    :param mass: :class:`~dogm_filter.kernel_params.MassUpdate`.
+    :return: (occupied, free, newborn) posterior masses, float64.
+    """
+    mo_p = min(w_sum, mass.max_cell_mass)
+    if zo + zf < mass.unobserved_mass:
+        mo_p *= mass.unobserved_decay
+    mf_p = mass.free_decay * free_prev
+    if zf < mass.unobserved_mass:
+        mf_p *= mass.unseen_free_decay
+    mf_p = min(mf_p, 1.0 - mo_p)
+    mu_p = 1.0 - mo_p - mf_p
+    zu = 1.0 - zo - zf
+    k = mf_p * zo + mo_p * zf
+    mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
+    mf = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
+    p_birth = mass.p_birth
+    b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
+    return mo, mf, b
+
+
+@nb.njit(cache=True, inline="always")
+def _reweight_and_moments(w, vx, vy, age, order, lo, hi, scale, min_age, min2):  # pragma: no cover
+    """Scale the weights of one cell's particles ``order[lo:hi]`` by ``scale`` (in place), and
+    return the moments of the aged ones' velocities: (mean x, mean y, var_x, cov_xy, var_y,
+    share of the cell's weight aged and faster than sqrt(min2), share aged at all), all 0 where
+    no particle is aged."""
+    mx = my = vxx = vxy = vyy = f_share = a_share = 0.0
+    s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
+    for j in range(lo, hi):
+        i = order[j]
+        wi = w[i] * scale
+        w[i] = wi
+        s_all += wi
+        if age[i] < min_age:
+            continue
+        ax, ay = np.float64(vx[i]), np.float64(vy[i])
+        s += wi
+        sx += wi * ax
+        sy += wi * ay
+        sxx += wi * ax * ax
+        sxy += wi * ax * ay
+        syy += wi * ay * ay
+        if ax * ax + ay * ay > min2:
+            sf += wi
+    if s > 0.0:
+        mx, my = sx / s, sy / s
+        vxx = max(sxx / s - mx * mx, 0.0)
+        vxy = sxy / s - mx * my
+        vyy = max(syy / s - my * my, 0.0)
+        f_share = sf / s_all
+        a_share = s / s_all
+    return mx, my, vxx, vxy, vyy, f_share, a_share
+
+
 @nb.njit(parallel=True, cache=True)
-def update_cells(
-    starts,
-    order,
-    w,
-    vx,
-    vy,
-    age,
-    free_prev,
-    z_occ,
-    z_free,
-    free_decay,
-    unobserved_decay,
-    unseen_free_decay,
-    unobserved_mass,
-    p_birth,
-    max_cell_mass,
-    min_speed,
-    min_age,
-):  # pragma: no cover
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments):  # pragma: no cover
     """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
     persistent reweighting ``w <- w rho_p / sum(w)``, the velocity moments, and the DOGM with
     every occupied cell static (states.four_states then splits off the dynamic mass).
 
-    :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame.
-    :param unobserved_decay: factor on the predicted occupied mass of cells the sweep did not
-        observe (z_occ + z_free below ``unobserved_mass``): particles that wander into occluded
-        or unseen space fade instead of being kept there uncontradicted.
-    :param unseen_free_decay: factor on the predicted free mass of cells the sweep does not see
-        free (z_free below ``unobserved_mass``: hidden, occupied, or in an occupied Gaussian's
-        tail). A road cell seen free one sweep ago may hold the vehicle that drove onto it and
-        now hides it; kept, that memory reads free inside the vehicle's body.
-    :param min_age: only particles this old carry velocity. A newborn's velocity is a guess that
-        a few sweeps of landing on occupied cells have yet to confirm, and counting it biases
-        the mean toward zero at the edges where new occupancy appears.
+    :param starts, order: the particles grouped by cell (:func:`counting_sort`); ``w``
+        <np.float64: n> their weights, rescaled in place; ``vx, vy`` <np.float32: n>, ``age``
+        <np.uint8: n>.
+    :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame;
+        ``z_occ``, ``z_free`` <np.float32: C> the measurement.
+    :param mass: :class:`~dogm_filter.kernel_params.MassUpdate`. Its ``unobserved_decay`` is the
+        factor on the predicted occupied mass of cells the sweep did not observe (z_occ + z_free
+        below ``unobserved_mass``): particles that wander into occluded or unseen space fade
+        instead of being kept there uncontradicted. Its ``unseen_free_decay`` is the factor on the
+        predicted free mass of cells the sweep does not see free (z_free below
+        ``unobserved_mass``: hidden, occupied, or in an occupied Gaussian's tail). A road cell
+        seen free one sweep ago may hold the vehicle that drove onto it and now hides it; kept,
+        that memory reads free inside the vehicle's body.
+    :param moments: :class:`~dogm_filter.kernel_params.VelocityMoments`. Only particles
+        ``min_age`` sweeps old carry velocity. A newborn's velocity is a guess that a few sweeps
+        of landing on occupied cells have yet to confirm, and counting it biases the mean toward
+        zero at the edges where new occupancy appears.
     :return: (P, V, cov, rho_b, rho_p, fast, aged): P <np.float32: 4, C> [free, occupied, 0,
         unknown] masses; V <np.float32: 2, C> and cov <np.float32: 3, C> (var_x, cov_xy, var_y)
         the mean and covariance of the aged particles' velocities where the persistent mass
@@ -222,25 +271,12 @@ def update_cells(
     rho_p = np.empty(n_cells, dtype=np.float32)
     fast = np.empty(n_cells, dtype=np.float32)
     aged = np.empty(n_cells, dtype=np.float32)
+    min_speed, min_age = moments.min_speed, moments.min_age
     min2 = min_speed * min_speed
     for c in nb.prange(n_cells):
-        w_sum = 0.0
-        for j in range(starts[c], starts[c + 1]):
-            w_sum += w[order[j]]
-        zo, zf = np.float64(z_occ[c]), np.float64(z_free[c])
-        mo_p = min(w_sum, max_cell_mass)
-        if zo + zf < unobserved_mass:
-            mo_p *= unobserved_decay
-        mf_p = free_decay * free_prev[c]
-        if zf < unobserved_mass:
-            mf_p *= unseen_free_decay
-        mf_p = min(mf_p, 1.0 - mo_p)
-        mu_p = 1.0 - mo_p - mf_p
-        zu = 1.0 - zo - zf
-        k = mf_p * zo + mo_p * zf
-        mo = (mo_p * zu + mu_p * zo + mo_p * zo) / (1.0 - k)
-        mf = (mf_p * zu + mu_p * zf + mf_p * zf) / (1.0 - k)
-        b = mo * p_birth * (1.0 - mo_p) / (mo_p + p_birth * (1.0 - mo_p))
+        lo, hi = starts[c], starts[c + 1]
+        w_sum = _weight_sum(w, order, lo, hi)
+        mo, mf, b = _updated_masses(w_sum, np.float64(z_occ[c]), np.float64(z_free[c]), free_prev[c], mass)
         P[0, c] = mf
         P[1, c] = mo
         P[2, c] = 0.0
@@ -249,31 +285,9 @@ def update_cells(
         rho_p[c] = mo - b
         mx = my = vxx = vxy = vyy = f_share = a_share = 0.0
         if w_sum > 0.0:
-            scale = (mo - b) / w_sum
-            s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
-            for j in range(starts[c], starts[c + 1]):
-                i = order[j]
-                wi = w[i] * scale
-                w[i] = wi
-                s_all += wi
-                if age[i] < min_age:
-                    continue
-                ax, ay = np.float64(vx[i]), np.float64(vy[i])
-                s += wi
-                sx += wi * ax
-                sy += wi * ay
-                sxx += wi * ax * ax
-                sxy += wi * ax * ay
-                syy += wi * ay * ay
-                if ax * ax + ay * ay > min2:
-                    sf += wi
-            if s > 0.0:
-                mx, my = sx / s, sy / s
-                vxx = max(sxx / s - mx * mx, 0.0)
-                vxy = sxy / s - mx * my
-                vyy = max(syy / s - my * my, 0.0)
-                f_share = sf / s_all
-                a_share = s / s_all
+            mx, my, vxx, vxy, vyy, f_share, a_share = _reweight_and_moments(
+                w, vx, vy, age, order, lo, hi, (mo - b) / w_sum, min_age, min2
+            )
         if not (mo - b > 1e-6):  # no persistent mass: no velocity to show
             mx = my = vxx = vxy = vyy = 0.0
         V[0, c], V[1, c] = mx, my
@@ -305,13 +319,19 @@ def _systematic_cells(mass, n, offset):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W):  # pragma: no cover
+def births(rho_b, n_births, keys, offset, birth, grid):  # pragma: no cover
     """Newborn particles spread over the cells by rho_b (systematic), uniform inside their cell.
 
+    :param rho_b: <np.float64: C> newborn occupied mass per flat cell; ``n_births`` draws.
     :param keys: <np.uint64: 4> streams: x, y, and the velocity pair.
+    :param offset: the systematic draws' offset in [0, 1).
+    :param birth: :class:`~dogm_filter.kernel_params.BirthModel` (velocity spread and cap).
+    :param grid: :class:`~dogm_filter.kernel_params.GridGeometry`.
     :return: (px, py, vx, vy <np.float32: m>, w <np.float64: m>), each newborn of cell c weighing
         rho_b[c] / (newborns in c).
     """
+    sigma_birth, max_speed = birth.sigma_vel, birth.max_speed
+    x0, y0, res, W = grid.x0, grid.y0, grid.res, grid.cols
     cells, _ = _systematic_cells(rho_b, n_births, offset)
     m = cells.shape[0]
     per_cell = np.empty(m, dtype=np.int64)  # newborns in the cell of newborn j: the cells come sorted
@@ -384,8 +404,13 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
 
 
 @nb.njit(parallel=True, cache=True)
-def warp_grid(src, old_from_new, x0, y0, res, H, W):  # pragma: no cover
-    """Resample a <np.float32: H, W> grid of the old ego frame into the new one (bilinear, 0 outside)."""
+def warp_grid(src, old_from_new, grid):  # pragma: no cover
+    """Resample a <np.float32: H, W> grid of the old ego frame into the new one (bilinear, 0 outside).
+
+    :param old_from_new: <np.float64: 3, 3> planar transform from the new ego frame to the old one.
+    :param grid: :class:`~dogm_filter.kernel_params.GridGeometry`.
+    """
+    x0, y0, res, H, W = grid.x0, grid.y0, grid.res, grid.rows, grid.cols
     out = np.zeros((H, W), dtype=np.float32)
     a00, a01, a10, a11 = old_from_new[0, 0], old_from_new[0, 1], old_from_new[1, 0], old_from_new[1, 1]
     t0, t1 = old_from_new[0, 2], old_from_new[1, 2]

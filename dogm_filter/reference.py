@@ -13,26 +13,10 @@ import numpy as np
 from .rng import near_normal_np, normal_pair_np, uniform_np
 
 
-def predict(
-    px,
-    py,
-    vx,
-    vy,
-    w,
-    age,
-    new_from_old,
-    dt,
-    sigma_pos,
-    sigma_vel,
-    p_survival,
-    max_speed,
-    keys,
-    x0,
-    y0,
-    res,
-    H,
-    W,
-):
+def predict(px, py, vx, vy, w, age, new_from_old, keys, motion, grid):
+    dt, sigma_pos, sigma_vel = motion.dt, motion.sigma_pos, motion.sigma_vel
+    p_survival, max_speed = motion.p_survival, motion.max_speed
+    res, H, W = grid.res, grid.rows, grid.cols
     alive = w > 0.0
     idx = np.arange(px.shape[0])
     # float64 arithmetic on float32 storage, as the kernel does (NumPy would stay in float32).
@@ -74,42 +58,11 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(
-    starts,
-    order,
-    w,
-    vx,
-    vy,
-    age,
-    free_prev,
-    z_occ,
-    z_free,
-    free_decay,
-    unobserved_decay,
-    unseen_free_decay,
-    unobserved_mass,
-    p_birth,
-    max_cell_mass,
-    min_speed,
-    min_age,
-):
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments):
     """Masses, split, reweighting and moments: the two vectorised halves of the fused kernel."""
-    m_occ, m_free, rho_b, rho_p, w_sum = _masses(
-        starts,
-        order,
-        w,
-        free_prev,
-        z_occ,
-        z_free,
-        free_decay,
-        unobserved_decay,
-        unseen_free_decay,
-        unobserved_mass,
-        p_birth,
-        max_cell_mass,
-    )
+    m_occ, m_free, rho_b, rho_p, w_sum = _masses(starts, order, w, free_prev, z_occ, z_free, mass)
     mx, my, cxx, cxy, cyy, fast, aged = _reweight_and_moments(
-        starts, order, w, vx, vy, age, w_sum, rho_p, min_speed, min_age
+        starts, order, w, vx, vy, age, w_sum, rho_p, moments.min_speed, moments.min_age
     )
     P, V, cov = static_dogm(m_occ, m_free, rho_p, (mx, my), (cxx, cxy, cyy))
     f32 = np.float32
@@ -128,27 +81,16 @@ def static_dogm(m_occ, m_free, rho_p, mean, var):
     return P, V, cov
 
 
-def _masses(
-    starts,
-    order,
-    w,
-    free_prev,
-    z_occ,
-    z_free,
-    free_decay,
-    unobserved_decay,
-    unseen_free_decay,
-    unobserved_mass,
-    p_birth,
-    max_cell_mass,
-):
+def _masses(starts, order, w, free_prev, z_occ, z_free, mass):
+    """The kernel's _updated_masses on every cell: (m_occ, m_free, rho_b, rho_p, w_sum) <np.float64: C>."""
+    unobserved_mass, p_birth, max_cell_mass = mass.unobserved_mass, mass.p_birth, mass.max_cell_mass
     n_cells = z_occ.shape[0]
     w_sum = np.bincount(_cell_of_sorted(starts), weights=w[order], minlength=n_cells)
     zo, zf = z_occ.astype(np.float64), z_free.astype(np.float64)
     mo_p = np.minimum(w_sum, max_cell_mass)
-    mo_p = np.where(zo + zf < unobserved_mass, mo_p * unobserved_decay, mo_p)
-    mf_p = free_decay * free_prev.astype(np.float64)
-    mf_p = np.minimum(np.where(zf < unobserved_mass, mf_p * unseen_free_decay, mf_p), 1.0 - mo_p)
+    mo_p = np.where(zo + zf < unobserved_mass, mo_p * mass.unobserved_decay, mo_p)
+    mf_p = mass.free_decay * free_prev.astype(np.float64)
+    mf_p = np.minimum(np.where(zf < unobserved_mass, mf_p * mass.unseen_free_decay, mf_p), 1.0 - mo_p)
     mu_p = 1.0 - mo_p - mf_p
     zu = 1.0 - zo - zf
     k = mf_p * zo + mo_p * zf
@@ -194,7 +136,9 @@ def _systematic_cells(mass, n, offset):
     return np.minimum(picks, mass.shape[0] - 1), total
 
 
-def births(rho_b, n_births, keys, offset, sigma_birth, max_speed, x0, y0, res, W):
+def births(rho_b, n_births, keys, offset, birth, grid):
+    sigma_birth, max_speed = birth.sigma_vel, birth.max_speed
+    x0, y0, res, W = grid.x0, grid.y0, grid.res, grid.cols
     cells, _ = _systematic_cells(rho_b, n_births, offset)
     per_cell = np.bincount(cells, minlength=rho_b.shape[0])
     j = np.arange(cells.shape[0])
@@ -229,7 +173,8 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
     return cat[0], cat[1], cat[2], cat[3], np.full(n_out, total / n_out), cat[4]
 
 
-def warp_grid(src, old_from_new, x0, y0, res, H, W):
+def warp_grid(src, old_from_new, grid):
+    x0, y0, res, H, W = grid.x0, grid.y0, grid.res, grid.rows, grid.cols
     r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     x, y = x0 - r * res, y0 - c * res
     xs = old_from_new[0, 0] * x + old_from_new[0, 1] * y + old_from_new[0, 2]

@@ -22,6 +22,7 @@ from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter import particles, reference
 from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.dogm_filter.kernel_params import MassUpdate, VelocityMoments
 from dogmflow.dogm_filter.measurement import measurement_grid
 
 # Every test here shares a 2-scene full-resolution world and the default filter: the slow tier.
@@ -286,14 +287,8 @@ def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
         np.full(4, 0.95, np.float32),
         z_occ,
         z_free,
-        cfg.free_decay_per_s**dt,
-        cfg.unobserved_decay_per_s**dt,
-        cfg.unseen_free_decay_per_s**dt,
-        cfg.unobserved_mass,
-        cfg.p_birth,
-        cfg.max_cell_mass,
-        cfg.dynamic_min_speed_mps,
-        cfg.velocity_min_age,
+        MassUpdate.of(cfg, dt),
+        VelocityMoments.of(cfg),
     )
     m_free, m_occ = P[0], P[1]
     assert m_free[0] > 0.95  # seen free again

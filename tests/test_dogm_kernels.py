@@ -1,9 +1,10 @@
 """The Numba kernels' metres <-> cell rule is GridSpec's, on random points, for both backends.
 
-The kernels take the grid as (x0, y0, res, H, W) and restate ``x = x0 - r * res`` (cell centres)
-and ``r = floor((x0 - x) / res + 0.5)`` (the cell of a point) instead of calling
-:class:`~datasets.grid.GridSpec`: these tests pin them to ``GridSpec.cell_index`` /
-``metres_from_cell`` on points all over and around the grid, odd sizes and resolutions included.
+The kernels take the grid as a ``GridGeometry`` (x0, y0, res, H, W) and restate
+``x = x0 - r * res`` (cell centres) and ``r = floor((x0 - x) / res + 0.5)`` (the cell of a point)
+instead of calling :class:`~datasets.grid.GridSpec`: these tests pin them to
+``GridSpec.cell_index`` / ``metres_from_cell`` on points all over and around the grid, odd sizes
+and resolutions included.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import LidarSweep
 from dogmflow.dogm_filter import particles, reference
 from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.kernel_params import BirthModel, GridGeometry, MotionModel
 from dogmflow.dogm_filter.measurement import measurement_grid
 
 GRIDS = [GridSpec(200, 200, 0.1), GridSpec(121, 87, 0.25), GridSpec(64, 300, 0.3)]
@@ -23,9 +25,8 @@ KEYS = np.arange(4, dtype=np.uint64)
 SENSOR = np.array([0.943713, 0.0, 1.84023])  # nuScenes LIDAR_TOP in the ego frame
 
 
-def _args(grid: GridSpec):
-    x0, y0 = grid.metres_from_cell(0, 0)
-    return float(x0), float(y0), float(grid.resolution)
+def _motion(dt: float, sigma_pos: float, sigma_vel: float, p_survival: float) -> MotionModel:
+    return MotionModel(dt, sigma_pos, sigma_vel, p_survival, 30.0)
 
 
 def _random_points(grid: GridSpec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +52,7 @@ def test_predict_puts_a_particle_in_gridspecs_cell(grid, k):
     age = np.zeros(n, np.uint8)
     # dt = 0, no noise, the identity motion: the particle stays where it is
     cell = k.predict(
-        px, py, vx, vy, w, age, np.eye(3), 0.0, 0.0, 0.0, 1.0, 30.0, KEYS, *_args(grid), *grid.shape
+        px, py, vx, vy, w, age, np.eye(3), KEYS, _motion(0.0, 0.0, 0.0, 1.0), GridGeometry.of(grid)
     )
     r, c, inside = grid.cell_index(px.astype(np.float64), py.astype(np.float64))
     expected = np.where(inside, r * grid.cols + c, -1)
@@ -76,14 +77,9 @@ def test_predict_survives_huge_and_nan_positions(k):
         w,
         np.zeros(n, np.uint8),
         np.eye(3),
-        0.0,
-        0.0,
-        0.0,
-        1.0,
-        30.0,
         KEYS,
-        *_args(grid),
-        *grid.shape,
+        _motion(0.0, 0.0, 0.0, 1.0),
+        GridGeometry.of(grid),
     )
     np.testing.assert_array_equal(cell, -1)
     assert np.all(w == 0)
@@ -96,7 +92,7 @@ def test_births_land_inside_their_cell(grid, k):
     rho_b = np.zeros(grid.rows * grid.cols)
     chosen = rng.choice(rho_b.size, 300, replace=False)
     rho_b[chosen] = rng.uniform(0.1, 1.0, chosen.size)
-    bx, by, _, _, bw = k.births(rho_b, 20_000, KEYS, 0.5, 6.0, 30.0, *_args(grid), grid.cols)
+    bx, by, _, _, bw = k.births(rho_b, 20_000, KEYS, 0.5, BirthModel(6.0, 30.0), GridGeometry.of(grid))
     r, c, inside = grid.cell_index(bx.astype(np.float64), by.astype(np.float64))
     assert inside.all()
     born_in = r * grid.cols + c
@@ -110,13 +106,13 @@ def test_births_land_inside_their_cell(grid, k):
 def test_warp_grid_samples_where_gridspec_says(grid, k):
     rng = np.random.default_rng(11)
     src = rng.random(grid.shape).astype(np.float32)
-    x0, y0, res = _args(grid)
+    geometry = GridGeometry.of(grid)
     # the identity moves nothing
-    np.testing.assert_allclose(k.warp_grid(src, np.eye(3), x0, y0, res, *grid.shape), src, atol=1e-6)
+    np.testing.assert_allclose(k.warp_grid(src, np.eye(3), geometry), src, atol=1e-6)
     # a rotation + sub-cell translation: out[r, c] = src bilinear at old_from_new @ centre(r, c)
     a = 0.3
     old_from_new = np.array([[np.cos(a), -np.sin(a), 0.37], [np.sin(a), np.cos(a), -1.21], [0, 0, 1.0]])
-    out = k.warp_grid(src, old_from_new, x0, y0, res, *grid.shape)
+    out = k.warp_grid(src, old_from_new, geometry)
     x, y = grid.cell_centres()
     xs = old_from_new[0, 0] * x + old_from_new[0, 1] * y + old_from_new[0, 2]
     ys = old_from_new[1, 0] * x + old_from_new[1, 1] * y + old_from_new[1, 2]
@@ -197,7 +193,7 @@ def test_predict_leaves_dead_particles_as_they_are(k):
     age = rs.integers(0, 256, n).astype(np.uint8)
     before = [a.copy() for a in (px, py, vx, vy, age)]
     cell = k.predict(
-        px, py, vx, vy, w, age, np.eye(3), 0.1, 0.05, 0.3, 0.9, 30.0, KEYS, *_args(grid), *grid.shape
+        px, py, vx, vy, w, age, np.eye(3), KEYS, _motion(0.1, 0.05, 0.3, 0.9), GridGeometry.of(grid)
     )
     dead = np.arange(n) % 3 == 0
     for a, b in zip((px, py, vx, vy, age), before):

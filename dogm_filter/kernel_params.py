@@ -1,0 +1,103 @@
+"""The particle kernels' settings, grouped by meaning: NamedTuples of float64 and int64 scalars.
+
+:mod:`dogm_filter.particles` and its NumPy twin :mod:`dogm_filter.reference` take these instead
+of long lists of positional scalars. Numba types a NamedTuple by its class and its fields' types,
+so each is built here, at the boundary, with every field cast to ``float`` or ``int``: a field
+that arrived as a NumPy float32 or a JSON int would compile a second version of a kernel and
+round differently in it. The classes hold no Numba code, so the NumPy reference imports them
+without Numba.
+
+Numba's on-disk cache notices an edit to a kernel's own file only: after reordering or
+retyping the fields of a class here without touching the kernels, delete
+``dogm_filter/__pycache__`` (a cached kernel would read the fields by their old places).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from dogmflow.datasets.grid import GridSpec
+
+from .config import DogmConfig
+
+
+class GridGeometry(NamedTuple):
+    """The grid as the kernels restate :class:`~datasets.grid.GridSpec`: the centre of cell (r, c)
+    is ``(x0 - r * res, y0 - c * res)`` and cells are flattened ``r * cols + c``."""
+
+    x0: float  #: ego x of cell (0, 0)'s centre, metres
+    y0: float  #: ego y of cell (0, 0)'s centre, metres
+    res: float  #: metres per cell
+    rows: int  #: H, cells along x
+    cols: int  #: W, cells along y
+
+    @classmethod
+    def of(cls, grid: GridSpec) -> GridGeometry:
+        x0, y0 = grid.metres_from_cell(0, 0)
+        return cls(float(x0), float(y0), float(grid.resolution), int(grid.rows), int(grid.cols))
+
+
+class MotionModel(NamedTuple):
+    """The prediction of one sweep: constant velocity, noise, survival (``particles.predict``)."""
+
+    dt: float  #: seconds since the last sweep
+    sigma_pos: float  #: position noise of this sweep, metres (``sigma_pos_m * sqrt(dt)``)
+    sigma_vel: float  #: velocity noise of this sweep, m/s (``sigma_accel_mps2 * dt``)
+    p_survival: float  #: persistence probability p_S
+    max_speed: float  #: predicted speeds are clipped to this, m/s
+
+    @classmethod
+    def of(cls, cfg: DogmConfig, dt: float) -> MotionModel:
+        return cls(
+            float(dt),
+            float(cfg.sigma_pos_m * math.sqrt(dt)),
+            float(cfg.sigma_accel_mps2 * dt),
+            float(cfg.p_survival),
+            float(cfg.max_speed_mps),
+        )
+
+
+class MassUpdate(NamedTuple):
+    """The per-cell Dempster-Shafer update of one sweep and its persistent / newborn split
+    (``particles.update_cells``): the decays are the per-second ones raised to ``dt``."""
+
+    free_decay: float  #: factor on the last posterior free mass
+    unobserved_decay: float  #: factor on the predicted occupied mass of unobserved cells
+    unseen_free_decay: float  #: factor on the predicted free mass of cells not seen free
+    unobserved_mass: float  #: a cell with z_occ + z_free (or z_free) below this is unobserved (unseen free)
+    p_birth: float  #: birth probability p_B: the share of new occupied mass given to newborns
+    max_cell_mass: float  #: cap of the predicted occupied mass per cell
+
+    @classmethod
+    def of(cls, cfg: DogmConfig, dt: float) -> MassUpdate:
+        return cls(
+            float(cfg.free_decay_per_s**dt),
+            float(cfg.unobserved_decay_per_s**dt),
+            float(cfg.unseen_free_decay_per_s**dt),
+            float(cfg.unobserved_mass),
+            float(cfg.p_birth),
+            float(cfg.max_cell_mass),
+        )
+
+
+class VelocityMoments(NamedTuple):
+    """Which particles count toward a cell's velocity moments (``particles.update_cells``)."""
+
+    min_speed: float  #: m/s: the ``fast`` share counts aged particles faster than this
+    min_age: int  #: sweeps a particle must have survived before its velocity counts
+
+    @classmethod
+    def of(cls, cfg: DogmConfig) -> VelocityMoments:
+        return cls(float(cfg.dynamic_min_speed_mps), int(cfg.velocity_min_age))
+
+
+class BirthModel(NamedTuple):
+    """The velocity draw of newborn particles (``particles.births``)."""
+
+    sigma_vel: float  #: newborn velocity spread per axis, m/s
+    max_speed: float  #: newborn speeds are clipped to this, m/s
+
+    @classmethod
+    def of(cls, cfg: DogmConfig) -> BirthModel:
+        return cls(float(cfg.sigma_birth_vel_mps), float(cfg.max_speed_mps))
