@@ -1,11 +1,12 @@
-"""The particle kernels' settings, grouped by meaning: NamedTuples of float64 and int64 scalars.
+"""The Numba kernels' settings, grouped by meaning: NamedTuples of float64 and int64 scalars.
 
-:mod:`dogm_filter.particles` and its NumPy twin :mod:`dogm_filter.reference` take these instead
-of long lists of positional scalars. Numba types a NamedTuple by its class and its fields' types,
-so each is built here, at the boundary, with every field cast to ``float`` or ``int``: a field
-that arrived as a NumPy float32 or a JSON int would compile a second version of a kernel and
-round differently in it. The classes hold no Numba code, so the NumPy reference imports them
-without Numba.
+The particle kernels (:mod:`dogm_filter.particles`, and their NumPy twin
+:mod:`dogm_filter.reference`), the polar scan (:mod:`dogm_filter.scan_fill`) and the ground
+growth (:mod:`dogm_filter.ground_growth`) take these instead of long lists of positional
+scalars. Numba types a NamedTuple by its class and its fields' types, so each is built here, at
+the boundary, with every field cast to ``float`` or ``int``: a field that arrived as a NumPy
+float32 or a JSON int would compile a second version of a kernel and round differently in it.
+The classes hold no Numba code, so the NumPy reference imports them without Numba.
 
 Numba's on-disk cache notices an edit to a kernel's own file only: after reordering or
 retyping the fields of a class here without touching the kernels, delete
@@ -16,6 +17,8 @@ from __future__ import annotations
 
 import math
 from typing import NamedTuple
+
+import numpy as np
 
 from dogmflow.datasets.grid import GridSpec
 
@@ -101,3 +104,54 @@ class BirthModel(NamedTuple):
     @classmethod
     def of(cls, cfg: DogmConfig) -> BirthModel:
         return cls(float(cfg.sigma_birth_vel_mps), float(cfg.max_speed_mps))
+
+
+class ScanGeometry(NamedTuple):
+    """Where the polar scan lies and how a return maps to its beams and range bins
+    (``scan_fill.fill_scan``); the beam count is the scan's."""
+
+    origin_x: float  #: sensor x, ego frame, metres
+    origin_y: float  #: sensor y, ego frame, metres
+    origin_z: float  #: sensor z, ego frame, metres
+    range_bin: float  #: metres per range bin
+    max_range: float  #: metres: farther returns and cells are unknown
+    spread: int  #: a return counts for the beams j - spread .. j + spread around its own beam j
+
+    @classmethod
+    def of(cls, cfg: DogmConfig, origin: np.ndarray) -> ScanGeometry:
+        """:param origin: <3> the sensor origin in the ego frame (a sweep's ``origin``)."""
+        spread = int(np.floor(cfg.return_spread_deg / cfg.beam_angle_deg + 1e-9))
+        return cls(
+            float(origin[0]),
+            float(origin[1]),
+            float(origin[2]),
+            float(cfg.range_bin_m),
+            float(cfg.max_range_m),
+            spread,
+        )
+
+
+class ScanEvidence(NamedTuple):
+    """What a return proves in the polar scan (``scan_fill.fill_scan``; measurement's module doc)."""
+
+    range_sigma: float  #: metres: spread of the occupied mass about a return (Gaussian in range)
+    p_occupied: float  #: occupied mass at a return
+    p_free: float  #: free mass along a beam before its first return
+    clear_height: float  #: metres: a ray this low over the ground proves it clear of obstacles
+    ground_free_max: float  #: metres: the longest free stretch one ground return proves
+    obstacle_depth: float  #: metres behind a beam's first obstacle: its depth, occupied
+    top_surface_depth: float  #: metres behind it, from obstacle_depth: where a lone return is a top surface
+    surface_chain: float  #: returns closer in range than this share of it are one surface
+
+    @classmethod
+    def of(cls, cfg: DogmConfig) -> ScanEvidence:
+        return cls(
+            float(cfg.range_sigma_m),
+            float(cfg.p_occupied),
+            float(cfg.p_free),
+            float(cfg.obstacle_min_height_m),
+            float(cfg.ground_free_max_m),
+            float(cfg.obstacle_depth_m),
+            float(cfg.top_surface_depth_m),
+            float(cfg.surface_chain_frac),
+        )

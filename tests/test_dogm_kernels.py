@@ -218,8 +218,8 @@ def test_the_top_surface_channel_is_sampled_as_the_grid_is():
         cfg.grid, n_beams, n_range, cfg.range_bin_m, *SENSOR[:2], cfg.ego_box_x, cfg.ego_box_y
     )
     scan, last, _ = M.polar_scan(sweep, cfg)
-    occ, free = M._to_grid(scan, last, *tables, cfg.mass_eps)
+    occ, free = M._to_grid(scan, last, tables, cfg.mass_eps)
     cells = np.flatnonzero((occ > 0.05) & (occ < 0.8) & (occ + free < 0.95))
     assert cells.size > 1000
-    got = M._sample_channel(scan, 0, cells, *tables, cfg.mass_eps)
+    got = M._sample_channel(scan, 0, cells, tables, cfg.mass_eps)
     np.testing.assert_allclose(got, occ.reshape(-1)[cells], atol=1e-6)
