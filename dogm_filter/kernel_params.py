@@ -155,3 +155,55 @@ class ScanEvidence(NamedTuple):
             float(cfg.top_surface_depth_m),
             float(cfg.surface_chain_frac),
         )
+
+
+#: Bands of neighbouring sectors this far apart in azimuth (sectors: 1 deg at 2 deg, three
+#: HDL-32E firings) are one surface when the narrow-rise test joins them: a missed return or two.
+#: It is also how far past a band's end the test looks for an occluder of its ring.
+NARROW_GAP_SECTORS = 0.5
+
+
+class GrowthRules(NamedTuple):
+    """How a sector's ground grows outward, bin by bin (``ground_growth.grow_ground``; ground's
+    module doc, step 2)."""
+
+    seed_z: float  #: ground height under the sensor (ego z, metres): the ego stands on the road
+    max_slope: float  #: steepest accepted ground from the last accepted bin (rise/run)
+    tol: float  #: metres of height noise allowed on top of the slope rules
+    fit_m: float  #: the sector's line is fitted to its ground this far inward (m) ...
+    fit_frac: float  #: ... or this fraction of the range, if farther
+    grade_change: float  #: the grade may change by this (rise/run) across a gap in the ground
+    rise: float  #: metres above the line from which a candidate must be as wide as a road
+
+    @classmethod
+    def of(cls, cfg: DogmConfig, seed_z: float) -> GrowthRules:
+        return cls(
+            float(seed_z),
+            float(cfg.ground_max_slope),
+            float(cfg.ground_tol_m),
+            float(cfg.ground_search_m),
+            float(cfg.ground_search_frac),
+            float(cfg.ground_grade_change),
+            float(cfg.obstacle_min_height_m),
+        )
+
+
+class NarrowRule(NamedTuple):
+    """The narrow-rise test (``ground_growth._is_narrow``): what a ring crossed on something
+    narrow standing on the road, a cyclist or a post, is no road rising."""
+
+    sensor_z: float  #: the sensor's height (ego z, metres); NaN: unknown, and no band is narrow
+    tol: float  #: metres: neighbouring bands this close in height join the band ...
+    cell_m: float  #: ... and this close in range (one ground bin, metres)
+    gap: float  #: sectors of azimuth between joined bands, and searched for an occluder
+    min_width: float  #: metres: a band joined this wide across the sectors is road
+
+    @classmethod
+    def of(cls, cfg: DogmConfig, sensor_z: float) -> NarrowRule:
+        return cls(
+            float(sensor_z),
+            float(cfg.ground_tol_m),
+            float(cfg.ground_cell_m),
+            NARROW_GAP_SECTORS,
+            float(cfg.ground_min_width_m),
+        )

@@ -164,15 +164,6 @@ def counting_sort(cell, n_cells):  # pragma: no cover
 
 
 @nb.njit(cache=True, inline="always")
-def _weight_sum(w, order, lo, hi):  # pragma: no cover - compiled
-    """Sum of the weights of particles ``order[lo:hi]`` (one cell's), in that order."""
-    w_sum = 0.0
-    for j in range(lo, hi):
-        w_sum += w[order[j]]
-    return w_sum
-
-
-@nb.njit(cache=True, inline="always")
 def _updated_masses(w_sum, zo, zf, free_prev, mass):  # pragma: no cover - compiled
     """One cell's predicted masses, combined with its measurement (Dempster's rule), and the
     newborn share of the posterior occupied mass.
@@ -275,7 +266,9 @@ def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, 
     min2 = min_speed * min_speed
     for c in nb.prange(n_cells):
         lo, hi = starts[c], starts[c + 1]
-        w_sum = _weight_sum(w, order, lo, hi)
+        w_sum = 0.0
+        for j in range(lo, hi):
+            w_sum += w[order[j]]
         mo, mf, b = _updated_masses(w_sum, np.float64(z_occ[c]), np.float64(z_free[c]), free_prev[c], mass)
         P[0, c] = mf
         P[1, c] = mo

@@ -1,9 +1,9 @@
 """Hostile sweeps: the filter never crashes, never corrupts memory, and its outputs stay valid.
 
-``int()`` of a 1e37 m range is INT64_MIN, and in ``ground._bin_candidates`` such an index would
-write out of bounds (``malloc(): unaligned tcache chunk detected``). So every kernel that turns a
-float into an index range-checks it first, and ``read_lidar_bin`` drops points beyond 1e4 m and
-warns about empty and degenerate sweeps, naming the file.
+``int()`` of a 1e37 m range is INT64_MIN, and in the ground's binning (``ground_bins``) such an
+index would write out of bounds (``malloc(): unaligned tcache chunk detected``). So every kernel
+that turns a float into an index range-checks it first, and ``read_lidar_bin`` drops points
+beyond 1e4 m and warns about empty and degenerate sweeps, naming the file.
 """
 
 from __future__ import annotations

@@ -121,7 +121,7 @@ def test_the_ground_does_not_grow_onto_far_bodies(keyframe):
     body, over the road it stands on) mostly read as no ground. A bus at 53 m, its body seen
     1.8 m up by one ring 24-31 m past its sectors' last road bins, passed as a rise of the road
     until a narrow band with the ring unhindered past both ends counted as no road
-    (ground._is_narrow); so did single returns on pedestrians at 44-68 m (15 body returns of 753
+    (ground_growth._is_narrow); so did single returns on pedestrians at 44-68 m (15 body returns of 753
     read ground then, 8 now, on pedestrians at 29 and 48 m and a vehicle past the range)."""
     frame, sweep, _ = keyframe
     _, ground, _ = classify_returns(sweep, CFG)

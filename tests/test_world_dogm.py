@@ -203,7 +203,7 @@ def test_free_space_is_never_claimed_inside_an_agent(report: Report) -> None:
     of a beam left that beam free up to the farther sample (measurement.FACE_GAP_DEG); a
     ground return in front of its own beam's car face freed the spread beam behind that face;
     and a cyclist's one ring, 0.8 m up and 9 m past the last road ring, passed as a rise of
-    the road (ground._is_narrow)."""
+    the road (ground_growth._is_narrow)."""
     assert report.agent_cells > 1000
     assert not report.free_in_agents, report.free_in_agents[:10]
 
@@ -212,7 +212,7 @@ def test_ground_does_not_grow_onto_agents(report: Report) -> None:
     """At most one in 2000 of the returns that agents give 0.5 m or more above the road reads
     as ground: 46 of 160 758 today (single rings on the lower faces of six agents at 51-67 m),
     141 while a cyclist's one ring across a ring gap passed as a rise of the road
-    (ground._is_narrow), 292 when the ground grew onto far car roofs across the ring gap of a
+    (ground_growth._is_narrow), 292 when the ground grew onto far car roofs across the ring gap of a
     downhill grade (the growth then also freed their cells)."""
     n_ground = sum(report.body_ground.values())
     assert report.body_returns > 10_000
