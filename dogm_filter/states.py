@@ -118,6 +118,48 @@ def _new_to_grid(grid, rows: np.ndarray, cols: np.ndarray, past_from_now: list[n
     return new
 
 
+def _fused_segments(
+    lab: np.ndarray,
+    n_seg: int,
+    info: tuple[np.ndarray, np.ndarray, np.ndarray],
+    w: np.ndarray,
+    ux: np.ndarray,
+    uy: np.ndarray,
+    cfg: DogmConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each segment's fused velocity and whether it moves (module doc, steps 2 and 3).
+
+    :param lab: <np.int32: k> the segment of each occupied cell, of ``n_seg`` (0: background).
+    :param info: (i00, i01, i11) <np.float64: k> each cell's information matrix (mass-weighted).
+    :param w: <np.float32: k> each cell's mass that carries a velocity estimate.
+    :param ux, uy: <np.float32: k> each cell's own particle mean velocity (m/s).
+    :return: (vx, vy <np.float64: n_seg> m/s, moving <np.bool_: n_seg>).
+    """
+    i00, i01, i11 = info
+    sums = [
+        np.bincount(lab, weights=x, minlength=n_seg)
+        for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)
+    ]
+    s00, s01, s11, bx, by, sw = sums
+    det_s = s00 * s11 - s01 * s01
+    ok = det_s > 1e-12
+    vx_f = np.where(ok, (s11 * bx - s01 * by) / np.where(ok, det_s, 1.0), 0.0)
+    vy_f = np.where(ok, (s00 * by - s01 * bx) / np.where(ok, det_s, 1.0), 0.0)
+    # v^T I v per unit mass, counting only directions with at least weak_information of the
+    # strongest one: a wall's few corner cells must not decide its motion along itself.
+    per_mass = np.maximum(sw, 1e-12)
+    half_trace, half_gap = (s00 + s11) / 2, np.sqrt(((s00 - s11) / 2) ** 2 + s01**2)
+    lam_hi, lam_lo = half_trace + half_gap, half_trace - half_gap
+    angle = 0.5 * np.arctan2(2 * s01, s00 - s11)  # eigenvector of lam_hi
+    v_hi = vx_f * np.cos(angle) + vy_f * np.sin(angle)
+    v_lo = -vx_f * np.sin(angle) + vy_f * np.cos(angle)
+    floor = cfg.weak_information * lam_hi
+    d2 = (np.maximum(lam_hi - floor, 0) * v_hi**2 + np.maximum(lam_lo - floor, 0) * v_lo**2) / per_mass
+    moving = ok & (d2 > cfg.dynamic_mahalanobis2) & (vx_f**2 + vy_f**2 > cfg.dynamic_min_speed_mps**2)
+    moving[0] = False  # label 0 is the background
+    return vx_f, vy_f, moving
+
+
 def four_states(
     P: np.ndarray,
     V: np.ndarray,
@@ -178,28 +220,7 @@ def four_states(
     i00 = w * (m00 * qxx + m01 * qxy)
     i01 = w * (m00 * qxy + m01 * qyy)
     i11 = w * (m10 * qxy + m11 * qyy)
-    ux, uy = V[0, idx], V[1, idx]
-    sums = [
-        np.bincount(lab, weights=x, minlength=n_seg)
-        for x in (i00, i01, i11, i00 * ux + i01 * uy, i01 * ux + i11 * uy, w)
-    ]
-    s00, s01, s11, bx, by, sw = sums
-    det_s = s00 * s11 - s01 * s01
-    ok = det_s > 1e-12
-    vx_f = np.where(ok, (s11 * bx - s01 * by) / np.where(ok, det_s, 1.0), 0.0)
-    vy_f = np.where(ok, (s00 * by - s01 * bx) / np.where(ok, det_s, 1.0), 0.0)
-    # v^T I v per unit mass, counting only directions with at least weak_information of the
-    # strongest one: a wall's few corner cells must not decide its motion along itself.
-    per_mass = np.maximum(sw, 1e-12)
-    half_trace, half_gap = (s00 + s11) / 2, np.sqrt(((s00 - s11) / 2) ** 2 + s01**2)
-    lam_hi, lam_lo = half_trace + half_gap, half_trace - half_gap
-    angle = 0.5 * np.arctan2(2 * s01, s00 - s11)  # eigenvector of lam_hi
-    v_hi = vx_f * np.cos(angle) + vy_f * np.sin(angle)
-    v_lo = -vx_f * np.sin(angle) + vy_f * np.cos(angle)
-    floor = cfg.weak_information * lam_hi
-    d2 = (np.maximum(lam_hi - floor, 0) * v_hi**2 + np.maximum(lam_lo - floor, 0) * v_lo**2) / per_mass
-    moving = ok & (d2 > cfg.dynamic_mahalanobis2) & (vx_f**2 + vy_f**2 > cfg.dynamic_min_speed_mps**2)
-    moving[0] = False  # label 0 is the background
+    vx_f, vy_f, moving = _fused_segments(lab, n_seg, (i00, i01, i11), w, V[0, idx], V[1, idx], cfg)
 
     seg_moving = moving[lab]
     dyn_idx = idx[seg_moving]
