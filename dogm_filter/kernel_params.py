@@ -140,7 +140,7 @@ class ScanEvidence(NamedTuple):
     clear_height: float  #: metres: a ray this low over the ground proves it clear of obstacles
     ground_free_max: float  #: metres: the longest free stretch one ground return proves
     obstacle_depth: float  #: metres behind a beam's first obstacle: its depth, occupied
-    top_surface_depth: float  #: metres behind it, from obstacle_depth: where a lone return is a top surface
+    top_surface_depth: float  #: metres behind it: a lone return from obstacle_depth to here is a top surface
     surface_chain: float  #: returns closer in range than this share of it are one surface
 
     @classmethod

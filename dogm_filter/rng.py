@@ -53,7 +53,7 @@ def near_normal_np(key: np.uint64, index: np.ndarray) -> np.ndarray:
     scaled. The four uniforms are the 16-bit lanes of one splitmix64 draw, each (lane + 0.5) /
     2^16: a quarter of the hashing of four draws (the predict step's largest cost), and steps of
     2.6e-5 sigma, far below any use. Tails stop at 3.46 sigma, which process noise does not miss;
-    6x cheaper than Box-Muller (no log, no trigonometry)."""
+    and unlike Box-Muller it needs no log and no trigonometry."""
     z = _splitmix_np(np.uint64(key) + index.astype(np.uint64))
     total = sum(((z >> np.uint64(16 * j)) & np.uint64(0xFFFF)).astype(np.float64) for j in range(4))
     return ((total + 2.0) * (1.0 / 65536.0) - 2.0) * _SQRT3

@@ -223,3 +223,45 @@ def test_the_top_surface_channel_is_sampled_as_the_grid_is():
     assert cells.size > 1000
     got = M._sample_channel(scan, 0, cells, tables, cfg.mass_eps)
     np.testing.assert_allclose(got, occ.reshape(-1)[cells], atol=1e-6)
+
+
+def test_the_kernel_settings_are_typed_as_the_kernels_were_compiled():
+    """Numba compiles a kernel per argument type: a setting that arrives as a JSON int or a NumPy
+    float32 must still reach it as float64 (and a count as int64), or the kernel compiles again
+    and rounds differently. Every NamedTuple of kernel_params casts at its boundary."""
+    import typing
+
+    import numba
+
+    from dogmflow.dogm_filter import kernel_params as KP
+
+    odd = DogmConfig(
+        p_survival=1,
+        max_speed_mps=np.float32(30.0),
+        sigma_birth_vel_mps=6,
+        p_birth=np.float32(0.02),
+        velocity_min_age=np.int16(2),
+        range_sigma_m=np.float32(0.1),
+        ground_tol_m=np.float32(0.1),
+        ground_cell_m=2,
+    )
+    origin = np.array([0.9, 0.0, 1.8], np.float32)
+
+    def settings(cfg):
+        return [
+            KP.GridGeometry.of(cfg.grid),
+            KP.MotionModel.of(cfg, np.float32(0.1)),
+            KP.MassUpdate.of(cfg, 0.1),
+            KP.VelocityMoments.of(cfg),
+            KP.BirthModel.of(cfg),
+            KP.ScanGeometry.of(cfg, origin),
+            KP.ScanEvidence.of(cfg),
+            KP.GrowthRules.of(cfg, np.float32(0.0)),
+            KP.NarrowRule.of(cfg, np.nan),
+        ]
+
+    for got, want in zip(settings(odd), settings(DogmConfig())):
+        assert numba.typeof(got) == numba.typeof(want), type(got).__name__
+        hints = typing.get_type_hints(type(got))
+        for name, value in zip(got._fields, got):
+            assert type(value) is hints[name], (type(got).__name__, name, type(value))
