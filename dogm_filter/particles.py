@@ -126,7 +126,9 @@ def counting_sort(cell, n_cells):  # pragma: no cover
         and the resampling read both twice; a population holds < 2^31 particles).
     """
     n = cell.shape[0]
-    n_chunks = 2  # each chunk's histogram spans every cell: more chunks lengthen the pass over cells
+    # Two chunks run the particle passes in parallel; each keeps a histogram of every cell, so
+    # more chunks would lengthen the passes over cells.
+    n_chunks = 2
     bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
     counts = np.zeros((n_chunks, n_cells), dtype=np.int32)  # counts, then write positions (< 2^31)
     for k in nb.prange(n_chunks):
