@@ -56,7 +56,7 @@ SCHEMA_CHANGES = {
     2: "no fut_flow_valid array (where the backward flow is defined)",
 }
 #: The one definition of a sample's time axis and channels; every other module imports these
-#: (tests/test_contracts.py fails on a second definition).
+#: (tests/integration/test_contracts.py fails on a second definition).
 N_PAST = 3  # input frames t - 1.0, t - 0.5, t
 N_FUTURE = 5  # future frames t + 0.5 ... t + 2.5
 STEP_S = 0.5  # seconds between two frames of a sample

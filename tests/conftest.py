@@ -1,4 +1,17 @@
-"""Shared pytest fixtures.
+"""Shared pytest fixtures, and the order in which ``make test`` starts the test files.
+
+The tests mirror the source tree: ``tests/<package>/`` holds the tests of ``<package>/``
+(``datasets``, ``dogm_filter``, ``lss_seg``, ``model``, ``pipeline``), one file per module or
+subject, so that the tests of a module are found where the module is. What tests no single
+package goes to ``tests/integration/``: the command line and the demo run end to end, bad input
+through every stage, the config story, the GPU check script, and the repository's own rules
+(packaging, import graph, layout, one owner per contract). A test file imports nothing from another
+test file: fixtures that several folders use are here, helper functions and constants in
+``tests/helpers.py``.
+
+The test folders are not packages (no ``__init__.py``) and pytest imports in its default
+``prepend`` mode, so a test file's module name is its basename: two test files may not share
+one (pytest refuses to collect the second).
 
 The real-data slices the tests read (one nuScenes keyframe, one Woven Planet / Lyft sample's
 tables) live in the repository, ``tests/data/realdata/``, with their README, provenance and
@@ -14,89 +27,59 @@ import pytest
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # `make test` runs two test processes on the machine's two cores (pytest-xdist): one thread
-    # each, or torch's and Numba's thread pools oversubscribe the cores. Set before either is imported.
+    # each, or torch's and Numba's thread pools oversubscribe the cores. Set before either is
+    # imported (so helpers.py, which imports both, is imported inside the fixtures below).
     for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
-#: The files started first, in this order (`make test` passes --no-loadscope-reorder, so that
-#: pytest-xdist keeps it): the longest ones (seconds of one worker on the 2-core machine, warm),
-#: so that two workers (`--dist loadfile`) finish together. Those that need the Numba kernels (N)
-#: go to one worker and those that need only torch (T) to the other at first: on a fresh clone the
-#: first worker compiles the kernels (about 80 s, then cached on disk for every later process)
-#: while the second trains. The rest keep their order.
+TESTS = Path(__file__).resolve().parent
+#: The files started first, in this order (paths under tests/; `make test` passes
+#: --no-loadscope-reorder, so that pytest-xdist keeps it): the longest ones (seconds of one worker
+#: on the 2-core machine, warm), so that two workers (`--dist loadfile`) finish together. Those that
+#: need the Numba kernels (N) go to one worker and those that need only torch (T) to the other at
+#: first: on a fresh clone the first worker compiles the kernels (about 80 s, then cached on disk
+#: for every later process) while the second trains. The rest keep their order.
 FIRST_FILES = [
-    "test_online.py",  # N 90
-    "test_model.py",  # T 63
-    "test_baselines.py",  # T 32
-    "test_evaluate.py",  # T 26
-    "test_shards.py",  # N 85
-    "test_run_command.py",  # N 40
-    "test_dogm_filter.py",  # N 30
-    "test_synthetic_world.py",  # N 23
-    "test_model_gpu_check.py",  # T 21
+    "pipeline/test_online.py",  # N 90
+    "model/test_model.py",  # T 63
+    "model/test_baselines.py",  # T 32
+    "model/test_evaluate.py",  # T 26
+    "pipeline/test_shards.py",  # N 85
+    "integration/test_run_command.py",  # N 40
+    "dogm_filter/test_dogm_filter.py",  # N 30
+    "datasets/test_synthetic_world.py",  # N 23
+    "integration/test_model_gpu_check.py",  # T 21
 ]
 
 
 def pytest_collection_modifyitems(config, items) -> None:
+    missing = [name for name in FIRST_FILES if not (TESTS / name).is_file()]
+    if missing:  # a moved or renamed file would silently lose its place in the order
+        raise pytest.UsageError(f"tests/conftest.py FIRST_FILES names no such file: {', '.join(missing)}")
     rank = {name: i for i, name in enumerate(FIRST_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
+    def key(item) -> int:
+        path = Path(item.path)
+        name = path.relative_to(TESTS).as_posix() if TESTS in path.parents else path.name
+        return rank.get(name, len(rank))
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-REALDATA = REPO_ROOT / "tests" / "data" / "realdata"
+    items.sort(key=key)
 
 
 @pytest.fixture(scope="session")
 def realdata_dir() -> Path:
     """``tests/data/realdata``: ``nuscenes-scene0061-kf0/`` and ``lyft-tables-1sample/``."""
+    from helpers import REALDATA
+
     assert (REALDATA / "nuscenes-scene0061-kf0").is_dir(), f"real-data fixtures missing under {REALDATA}"
     return REALDATA
-
-
-def moving_car_samples(n: int, seed: int = 0):
-    """Schema-valid samples with a known answer: a 4 x 2 m car driving +x at 2 m/s (1 m per 0.5 s
-    step = 4 cells up the grid), a static wall, and a DOGM that agrees with both."""
-    import numpy as np
-
-    from dogmflow.datasets.shards import array_specs
-
-    rng = np.random.default_rng(seed)
-    out = {name: np.zeros((n,) + shape, dtype) for name, (shape, dtype) in array_specs().items()}
-    for i in range(n):
-        r0, c0 = 130 + int(rng.integers(-20, 20)), 100 + int(rng.integers(-40, 40))
-        unk = np.full((240, 240), 0.2, np.float32)
-        for slot in range(8):  # 3 past frames, 5 futures; the car is 16 x 8 cells
-            r = r0 - 4 * (slot - 2)
-            stat = np.zeros((240, 240), np.float32)
-            stat[20:24, :] = 0.9  # the wall across the road ahead
-            dyn = np.zeros((240, 240), np.float32)
-            dyn[r : r + 16, c0 : c0 + 8] = 0.9
-            unk_now = np.minimum(unk, 1.0 - stat - dyn)  # probabilities: the store verifies them
-            if slot < 3:
-                out["inputs"][i, slot, 0], out["inputs"][i, slot, 1], out["inputs"][i, slot, 2] = (
-                    unk_now,
-                    stat,
-                    dyn,
-                )
-                out["inputs"][i, slot, 3, r : r + 16, c0 : c0 + 8] = 2.0  # vx, m/s
-                out["inputs"][i, slot, 5, r : r + 16, c0 : c0 + 8] = 1.0  # S
-                if slot == 2:
-                    out["det"][i, :, r : r + 16, c0 : c0 + 8] = 1
-                    out["det_dyn_class"][i, 0, r : r + 16, c0 : c0 + 8] = 1  # a moving vehicle
-                continue
-            f = slot - 3
-            out["fut_veh"][i, f, r : r + 16, c0 : c0 + 8] = 1
-            out["fut_veh_dyn"][i, f, r : r + 16, c0 : c0 + 8] = 1  # 2 m/s: dynamic
-            out["fut_flow_valid"][i, f, r : r + 16, c0 : c0 + 8] = 1  # seen at every step
-            out["fut_flow"][i, f, 0, r : r + 16, c0 : c0 + 8] = -1.0  # origin 1 m behind (-x)
-            out["fut_ogm"][i, f] = np.stack([unk_now, stat, dyn])
-        out["meta"][i] = (i, 1_000_000 * i, i)
-    return out
 
 
 @pytest.fixture(scope="session")
 def forecast_store(tmp_path_factory) -> str:
     """A small sample store of moving-car scenes: 4 training and 2 validation samples."""
+    from helpers import moving_car_samples
+
     from dogmflow.pipeline.sample_store import create_store, write_scene
 
     path = str(tmp_path_factory.mktemp("forecast") / "store.zarr")

@@ -7,7 +7,7 @@ and LSS S from its own ego frame into ego(t)'s crop (:mod:`pipeline.labels.alloc
 ``X = [O_unk, O_stat, O_dyn, vx, vy, S]`` (:data:`datasets.shards.INPUT_CHANNELS`). Since the
 shards stage (:func:`pipeline.labels.windows.build_scene_samples`) and the online loop
 (:mod:`pipeline.online.forecaster`) both build X here, an online input equals the stored sample's
-float32 input bit for bit by construction (``tests/test_online.py`` checks it).
+float32 input bit for bit by construction (``tests/pipeline/test_online.py`` checks it).
 """
 
 from __future__ import annotations

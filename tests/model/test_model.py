@@ -9,17 +9,15 @@ import os
 import numpy as np
 import pytest
 import torch
+from helpers import SMALL_GRID, free_port, random_batch, tiny_config
 
 from dogmflow.datasets.flow import backward_warp
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
-from dogmflow.model.config import ABLATIONS, ForecastConfig, LossConfig, NetworkConfig, TrainConfig
+from dogmflow.model.config import ABLATIONS, ForecastConfig, LossConfig, NetworkConfig
 from dogmflow.model.losses import forecast_losses
 from dogmflow.model.network import DogmFlowNet
 from dogmflow.model.registry import count_parameters
 from dogmflow.model.warp import FlowWarp
-
-SMALL = GridSpec(32, 32, 0.25)
-
 
 #: ``--set`` arguments for a tiny network (seconds per step on a CPU), for the CLI tests.
 TINY_NETWORK_SETS = [
@@ -35,44 +33,6 @@ TINY_NETWORK_SETS = [
     )
     for arg in ("--set", setting)
 ]
-
-
-def tiny_config(**train) -> ForecastConfig:
-    net = NetworkConfig(
-        encoder_channels=(8, 8, 8, 16),
-        lstm_layers=2,
-        hidden=16,
-        latent_dim=4,
-        gru_layers=2,
-        head_channels=(8, 8, 8),
-        future_encoder_channels=(4, 4, 8, 8),
-    )
-    return ForecastConfig(
-        network=net, train=TrainConfig(**{"workers": 0, "log_every": 1, "image_every": 0, **train})
-    )
-
-
-def random_batch(grid: GridSpec, B: int = 2, seed: int = 0) -> dict:
-    g = torch.Generator().manual_seed(seed)
-    H, W = grid.shape
-    P = torch.rand(B, 3, 4, H, W, generator=g)
-    P = P / P.sum(dim=2, keepdim=True)
-    inputs = torch.cat(
-        [P[:, :, [3, 1, 2]], torch.randn(B, 3, 2, H, W, generator=g), torch.rand(B, 3, 1, H, W, generator=g)],
-        2,
-    )
-    fut_veh = (torch.rand(B, 5, H, W, generator=g) > 0.9).float()
-    ogm = torch.rand(B, 5, 4, H, W, generator=g)
-    ogm = (ogm / ogm.sum(2, keepdim=True))[:, :, :3]
-    return {
-        "inputs": inputs,
-        "det": (torch.rand(B, 2, H, W, generator=g) > 0.9).float(),
-        "fut_veh": fut_veh,
-        "fut_flow": torch.randn(B, 5, 2, H, W, generator=g) * fut_veh[:, :, None],
-        "fut_ogm": ogm,
-        "meta": torch.zeros(B, 3, dtype=torch.int64),
-        "scene": ["s"] * B,
-    }
 
 
 # -- warping -------------------------------------------------------------------------------------
@@ -124,8 +84,8 @@ def test_the_flow_head_receives_gradient_from_the_warped_loss_alone():
     lam = {f: 0.0 for f in ("det", "veh", "flow", "unk", "stat", "dyn", "warp_dyn", "kl")}
     cfg = cfg.with_overrides({f"loss.{k}": v for k, v in lam.items()})
     torch.manual_seed(0)
-    net = DogmFlowNet(cfg, SMALL).train()
-    batch = random_batch(SMALL)
+    net = DogmFlowNet(cfg, SMALL_GRID).train()
+    batch = random_batch(SMALL_GRID)
     terms = net.loss(net(batch), batch)
     assert set(k for k in terms if k != "total") >= {"warp_veh"}
     terms["total"].backward()
@@ -203,9 +163,9 @@ def test_the_paper_size_network_has_9_4_million_parameters_within_15_percent():
 
 def test_outputs_follow_the_contract_and_ogm_probabilities_sum_to_at_most_one():
     torch.manual_seed(0)
-    net = DogmFlowNet(tiny_config(), SMALL).eval()
+    net = DogmFlowNet(tiny_config(), SMALL_GRID).eval()
     with torch.no_grad():
-        out = net(random_batch(SMALL))
+        out = net(random_batch(SMALL_GRID))
     shapes = {
         "veh": (2, 5, 32, 32),
         "flow": (2, 5, 2, 32, 32),
@@ -222,8 +182,8 @@ def test_outputs_follow_the_contract_and_ogm_probabilities_sum_to_at_most_one():
 
 def test_evaluation_uses_the_mean_of_p_and_sampling_varies():
     torch.manual_seed(0)
-    net = DogmFlowNet(tiny_config(), SMALL).eval()
-    batch = random_batch(SMALL)
+    net = DogmFlowNet(tiny_config(), SMALL_GRID).eval()
+    batch = random_batch(SMALL_GRID)
     with torch.no_grad():
         a, b = net(batch)["veh"], net(batch)["veh"]
         s1, s2 = net(batch, sample=True)["veh"], net(batch, sample=True)["veh"]
@@ -242,8 +202,8 @@ def test_evaluation_uses_the_mean_of_p_and_sampling_varies():
 def test_every_table_iii_row_is_a_config_with_its_own_terms(row):
     cfg = tiny_config().with_overrides(ABLATIONS[row])
     torch.manual_seed(0)
-    net = DogmFlowNet(cfg, SMALL).train()
-    batch = random_batch(SMALL)
+    net = DogmFlowNet(cfg, SMALL_GRID).train()
+    batch = random_batch(SMALL_GRID)
     terms = net.loss(net(batch), batch)
     n = cfg.network
     assert ("flow" in terms) == n.flow and ("ogm_dyn" in terms) == n.ogm and ("det_veh" in terms) == n.det_veh
@@ -281,8 +241,8 @@ def car_batch(grid: GridSpec, B: int = 2) -> dict:
 @pytest.mark.slow
 def test_a_small_batch_is_overfitted():
     torch.manual_seed(0)
-    net = DogmFlowNet(tiny_config(), SMALL).train()
-    batch = car_batch(SMALL)
+    net = DogmFlowNet(tiny_config(), SMALL_GRID).train()
+    batch = car_batch(SMALL_GRID)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     losses, vehicle = [], []
     for _ in range(150):
@@ -452,8 +412,6 @@ def test_ddp_under_torchrun_on_three_cpu_processes_with_batch_4(forecast_store, 
     import json
     import subprocess
     import sys
-
-    from test_model_ddp import free_port
 
     run = str(tmp_path / "ddp")
     tiny = list(TINY_NETWORK_SETS)

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_model import tiny_config  # the same tiny network as the model tests
+from helpers import moving_car_samples, tiny_config
 
 from dogmflow.model.config import ForecastConfig
 from dogmflow.model.evaluate import (
@@ -316,7 +316,6 @@ def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store
 
 # -- the S source ---------------------------------------------------------------------------------
 def _store_with_s(tmp_path, s_source) -> str:
-    from conftest import moving_car_samples
 
     from dogmflow.pipeline.sample_store import create_store, write_scene
 

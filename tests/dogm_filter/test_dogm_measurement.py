@@ -10,13 +10,12 @@ measurement grids land in $DOGMFLOW_TEST_ARTIFACTS, default <tmp>/dogmflow-test-
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from helpers import ARTIFACTS, SENSOR, cast_hdl32, footprint_mask, lidar_sweep, ray_entry
 
 from dogmflow.datasets import geometry
 from dogmflow.datasets.categories import AgentClass
@@ -27,11 +26,6 @@ from dogmflow.dogm_filter.config import DogmConfig
 from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.ground import classify_returns, ego_box_mask, fit_ground, height_above_ground
 from dogmflow.dogm_filter.measurement import measurement_grid
-
-ARTIFACTS = (
-    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
-)
-SENSOR = np.array([0.943713, 0.0, 1.84023])  # nuScenes LIDAR_TOP in the ego frame
 
 
 # ---------------------------------------------------------------------------------------------
@@ -44,15 +38,6 @@ def save_picture(name: str, m_occ: np.ndarray, m_free: np.ndarray) -> Path:
     path = ARTIFACTS / name
     cv2.imwrite(str(path), cv2.cvtColor(np.clip(rgb * 255.0, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
     return path
-
-
-def footprint_mask(grid: GridSpec, center_xy, size_wl, yaw: float, grow_m: float = 0.0) -> np.ndarray:
-    """<bool: H, W> cells of a yawed box footprint (ego frame), optionally grown on every side."""
-    w, l = size_wl
-    corners = geometry.box_corners(center_xy, (w + 2 * grow_m, l + 2 * grow_m, 0.0), yaw)
-    mask = np.zeros(grid.shape, dtype=np.uint8)
-    cv2.fillConvexPoly(mask, np.round(grid.pixel_from_metres(corners)).astype(np.int32), 1)
-    return mask.astype(bool)
 
 
 def sample_segment(grid: GridSpec, a, b, step: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -259,23 +244,6 @@ def _synth_footprints(frame, truth, sweep_truth):
     return out
 
 
-def _ray_entry(o, d, centre, size_wl, yaw) -> float:
-    """Distance along the unit ray o + t d where it enters a yawed rectangle (inf if it misses)."""
-    c, s = np.cos(-yaw), np.sin(-yaw)
-    rot = np.array([[c, -s], [s, c]])
-    lo_, ld = rot @ (o - centre), rot @ d
-    half = np.array([size_wl[1] / 2, size_wl[0] / 2])  # length along the box x, width along y
-    t0, t1 = -np.inf, np.inf
-    for k in range(2):
-        if abs(ld[k]) < 1e-12:
-            if abs(lo_[k]) > half[k]:
-                return np.inf
-            continue
-        a, b = (-half[k] - lo_[k]) / ld[k], (half[k] - lo_[k]) / ld[k]
-        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
-    return t0 if t0 <= t1 and t0 > 0 else np.inf
-
-
 @pytest.mark.slow
 def test_synth_wall_face_occupied_shadow_unknown_front_free(synth):
     frame, sweep, truth, sweep_truth, cfg, m_occ, m_free = synth
@@ -285,7 +253,7 @@ def test_synth_wall_face_occupied_shadow_unknown_front_free(synth):
     checked = 0
     for angle in np.deg2rad(np.arange(0.0, 360.0, 2.0)):
         d = np.array([np.cos(angle), np.sin(angle)])
-        hits = sorted((_ray_entry(o, d, c, wl, yaw), kind, h) for kind, c, wl, yaw, h in shapes)
+        hits = sorted((ray_entry(o, d, c, wl, yaw), kind, h) for kind, c, wl, yaw, h in shapes)
         t_hit, kind, height = hits[0]
         # a solid first, near enough that every ring hits its face, and the beam stays in the grid
         if kind != "solid" or not (6.0 < t_hit < 35.0) or height < 1.84 + 0.2 * t_hit:
@@ -353,61 +321,6 @@ def test_synth_ground_free_and_beyond_range_unknown(synth):
 # ---------------------------------------------------------------------------------------------
 # sloped and uneven ground, LiDAR-like point sets
 # ---------------------------------------------------------------------------------------------
-def _hdl32_rays(n_azimuth: int = 1084) -> np.ndarray:
-    """<3, 32 * n_azimuth> unit directions of an HDL-32E sweep."""
-    el = np.deg2rad(np.linspace(-30.67, 10.67, 32))
-    az = np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False)
-    el, az = np.meshgrid(el, az, indexing="ij")
-    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]).reshape(3, -1)
-
-
-def _cast(surface, boxes, max_range: float = 70.0, noise: float = 0.02, seed: int = 0):
-    """Ray-cast an HDL-32E at SENSOR against a height field z = surface(x, y) and upright boxes.
-
-    :param boxes: [(xmin, xmax, ymin, ymax, height)] or [(..., height, clearance)], each standing
-        on the surface at its centre; with a clearance its body starts that high (a car's), else
-        it reaches 1 m below the surface.
-    :return: (points <float32: 3, n>, label <int: n>: -1 ground, i box i).
-    """
-    d = _hdl32_rays()
-    o = SENSOR[:, None]
-    # height field: march along the rays, then refine the first crossing by bisection
-    t = np.arange(0.1, max_range, 0.1, dtype=np.float32)
-    best = np.full(d.shape[1], np.inf)
-    label = np.full(d.shape[1], -2)
-    for chunk in np.array_split(np.arange(d.shape[1]), 8):
-        p = o[:, :, None].astype(np.float32) + d[:, chunk, None].astype(np.float32) * t
-        below = p[2] < surface(p[0], p[1])
-        k = below.argmax(axis=1)
-        hit = below.any(axis=1)
-        idx, k = chunk[hit], k[hit]
-        lo, hi = t[k - 1].astype(np.float64), t[k].astype(np.float64)
-        for _ in range(20):
-            mid = 0.5 * (lo + hi)
-            q = o + d[:, idx] * mid
-            above = q[2] > surface(q[0], q[1])
-            lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
-        best[idx], label[idx] = hi, -1
-    for b, (x0, x1, y0, y1, hgt, *clearance) in enumerate(boxes):
-        base = float(surface(np.array((x0 + x1) / 2), np.array((y0 + y1) / 2)))
-        bottom = base + clearance[0] if clearance else base - 1.0
-        lo3, hi3 = np.array([x0, y0, bottom]), np.array([x1, y1, base + hgt])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ta = (lo3[:, None] - o) / d
-            tb = (hi3[:, None] - o) / d
-        tn = np.nanmax(np.minimum(ta, tb), axis=0)
-        tf = np.nanmin(np.maximum(ta, tb), axis=0)
-        hit = (tn <= tf) & (tn > 0) & (tn < best)
-        best[hit], label[hit] = tn[hit], b
-    keep = np.isfinite(best)
-    rng = np.random.default_rng(seed)
-    r = best[keep] + rng.normal(0, noise, keep.sum())
-    pts = (o + d[:, keep] * r).astype(np.float32)
-    return pts, label[keep]
-
-
-def _sweep(pts) -> LidarSweep:
-    return LidarSweep(points=pts, intensity=np.zeros(pts.shape[1], np.float32), origin=SENSOR)
 
 
 def test_tilted_plane_is_ground_box_is_obstacle():
@@ -417,8 +330,8 @@ def test_tilted_plane_is_ground_box_is_obstacle():
         return 0.08 * x + 0.03 * y  # 8 % uphill ahead, 3 % across
 
     boxes = [(20.0, 24.0, 3.0, 5.0, 1.6), (-30.0, -26.0, -4.0, -2.0, 1.6)]  # one uphill, one downhill
-    pts, label = _cast(plane, boxes)
-    sweep = _sweep(pts)
+    pts, label = cast_hdl32(plane, boxes)
+    sweep = lidar_sweep(pts)
     obstacle, ground, height = classify_returns(sweep, cfg)
     on_plane = label == -1
     # a fixed z band would call the uphill road an obstacle: the test means something
@@ -458,8 +371,8 @@ def test_uneven_road_ramp_bump_camber():
     # level ring reaches past the ramp's top, and it meets the car at 1.84 m, where the ramp
     # would continue)
     boxes = [(16.0, 20.0, -5.0, -3.0, 1.5), (-16.0, -15.4, 4.0, 4.6, 1.8)]
-    pts, label = _cast(road, boxes)
-    sweep = _sweep(pts)
+    pts, label = cast_hdl32(road, boxes)
+    sweep = lidar_sweep(pts)
     obstacle, ground, height = classify_returns(sweep, cfg)
     on_road = label == -1
     assert ground[on_road].mean() > 0.99 and obstacle[on_road].mean() < 0.005
@@ -489,9 +402,9 @@ def test_a_person_behind_a_low_wall_is_occupied_and_road_beyond_is_free():
 
     wall = (10.0, 10.3, -6.0, 6.0, 0.8)
     person = (13.2, 13.6, -0.3, 0.3, 1.75)
-    pts, label = _cast(flat, [wall, person])
+    pts, label = cast_hdl32(flat, [wall, person])
     assert (label == 1).sum() >= 20  # the person is seen over the wall: the test means something
-    sweep = _sweep(pts)
+    sweep = lidar_sweep(pts)
     obstacle, _, _ = classify_returns(sweep, cfg)
     assert obstacle[label == 1].mean() > 0.9
     m_occ, m_free, *_ = measurement_grid(sweep, cfg)
@@ -531,10 +444,10 @@ def test_a_roof_is_shown_occupied_but_not_tracked_and_a_car_behind_it_is_seen():
 
     car = (-2.0, 2.5, 6.0, 7.8, 1.5)
     van = (-2.5, 2.5, 10.3, 12.3, 2.0)
-    pts, label = _cast(flat, [car, van])
+    pts, label = cast_hdl32(flat, [car, van])
     roof = (label == 0) & (pts[2] > 1.45)
     assert roof.sum() >= 10 and (label == 1).sum() >= 20
-    m_occ, _, top_surface, top_occ = measurement_grid(_sweep(pts), cfg)
+    m_occ, _, top_surface, top_occ = measurement_grid(lidar_sweep(pts), cfg)
     grid = cfg.grid
     top = _top_grid(grid, top_surface, top_occ)
     r, c, inside = grid.cell_index(pts[0, roof], pts[1, roof])
@@ -559,10 +472,10 @@ def test_a_head_seen_over_a_parked_car_by_one_ring_is_occupied():
         return 0.0 * x
 
     car, ped = (9.0, 13.0, -1.0, 1.0, 1.45), (13.4, 13.8, -0.25, 0.25, 1.75)
-    pts, label = _cast(flat, [car, ped])
+    pts, label = cast_hdl32(flat, [car, ped])
     head = label == 1
     assert head.sum() >= 5 and np.ptp(pts[2, head]) < 0.1  # one ring only
-    m_occ, m_free, top_surface, top_occ = measurement_grid(_sweep(pts), cfg)
+    m_occ, m_free, top_surface, top_occ = measurement_grid(lidar_sweep(pts), cfg)
     r, c, inside = cfg.grid.cell_index(pts[0, head], pts[1, head])
     assert inside.all() and _top_grid(cfg.grid, top_surface, top_occ)[r, c].min() > 0.5
     dogm = DogmFilter(cfg).update(m_occ, m_free, np.eye(4), 0, top_surface, top_occ)
@@ -582,11 +495,11 @@ def test_road_seen_under_a_far_car_proves_no_free_space_in_it():
         return 0.0 * x
 
     car = (33.0, 37.5, -0.95, 0.95, 1.5, 0.4)
-    pts, label = _cast(flat, [car], noise=0.0)
+    pts, label = cast_hdl32(flat, [car], noise=0.0)
     r = np.hypot(pts[0] - SENSOR[0], pts[1] - SENSOR[1])
     under = (label == -1) & (pts[0] > 0) & (np.abs(pts[1]) < 0.8) & (r > 37.5) & (r < 42.0)
     assert under.sum() >= 5 and (label == 0).sum() >= 10  # the case is there: rays under the body
-    m_occ, m_free, *_ = measurement_grid(_sweep(pts), cfg)
+    m_occ, m_free, *_ = measurement_grid(lidar_sweep(pts), cfg)
     body = footprint_mask(cfg.grid, (35.25, 0.0), (1.7, 4.3), 0.0)
     assert m_occ[footprint_mask(cfg.grid, (35.25, 0.0), (1.9, 4.5), 0.0, grow_m=0.2)].max() > 0.5
     assert m_free[body].max() < 0.5, int((m_free[body] > 0.5).sum())
@@ -600,8 +513,8 @@ def test_ground_seed_follows_a_lower_ego_origin():
         return -0.35 + 0.0 * x
 
     boxes = [(6.0, 10.5, -3.9, -2.1, 1.5), (14.0, 18.5, 2.1, 3.9, 1.5)]
-    pts, label = _cast(road, boxes)
-    sweep = _sweep(pts)
+    pts, label = cast_hdl32(road, boxes)
+    sweep = lidar_sweep(pts)
     model = fit_ground(pts, cfg, sweep.origin)
     assert abs(model.seed_z + 0.35) < 0.03
     obstacle, ground, height = classify_returns(sweep, cfg)

@@ -11,6 +11,7 @@ import os
 import shutil
 
 import pytest
+from helpers import moving_car_samples
 
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.names import path_inside, plain_name
@@ -316,8 +317,6 @@ def _bomb_shard(path: str, claimed: int) -> None:
 def test_a_zstd_bomb_is_refused_before_it_inflates(tmp_path):
     """A 30 KB chunk that inflates to 1e9 bytes: verify and the reader name it, at a peak RSS
     under 1 GB (they read it in a process of their own here, to measure that)."""
-
-    from conftest import moving_car_samples
 
     from dogmflow.pipeline.sample_store import create_store, write_scene
 

@@ -15,8 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import moving_car_samples
-from test_model import tiny_config
+from helpers import moving_car_samples, tiny_config
 
 from dogmflow.datasets.grid import COARSE_SAMPLE_GRID, SAMPLE_GRID
 from dogmflow.datasets.shards import ShardDataset, store_grid

@@ -10,7 +10,7 @@ import ast
 from pathlib import Path
 
 import networkx as nx  # a torch dependency
-from conftest import REPO_ROOT
+from helpers import REPO_ROOT
 
 #: The sub-packages of ``dogmflow`` and the folders that hold them (pyproject's package-dir).
 PACKAGES = ("datasets", "dogm_filter", "lss_seg", "pipeline", "model", "configs")

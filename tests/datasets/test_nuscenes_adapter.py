@@ -30,7 +30,6 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.projection import project_points_to_camera
 from dogmflow.datasets.records import Box, Camera, Frame, Scene
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-derived"
 SCENE = "scene-0061"
 LIDAR_FILE = "samples/LIDAR_TOP/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"

@@ -14,8 +14,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from helpers import REPO_ROOT
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 STAGE_FOLDERS = ("datasets", "dogm_filter", "lss_seg", "pipeline", "model")
 
 

@@ -1,5 +1,5 @@
 """The dogmflow command line: help, synth, inspect, dogm and the model commands, run in-process (the
-demo and ``run``: tests/test_run_command.py)."""
+demo and ``run``: tests/integration/test_run_command.py)."""
 
 import os
 import subprocess
@@ -90,7 +90,7 @@ def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
     world = tmp_path / "world"
     assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1"]) == 0
     # scene-0002 loses one LiDAR sweep (a missing camera image fails only the camera stages: it
-    # is not a reason to skip the scene here, see tests/test_lidar_only.py)
+    # is not a reason to skip the scene here, see tests/integration/test_lidar_only.py)
     sweep = sorted((world / "samples" / "LIDAR_TOP").glob("*scene-0002*"))[0]
     sweep.unlink()
     (world / "v1.0-synthetic" / "splits.json").write_text('{"all": ["scene-0001", "scene-0002"]}')

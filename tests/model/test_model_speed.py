@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from test_model import SMALL, random_batch, tiny_config
+from helpers import SMALL_GRID, random_batch, tiny_config
 
 from dogmflow.model.network import DogmFlowNet
 
@@ -33,8 +33,8 @@ def reference_encode_past(net: DogmFlowNet, inputs: torch.Tensor):
 
 def test_the_layer_major_convlstm_equals_the_step_by_step_recurrence_with_its_gradients():
     torch.manual_seed(0)
-    net = DogmFlowNet(tiny_config(), SMALL)
-    inputs = random_batch(SMALL, B=2)["inputs"]
+    net = DogmFlowNet(tiny_config(), SMALL_GRID)
+    inputs = random_batch(SMALL_GRID, B=2)["inputs"]
     h, skips = net.encode_past(inputs)
     h_ref, skips_ref = reference_encode_past(net, inputs)
     torch.testing.assert_close(h, h_ref, rtol=1e-5, atol=1e-6)
@@ -49,7 +49,7 @@ def test_the_layer_major_convlstm_equals_the_step_by_step_recurrence_with_its_gr
 
 def test_a_convlstm_step_from_the_zero_state_skips_nothing_that_counts():
     torch.manual_seed(1)
-    cell = DogmFlowNet(tiny_config(), SMALL).lstms[0]
+    cell = DogmFlowNet(tiny_config(), SMALL_GRID).lstms[0]
     x = torch.randn(3, cell.gates.in_channels - cell.hidden, 4, 4)
     zeros = torch.zeros(3, cell.hidden, 4, 4)
     h0, c0 = cell(x, None)

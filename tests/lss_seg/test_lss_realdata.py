@@ -5,14 +5,13 @@ footprints to $DOGMFLOW_TEST_ARTIFACTS (default <tmp>/dogmflow-test-artifacts)/l
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import ARTIFACTS
 
 from dogmflow.datasets import geometry
 from dogmflow.datasets.grid import GridSpec
@@ -23,12 +22,7 @@ from dogmflow.lss_seg.data import ImageCache, KeyframeRecord, camera_inputs
 from dogmflow.lss_seg.geometry.frustum import frustum_lattice, frustum_to_ego
 from dogmflow.lss_seg.model import LiftSplatShoot
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-ARTIFACT = (
-    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir())
-    / "dogmflow-test-artifacts"
-    / "lss_frustum_footprints.png"
-)
+ARTIFACT = ARTIFACTS / "lss_frustum_footprints.png"
 COLOURS = {
     "CAM_FRONT": (0, 0, 255),
     "CAM_FRONT_LEFT": (0, 160, 255),

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import shapely
+from helpers import ARTIFACTS
 from shapely.geometry import Polygon
 
 from dogmflow.datasets import geometry
@@ -20,10 +19,6 @@ from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.records import Box
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.pipeline.labels.ground_truth import backward_flow, correct_dogm, flow_defined, rasterise_agents
-
-ARTIFACTS = (
-    Path(os.environ.get("DOGMFLOW_TEST_ARTIFACTS") or tempfile.gettempdir()) / "dogmflow-test-artifacts"
-)
 
 
 def iou(a, b):

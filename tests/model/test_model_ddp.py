@@ -2,18 +2,11 @@
 
 from __future__ import annotations
 
-import socket
-
 import pytest
 import torch
+from helpers import free_port
 
 from dogmflow.model.data import EpochBatches, loss_weight, rank_share
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_an_indivisible_batch_is_split_as_evenly_as_possible():
