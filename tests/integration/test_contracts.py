@@ -61,12 +61,20 @@ def _assigned_names(tree: ast.AST) -> list[tuple[str, int]]:
 
 
 def test_each_owned_name_is_defined_in_its_owner_alone() -> None:
-    found = []
-    for path in _python_files():
+    files = _python_files()
+    scanned = {p.relative_to(REPO_ROOT).as_posix() for p in files}
+    for folder in (*SOURCE_FOLDERS[:6], "tests"):  # the packages, bench/ and the tests
+        assert any(rel.startswith(folder + "/") for rel in scanned), f"no {folder}/ file scanned"
+    assert "tests/integration/test_contracts.py" in scanned  # the test folders at any depth
+    found, in_owner = [], set()
+    for path in files:
         rel = path.relative_to(REPO_ROOT).as_posix()
         for name, line in _assigned_names(ast.parse(path.read_text())):
-            if name in OWNERS and OWNERS[name] != rel:
+            if name in OWNERS and OWNERS[name] == rel:
+                in_owner.add(name)
+            elif name in OWNERS:
                 found.append(f"{rel}:{line} defines {name} (owner: {OWNERS[name]})")
+    assert in_owner == set(OWNERS), "the scan must see each owner's own definition"
     assert found == []
 
 
@@ -86,7 +94,7 @@ def test_no_module_restates_an_owned_value_as_a_literal() -> None:
         "FUTURE_S": shards.FUTURE_S,
         "KEYFRAME_ARRAYS": frames_store.KEYFRAME_ARRAYS,
     }
-    found = []
+    found, in_owner = [], set()
     for path in _python_files(SOURCE_FOLDERS):
         rel = path.relative_to(REPO_ROOT).as_posix()
         for node in ast.walk(ast.parse(path.read_text())):
@@ -94,13 +102,17 @@ def test_no_module_restates_an_owned_value_as_a_literal() -> None:
                 continue
             literal = _literal(node)
             for name, value in values.items():
-                if literal == tuple(value) and OWNERS[name] != rel:
+                if literal == tuple(value) and OWNERS[name] == rel:
+                    in_owner.add(name)
+                elif literal == tuple(value):
                     found.append(f"{rel}:{node.lineno} restates {name} {value}")
+    # the channel and array tuples are spelt out in their owners: the scan must match them there
+    assert in_owner >= {"INPUT_CHANNELS", "OGM_CHANNELS", "KEYFRAME_ARRAYS"}, in_owner
     assert found == []
 
 
 def test_config_fields_take_their_counts_from_the_owner() -> None:
-    found = []
+    found, declared = [], set()
     for path in _python_files(SOURCE_FOLDERS):
         rel = path.relative_to(REPO_ROOT).as_posix()
         for node in ast.walk(ast.parse(path.read_text())):
@@ -108,9 +120,12 @@ def test_config_fields_take_their_counts_from_the_owner() -> None:
                 isinstance(node, ast.AnnAssign)
                 and isinstance(node.target, ast.Name)
                 and node.target.id in COUNT_FIELDS
-                and isinstance(node.value, ast.Constant)
+                and node.value is not None
             ):
-                found.append(f"{rel}:{node.lineno} {node.target.id} = {node.value.value!r}")
+                declared.add(node.target.id)
+                if isinstance(node.value, ast.Constant):
+                    found.append(f"{rel}:{node.lineno} {node.target.id} = {node.value.value!r}")
+    assert declared == COUNT_FIELDS, "the scan must see every such field's default"
     assert found == []
 
 
