@@ -26,6 +26,8 @@ from .procedural import build_procedural_scene
 from .render import render_camera
 from .sensors import (
     CAMERAS,
+    CameraSpec,
+    Sweep,
     annotation_boxes,
     boxes_at,
     ego_from_lidar,
@@ -87,106 +89,136 @@ def build_layout(name: str, scene_index: int, rng: np.random.Generator, cfg: Syn
     return build_procedural_scene(name, topology, rng, cfg, WORLD_HALF)
 
 
+#: The nuScenes tables a scene adds rows to (``map`` too, for a procedural street), in this order.
+SCENE_TABLES = (
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "ego_pose",
+    "calibrated_sensor",
+    "sample_annotation",
+    "instance",
+)
+
+
 def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
     """Simulate and write one scene. Returns {table name: rows} for this scene's records."""
-    cfg, seed, name = job.cfg, job.seed, job.name
-    layout = build_layout(name, job.scene_index, np.random.default_rng([seed, job.scene_index, 0]), cfg)
-    logfile = f"synth-s{seed}-{name}"
-    tables: dict[str, list[dict]] = {
-        k: []
-        for k in (
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "ego_pose",
-            "calibrated_sensor",
-            "sample_annotation",
-            "instance",
+    writer = _SceneWriter(job)
+    for k in range(job.cfg.n_sweeps):
+        writer.add_sweep(k)
+    return writer.finish()
+
+
+class _SceneWriter:
+    """One scene's sensor files and table rows, written sweep by sweep.
+
+    Rows are appended in time order (a keyframe's camera poses after its LiDAR pose), and the
+    tables that chain their records (``prev`` / ``next``) are linked at :meth:`finish`. Every
+    token is a hash of the seed, the scene and what the record is, so rows are the same bytes in
+    every process.
+    """
+
+    def __init__(self, job: SceneJob) -> None:
+        cfg, seed, name = job.cfg, job.seed, job.name
+        self.job, self.cfg, self.seed, self.name = job, cfg, seed, name
+        rng = np.random.default_rng([seed, job.scene_index, 0])
+        self.layout = layout = build_layout(name, job.scene_index, rng, cfg)
+        self.logfile = f"synth-s{seed}-{name}"
+        self.tables: dict[str, list[dict]] = {k: [] for k in SCENE_TABLES}
+        self.log_token, self.scene_token = token(seed, name, "log"), token(seed, name, "scene")
+        self.g_from_l = global_from_layout()
+        self.lidar_cs = token(seed, name, "cs", "LIDAR_TOP")
+        self.e_from_lidar = ego_from_lidar(cfg)
+        self.image_wh = image_size(cfg.image_scale)  # (width, height) px
+        self.cameras = CAMERAS if cfg.cameras else ()
+        self.t0_us = cfg.start_timestamp_us + job.scene_index * 1_000_000_000
+        self.agent_tokens = [token(seed, name, "instance", a.key) for a in layout.agents]
+        self.colors = [a.color_bgr for a in layout.agents] + [s.color_bgr for s in layout.solids]
+        self.truth_sweeps: list[dict] = []
+        self.samples: list[dict] = []
+        self.annotations: dict[int, list[dict]] = {i: [] for i in range(len(layout.agents))}
+        self.lidar_sd: list[dict] = []
+        self.cam_sd: dict[str, list[dict]] = {c.channel: [] for c in self.cameras}
+        self._add_log()
+        self._add_calibration()
+
+    def _add_log(self) -> None:
+        """The log row and, for a procedural street, its drivable-area map (file and row)."""
+        seed, name, layout = self.seed, self.name, self.layout
+        self.tables["log"].append(
+            {
+                "token": self.log_token,
+                "logfile": self.logfile,
+                "vehicle": "synth-ego",
+                "date_captured": "2020-09-13",
+                "location": f"synthetic-{layout.street['topology']}",
+            }
         )
-    }
-    log_token, scene_token = token(seed, name, "log"), token(seed, name, "scene")
-    tables["log"].append(
-        {
-            "token": log_token,
-            "logfile": logfile,
-            "vehicle": "synth-ego",
-            "date_captured": "2020-09-13",
-            "location": f"synthetic-{layout.street['topology']}",
-        }
-    )
-    if layout.drivable:  # a procedural street: its own map
+        if not layout.drivable:  # only a procedural street has a map of its own
+            return
         rel = write_drivable_map(
-            job.dataroot,
+            self.job.dataroot,
             f"maps/synthetic-{name}.png",
             [
                 (np.asarray(p.exterior.coords).T, [np.asarray(h.coords).T for h in p.interiors])
                 for p in layout.drivable
             ],
         )
-        tables["map"] = [
+        self.tables["map"] = [
             {
                 "token": token(seed, name, "map"),
-                "log_tokens": [log_token],
+                "log_tokens": [self.log_token],
                 "category": "semantic_prior",
                 "filename": rel,
             }
         ]
 
-    # Calibration, one set per log as in nuScenes.
-    g_from_l = global_from_layout()
-    lidar_cs = token(seed, name, "cs", "LIDAR_TOP")
-    e_from_lidar = ego_from_lidar(cfg)
-    tables["calibrated_sensor"].append(
-        {
-            "token": lidar_cs,
-            "sensor_token": sensor_token(seed, "LIDAR_TOP"),
-            "translation": list(cfg.lidar_translation),
-            "rotation": geometry.quaternion_from_rotation(e_from_lidar),
-            "camera_intrinsic": [],
-        }
-    )
-    width, height = image_size(cfg.image_scale)
-    cameras = CAMERAS if cfg.cameras else ()
-    for cam in cameras:
-        e_from_c = cam.ego_from_camera()
-        tables["calibrated_sensor"].append(
+    def _add_calibration(self) -> None:
+        """One calibrated sensor per channel for the whole log, as in nuScenes."""
+        seed, name, cfg = self.seed, self.name, self.cfg
+        self.tables["calibrated_sensor"].append(
             {
-                "token": token(seed, name, "cs", cam.channel),
-                "sensor_token": sensor_token(seed, cam.channel),
-                "translation": list(cam.translation),
-                "rotation": geometry.quaternion_from_rotation(e_from_c),
-                "camera_intrinsic": cam.intrinsics(cfg.image_scale).tolist(),
+                "token": self.lidar_cs,
+                "sensor_token": sensor_token(seed, "LIDAR_TOP"),
+                "translation": list(cfg.lidar_translation),
+                "rotation": geometry.quaternion_from_rotation(self.e_from_lidar),
+                "camera_intrinsic": [],
             }
         )
+        for cam in self.cameras:
+            self.tables["calibrated_sensor"].append(
+                {
+                    "token": token(seed, name, "cs", cam.channel),
+                    "sensor_token": sensor_token(seed, cam.channel),
+                    "translation": list(cam.translation),
+                    "rotation": geometry.quaternion_from_rotation(cam.ego_from_camera()),
+                    "camera_intrinsic": cam.intrinsics(cfg.image_scale).tolist(),
+                }
+            )
 
-    t0_us = cfg.start_timestamp_us + job.scene_index * 1_000_000_000
-    agent_tokens = [token(seed, name, "instance", a.key) for a in layout.agents]
-    colors = [a.color_bgr for a in layout.agents] + [s.color_bgr for s in layout.solids]
-    truth_sweeps, samples, annotations_by_agent = [], [], {i: [] for i in range(len(layout.agents))}
-    lidar_sd, cam_sd = [], {c.channel: [] for c in cameras}
-
-    for k in range(cfg.n_sweeps):
+    def add_sweep(self, k: int) -> None:
+        """Sweep ``k`` (at ``k / sweep_hz`` s): its LiDAR file, pose, record and truth; at a
+        keyframe also the sample, the camera images and the annotations."""
+        cfg, seed, name, layout = self.cfg, self.seed, self.name, self.layout
         t = k / cfg.sweep_hz
-        ts = t0_us + int(round(t * 1e6))
+        ts = self.t0_us + int(round(t * 1e6))
         keyframe = k % cfg.keyframe_every == 0
-        sweep = simulate_sweep(layout, t, cfg, np.random.default_rng([seed, job.scene_index, 1, k]))
+        sweep = simulate_sweep(layout, t, cfg, np.random.default_rng([seed, self.job.scene_index, 1, k]))
         folder = "samples" if keyframe else "sweeps"
-        rel = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
-        os.makedirs(os.path.join(job.dataroot, folder, "LIDAR_TOP"), exist_ok=True)
-        sweep.points.T.astype(np.float32).tofile(os.path.join(job.dataroot, rel))
+        rel = f"{folder}/LIDAR_TOP/{self.logfile}__LIDAR_TOP__{ts}.pcd.bin"
+        os.makedirs(os.path.join(self.job.dataroot, folder, "LIDAR_TOP"), exist_ok=True)
+        sweep.points.T.astype(np.float32).tofile(os.path.join(self.job.dataroot, rel))
         sd_tok = token(seed, name, "sd", "LIDAR_TOP", k)
-        global_from_ego = g_from_l @ layout_from_ego_at(layout, t)
-        sample_tok = token(
-            seed, name, "sample", k // cfg.keyframe_every
-        )  # sweeps point at the preceding sample
-        tables["ego_pose"].append(_pose_record(sd_tok, ts, global_from_ego))
-        lidar_sd.append(
+        global_from_ego = self.g_from_l @ layout_from_ego_at(layout, t)
+        sample_tok = token(seed, name, "sample", k // cfg.keyframe_every)  # a sweep's preceding sample
+        self.tables["ego_pose"].append(_pose_record(sd_tok, ts, global_from_ego))
+        self.lidar_sd.append(
             {
                 "token": sd_tok,
                 "sample_token": sample_tok,
                 "ego_pose_token": sd_tok,
-                "calibrated_sensor_token": lidar_cs,
+                "calibrated_sensor_token": self.lidar_cs,
                 "timestamp": ts,
                 "fileformat": "pcd",
                 "is_key_frame": keyframe,
@@ -195,90 +227,120 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
                 "filename": rel,
             }
         )
-
         states = [a.trajectory.state(t) for a in layout.agents]
         annotated = annotation_boxes(layout, t)  # <n_agents, 7>, layout frame
-        ego = layout.ego.state(t)
-        truth_sweeps.append(
+        self.truth_sweeps.append(self._truth_of_sweep(ts, sd_tok, keyframe, t, sweep, states, annotated))
+        if not keyframe:
+            return
+        self.samples.append({"token": sample_tok, "timestamp": ts, "scene_token": self.scene_token})
+        for cam in self.cameras:
+            self._add_camera_image(cam, k, t, sample_tok)
+        self._annotate(k, sample_tok, sweep, states, annotated, global_from_ego)
+
+    def _truth_of_sweep(
+        self,
+        ts: int,
+        sd_tok: str,
+        keyframe: bool,
+        t: float,
+        sweep: Sweep,
+        states: list[dict],
+        annotated: np.ndarray,
+    ) -> dict:
+        """The exact ego and agent states at sweep time ``t`` (s; ``ts`` in us), in the global frame,
+        with what the sweep saw of each agent; ``annotated``: <n_agents, 7> boxes, layout frame."""
+        ego = self.layout.ego.state(t)
+        return {
+            "timestamp": ts,
+            "sample_data_token": sd_tok,
+            "is_key_frame": keyframe,
+            "ego": {**ego, "x": ego["x"] + WORLD_OFFSET[0], "y": ego["y"] + WORLD_OFFSET[1]},
+            "agents": {
+                self.agent_tokens[i]: {
+                    **s,
+                    "x": s["x"] + WORLD_OFFSET[0],
+                    "y": s["y"] + WORLD_OFFSET[1],
+                    "z": float(annotated[i, 2]),
+                    "lidar_hits": int(sweep.agent_hits[i]),
+                    "lidar_hits_over_obstacle": int(sweep.agent_hits_over[i]),
+                    "seen_over_obstacle": bool(sweep.agent_hits_over[i] > 0),
+                    "visibility": float(sweep.agent_visibility[i]),
+                }
+                for i, s in enumerate(states)
+            },
+        }
+
+    def _add_camera_image(self, cam: CameraSpec, k: int, t: float, sample_tok: str) -> None:
+        """Camera ``cam``'s JPEG of keyframe sweep ``k``, taken ``cam.offset_ms`` after the LiDAR's
+        time ``t`` (s), with its ego pose and sample_data record."""
+        cfg, seed, name, layout = self.cfg, self.seed, self.name, self.layout
+        width, height = self.image_wh
+        t_cam = t + cam.offset_ms * 1e-3
+        ts_cam = self.t0_us + int(round(t_cam * 1e6))
+        layout_from_camera = layout_from_ego_at(layout, t_cam) @ cam.ego_from_camera()
+        image = render_camera(
+            layout,
+            boxes_at(layout, t_cam),
+            self.colors,
+            layout_from_camera,
+            cam.intrinsics(cfg.image_scale),
+            (width, height),
+        )
+        rel_img = f"samples/{cam.channel}/{self.logfile}__{cam.channel}__{ts_cam}.jpg"
+        os.makedirs(os.path.join(self.job.dataroot, "samples", cam.channel), exist_ok=True)
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for {rel_img}")
+        with open(os.path.join(self.job.dataroot, rel_img), "wb") as f:
+            f.write(buf.tobytes())
+        cam_tok = token(seed, name, "sd", cam.channel, k)
+        self.tables["ego_pose"].append(
+            _pose_record(cam_tok, ts_cam, self.g_from_l @ layout_from_ego_at(layout, t_cam))
+        )
+        self.cam_sd[cam.channel].append(
             {
-                "timestamp": ts,
-                "sample_data_token": sd_tok,
-                "is_key_frame": keyframe,
-                "ego": {**ego, "x": ego["x"] + WORLD_OFFSET[0], "y": ego["y"] + WORLD_OFFSET[1]},
-                "agents": {
-                    agent_tokens[i]: {
-                        **s,
-                        "x": s["x"] + WORLD_OFFSET[0],
-                        "y": s["y"] + WORLD_OFFSET[1],
-                        "z": float(annotated[i, 2]),
-                        "lidar_hits": int(sweep.agent_hits[i]),
-                        "lidar_hits_over_obstacle": int(sweep.agent_hits_over[i]),
-                        "seen_over_obstacle": bool(sweep.agent_hits_over[i] > 0),
-                        "visibility": float(sweep.agent_visibility[i]),
-                    }
-                    for i, s in enumerate(states)
-                },
+                "token": cam_tok,
+                "sample_token": sample_tok,
+                "ego_pose_token": cam_tok,
+                "calibrated_sensor_token": token(seed, name, "cs", cam.channel),
+                "timestamp": ts_cam,
+                "fileformat": "jpg",
+                "is_key_frame": True,
+                "height": height,
+                "width": width,
+                "filename": rel_img,
             }
         )
-        if not keyframe:
-            continue
-        samples.append({"token": sample_tok, "timestamp": ts, "scene_token": scene_token})
 
-        for cam in cameras:
-            t_cam = t + cam.offset_ms * 1e-3
-            ts_cam = t0_us + int(round(t_cam * 1e6))
-            layout_from_camera = layout_from_ego_at(layout, t_cam) @ cam.ego_from_camera()
-            image = render_camera(
-                layout,
-                boxes_at(layout, t_cam),
-                colors,
-                layout_from_camera,
-                cam.intrinsics(cfg.image_scale),
-                (width, height),
-            )
-            rel_img = f"samples/{cam.channel}/{logfile}__{cam.channel}__{ts_cam}.jpg"
-            os.makedirs(os.path.join(job.dataroot, "samples", cam.channel), exist_ok=True)
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-            if not ok:
-                raise RuntimeError(f"JPEG encoding failed for {rel_img}")
-            with open(os.path.join(job.dataroot, rel_img), "wb") as f:
-                f.write(buf.tobytes())
-            cam_tok = token(seed, name, "sd", cam.channel, k)
-            tables["ego_pose"].append(
-                _pose_record(cam_tok, ts_cam, g_from_l @ layout_from_ego_at(layout, t_cam))
-            )
-            cam_sd[cam.channel].append(
-                {
-                    "token": cam_tok,
-                    "sample_token": sample_tok,
-                    "ego_pose_token": cam_tok,
-                    "calibrated_sensor_token": token(seed, name, "cs", cam.channel),
-                    "timestamp": ts_cam,
-                    "fileformat": "jpg",
-                    "is_key_frame": True,
-                    "height": height,
-                    "width": width,
-                    "filename": rel_img,
-                }
-            )
-
-        # Annotations: agents near the ego, with nuScenes' definition of num_lidar_pts.
+    def _annotate(
+        self,
+        k: int,
+        sample_tok: str,
+        sweep: Sweep,
+        states: list[dict],
+        annotated: np.ndarray,
+        global_from_ego: np.ndarray,
+    ) -> None:
+        """Annotations of keyframe sweep ``k``: the agents within ``annotation_range_m`` of the ego,
+        with nuScenes' definition of num_lidar_pts (the sweep's points inside the box);
+        ``global_from_ego``: <4, 4> the ego pose at the sweep."""
+        cfg, seed, name = self.cfg, self.seed, self.name
         points_global = geometry.transform_points(
-            global_from_ego @ e_from_lidar, sweep.points[:3].astype(np.float64)
+            global_from_ego @ self.e_from_lidar, sweep.points[:3].astype(np.float64)
         )
         ego_xy = global_from_ego[:2, 3]
-        for i, (agent, s) in enumerate(zip(layout.agents, states)):
+        for i, (agent, s) in enumerate(zip(self.layout.agents, states)):
             center = (s["x"] + WORLD_OFFSET[0], s["y"] + WORLD_OFFSET[1], float(annotated[i, 2]))
             if np.hypot(center[0] - ego_xy[0], center[1] - ego_xy[1]) > cfg.annotation_range_m:
                 continue
             n_pts = int(points_in_box(_devkit_box(center, agent.size_wlh, s["yaw"]), points_global).sum())
             vis = next(level for bound, level in VISIBILITY_LEVELS if sweep.agent_visibility[i] < bound)
             attribute = agent.attribute_moving if s["speed"] > STILL_SPEED else agent.attribute_still
-            annotations_by_agent[i].append(
+            self.annotations[i].append(
                 {
                     "token": token(seed, name, "ann", agent.key, k),
                     "sample_token": sample_tok,
-                    "instance_token": agent_tokens[i],
+                    "instance_token": self.agent_tokens[i],
                     "visibility_token": vis,
                     "attribute_tokens": [token("attribute", attribute)],
                     "translation": [float(v) for v in center],
@@ -289,40 +351,45 @@ def generate_scene(job: SceneJob) -> dict[str, list[dict]]:
                 }
             )
 
-    _link(samples)
-    _link(lidar_sd)
-    for rows in cam_sd.values():
-        _link(rows)
-    tables["sample"] = samples
-    tables["sample_data"] = lidar_sd + [r for c in cameras for r in cam_sd[c.channel]]
-    for i, agent in enumerate(layout.agents):
-        anns = annotations_by_agent[i]
-        if not anns:
-            continue
-        _link(anns)
-        tables["sample_annotation"].extend(anns)
-        tables["instance"].append(
+    def finish(self) -> dict[str, list[dict]]:
+        """Link the time-ordered records, add the instances and the scene, write the truth sidecar;
+        return {table name: rows}."""
+        tables, layout, samples = self.tables, self.layout, self.samples
+        topology = layout.street["topology"]
+        _link(samples)
+        _link(self.lidar_sd)
+        for rows in self.cam_sd.values():
+            _link(rows)
+        tables["sample"] = samples
+        tables["sample_data"] = self.lidar_sd + [r for c in self.cameras for r in self.cam_sd[c.channel]]
+        for i, agent in enumerate(layout.agents):
+            anns = self.annotations[i]
+            if not anns:
+                continue
+            _link(anns)
+            tables["sample_annotation"].extend(anns)
+            tables["instance"].append(
+                {
+                    "token": self.agent_tokens[i],
+                    "category_token": token("category", agent.category),
+                    "nbr_annotations": len(anns),
+                    "first_annotation_token": anns[0]["token"],
+                    "last_annotation_token": anns[-1]["token"],
+                }
+            )
+        tables["scene"].append(
             {
-                "token": agent_tokens[i],
-                "category_token": token("category", agent.category),
-                "nbr_annotations": len(anns),
-                "first_annotation_token": anns[0]["token"],
-                "last_annotation_token": anns[-1]["token"],
+                "token": self.scene_token,
+                "log_token": self.log_token,
+                "nbr_samples": len(samples),
+                "first_sample_token": samples[0]["token"],
+                "last_sample_token": samples[-1]["token"],
+                "name": self.name,
+                "description": f"synthetic {topology}, ego {layout.ego_plan}, seed {self.seed}",
             }
         )
-    tables["scene"].append(
-        {
-            "token": scene_token,
-            "log_token": log_token,
-            "nbr_samples": len(samples),
-            "first_sample_token": samples[0]["token"],
-            "last_sample_token": samples[-1]["token"],
-            "name": name,
-            "description": f"synthetic {layout.street['topology']}, ego {layout.ego_plan}, seed {seed}",
-        }
-    )
-    _write_truth(job, layout, agent_tokens, truth_sweeps)
-    return tables
+        _write_truth(self.job, layout, self.agent_tokens, self.truth_sweeps)
+        return tables
 
 
 def _link(rows: list[dict]) -> None:
