@@ -48,7 +48,14 @@ from dogmflow.datasets.records import Box
 from dogmflow.datasets.shards import FUTURE_S, N_PAST, PAST_S, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
 
-from .ground_truth import backward_flow, correct_dogm, ego_footprint, flow_defined, rasterise_agents
+from .ground_truth import (
+    AgentRasters,
+    backward_flow,
+    correct_dogm,
+    ego_footprint,
+    flow_defined,
+    rasterise_agents,
+)
 from .network_input import KeyframePart, crop_probabilities, frame_input, mix
 
 log = logging.getLogger(__name__)
@@ -202,80 +209,166 @@ def build_scene_samples(
         error without it) or ``"gt"`` (the raster).
     :param report: if given, gets ``windows_skipped_at_resets`` (windows left out at filter resets).
     """
+    s_grid = _lss_grid(frames_dir, scene, s_source)
+    doc = load_frames_scene(frames_dir, scene)
+    frames = _SceneFrames.of(
+        doc, _KeyframeGrids(frames_dir, scene, s_grid is not None), grid, s_grid, flow_mode
+    )
+    picks, skipped = plan_windows([kf["timestamp_us"] for kf in doc["keyframes"]], scene_resets(doc))
+    if skipped:
+        log.warning("scene %s: %d windows span a DOGM filter reset and are skipped", scene, skipped)
+    if report is not None:
+        report["windows_skipped_at_resets"] = skipped
+    out = {name: np.zeros((len(picks),) + shape, dtype) for name, (shape, dtype) in array_specs(grid).items()}
+    for n, refs in enumerate(picks):
+        _fill_sample(out, n, refs, frames)
+    # Flow lives on vehicle cells only (the schema's invariant): the ego's cleared footprint too.
+    out["fut_flow"][np.broadcast_to((out["fut_veh"] == 0)[:, :, None], out["fut_flow"].shape)] = 0
+    out["fut_flow_valid"] &= out["fut_veh"]
+    return out
+
+
+def _lss_grid(frames_dir: str, scene: str, s_source: str) -> GridSpec | None:
+    """The BEV grid of the scene's LSS output when S is to come from it, else None (the raster).
+
+    :raises FileNotFoundError: ``s_source="lss"`` and the scene has no complete LSS output.
+    """
     if s_source not in S_SOURCES:
         raise ValueError(f"s_source must be 'auto', 'lss' or 'gt', got {s_source!r}")
     lss = lss_scene_status(frames_dir, scene) if s_source != "gt" else None
     if s_source == "lss" and lss is None:
         raise FileNotFoundError(f"{frames_dir}/{scene} has no complete LSS output (run dogmflow infer-lss)")
-    s_grid = GridSpec.from_dict(lss["grid"]) if lss else None
-    doc = load_frames_scene(frames_dir, scene)
-    keyframes = doc["keyframes"]
-    dogm_cfg = DogmConfig.from_dict(doc["dogm_config"])
-    dogm_grid, ego_body = dogm_cfg.grid, np.vstack([ego_footprint(dogm_cfg), np.zeros((1, 4))])
-    dyn_speed = doc["dynamic_speed_mps"]
-    specs = array_specs(grid)
-    picks, skipped = plan_windows([kf["timestamp_us"] for kf in keyframes], scene_resets(doc))
-    if skipped:
-        log.warning("scene %s: %d windows span a DOGM filter reset and are skipped", scene, skipped)
-    if report is not None:
-        report["windows_skipped_at_resets"] = skipped
-    out = {name: np.zeros((len(picks),) + shape, dtype) for name, (shape, dtype) in specs.items()}
-    cache: dict[int, dict[str, np.ndarray]] = {}
+    return GridSpec.from_dict(lss["grid"]) if lss else None
 
-    def grids(k: int) -> dict[str, np.ndarray]:
-        """P, V (and the LSS S) of keyframe k as float32, read and converted once per scene."""
-        if k not in cache:
-            raw = load_keyframe_grids(frames_dir, scene, k, names=("P", "V"))
-            cache[k] = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
-            cache[k]["S"] = load_lss_s(frames_dir, scene, k) if s_grid is not None else None
-        return cache[k]
 
-    def parts(ref: FrameRef, t_from: dict) -> list[KeyframePart]:
-        """The keyframes of ``ref`` with their weights, each with its ego(t)_from_k."""
+class _KeyframeGrids:
+    """P, V (and the LSS S) of a scene's keyframes as float32, each read and converted once: the
+    windows move forward, so a keyframe before the current window's first is never read again."""
+
+    def __init__(self, frames_dir: str, scene: str, with_s: bool) -> None:
+        self.frames_dir, self.scene, self.with_s = frames_dir, scene, with_s
+        self._cache: dict[int, dict[str, np.ndarray | None]] = {}
+
+    def __getitem__(self, k: int) -> dict[str, np.ndarray | None]:
+        """``P`` <4, h, w>, ``V`` <2, h, w> (DOGM grid) and ``S`` <h', w'> (LSS grid, or None)."""
+        if k not in self._cache:
+            raw = load_keyframe_grids(self.frames_dir, self.scene, k, names=("P", "V"))
+            grids = {"P": raw["P"].astype(np.float32), "V": raw["V"].astype(np.float32)}
+            grids["S"] = load_lss_s(self.frames_dir, self.scene, k) if self.with_s else None
+            self._cache[k] = grids
+        return self._cache[k]
+
+    def forget_before(self, first: int) -> None:
+        """Drop the keyframes before ``first`` (the window's first keyframe)."""
+        for old in [k for k in self._cache if k < first]:
+            del self._cache[old]
+
+    def parts(self, ref: FrameRef, t_from: dict[int, np.ndarray]) -> list[KeyframePart]:
+        """The keyframes of ``ref`` with their weights, each with its ego(t)_from_k (``t_from``)."""
         shares = [(1.0, ref.a)] if ref.w == 0 else [(1.0 - ref.w, ref.a), (ref.w, ref.b)]
-        return [KeyframePart(w, grids(k)["P"], grids(k)["V"], t_from[k], grids(k)["S"]) for w, k in shares]
+        return [KeyframePart(w, self[k]["P"], self[k]["V"], t_from[k], self[k]["S"]) for w, k in shares]
 
-    for n, refs in enumerate(picks):
-        first = min(r.a for r in refs)
-        for old in [k for k in cache if k < first]:  # windows move forward: older ones are done
-            del cache[old]
-        t = keyframes[refs[N_PAST - 1].a]  # t itself is always a keyframe
-        t_from_global = geometry.invert(t["global_from_ego"])
-        t_from = {k: t_from_global @ keyframes[k]["global_from_ego"] for r in refs for k in r.keyframes}
-        previous_boxes = None
-        for slot, ref in enumerate(refs):
-            ka, kb = keyframes[ref.a], keyframes[ref.b]
-            boxes = ka["boxes"] if ref.w == 0 else interpolate_boxes(ka["boxes"], kb["boxes"], ref.w)
-            t_from_tau = t_from[ref.a] if ref.w == 0 else _lerp_pose(t_from[ref.a], t_from[ref.b], ref.w)
-            ego_here = geometry.transform_points(t_from_tau, ego_body)[:2]
-            gt = rasterise_agents(boxes, t_from_global, grid, dyn_speed, ego_footprints=[ego_here])
-            frame = parts(ref, t_from)
-            if slot < N_PAST:
-                S = None if s_grid is not None else gt.vehicle.astype(np.float32)
-                out["inputs"][n, slot], _ = frame_input(frame, dogm_grid, s_grid, grid, S=S)
-                if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
-                    out["det"][n] = np.stack(
-                        [gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic]
-                    )
-                    out["det_dyn_class"][n] = np.stack(
-                        [gt.vehicle_dynamic, gt.pedestrian_dynamic, gt.cyclist_dynamic]
-                    )
-                previous_boxes = boxes
-                continue
-            f = slot - N_PAST
-            out["fut_veh"][n, f] = gt.vehicle
-            out["fut_veh_dyn"][n, f] = gt.vehicle_dynamic
-            out["fut_flow"][n, f] = backward_flow(boxes, previous_boxes, t_from_global, grid, mode=flow_mode)
-            out["fut_flow_valid"][n, f] = flow_defined(boxes, previous_boxes, t_from_global, grid)
-            moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
-            still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
-            corrected = correct_dogm(mix(frame, crop_probabilities(frame, dogm_grid, grid)), moving, still)
-            out["fut_ogm"][n, f] = np.stack([corrected[3], corrected[1], corrected[2]])
-            out["fut_ped"][n, f] = np.stack([gt.pedestrian, gt.pedestrian_dynamic])
-            out["fut_cyc"][n, f] = np.stack([gt.cyclist, gt.cyclist_dynamic])
-            previous_boxes = boxes
-        out["meta"][n] = (refs[N_PAST - 1].a, t["timestamp_us"], n)
-    # Flow lives on vehicle cells only (the schema's invariant): the ego's cleared footprint too.
-    out["fut_flow"][np.broadcast_to((out["fut_veh"] == 0)[:, :, None], out["fut_flow"].shape)] = 0
-    out["fut_flow_valid"] &= out["fut_veh"]
-    return out
+
+@dataclass(frozen=True)
+class _SceneFrames:
+    """What every sample of one frames scene is made from.
+
+    :param ego_body: <np.float64: 3, 4> the ego's footprint corners (ego frame, m; z = 0).
+    :param s_grid: the LSS output's grid when S comes from it; None: S is the vehicle raster.
+    """
+
+    keyframes: list[dict]
+    grids: _KeyframeGrids
+    dogm_grid: GridSpec
+    ego_body: np.ndarray
+    dynamic_speed_mps: float
+    grid: GridSpec
+    s_grid: GridSpec | None
+    flow_mode: str
+
+    @classmethod
+    def of(
+        cls, doc: dict, grids: _KeyframeGrids, grid: GridSpec, s_grid: GridSpec | None, flow_mode: str
+    ) -> _SceneFrames:
+        """From a frames ``scene.json`` (``doc``)."""
+        dogm_cfg = DogmConfig.from_dict(doc["dogm_config"])
+        ego_body = np.vstack([ego_footprint(dogm_cfg), np.zeros((1, 4))])
+        return cls(
+            doc["keyframes"],
+            grids,
+            dogm_cfg.grid,
+            ego_body,
+            doc["dynamic_speed_mps"],
+            grid,
+            s_grid,
+            flow_mode,
+        )
+
+
+def _fill_sample(out: dict[str, np.ndarray], n: int, refs: list[FrameRef], frames: _SceneFrames) -> None:
+    """Sample ``n`` of ``out`` from the window ``refs`` (past frames, then futures): every grid
+    and raster in ego(t)'s frame, t being the last past frame (always a keyframe)."""
+    keyframes, grid = frames.keyframes, frames.grid
+    frames.grids.forget_before(min(r.a for r in refs))
+    t = keyframes[refs[N_PAST - 1].a]
+    t_from_global = geometry.invert(t["global_from_ego"])
+    t_from = {k: t_from_global @ keyframes[k]["global_from_ego"] for r in refs for k in r.keyframes}
+    previous_boxes = None
+    for slot, ref in enumerate(refs):
+        ka, kb = keyframes[ref.a], keyframes[ref.b]
+        boxes = ka["boxes"] if ref.w == 0 else interpolate_boxes(ka["boxes"], kb["boxes"], ref.w)
+        t_from_tau = t_from[ref.a] if ref.w == 0 else _lerp_pose(t_from[ref.a], t_from[ref.b], ref.w)
+        ego_here = geometry.transform_points(t_from_tau, frames.ego_body)[:2]
+        gt = rasterise_agents(boxes, t_from_global, grid, frames.dynamic_speed_mps, ego_footprints=[ego_here])
+        parts = frames.grids.parts(ref, t_from)
+        if slot < N_PAST:
+            _fill_past(out, n, slot, gt, parts, frames)
+        else:
+            _fill_future(out, n, slot - N_PAST, gt, parts, frames, boxes, previous_boxes, t_from_global)
+        previous_boxes = boxes
+    out["meta"][n] = (refs[N_PAST - 1].a, t["timestamp_us"], n)
+
+
+def _fill_past(
+    out: dict[str, np.ndarray],
+    n: int,
+    slot: int,
+    gt: AgentRasters,
+    parts: list[KeyframePart],
+    frames: _SceneFrames,
+) -> None:
+    """Past frame ``slot`` of sample ``n``: the network input, and at t the detections."""
+    S = None if frames.s_grid is not None else gt.vehicle.astype(np.float32)
+    out["inputs"][n, slot], _ = frame_input(parts, frames.dogm_grid, frames.s_grid, frames.grid, S=S)
+    if slot == N_PAST - 1:  # D^dyn is agent-agnostic: every moving agent, not only vehicles
+        out["det"][n] = np.stack(
+            [gt.vehicle, gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic]
+        )
+        out["det_dyn_class"][n] = np.stack([gt.vehicle_dynamic, gt.pedestrian_dynamic, gt.cyclist_dynamic])
+
+
+def _fill_future(
+    out: dict[str, np.ndarray],
+    n: int,
+    f: int,
+    gt: AgentRasters,
+    parts: list[KeyframePart],
+    frames: _SceneFrames,
+    boxes: list[Box],
+    previous_boxes: list[Box],
+    t_from_global: np.ndarray,
+) -> None:
+    """Future step ``f`` of sample ``n``: the agent rasters, the backward flow from the boxes of the
+    frame before (``previous_boxes``) and the DOGM target, its occupied mass made dynamic inside
+    moving boxes and static inside still ones. ``t_from_global``: <4, 4> ego(t)_from_global."""
+    grid = frames.grid
+    out["fut_veh"][n, f] = gt.vehicle
+    out["fut_veh_dyn"][n, f] = gt.vehicle_dynamic
+    out["fut_flow"][n, f] = backward_flow(boxes, previous_boxes, t_from_global, grid, mode=frames.flow_mode)
+    out["fut_flow_valid"][n, f] = flow_defined(boxes, previous_boxes, t_from_global, grid)
+    moving = (gt.vehicle_dynamic | gt.pedestrian_dynamic | gt.cyclist_dynamic).astype(bool)
+    still = ((gt.vehicle | gt.pedestrian | gt.cyclist).astype(bool)) & ~moving
+    corrected = correct_dogm(mix(parts, crop_probabilities(parts, frames.dogm_grid, grid)), moving, still)
+    out["fut_ogm"][n, f] = np.stack([corrected[3], corrected[1], corrected[2]])
+    out["fut_ped"][n, f] = np.stack([gt.pedestrian, gt.pedestrian_dynamic])
+    out["fut_cyc"][n, f] = np.stack([gt.cyclist, gt.cyclist_dynamic])
