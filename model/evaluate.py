@@ -1,7 +1,7 @@
 """``dogmflow evaluate``: the paper's Tables I and II (and more) for trained checkpoints.
 
 Every checkpoint, the references and the ground truth's own flow are scored in one pass over a
-split with :class:`model.metrics.MetricAccumulator`, one accumulator per scene; horizon figures are
+split (:func:`model.scoring.score_split`), one accumulator per scene; horizon figures are
 each metric's ``mean`` (the mean of its defined per-tau values, as the paper averages over 2.5 s),
 and the headline metrics carry per-scene bootstrap intervals (:mod:`model.bootstrap`), with every
 difference "Ours - other" and its interval. Output::
@@ -29,44 +29,19 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Callable
 
 import torch
 
-from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.provenance import provenance
 from dogmflow.datasets.shards import store_grid
 
 from .bootstrap import bootstrap_report
 from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
 from .config import ForecastConfig
-from .metrics import MetricAccumulator, MetricConfig
-from .references import constant_velocity_forecast, persistence_forecast
+from .metrics import MetricConfig
+from .scoring import GROUND_TRUTH, REFERENCES, SceneScores, score_split
 from .tables import GROUND_TRUTH_KIND, NETWORK, REFERENCE, all_tables, grid_label, s_source_label
 
-PERSISTENCE = "Persistence (reference)"
-PERSISTENCE_THRESHOLDED = "Persistence, S > 0.5 (reference)"
-CONSTANT_VELOCITY = "Constant velocity (reference)"
-GROUND_TRUTH = "Ground truth (reference)"
-#: the reference forecasts: label -> (key, what it predicts, forecast(batch, n_future, grid))
-REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = {
-    PERSISTENCE: (
-        "persistence",
-        "veh = S at t, ogm = input O at t, flow = 0, for every tau",
-        lambda batch, n, grid: persistence_forecast(batch, n),
-    ),
-    PERSISTENCE_THRESHOLDED: (
-        "persistence_thresholded",
-        "veh = [S > 0.5] at t, ogm = input O at t, flow = 0, for every tau",
-        lambda batch, n, grid: persistence_forecast(batch, n, threshold=0.5),
-    ),
-    CONSTANT_VELOCITY: (
-        "constant_velocity",
-        "O_dyn at t moved by the DOGM's V for tau x 0.5 s, S by the local dynamic velocity (bilinear "
-        "splatting); O_unk, O_stat kept; flow = -(local velocity of the landed dynamic mass) x 0.5 s",
-        lambda batch, n, grid: constant_velocity_forecast(batch, n, grid),
-    ),
-}
 REFUSED_S = ("gt", "mixed")
 
 
@@ -158,39 +133,6 @@ def forecaster_key(label: str) -> str:
     return re.sub(r"_+", "_", re.sub(r"[^a-z0-9]+", "_", label.lower().replace(" ch)", "ch)"))).strip("_")
 
 
-def _rows(tensors: dict, idx: list[int], batch_size: int) -> dict[str, torch.Tensor]:
-    """The per-sample tensors (first dimension ``batch_size``) at sample indices ``idx``; others
-    (names, scalars) are dropped."""
-    return {
-        k: v[idx] for k, v in tensors.items() if torch.is_tensor(v) and v.ndim and v.shape[0] == batch_size
-    }
-
-
-class SceneScores:
-    """One :class:`MetricAccumulator` per (forecaster, scene): the split's totals and the bootstrap's
-    per-scene sums from the same batches."""
-
-    def __init__(self, config: MetricConfig) -> None:
-        self.config = config
-        self.accs: dict[str, dict[str, MetricAccumulator]] = {}
-
-    def update(self, label: str, out: dict, batch: dict, diversity: list[dict] | None = None) -> None:
-        """Add ``out`` (a whole batch's forecast), split by the batch's ``scene`` names."""
-        scenes = batch["scene"]
-        for scene in sorted(set(scenes)):
-            idx = [k for k, s in enumerate(scenes) if s == scene]
-            acc = self.accs.setdefault(label, {}).setdefault(scene, MetricAccumulator(self.config))
-            acc.update(_rows(out, idx, len(scenes)), _rows(batch, idx, len(scenes)))
-            if diversity is not None:
-                acc.update_diversity([_rows(d, idx, len(scenes)) for d in diversity], "veh")
-
-    def total(self, label: str) -> MetricAccumulator:
-        merged = MetricAccumulator(self.config)
-        for acc in self.accs[label].values():
-            merged.merge(acc)
-        return merged
-
-
 @torch.no_grad()
 def evaluate(
     checkpoints: list[str],
@@ -213,25 +155,17 @@ def evaluate(
     :param samples: K >= 2: also draw K futures per batch from the present distribution (Ours only)
         and score their diversity; 0: none.
     :param max_batches: stop after this many batches (None: the whole split).
-    :param persistence: add the references (:data:`REFERENCES`) and the ground truth.
+    :param persistence: add the references (:data:`model.scoring.REFERENCES`) and the ground truth.
     :param allow_gt_s: score a store whose S is the ground-truth raster (``gt`` / ``mixed``);
         refused otherwise (:func:`check_s_source`).
     :param n_resamples: bootstrap replicates of the per-scene intervals (seeded by ``seed``).
     :return: the content of ``metrics.json``, plus ``files`` (the paths written).
     """
-    from tqdm import tqdm
+    from dogmflow.datasets.shards import ShardDataset
 
-    from dogmflow.datasets.shards import ShardDataset, open_store
-
-    from .data import make_loader, to_device
     from .predict import load_forecaster
 
-    if not checkpoints and not persistence:
-        raise ValueError("nothing to evaluate: no checkpoints and no persistence reference")
-    if samples == 1 or samples < 0:
-        raise ValueError(f"--samples must be 0 or at least 2 (diversity compares draws), got {samples}")
-    if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    _check_arguments(checkpoints, persistence, samples, batch_size)
     s_source = check_s_source(store, allow_gt_s)
     metric_config = metric_config_for(store)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -244,27 +178,50 @@ def evaluate(
     data = ShardDataset(store, split)
     if len(data) == 0:
         raise ValueError(f"split {split!r} of {store} has no samples")
-    n_future = int(data[0]["fut_veh"].shape[0])
     scores = SceneScores(metric_config)
-    torch.manual_seed(seed)  # the latent draws of --samples
-    loader = make_loader(data, batch_size, workers)
-    total = len(loader) if max_batches is None else min(len(loader), max_batches)
-    for k, batch in enumerate(
-        tqdm(loader, total=total, desc=f"evaluate {split}", unit="batch", disable=not progress)
-    ):
-        if k >= total:
-            break
-        batch = to_device(batch, device)
-        for lab, model in zip(labels, models):
-            draws = None
-            if samples >= 2 and getattr(model, "arch", "") == "dogmflow":
-                draws = model.draw_futures(batch, samples)
-            scores.update(lab, model(batch), batch, draws)
-        if persistence:
-            for lab, (_, _, forecast) in REFERENCES.items():
-                scores.update(lab, forecast(batch, n_future, grid), batch)
-            scores.update(GROUND_TRUTH, {"veh": batch["fut_veh"], "flow": batch["fut_flow"]}, batch)
+    total = score_split(
+        dict(zip(labels, models)),
+        data,
+        scores,
+        grid,
+        device,
+        batch_size=batch_size,
+        samples=samples,
+        max_batches=max_batches,
+        references=persistence,
+        workers=workers,
+        seed=seed,
+        progress=progress,
+        desc=f"evaluate {split}",
+    )
+    networks = _forecaster_entries(labels, checkpoints, cfgs, scores, persistence)
+    ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
+    subject = (ours or [networks[lab]["key"] for lab in labels] or [None])[0]
+    run = {"store": store, "split": split, "s_source": s_source, "grid": grid, "checkpoints": checkpoints}
+    report = _report(run, scores, networks, total, samples, subject, n_resamples, seed)
+    report["files"] = write_report(report, out_dir)
+    return report
 
+
+def _check_arguments(checkpoints: list[str], persistence: bool, samples: int, batch_size: int) -> None:
+    """Refuse what :func:`evaluate` cannot score, before anything is loaded."""
+    if not checkpoints and not persistence:
+        raise ValueError("nothing to evaluate: no checkpoints and no persistence reference")
+    if samples == 1 or samples < 0:
+        raise ValueError(f"--samples must be 0 or at least 2 (diversity compares draws), got {samples}")
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+
+
+def _forecaster_entries(
+    labels: list[str],
+    checkpoints: list[str],
+    cfgs: list[ForecastConfig],
+    scores: SceneScores,
+    references: bool,
+) -> dict[str, dict]:
+    """``networks`` of the report: label -> kind, key, arch, the totals' result and what it is
+    (a network's checkpoint, training and config; a reference's description)."""
     networks: dict[str, dict] = {}
     for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
         folder = resolve_checkpoint(ckpt)
@@ -277,41 +234,58 @@ def evaluate(
             "config": cfg.to_dict(),
             "result": scores.total(lab).result(),
         }
-    if persistence:
-        for lab, (key, description, _) in REFERENCES.items():
-            networks[lab] = {
-                "kind": REFERENCE,
-                "key": key,
-                "arch": key,
-                "result": scores.total(lab).result(),
-                "description": description,
-            }
-        networks[GROUND_TRUTH] = {
-            "kind": GROUND_TRUTH_KIND,
-            "key": "ground_truth",
-            "arch": "ground_truth",
-            "result": scores.total(GROUND_TRUTH).result(),
-            "description": "the true vehicles and flow scored as a prediction",
+    if not references:
+        return networks
+    for lab, (key, description, _) in REFERENCES.items():
+        networks[lab] = {
+            "kind": REFERENCE,
+            "key": key,
+            "arch": key,
+            "result": scores.total(lab).result(),
+            "description": description,
         }
+    networks[GROUND_TRUTH] = {
+        "kind": GROUND_TRUTH_KIND,
+        "key": "ground_truth",
+        "arch": "ground_truth",
+        "result": scores.total(GROUND_TRUTH).result(),
+        "description": "the true vehicles and flow scored as a prediction",
+    }
+    return networks
+
+
+def _report(
+    run: dict,
+    scores: SceneScores,
+    networks: dict[str, dict],
+    batches: int,
+    samples: int,
+    subject: str | None,
+    n_resamples: int,
+    seed: int,
+) -> dict:
+    """The content of ``metrics.json``: what was scored (``run``: store, split, s_source, grid,
+    checkpoints) and how, every forecaster's result, and the bootstrap around ``subject``."""
+    from dogmflow.datasets.shards import open_store
+
+    store = run["store"]
     forecasters = {
         n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND
     }
-    ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
-    subject = (ours or [networks[lab]["key"] for lab in labels] or [None])[0]
     first = next(iter(networks.values()))["result"]
     report = {
         "provenance": provenance(
             store=os.path.abspath(store), store_code_version=open_store(store).attrs.get("code_version")
         ),
         "store": os.path.abspath(store),
-        "split": split,
+        "split": run["split"],
         "scenes": sorted(next(iter(scores.accs.values()))),
-        "s_source": s_source,
-        "grid": grid.to_dict(),
+        "s_source": run["s_source"],
+        "grid": run["grid"].to_dict(),
         "dynamic_vehicle_mask": first.get("dynamic_vehicle_mask"),
         "flow_mask": first.get("flow_mask"),
-        "checkpoints": [os.path.abspath(c) for c in checkpoints],
-        "batches": total,
+        "checkpoints": [os.path.abspath(c) for c in run["checkpoints"]],
+        "batches": batches,
         "samples": samples,
         "n_samples": first["n_samples"],
         "tau_s": first["tau_s"],
@@ -320,7 +294,6 @@ def evaluate(
         "bootstrap": bootstrap_report(forecasters, subject, n_resamples=n_resamples, seed=seed),
     }
     report["bootstrap"]["subject"] = subject
-    report["files"] = write_report(report, out_dir)
     return report
 
 

@@ -1,6 +1,6 @@
 """The references every forecaster is scored against, computed from a batch's inputs alone.
 
-What a user would use instead of a trained network (``model.evaluate`` scores each in the same
+What a user would use instead of a trained network (``model.scoring`` scores each in the same
 pass as the checkpoints, and every table and figure has a row for each):
 
 * **Persistence**: the present repeated: ``veh_tau = S_t``, ``ogm_tau = O_t``, ``flow_tau = 0``.
