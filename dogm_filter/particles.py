@@ -6,7 +6,7 @@ Cells are flattened ``r * W + c`` on the :class:`~datasets.grid.GridSpec`; kerne
 grid as a :class:`~dogm_filter.kernel_params.GridGeometry` (x0, y0, res, rows H, cols W) where
 (x0, y0) is the metric centre of cell (0, 0), read off ``GridSpec.metres_from_cell(0, 0)``, so
 that x = x0 - r * res, y = y0 - c * res, and a point's cell is floor(H / 2 - 0.5 - x / res +
-0.5), ``GridSpec.cell_index``'s arithmetic to the last bit (tests/test_dogm_kernels.py checks
+0.5), ``GridSpec.cell_index``'s arithmetic to the last bit (tests/dogm_filter/test_dogm_kernels.py checks
 both on random points and cell borders). A float becomes an index only after a range check, so
 any finite or non-finite input is safe.
 

@@ -23,7 +23,7 @@ recorded file was checked both ways. They are bound to the machine code, though:
 The JSON records that environment and the test skips, saying so, where it differs; rewrite the
 file there from a commit known to be good::
 
-    python tests/test_dogm_bit_identical.py --write
+    python tests/dogm_filter/test_dogm_bit_identical.py --write
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-GOLDEN = Path(__file__).resolve().parent / "data" / "dogm_street_world_sha256.json"
-WORLD_SEED = 11  # the street-world tests' seed (tests/test_world_dogm.py)
+GOLDEN = Path(__file__).resolve().parent.parent / "data" / "dogm_street_world_sha256.json"
+WORLD_SEED = 11  # the street-world tests' seed (tests/dogm_filter/test_world_dogm.py)
 SCENE = "scene-0001"
 DURATION_S = 2.0
 
@@ -151,7 +151,7 @@ def test_the_filter_is_bit_identical_on_the_street_world(tmp_path):
     if recorded["environment"] != here:
         pytest.skip(
             f"hashes recorded on {recorded['environment']}, this is {here}: rewrite them from a "
-            "known-good commit (python tests/test_dogm_bit_identical.py --write)"
+            "known-good commit (python tests/dogm_filter/test_dogm_bit_identical.py --write)"
         )
     got = street_world_hashes(str(tmp_path / "world"))
     assert _first_difference(recorded["sweeps"], got) is None, _first_difference(recorded["sweeps"], got)
