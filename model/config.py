@@ -37,6 +37,8 @@ class NetworkConfig:
     ogm: bool = True  # Z^ogm: [O_unk, O_stat, O_dyn] per tau, with skips from E_phi
     velocity_unit_mps: float = 10.0  # inputs vx, vy are divided by this, so they sit near unit scale
     occupancy_prior: float = 0.01  # initial P^veh and D: the share of occupied cells in a scene
+    prior: str = "none"  # none (the paper) | persistence | constant_velocity: the heads predict a
+    #                      residual over that reference's forecast and start at it (model/prior.py)
     flow_scale_m: float = 2.0  # the flow channels' pre-activation unit, metres: a 0.5 s step of a
     #                          14 m/s car is 7 m, so outputs stay near unit scale
 

@@ -18,6 +18,7 @@ from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 
 from .config import ForecastConfig, NetworkConfig
 from .layers import ConvBlock, ConvGRUCell, ConvLSTMCell, ResUnit, UpDecoder
+from .prior import check_prior, prior_forecast
 from .warp import FlowWarp
 
 VELOCITY_CHANNELS = slice(3, 5)  # vx, vy in X = [O_unk, O_stat, O_dyn, vx, vy, S]
@@ -114,13 +115,29 @@ class DogmFlowNet(nn.Module):
         # probabilities whose sum never exceeds 1 (docs/design.md's channel invariant).
         self.ogm_head = UpDecoder(hid, widths, 4, skips=tuple(reversed(enc[:-1]))) if n.ogm else None
         self.warp = FlowWarp(grid)
-        # Occupancy is rare (vehicles cover ~1 % of cells): start the logits at that prior, not at
-        # 0.5, so the first steps do not spend themselves unlearning a grid full of half-vehicles.
-        prior = math.log(n.occupancy_prior / (1 - n.occupancy_prior))
+        self.grid = grid
+        check_prior(n.prior)
+        if n.prior != "none":
+            self._start_at_prior()
+        else:
+            # Occupancy is rare (vehicles cover ~1 % of cells): start the logits at that prior, not
+            # at 0.5, so the first steps do not spend themselves unlearning a grid of half-vehicles.
+            occupancy_logit = math.log(n.occupancy_prior / (1 - n.occupancy_prior))
+            with torch.no_grad():
+                self.veh_head.out.bias.fill_(occupancy_logit)
+                if self.det_head is not None:
+                    self.det_head.out.bias.fill_(occupancy_logit)
+
+    def _start_at_prior(self) -> None:
+        """Residual heads (:mod:`model.prior`): every head's last conv at 0, so that the untrained
+        network outputs the reference; a learnt gain on the reference's logits of P^veh, D^veh and
+        D^dyn lets training sharpen or soften them (a soft LSS grid is over-confident)."""
         with torch.no_grad():
-            self.veh_head.out.bias.fill_(prior)
-            if self.det_head is not None:
-                self.det_head.out.bias.fill_(prior)
+            for head in (self.veh_head, self.flow_head, self.det_head, self.ogm_head):
+                if head is not None:
+                    head.out.weight.zero_()
+                    head.out.bias.zero_()
+        self.prior_gain = nn.Parameter(torch.ones(3))  # P^veh, D^veh, D^dyn
 
     # -- pieces --------------------------------------------------------------------------------
     def _scaled_inputs(self, inputs: torch.Tensor) -> torch.Tensor:
@@ -159,21 +176,41 @@ class DogmFlowNet(nn.Module):
             out.append(x)
         return torch.stack(out, dim=1)
 
-    def decode(self, future: torch.Tensor, skips: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-        """h^_1..T -> the heads' outputs and the warped grids (the contract's keys, plus logits)."""
+    def prior(self, batch: dict) -> dict[str, torch.Tensor] | None:
+        """The reference the heads refine (:mod:`model.prior`), None for the paper's network."""
+        if self.n.prior == "none":
+            return None
+        return prior_forecast(batch, self.n.prior, self.n.n_future, self.grid)
+
+    def decode(
+        self, future: torch.Tensor, skips: list[torch.Tensor], prior: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """h^_1..T -> the heads' outputs and the warped grids (the contract's keys, plus logits).
+
+        :param prior: :meth:`prior`'s reference, which the heads' outputs are added to (None: none).
+        """
         B, T = future.shape[:2]
         flat = future.flatten(0, 1)
         out: dict[str, torch.Tensor] = {}
         out["veh_logits"] = self.veh_head(flat).unflatten(0, (B, T))[:, :, 0]
+        if prior is not None:
+            out["veh_logits"] = out["veh_logits"] + self.prior_gain[0] * prior["veh_logits"]
         out["veh"] = torch.sigmoid(out["veh_logits"])
         if self.flow_head is not None:
             out["flow"] = self.flow_head(flat).unflatten(0, (B, T)) * self.n.flow_scale_m
+            if prior is not None:
+                out["flow"] = out["flow"] + prior["flow"]
         if self.det_head is not None:
             out["det_logits"] = self.det_head(future[:, 0])
+            if prior is not None:
+                out["det_logits"] = out["det_logits"] + self.prior_gain[1:, None, None] * prior["det_logits"]
             out["det"] = torch.sigmoid(out["det_logits"])
         if self.ogm_head is not None:
             terms = self.ogm_head.skip_terms(list(reversed(skips)))  # coarse to fine, once per sample
-            probs = torch.softmax(self.ogm_head(flat, terms, repeat=T).float(), dim=1).unflatten(0, (B, T))
+            logits = self.ogm_head(flat, terms, repeat=T).float().unflatten(0, (B, T))
+            if prior is not None:
+                logits = logits + prior["ogm_logprobs"]
+            probs = torch.softmax(logits, dim=2)
             out["ogm"] = probs[:, :, [3, 1, 2]]  # [free, stat, dyn, unk] -> [O_unk, O_stat, O_dyn]
         if self.n.flow:
             flow = out["flow"].float()
@@ -204,7 +241,7 @@ class DogmFlowNet(nn.Module):
             z = mu_p + torch.randn_like(mu_p) * torch.exp(0.5 * logvar_p)
         else:  # the paper's evaluation: the mean of the present distribution
             z = mu_p
-        out.update(self.decode(self.rollout(h, z), skips))
+        out.update(self.decode(self.rollout(h, z), skips, self.prior(batch)))
         return out
 
     def draw_futures(self, batch: dict, k: int) -> list[dict[str, torch.Tensor]]:
@@ -212,10 +249,10 @@ class DogmFlowNet(nn.Module):
         only the rollout and the heads run per draw."""
         h, skips = self.encode_past(batch["inputs"])
         mu_p, logvar_p = self.present(h)
-        draws = []
+        prior, draws = self.prior(batch), []
         for _ in range(k):
             z = mu_p + torch.randn_like(mu_p) * torch.exp(0.5 * logvar_p)
-            draws.append(self.decode(self.rollout(h, z), skips))
+            draws.append(self.decode(self.rollout(h, z), skips, prior))
         return draws
 
     def loss(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
