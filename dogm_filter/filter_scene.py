@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dogmflow.datasets.frames_store import write_npz
+from dogmflow.datasets.half import to_float16
 from dogmflow.datasets.records import Scene
 
 from .config import DogmConfig
@@ -45,9 +46,9 @@ def save_dogm(path: str, dogm: Dogm) -> None:
     and inspection)."""
     write_npz(
         path,
-        P=dogm.P.astype(np.float16),
-        V=dogm.V.astype(np.float16),
-        V_cov=dogm.V_cov.astype(np.float16),
+        P=to_float16(dogm.P),
+        V=to_float16(dogm.V),
+        V_cov=to_float16(dogm.V_cov),
         global_from_ego=dogm.global_from_ego,
         timestamp_us=np.int64(dogm.timestamp_us),
     )

@@ -52,12 +52,15 @@ def _guarded(func: Callable, name: str, args: tuple) -> UnitResult:
 
 
 def _one_thread_per_worker() -> None:
-    """N workers on N cores, not N x (Numba's and OpenCV's own threads)."""
+    """N workers on N cores, not N x (Numba's, OpenCV's and torch's own threads: the stages cast
+    their grids to and from float16 with torch, datasets.half)."""
     import cv2
     import numba
+    import torch
 
     numba.set_num_threads(1)
     cv2.setNumThreads(1)
+    torch.set_num_threads(1)
 
 
 def _die_with(parent_pid: int) -> None:

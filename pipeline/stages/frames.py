@@ -18,8 +18,6 @@ import os
 import shutil
 from collections.abc import Callable
 
-import numpy as np
-
 from dogmflow.datasets import frames_store
 from dogmflow.datasets.errors import DatasetError
 from dogmflow.datasets.frames_store import (
@@ -30,6 +28,7 @@ from dogmflow.datasets.frames_store import (
     scene_dir,
     write_keyframe,
 )
+from dogmflow.datasets.half import to_float16
 from dogmflow.datasets.locks import exclusive_writer
 from dogmflow.datasets.names import plain_name
 from dogmflow.datasets.open import cached_adapter
@@ -168,8 +167,8 @@ def run_frames_scene(
             write_keyframe(
                 os.path.join(tmp, keyframe_name(k)),
                 {
-                    "P": dogm.P.astype(np.float16),
-                    "V": dogm.V.astype(np.float16),
+                    "P": to_float16(dogm.P),
+                    "V": to_float16(dogm.V),
                     "vehicle": gt.vehicle,
                     "vehicle_dynamic": gt.vehicle_dynamic,
                     "pedestrian": gt.pedestrian,
