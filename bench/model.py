@@ -157,7 +157,7 @@ def main() -> None:
         stages = {
             "encode_ms": lambda: net.encode_past(b1["inputs"]),
             "rollout_ms": lambda: net.rollout(h, z),
-            "heads_warps_ms": lambda: net.decode(fut, skips),
+            "heads_warps_ms": lambda: net.decode(fut, skips, net.prior(b1)),
         }
         for name, fn in stages.items():
             figures[name] = round(1e3 * statistics.median(timed(fn, reps, device)), 1)

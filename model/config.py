@@ -14,6 +14,9 @@ from dogmflow.datasets import settings
 from dogmflow.datasets.grid import GridSpec, sample_grid_from
 from dogmflow.datasets.shards import INPUT_CHANNELS, N_FUTURE, N_PAST
 
+#: What ``network.prior`` may name: the reference forecast the heads refine (model/prior.py).
+PRIORS = ("none", "persistence", "constant_velocity")
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -37,10 +40,16 @@ class NetworkConfig:
     ogm: bool = True  # Z^ogm: [O_unk, O_stat, O_dyn] per tau, with skips from E_phi
     velocity_unit_mps: float = 10.0  # inputs vx, vy are divided by this, so they sit near unit scale
     occupancy_prior: float = 0.01  # initial P^veh and D: the share of occupied cells in a scene
+    #                                (unused with a prior below: the heads then start at it)
     prior: str = "none"  # none (the paper) | persistence | constant_velocity: the heads predict a
-    #                      residual over that reference's forecast and start at it (model/prior.py)
+    #                      residual over that reference's forecast and start at it (model/prior.py;
+    #                      a motion prior, not the CVAE's present distribution P(z | h_t))
     flow_scale_m: float = 2.0  # the flow channels' pre-activation unit, metres: a 0.5 s step of a
     #                          14 m/s car is 7 m, so outputs stay near unit scale
+
+    def __post_init__(self) -> None:
+        if self.prior not in PRIORS:  # named when the config is read, not after the data stages
+            raise ValueError(f"network.prior must be one of {PRIORS}, got {self.prior!r}")
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
 
 from .config import ForecastConfig, NetworkConfig
 from .layers import ConvBlock, ConvGRUCell, ConvLSTMCell, ResUnit, UpDecoder
-from .prior import check_prior, prior_forecast
+from .prior import prior_forecast
 from .warp import FlowWarp
 
 VELOCITY_CHANNELS = slice(3, 5)  # vx, vy in X = [O_unk, O_stat, O_dyn, vx, vy, S]
@@ -115,8 +115,6 @@ class DogmFlowNet(nn.Module):
         # probabilities whose sum never exceeds 1 (docs/design.md's channel invariant).
         self.ogm_head = UpDecoder(hid, widths, 4, skips=tuple(reversed(enc[:-1]))) if n.ogm else None
         self.warp = FlowWarp(grid)
-        self.grid = grid
-        check_prior(n.prior)
         if n.prior != "none":
             self._start_at_prior()
         else:
@@ -177,18 +175,23 @@ class DogmFlowNet(nn.Module):
         return torch.stack(out, dim=1)
 
     def prior(self, batch: dict) -> dict[str, torch.Tensor] | None:
-        """The reference the heads refine (:mod:`model.prior`), None for the paper's network."""
+        """The reference the heads refine, None for the paper's network: :func:`model.prior.
+        prior_forecast`'s ``veh_logits <B, T, H, W>``, ``flow <B, T, 2, H, W>``, ``ogm_logprobs
+        <B, T, 4, H, W>`` and ``det_logits <B, 2, H, W>``."""
         if self.n.prior == "none":
             return None
-        return prior_forecast(batch, self.n.prior, self.n.n_future, self.grid)
+        return prior_forecast(batch, self.n.prior, self.n.n_future, self.warp.grid)
 
     def decode(
         self, future: torch.Tensor, skips: list[torch.Tensor], prior: dict[str, torch.Tensor] | None = None
     ) -> dict[str, torch.Tensor]:
         """h^_1..T -> the heads' outputs and the warped grids (the contract's keys, plus logits).
 
-        :param prior: :meth:`prior`'s reference, which the heads' outputs are added to (None: none).
+        :param prior: :meth:`prior`'s reference (None exactly when ``network.prior`` is none): the
+            heads' outputs are added to its flow and log-probabilities, and to its gain-scaled logits.
         """
+        if (prior is None) != (self.n.prior == "none"):  # the residual heads alone mean nothing
+            raise ValueError(f"network.prior is {self.n.prior!r}: pass decode the batch's model.prior(batch)")
         B, T = future.shape[:2]
         flat = future.flatten(0, 1)
         out: dict[str, torch.Tensor] = {}

@@ -1,5 +1,8 @@
 """A reference forecast that the network's heads refine (``network.prior``; the paper has none).
 
+A *motion prior* in the forecasting sense: a forecast made before learning anything. It is not
+the CVAE's present distribution P(z | h_t) (``DogmFlowNet.present``).
+
 With ``prior = "constant_velocity"`` (or ``"persistence"``) every head predicts a *residual* over
 what that reference forecasts from the same inputs (``model.references``), and the heads' last
 convolutions start at zero, so that an untrained network *is* the reference and training can only
@@ -15,7 +18,8 @@ move it where the loss says the reference is wrong:
 Why: on CPU budgets the paper's network spends its first thousands of steps at the constant
 prior of P^veh, below thresholded persistence and constant velocity
 (docs/results/forecast-vs-baselines/), while constant velocity already encodes most of the
-motion. The reference is computed without gradient: it is an input, not a learnt part.
+motion. The reference is computed without gradient and outside autocast (float32, as the scored
+reference rows): it is an input, not a learnt part.
 """
 
 from __future__ import annotations
@@ -27,8 +31,6 @@ from dogmflow.datasets.shards import INPUT_CHANNELS
 
 from .references import constant_velocity_forecast, persistence_forecast
 
-PRIORS = ("none", "persistence", "constant_velocity")
-
 #: The clamp of a prior probability before its logit or log: ``logit(1e-3) = -6.9``, confident
 #: enough for an empty cell, and a finite gradient for the head that corrects it.
 PRIOR_EPS = 1e-3
@@ -37,25 +39,27 @@ _S = INPUT_CHANNELS.index("S")
 _DYN = INPUT_CHANNELS.index("O_dyn")
 
 
-def check_prior(name: str) -> None:
-    if name not in PRIORS:
-        raise ValueError(f"network.prior must be one of {PRIORS}, got {name!r}")
+def _reference(batch: dict, name: str, n_future: int, grid: GridSpec) -> dict[str, torch.Tensor]:
+    if name == "persistence":
+        return persistence_forecast(batch, n_future)
+    if name == "constant_velocity":
+        return constant_velocity_forecast(batch, n_future, grid)
+    raise ValueError(f"no reference forecast is called {name!r} (persistence, constant_velocity)")
 
 
 @torch.no_grad()
 def prior_forecast(batch: dict, name: str, n_future: int, grid: GridSpec) -> dict[str, torch.Tensor]:
     """The reference's forecast in the heads' terms.
 
-    :param batch: the contract's batch (``inputs <B, 3, 6, H, W>``).
+    :param batch: the contract's batch (``inputs <B, 3, 6, H, W>``, velocities in m/s).
+    :param name: ``persistence`` or ``constant_velocity`` (``config.PRIORS`` less ``none``).
+    :param n_future: T, the steps forecast; :param grid: the sample grid (cells to metres).
     :return: ``veh_logits <B, T, H, W>``, ``flow <B, T, 2, H, W>`` (m), ``ogm_logprobs
         <B, T, 4, H, W>`` in the DOGM head's order [free, stat, dyn, unk], ``det_logits
         <B, 2, H, W>`` ([S_t, O^dyn_t] as logits).
     """
-    check_prior(name)
-    if name == "persistence":
-        ref = persistence_forecast(batch, n_future)
-    else:
-        ref = constant_velocity_forecast(batch, n_future, grid)
+    with torch.autocast(batch["inputs"].device.type, enabled=False):
+        ref = _reference(batch, name, n_future, grid)
     unk, stat, dyn = ref["ogm"].float().unbind(2)
     free = (1 - unk - stat - dyn).clamp_min(0)
     four = torch.stack([free, stat, dyn, unk], dim=2)

@@ -48,8 +48,9 @@ def main() -> None:
         dyn = dynamic_vehicle_mask(batch)
         true_sum[0] += float((planar_norm(batch["fut_flow"], 2) * dyn).sum())
         true_sum[1] += float(dyn.sum())
+        reference = model.prior(batch)
         for name, z in (("prior_mean", mu_p), ("posterior_mean", mu_q)):
-            out = model.decode(model.rollout(h, z), skips)
+            out = model.decode(model.rollout(h, z), skips, reference)
             accs[name].update(out, batch)
             flow_sums[name][0] += float((planar_norm(out["flow"], 2) * dyn).sum())
             flow_sums[name][1] += float(dyn.sum())
