@@ -24,9 +24,11 @@ def to_float16(values: np.ndarray) -> np.ndarray:
     return torch.from_numpy(a).to(torch.float16).numpy()
 
 
-def from_float16(values: np.ndarray) -> np.ndarray:
-    """<np.float16: any> -> <np.float32: same shape>, as ``values.astype(np.float32)`` (exact)."""
+def to_float32(values: np.ndarray) -> np.ndarray:
+    """<any float: any> -> <np.float32: same shape>, as ``values.astype(np.float32)``: float16
+    through torch (exact), any other dtype through NumPy (a float32 file is read as it is)."""
+    if values.dtype != np.float16:
+        return values.astype(np.float32)
     import torch
 
-    a = np.ascontiguousarray(values, dtype=np.float16)
-    return torch.from_numpy(a).to(torch.float32).numpy()
+    return torch.from_numpy(np.ascontiguousarray(values)).to(torch.float32).numpy()

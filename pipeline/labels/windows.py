@@ -44,7 +44,7 @@ from dogmflow.datasets.frames_store import (
     scene_dir,
 )
 from dogmflow.datasets.grid import SAMPLE_GRID, GridSpec
-from dogmflow.datasets.half import from_float16
+from dogmflow.datasets.half import to_float32
 from dogmflow.datasets.records import Box
 from dogmflow.datasets.shards import FUTURE_S, N_PAST, PAST_S, array_specs
 from dogmflow.dogm_filter.config import DogmConfig
@@ -254,7 +254,7 @@ class _KeyframeGrids:
         """``P`` <4, h, w>, ``V`` <2, h, w> (DOGM grid) and ``S`` <h', w'> (LSS grid, or None)."""
         if k not in self._cache:
             raw = load_keyframe_grids(self.frames_dir, self.scene, k, names=("P", "V"))
-            grids = {"P": from_float16(raw["P"]), "V": from_float16(raw["V"])}
+            grids = {"P": to_float32(raw["P"]), "V": to_float32(raw["V"])}
             grids["S"] = load_lss_s(self.frames_dir, self.scene, k) if self.with_s else None
             self._cache[k] = grids
         return self._cache[k]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dogmflow.datasets.half import from_float16, to_float16
+from dogmflow.datasets.half import to_float16, to_float32
 
 
 def _bits16(a: np.ndarray) -> np.ndarray:
@@ -13,7 +13,7 @@ def _bits16(a: np.ndarray) -> np.ndarray:
 
 def test_every_float16_value_widens_to_numpys_float32():
     every = np.arange(2**16, dtype=np.uint32).astype(np.uint16).view(np.float16)
-    ours, numpys = from_float16(every), every.astype(np.float32)
+    ours, numpys = to_float32(every), every.astype(np.float32)
     assert ours.dtype == np.float32 and ours.shape == every.shape
     same = (ours.view(np.uint32) == numpys.view(np.uint32)) | (np.isnan(ours) & np.isnan(numpys))
     assert same.all()
@@ -43,4 +43,10 @@ def test_a_dogm_shaped_grid_keeps_its_shape_and_bits():
     rng = np.random.default_rng(1)
     P = (rng.random((4, 64, 48)) * 1e-5).astype(np.float32)[:, :, ::2]  # strided, subnormal in half
     assert _bits16(to_float16(P)).tolist() == _bits16(P.astype(np.float16)).tolist()
-    assert from_float16(to_float16(P)).shape == P.shape
+    assert to_float32(to_float16(P)).shape == P.shape
+
+
+def test_widening_leaves_a_float32_or_float64_grid_unrounded():
+    """A keyframe file may hold float32 grids (the online test's frames): read as they are."""
+    P = np.array([[1 / 3, 1e-7]], np.float32)
+    assert to_float32(P).tolist() == P.tolist() and to_float32(P.astype(np.float64)).dtype == np.float32
