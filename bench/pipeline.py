@@ -3,12 +3,15 @@
 Figures (the last line is one JSON object):
 
 - ``samples_per_s_1w`` / ``samples_per_s_2w``: training samples out per wall second, frames and
-  shards together, with 1 and 2 worker processes; ``speedup_2w`` their ratio (target >= 1.7x);
+  shards together, with 1 and 2 worker processes; ``speedup_2w`` their ratio (the goal: >= 1.8x);
 - ``peak_rss_mb_per_worker``: the largest resident set of a worker process;
 - ``bytes_per_sample``: bytes of the Zarr store per sample (zstd, float16/uint8);
 - ``frames_s_per_sweep``, ``shards_s_per_sample``: per-unit costs on one core;
 - ``scene_core_s``: their projection to a nuScenes-size scene (20 s: 201 sweeps at 10 Hz, 33
-  samples), in core-seconds; the project's goal is at most 40 s.
+  samples), in core-seconds; the project's goal is at most 20 s;
+- ``trainval_16core_min``: what that makes nuScenes trainval (850 scenes) on one 16-core machine,
+  one worker per core, at this run's 2-worker scaling per pair of cores (``speedup_2w / 2`` of
+  linear), in minutes.
 
 Usage: ``python bench/pipeline.py [--quick]`` (``--quick``: 2 scenes of 6 s, under 3 minutes;
 default: 4 scenes of 20 s).
@@ -31,6 +34,9 @@ from dogmflow.pipeline.executor import run_units
 from dogmflow.pipeline.sample_store import create_store
 from dogmflow.pipeline.stages.frames import frames_job
 from dogmflow.pipeline.stages.shards import shards_job
+
+#: Scenes of nuScenes trainval (the 700 + 150 of v1.0-trainval).
+TRAINVAL_SCENES = 850
 
 
 def timed_frames(*args) -> tuple[float, float]:
@@ -106,6 +112,8 @@ def main() -> None:
         two = run(world, synth.version, os.path.join(tmp, "w2"), 2, cfg)
     frames_s_per_sweep = one["frames_s"] / one["sweeps"]
     shards_s_per_sample = one["shards_s"] / max(one["samples"], 1)
+    scene_core_s = 201 * frames_s_per_sweep + 33 * shards_s_per_sample
+    efficiency = (one["wall_s"] / two["wall_s"]) / 2  # per core, as 2 workers scale on this host
     figures = {
         "samples_per_s_1w": round(one["samples"] / one["wall_s"], 3),
         "samples_per_s_2w": round(two["samples"] / two["wall_s"], 3),
@@ -114,7 +122,8 @@ def main() -> None:
         "bytes_per_sample": int(one["bytes"] / max(one["samples"], 1)),
         "frames_s_per_sweep": round(frames_s_per_sweep, 3),
         "shards_s_per_sample": round(shards_s_per_sample, 3),
-        "scene_core_s": round(201 * frames_s_per_sweep + 33 * shards_s_per_sample, 1),
+        "scene_core_s": round(scene_core_s, 1),
+        "trainval_16core_min": round(TRAINVAL_SCENES * scene_core_s / (16 * efficiency) / 60, 1),
         "bytes_per_scene": int(33 * one["bytes"] / max(one["samples"], 1)),
         "samples": one["samples"],
         "scenes": n_scenes,
