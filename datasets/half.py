@@ -2,13 +2,16 @@
 
 NumPy (1.26) converts half floats one element at a time, through a slow branch for values that
 are subnormal in float16 (|x| < 6.1e-5), and a DOGM is full of them: the tiny masses of cells
-far from any return. A keyframe's P (4 x 1000 x 1000) took about 70 ms each way. torch's CPU
-cast is vectorised and rounds the same way (to nearest, ties to even; NaN stays NaN, overflow
-goes to inf), which ``tests/datasets/test_half.py`` checks over every float16 value and the
-float32 values around each rounding boundary.
+far from any return. A keyframe's P (4 x 1000 x 1000) took about 70 ms each way.
 
-The cast runs on torch's intra-op threads: a process that runs one worker per core keeps torch
-at one thread (``pipeline.executor`` does for its workers).
+- Narrowing goes through torch's CPU cast, which is vectorised and rounds the same way (to
+  nearest, ties to even; NaN stays NaN, overflow goes to inf). It runs on torch's intra-op
+  threads: the pool workers start with ``OMP_NUM_THREADS=1`` (``pipeline.executor``).
+- Widening is a look-up in the 65,536 float32 values NumPy gives the float16 bit patterns: exact
+  by construction, and no torch import in a process that only reads (the shards' workers).
+
+``tests/datasets/test_half.py`` checks both over every float16 value and the float32 values
+around each rounding boundary.
 """
 
 from __future__ import annotations
@@ -24,11 +27,13 @@ def to_float16(values: np.ndarray) -> np.ndarray:
     return torch.from_numpy(a).to(torch.float16).numpy()
 
 
+#: The float32 value of every float16 bit pattern, as NumPy widens it.
+_WIDE = np.arange(2**16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+
+
 def to_float32(values: np.ndarray) -> np.ndarray:
     """<any float: any> -> <np.float32: same shape>, as ``values.astype(np.float32)``: float16
-    through torch (exact), any other dtype through NumPy (a float32 file is read as it is)."""
+    by look-up, any other dtype through NumPy (a float32 file is read as it is)."""
     if values.dtype != np.float16:
         return values.astype(np.float32)
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(values)).to(torch.float32).numpy()
+    return _WIDE[np.ascontiguousarray(values).view(np.uint16)]

@@ -52,15 +52,17 @@ def _guarded(func: Callable, name: str, args: tuple) -> UnitResult:
 
 
 def _one_thread_per_worker() -> None:
-    """N workers on N cores, not N x (Numba's, OpenCV's and torch's own threads: the stages cast
-    their grids to and from float16 with torch, datasets.half)."""
+    """N workers on N cores, not N x (Numba's, OpenCV's and torch's own threads). torch is not
+    imported here (1.4 s a worker; the frames stage's float16 casts import it): it starts with
+    OpenMP's thread count, which must be set before that import."""
     import cv2
     import numba
-    import torch
 
     numba.set_num_threads(1)
     cv2.setNumThreads(1)
-    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    if "torch" in sys.modules:  # a reused worker (Ray's) may hold it already
+        sys.modules["torch"].set_num_threads(1)
 
 
 def _die_with(parent_pid: int) -> None:
