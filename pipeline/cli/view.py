@@ -63,13 +63,18 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def _wait_for_interrupt() -> None:
+    """Sleep until Ctrl-C, then end the process at once: in serve mode nothing is left to write,
+    and the interpreter's normal exit waits on the Rerun web server's threads, which held a
+    process for over a minute in a loaded test run."""
+    import sys
     import time
 
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
-        pass
+        sys.stdout.flush()
+        os._exit(0)
 
 
 def add_commands(sub) -> None:
