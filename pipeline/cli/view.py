@@ -63,18 +63,18 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def _wait_for_interrupt() -> None:
-    """Sleep until Ctrl-C, then end the process at once: in serve mode nothing is left to write,
-    and the interpreter's normal exit waits on the Rerun web server's threads, which held a
-    process for over a minute in a loaded test run."""
-    import sys
+    """Sleep until Ctrl-C (SIGINT). Python leaves SIGINT ignored when the parent ignored it (a
+    background job of a script, a pytest-xdist worker), and then nothing would end the server:
+    the handler is installed here whatever was inherited."""
+    import signal
     import time
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
-        sys.stdout.flush()
-        os._exit(0)
+        pass
 
 
 def add_commands(sub) -> None:
