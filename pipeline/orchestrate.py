@@ -128,11 +128,12 @@ def run_pipeline(
     done("frames", report)
 
     say(f"[lss] train the camera -> BEV vehicle segmentation ({cfg.lss.steps} steps) -> {paths['lss']}")
-    summary = run_lss_train(paths["frames"], paths["lss"], cfg.lss, resume=True, progress=progress)
+    lss = run_lss_train(paths["frames"], paths["lss"], cfg.lss, resume=True, progress=progress)
+    summary = lss.summary
     say(
         f"         val IoU {summary['final_iou']} (best {summary['best_iou']}) after {summary['steps']} steps"
     )
-    done("lss_train", summary)
+    done("lss_train", lss)
 
     say(f"[lss] S for every keyframe -> {paths['frames']}")
     infer = run_lss_infer(paths["lss"], paths["frames"], threads=cfg.lss_infer.threads, progress=progress)
@@ -180,9 +181,9 @@ def _train_networks(
             length += f" or {net.train.max_minutes:g} min"
         say(f"[train] {name} ({net.arch}, up to {length}) -> {run_dir}")
         # verify=None: the shards stage has just verified the store (its problems fail the run)
-        trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress, verify=None)
-        say(f"         {trained.steps} steps; checkpoint {trained.checkpoint}")
-        runs[name] = {"steps": trained.steps, "checkpoint": trained.checkpoint, "run_dir": run_dir}
+        trained = run_train(net, paths["store"], run_dir, resume=True, progress=progress, verify=None).summary
+        say(f"         {trained['steps']} steps; checkpoint {trained['checkpoint']}")
+        runs[name] = {"steps": trained["steps"], "checkpoint": trained["checkpoint"], "run_dir": run_dir}
     return runs
 
 
@@ -217,7 +218,7 @@ def _evaluate(
         threads=e.threads,
         progress=progress,
         verify=None,
-    )
+    ).summary
     write_json(key_path, key)
     return {"skipped": False, "metrics": report["files"]["metrics"], "figures": report["figures"]}
 

@@ -44,7 +44,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         allow_gt_s=args.allow_gt_s,
         verify=not args.no_verify,
-    )
+    ).summary
     for table in all_tables(report).values():
         print(table.markdown())
     for name, path in report["files"].items():

@@ -52,7 +52,7 @@ def cmd_train_lss(args: argparse.Namespace) -> int:
         val_split=args.val_split,
         val_stride=args.val_stride,
         progress=not args.no_progress,
-    )
+    ).summary
     for scene, why in summary["skipped"].items():
         print(f"SKIPPED {scene}: {why}", file=sys.stderr)
     print(

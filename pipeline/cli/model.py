@@ -53,20 +53,20 @@ def cmd_train(args: argparse.Namespace) -> int:
             resume=args.resume,
             progress=not args.no_progress,
             verify=not args.no_verify,
-        )
+        ).summary
     except NonFiniteLoss as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
-    if result.val_metrics:
-        m = result.val_metrics["metrics"].get("metrics", {})
+    if result["val_metrics"]:
+        m = result["val_metrics"]["metrics"].get("metrics", {})
         figures = {k: m[k]["mean"] for k in ("veh/soft_iou", "veh/soft_recall", "flow/epe") if k in m}
         print(
             "validation: "
             + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} n/a" for k, v in figures.items())
         )
     print(
-        f"trained {cfg.arch} for {result.steps} steps in {result.seconds:.1f} s; last loss "
-        f"{result.last_terms.get('total', float('nan')):.4f}; checkpoint {result.checkpoint}; "
+        f"trained {cfg.arch} for {result['steps']} steps in {result['seconds']:.1f} s; last loss "
+        f"{result['last_terms'].get('total', float('nan')):.4f}; checkpoint {result['checkpoint']}; "
         f"TensorBoard: tensorboard --logdir {os.path.join(args.out, 'tb')}"
     )
     return 0

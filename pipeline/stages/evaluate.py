@@ -14,6 +14,7 @@ from dogmflow.datasets.publish import check_output_folder
 from dogmflow.datasets.threads import torch_threads
 
 from ..verify import open_sample_store
+from .report import StageReport
 
 
 def run_evaluate(
@@ -31,9 +32,10 @@ def run_evaluate(
     progress: bool = True,
     allow_gt_s: bool = False,
     verify: bool | None = True,
-) -> dict:
+) -> StageReport:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
-    ``figures``, its figures (``out/figures/``); returns the report (``files``, ``figures``: paths).
+    ``figures``, its figures (``out/figures/``); the report's ``summary`` is the evaluation report
+    (``files``, ``figures``: paths).
     ``verify``: refuse a store that fails verification (see
     :func:`pipeline.verify.open_sample_store`)."""
     from dogmflow.model.checkpoint import load_config, load_weights
@@ -63,7 +65,7 @@ def run_evaluate(
         from dogmflow.model.figures import draw_figures
 
         report["figures"] = draw_figures(report, os.path.join(out, "figures"))
-    return report
+    return StageReport("evaluate", out, summary=report)
 
 
 def run_predict(

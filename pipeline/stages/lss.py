@@ -109,9 +109,10 @@ def run_lss_train(
     val_split: str = "val",
     val_stride: int = 1,
     progress: bool = True,
-) -> dict:
+) -> StageReport:
     """Train the LSS network on the keyframes of ``frames_dir`` (cameras from its dataroot) into
-    the run folder ``out``; returns the training summary (plus ``skipped``: scenes not readable).
+    the run folder ``out``; the report's ``summary`` is the training summary (plus ``skipped``:
+    scenes not readable).
 
     :param cfg: the :class:`~lss_seg.config.LssConfig`; with ``resume``, the run's saved one wins.
     """
@@ -144,13 +145,14 @@ def run_lss_train(
         resume=resume,
         progress=progress,
     )
-    return {
+    made = {
         **summary,
         "skipped": {**failed, **failed_val},
         "n_train": len(train_list),
         "n_val": len(val_list),
         "use_dogm": cfg.use_dogm,
     }
+    return StageReport("train-lss", out, summary=made)
 
 
 def infer_scene(

@@ -1,4 +1,4 @@
-"""The report of a scene stage (frames, infer-lss, shards): what one run of it did."""
+"""The report of a stage: what one run of it did. Every stage function returns one."""
 
 from __future__ import annotations
 
@@ -12,7 +12,13 @@ class StageReport:
     what the stage made beyond its scenes (``summary``).
 
     ``summary`` of shards: ``samples`` (int, in the verified store); of infer-lss: ``written``
-    ({scene: keyframes computed now}) and ``grid`` (the S grid, ``GridSpec.to_dict``).
+    ({scene: keyframes computed now}) and ``grid`` (the S grid, ``GridSpec.to_dict``). The
+    trainings and the evaluation have no scenes of their own; their ``summary`` is what they
+    made: of train-lss, the LSS training summary (``steps``, ``final_iou``, ``best_iou``,
+    ``checkpoint``, ..., and ``skipped``: {scene: why it could not be read}); of train, the
+    forecaster's :class:`model.train.TrainResult` as a dict (``steps``, ``seconds``,
+    ``last_terms``, ``val_metrics``, ``checkpoint``); of evaluate, the evaluation report
+    (``files``, ``figures``, the metrics, the tables' inputs).
     """
 
     stage: str

@@ -6,10 +6,13 @@ A resumed training checks its run's checkpoint against the configuration first
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 from dogmflow.datasets.publish import check_output_folder
 from dogmflow.model.config import ForecastConfig
 
 from ..verify import open_sample_store
+from .report import StageReport
 
 
 def run_train(
@@ -19,8 +22,9 @@ def run_train(
     resume: bool = False,
     progress: bool = True,
     verify: bool | None = True,
-):
-    """Train ``cfg.arch`` on ``store`` into the run folder ``out``; returns :class:`model.train.TrainResult`.
+) -> StageReport:
+    """Train ``cfg.arch`` on ``store`` into the run folder ``out``; the report's ``summary`` is the
+    :class:`model.train.TrainResult` as a dict (``steps``, ``checkpoint``, ...).
 
     :param verify: refuse a store that fails verification (see
         :func:`pipeline.verify.open_sample_store`).
@@ -35,4 +39,4 @@ def run_train(
     open_sample_store(store, verify)  # a foreign or bad store fails here, naming it, before any output
     if resume:
         check_resumable(out, cfg)
-    return train(cfg, store, out, resume=resume, progress=progress)
+    return StageReport("train", out, summary=asdict(train(cfg, store, out, resume=resume, progress=progress)))

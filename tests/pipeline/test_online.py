@@ -96,7 +96,7 @@ def build_offline(world: str, version: str, out: Path, monkeypatch) -> dict:
         "store": store,
         "lss": str(out / "lss"),
         "model": str(out / "model"),
-        "checkpoint": trained.checkpoint,
+        "checkpoint": trained.summary["checkpoint"],
         "dogm": cfg.dogm,
     }
 
