@@ -1,4 +1,4 @@
-"""float32 <-> float16 casts of large grids, bit for bit those of NumPy's ``astype``, 10-25x faster.
+"""float32 <-> float16 casts of large grids, bit for bit those of NumPy's ``astype``, 4-25x faster.
 
 NumPy (1.26) converts half floats one element at a time, through a slow branch for values that
 are subnormal in float16 (|x| < 6.1e-5), and a DOGM is full of them: the tiny masses of cells
