@@ -159,7 +159,8 @@ def train(
     """Train for ``cfg.steps`` optimiser steps (from the latest checkpoint with ``resume``), on
     ``cfg.threads`` torch threads (the caller's count is restored after).
 
-    :return: summary: steps, seconds, train loss (first/last), validation IoU history, checkpoint.
+    :return: summary: steps, seconds, train loss (first/last), validation IoU history, checkpoint
+        (the last), best_checkpoint (the best validation IoU's; "" without validation).
     """
     if len(train_ds) == 0:
         raise ValueError("no training keyframes")
@@ -176,7 +177,7 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
     torch.manual_seed(cfg.seed)
     model = LiftSplatShoot(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step, history, best = 0, [], -1.0
+    step, history, best, best_name = 0, [], -1.0, ""
     if resume and publish.read_latest(os.path.join(run_dir, publish.CHECKPOINTS)):
         # Everything is read and checked before anything of the run is written.
         ckpt = resolve_checkpoint(run_dir)
@@ -190,6 +191,7 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
         opt.load_state_dict(publish.load_tensors(os.path.join(ckpt, "optimizer.pt")))
         torch.set_rng_state(publish.load_tensors(os.path.join(ckpt, "rng.pt"))["torch"])
         step, history, best = state["step"], state.get("val_history", []), state.get("best_iou", -1.0)
+        best_name = state.get("best_checkpoint", "")
         log.info("resumed from %s at step %d", ckpt, step)
     os.makedirs(run_dir, exist_ok=True)
     publish.write_json(os.path.join(run_dir, publish.CONFIG), cfg.to_dict())
@@ -231,7 +233,8 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
             if val_ds is not None and len(val_ds):
                 val = evaluate(model, val_ds, cfg)
                 history.append({"step": step, **val})
-                best = max(best, val["iou"])
+                if val["iou"] > best:  # this checkpoint, written below, is the best so far
+                    best, best_name = val["iou"], f"step_{step:07d}"
                 writer.add_scalar("val/iou", val["iou"], step)
                 writer.add_scalar("val/loss", val["loss"], step)
                 sample = collate([val_ds[0]])
@@ -245,7 +248,7 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
                     step,
                 )
                 bar.write(f"step {step}: val IoU {val['iou']:.4f}, val loss {val['loss']:.4f}")
-            extra = {"val_history": history, "best_iou": best}
+            extra = {"val_history": history, "best_iou": best, "best_checkpoint": best_name}
             ckpt_path = save_checkpoint(run_dir, step, model, opt, cfg, extra)
     bar.close()
     writer.close()
@@ -258,6 +261,8 @@ def _train(cfg, train_ds, val_ds, run_dir: str, resume: bool, progress: bool) ->
         "final_iou": history[-1]["iou"] if history else None,
         "best_iou": best,
         "checkpoint": ckpt_path,
+        # an LSS overfits a small world: the pipeline infers S with the best val checkpoint
+        "best_checkpoint": os.path.join(run_dir, publish.CHECKPOINTS, best_name) if best_name else "",
     }
     publish.write_json(os.path.join(run_dir, "summary.json"), summary)
     return summary

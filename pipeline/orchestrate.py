@@ -135,8 +135,9 @@ def run_pipeline(
     )
     done("lss_train", lss)
 
-    say(f"[lss] S for every keyframe -> {paths['frames']}")
-    infer = run_lss_infer(paths["lss"], paths["frames"], threads=cfg.lss_infer.threads, progress=progress)
+    best = summary.get("best_checkpoint") or paths["lss"]  # the run's latest without validation
+    say(f"[lss] S for every keyframe, from {os.path.basename(best)} -> {paths['frames']}")
+    infer = run_lss_infer(best, paths["frames"], threads=cfg.lss_infer.threads, progress=progress)
     say(_counts(infer))
     done("lss_infer", infer)
 

@@ -59,7 +59,8 @@ def cmd_train_lss(args: argparse.Namespace) -> int:
         f"train-lss: {summary['n_train']} train keyframes, {summary['n_val']} val; "
         f"{'fused with DOGM' if summary['use_dogm'] else 'cameras only'}; "
         f"{summary['steps']} steps in {summary['seconds']:.0f} s; val IoU {summary['final_iou']} "
-        f"(best {summary['best_iou']}); checkpoint {summary['checkpoint']}"
+        f"(best {summary['best_iou']}); checkpoint {summary['checkpoint']}; best "
+        f"{summary['best_checkpoint'] or 'none (no validation)'}"
     )
     return 0
 

@@ -231,3 +231,26 @@ def test_bad_inputs_fail_clearly(frames: str, tmp_path: Path, realdata_dir: Path
         camera_inputs(broken, cfg, ImageCache(0.1), rng=None)
     with pytest.raises(DatasetError, match="no camera"):
         camera_inputs(replace(rec, cameras={}), cfg, ImageCache(0.1), rng=None)
+
+
+def test_the_best_validation_checkpoint_is_named_and_remembered_across_a_resume(
+    frames: str, tmp_path: Path, monkeypatch
+) -> None:
+    """An LSS that overfits: val IoU 0.5 at step 2, 0.2 at step 4. The summary keeps the last
+    checkpoint and names the step-2 one as the best (the one `dogmflow run` infers S with)."""
+    import dogmflow.lss_seg.train as lss_train
+    from dogmflow.lss_seg.config import LssConfig
+    from dogmflow.pipeline.stages.lss import run_lss_train
+
+    ious = iter([0.5, 0.2])
+    monkeypatch.setattr(lss_train, "evaluate", lambda model, ds, cfg: {"iou": next(ious), "loss": 1.0})
+    cfg = LssConfig.from_dict({**TINY, "steps": 4, "val_every": 2})
+    summary = run_lss_train(frames, str(tmp_path / "lss"), cfg, val_split="train", progress=False).summary
+    assert summary["checkpoint"].endswith("step_0000004")
+    assert summary["best_checkpoint"].endswith("step_0000002") and summary["best_iou"] == 0.5
+    assert os.path.isdir(summary["best_checkpoint"])
+    # a resumed run remembers which checkpoint was the best
+    more = LssConfig.from_dict({**TINY, "steps": 6, "val_every": 2})
+    ious = iter([0.1])
+    again = run_lss_train(frames, str(tmp_path / "lss"), more, resume=True, val_split="train", progress=False)
+    assert again.summary["best_checkpoint"] == summary["best_checkpoint"]
