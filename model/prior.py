@@ -29,7 +29,7 @@ import torch
 from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.shards import INPUT_CHANNELS
 
-from .references import constant_velocity_forecast, persistence_forecast
+from .references import FORECASTS, present_frame
 
 #: The clamp of a prior probability before its logit or log: ``logit(1e-3) = -6.9``, confident
 #: enough for an empty cell, and a finite gradient for the head that corrects it.
@@ -39,31 +39,25 @@ _S = INPUT_CHANNELS.index("S")
 _DYN = INPUT_CHANNELS.index("O_dyn")
 
 
-def _reference(batch: dict, name: str, n_future: int, grid: GridSpec) -> dict[str, torch.Tensor]:
-    if name == "persistence":
-        return persistence_forecast(batch, n_future)
-    if name == "constant_velocity":
-        return constant_velocity_forecast(batch, n_future, grid)
-    raise ValueError(f"no reference forecast is called {name!r} (persistence, constant_velocity)")
-
-
 @torch.no_grad()
 def prior_forecast(batch: dict, name: str, n_future: int, grid: GridSpec) -> dict[str, torch.Tensor]:
     """The reference's forecast in the heads' terms.
 
     :param batch: the contract's batch (``inputs <B, 3, 6, H, W>``, velocities in m/s).
-    :param name: ``persistence`` or ``constant_velocity`` (``config.PRIORS`` less ``none``).
+    :param name: a key of :data:`model.references.FORECASTS` (``config.PRIORS`` less ``none``).
     :param n_future: T, the steps forecast; :param grid: the sample grid (cells to metres).
     :return: ``veh_logits <B, T, H, W>``, ``flow <B, T, 2, H, W>`` (m), ``ogm_logprobs
         <B, T, 4, H, W>`` in the DOGM head's order [free, stat, dyn, unk], ``det_logits
         <B, 2, H, W>`` ([S_t, O^dyn_t] as logits).
     """
+    if name not in FORECASTS:
+        raise ValueError(f"no reference forecast is called {name!r} ({', '.join(FORECASTS)})")
     with torch.autocast(batch["inputs"].device.type, enabled=False):
-        ref = _reference(batch, name, n_future, grid)
+        ref = FORECASTS[name](batch, n_future, grid)
     unk, stat, dyn = ref["ogm"].float().unbind(2)
     free = (1 - unk - stat - dyn).clamp_min(0)
     four = torch.stack([free, stat, dyn, unk], dim=2)
-    present = batch["inputs"][:, -1].float()
+    present = present_frame(batch)
     det = torch.stack([present[:, _S], present[:, _DYN]], dim=1).clamp(0, 1)
     return {
         "veh_logits": torch.logit(ref["veh"].float(), eps=PRIOR_EPS),

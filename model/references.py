@@ -36,6 +36,7 @@ architectures' ``veh <B, T, H, W>``, ``ogm <B, T, 3, H, W>`` and ``flow <B, T, 2
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -65,7 +66,7 @@ class ConstantVelocity:
     #                            nothing moves there and the flow is 0
 
 
-def _present(batch: dict) -> torch.Tensor:
+def present_frame(batch: dict) -> torch.Tensor:
     """<B, 6, H, W> the input frame at t, float32."""
     inputs = batch["inputs"]
     if inputs.ndim != 5 or inputs.shape[2] != len(INPUT_CHANNELS):
@@ -80,7 +81,7 @@ def persistence_forecast(
 ) -> dict[str, torch.Tensor]:
     """The present repeated over ``n_future`` steps; ``threshold``: ``veh`` is ``S > threshold``
     (thresholded persistence), else S itself."""
-    x = _present(batch)
+    x = present_frame(batch)
     B, _, H, W = x.shape
     s = x[:, _S].clamp(0, 1)
     if threshold is not None:
@@ -166,7 +167,7 @@ def constant_velocity_forecast(
 
     :param grid: the sample grid (its cell edge turns metres into cells).
     """
-    x = _present(batch)
+    x = present_frame(batch)
     B, _, H, W = x.shape
     if (H, W) != grid.shape:
         raise ValueError(f"inputs are {H} x {W} cells, the grid {grid.shape}")
@@ -196,3 +197,12 @@ def constant_velocity_forecast(
         ogm.append(torch.stack([x[:, _UNK].clamp(0, 1), stat, dyn_at.clamp(0, 1)], dim=1))
         flow.append(-torch.stack([fx, fy], dim=1) * dt)
     return {"veh": torch.stack(veh, 1), "ogm": torch.stack(ogm, 1), "flow": torch.stack(flow, 1)}
+
+
+#: Every reference by its key (the report's and ``network.prior``'s name for it):
+#: ``forecast(batch, n_future, grid) -> {veh, ogm, flow}``.
+FORECASTS: dict[str, Callable[[dict, int, GridSpec], dict[str, torch.Tensor]]] = {
+    "persistence": lambda batch, n, grid: persistence_forecast(batch, n),
+    "persistence_thresholded": lambda batch, n, grid: persistence_forecast(batch, n, threshold=0.5),
+    "constant_velocity": lambda batch, n, grid: constant_velocity_forecast(batch, n, grid),
+}

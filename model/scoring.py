@@ -16,7 +16,7 @@ from dogmflow.datasets.shards import ShardDataset
 
 from .data import make_loader, to_device
 from .metrics import MetricAccumulator, MetricConfig
-from .references import constant_velocity_forecast, persistence_forecast
+from .references import FORECASTS
 
 PERSISTENCE = "Persistence (reference)"
 PERSISTENCE_THRESHOLDED = "Persistence, S > 0.5 (reference)"
@@ -27,18 +27,18 @@ REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = 
     PERSISTENCE: (
         "persistence",
         "veh = S at t, ogm = input O at t, flow = 0, for every tau",
-        lambda batch, n, grid: persistence_forecast(batch, n),
+        FORECASTS["persistence"],
     ),
     PERSISTENCE_THRESHOLDED: (
         "persistence_thresholded",
         "veh = [S > 0.5] at t, ogm = input O at t, flow = 0, for every tau",
-        lambda batch, n, grid: persistence_forecast(batch, n, threshold=0.5),
+        FORECASTS["persistence_thresholded"],
     ),
     CONSTANT_VELOCITY: (
         "constant_velocity",
         "O_dyn at t moved by the DOGM's V for tau x 0.5 s, S by the local dynamic velocity (bilinear "
         "splatting); O_unk, O_stat kept; flow = -(local velocity of the landed dynamic mass) x 0.5 s",
-        lambda batch, n, grid: constant_velocity_forecast(batch, n, grid),
+        FORECASTS["constant_velocity"],
     ),
 }
 
