@@ -64,6 +64,10 @@ class LossConfig:
     warp_veh: float = 0.1  # lambda_W^veh (eq. 7); 0 switches the warped loss off
     warp_dyn: float = 0.01  # lambda_W^dyn (eq. 8)
     kl: float = 0.005  # lambda_kl
+    soft_iou: float = 0.0  # not in the paper (0 = eq. 9 as published): weight of 1 - soft-IoU of
+    #                        P^veh, pooled over the batch per tau. BCE alone calibrates P^veh towards
+    #                        the 2 % base rate, and the soft-IoU the paper reports rewards confident
+    #                        mass where vehicles are: this term trains for the metric it is judged by
     static_threshold: float = 0.5  # the flow mask's "true O_stat > 0.5" (eq. 5)
     bce_eps: float = 1e-6  # clamp of the warped products W * P before their BCE (log 0)
 

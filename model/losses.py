@@ -1,4 +1,4 @@
-"""The composite loss, exactly the paper's eqs. 3-9 (§IV-E). Computed in float32, outside autocast.
+"""The composite loss: the paper's eqs. 3-9 (§IV-E), and an optional soft-IoU term (off by default). Computed in float32, outside autocast.
 
 Every term is a mean over the h x w cells (and the T steps) of one sample, averaged over the
 batch: the ``1 / (hwT)`` of the equations. The flow term keeps that normaliser although it is
@@ -38,6 +38,19 @@ def masked_flow_l1(
     return (l1 * mask).mean()
 
 
+def soft_iou_loss(prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``1 - soft-IoU`` as :mod:`model.metrics` scores it: per tau, ``sum p g / sum (p + g - p g)``
+    over the batch and the cells, then the mean over tau.
+
+    :param prob, target: <B, T, H, W> in [0, 1]. A tau whose union is empty adds 0 (nothing to miss).
+    """
+    p, g = prob.float(), target.float()
+    inter = (p * g).sum(dim=(0, 2, 3))
+    union = (p + g - p * g).sum(dim=(0, 2, 3))
+    iou = torch.where(union > 0, inter / union.clamp_min(1e-6), torch.ones_like(union))
+    return 1 - iou.mean()
+
+
 def kl_diagonal(
     mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor
 ) -> torch.Tensor:
@@ -50,7 +63,7 @@ def kl_diagonal(
 def forecast_losses(out: dict, batch: dict, lam: LossConfig, net: NetworkConfig) -> dict[str, torch.Tensor]:
     """All terms of eq. 9 that this configuration has, and their weighted sum.
 
-    :return: {"det_veh", "det_dyn", "veh", "flow", "ogm_unk", "ogm_stat", "ogm_dyn", "warp_veh",
+    :return: {"det_veh", "det_dyn", "veh", "soft_iou", "flow", "ogm_unk", "ogm_stat", "ogm_dyn", "warp_veh",
         "warp_dyn", "kl"} (those that exist) and "total", each a scalar float32 tensor.
     """
     if lam.flow is None:
@@ -65,6 +78,9 @@ def forecast_losses(out: dict, batch: dict, lam: LossConfig, net: NetworkConfig)
                 weights[name] = lam.det
     terms["veh"] = bce_logits(out["veh_logits"], batch["fut_veh"])  # eq. 4
     weights["veh"] = lam.veh
+    if lam.soft_iou > 0:
+        terms["soft_iou"] = soft_iou_loss(out["veh"], batch["fut_veh"])
+        weights["soft_iou"] = lam.soft_iou
     if "flow" in out:  # eq. 5
         terms["flow"] = masked_flow_l1(out["flow"], batch["fut_flow"], fut_ogm[:, :, 1], lam.static_threshold)
         weights["flow"] = lam.flow

@@ -464,3 +464,26 @@ def test_the_fast_upsampling_is_the_transposed_convolution():
     x = torch.randn(2, 8, 7, 9)
     reference = torch.nn.functional.conv_transpose2d(x, up.weight, up.bias, stride=2)
     torch.testing.assert_close(up(x), reference, rtol=1e-5, atol=1e-5)
+
+
+def test_soft_iou_term_is_one_minus_the_metric_and_off_by_default():
+    from dogmflow.model.losses import soft_iou_loss
+    from dogmflow.model.metrics import MetricAccumulator
+
+    g = torch.zeros(2, 3, 4, 4)
+    g[0, :, 1:3, 1:3] = 1  # a 2 x 2 vehicle in the first sample at every tau
+    p = torch.full_like(g, 0.25, requires_grad=True)
+    # per tau: inter 4 * 0.25 = 1, union 32 * 0.25 + 4 - 1 = 11
+    assert float(soft_iou_loss(p.detach(), g)) == pytest.approx(1 - 1 / 11, rel=1e-6)
+    assert float(soft_iou_loss(g, g)) == 0.0
+    soft_iou_loss(p, g).backward()
+    assert (p.grad[g > 0] < 0).all() and (p.grad[g == 0] > 0).all()  # more mass on the car, less off it
+    acc = MetricAccumulator()
+    acc.update({"veh": p.detach()}, {"fut_veh": g, "fut_flow": torch.zeros(2, 3, 2, 4, 4)})
+    assert float(soft_iou_loss(p.detach(), g)) == pytest.approx(1 - acc.result()["metrics"]["veh/soft_iou"]["mean"], rel=1e-6)
+    assert "soft_iou" not in forecast_losses(
+        {"veh_logits": torch.zeros(1, 1, 2, 2), "veh": torch.full((1, 1, 2, 2), 0.5)},
+        {"fut_veh": torch.zeros(1, 1, 2, 2), "fut_ogm": torch.zeros(1, 1, 3, 2, 2)},
+        LossConfig(flow=10.0),
+        NetworkConfig(det_veh=False, det_dyn=False, flow=False, ogm=False),
+    )
