@@ -292,24 +292,60 @@ def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, 
     return P, V, cov, rho_b, rho_p, fast, aged
 
 
-@nb.njit(cache=True)
+#: Blocks of cells that the systematic draws' walk runs over in parallel (any count gives the
+#: same draws).
+WALK_BLOCKS = 64
+
+
+@nb.njit(parallel=True, cache=True)
 def _systematic_cells(mass, n, offset):  # pragma: no cover
-    """Cell of each of ``n`` systematic draws over ``mass`` (first c with cumsum > position)."""
+    """Cell of each of ``n`` systematic draws over ``mass``: the first c whose running sum
+    exceeds the draw's position ``(j + offset) * total / n`` (the last cell if none does).
+
+    The running sum is taken once, serially (the float64 additions in cell order, so every
+    position compares against the same bits whatever the thread count), and recorded at the end
+    of each of WALK_BLOCKS blocks of cells. The positions rise with j, so each block's draws are
+    one run of j, found from those recorded sums; the blocks are then walked in parallel, each
+    from its recorded start: the serial walk's result, bit for bit.
+
+    :param mass: <np.float64: C> non-negative; :param n: draws; :param offset: in [0, 1).
+    :return: (cells <np.int64: n>, empty if the total mass is 0 or n is 0; total mass).
+    """
+    n_cells = mass.shape[0]
     out = np.empty(n, dtype=np.int64)
+    size = (n_cells + WALK_BLOCKS - 1) // WALK_BLOCKS
+    sum_after = np.empty(WALK_BLOCKS)  # the running sum at the end of each block
     total = 0.0
-    for c in range(mass.shape[0]):
-        total += mass[c]
+    for b in range(WALK_BLOCKS):
+        for c in range(b * size, min((b + 1) * size, n_cells)):
+            total += mass[c]
+        sum_after[b] = total
     if total <= 0.0 or n == 0:
         return out[:0], total
     step = total / n
-    c = 0
-    acc = mass[0]
-    for j in range(n):
-        pos = (j + offset) * step
-        while acc <= pos and c < mass.shape[0] - 1:
-            c += 1
-            acc += mass[c]
-        out[j] = c
+    first = np.empty(WALK_BLOCKS + 1, dtype=np.int64)  # the first draw of each block
+    first[0], first[WALK_BLOCKS] = 0, n
+    for b in nb.prange(1, WALK_BLOCKS):  # the first j whose position reaches the blocks before
+        reach = sum_after[b - 1]
+        j = min(max(np.int64(np.ceil(reach / step - offset)), 0), n)
+        while j > 0 and (j - 1 + offset) * step >= reach:
+            j -= 1
+        while j < n and (j + offset) * step < reach:
+            j += 1
+        first[b] = j
+    for b in nb.prange(WALK_BLOCKS):
+        lo = b * size
+        if lo >= n_cells:
+            continue
+        hi = n_cells if b == WALK_BLOCKS - 1 else min(lo + size, n_cells)  # the last block takes the rest
+        c = lo
+        acc = (sum_after[b - 1] if b > 0 else 0.0) + mass[lo]
+        for j in range(first[b], first[b + 1]):
+            pos = (j + offset) * step
+            while acc <= pos and c < hi - 1:
+                c += 1
+                acc += mass[c]
+            out[j] = c
     return out, total
 
 

@@ -180,6 +180,19 @@ def test_systematic_draws_match_the_reference(n):
     assert empty.shape == (0,) and total == 0.0
 
 
+@pytest.mark.parametrize("n_cells", [1, 5, particles.WALK_BLOCKS + 1, 10_007])
+def test_the_blockwise_walk_picks_what_the_serial_one_does_where_draws_tie_with_the_sums(n_cells):
+    """Equal masses put draws exactly on the running sums (a tie must go to the next cell), and
+    fewer cells than blocks leave blocks empty: the parallel walk still matches the reference."""
+    for mass in (np.full(n_cells, 1 / 3), np.full(n_cells, 0.125)):
+        for n in (1, 3, n_cells, 8 * n_cells + 1):
+            for offset in (0.0, 0.5):
+                got, total = particles._systematic_cells(mass, n, offset)
+                want, want_total = reference._systematic_cells(mass, n, offset)
+                assert total == want_total
+                np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
 def test_predict_leaves_dead_particles_as_they_are(k):
     """A dead particle (w = 0) keeps its state and age and has no cell; live ones move, age and
