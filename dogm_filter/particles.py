@@ -434,12 +434,13 @@ def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset)
     return opx, opy, ovx, ovy, ow, oage
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, error_model="numpy")
 def warp_grid(src, old_from_new, grid):  # pragma: no cover
     """Resample a <np.float32: H, W> grid of the old ego frame into the new one (bilinear, 0 outside).
 
     :param old_from_new: <np.float64: 3, 3> planar transform from the new ego frame to the old one.
-    :param grid: :class:`~dogm_filter.kernel_params.GridGeometry`.
+    :param grid: :class:`~dogm_filter.kernel_params.GridGeometry` (``res`` > 0: the NumPy error
+        model lets the divisions vectorise, with no zero check).
     """
     x0, y0, res, H, W = grid.x0, grid.y0, grid.res, grid.rows, grid.cols
     out = np.zeros((H, W), dtype=np.float32)
@@ -447,12 +448,16 @@ def warp_grid(src, old_from_new, grid):  # pragma: no cover
     t0, t1 = old_from_new[0, 2], old_from_new[1, 2]
     for r in nb.prange(H):
         x = x0 - r * res
+        # A row's source coordinates first, in a loop without branches that LLVM vectorises (the
+        # two divisions are most of the arithmetic); then the taps, which gather.
+        rfs = np.empty(W)
+        cfs = np.empty(W)
         for c in range(W):
             y = y0 - c * res
-            xs = a00 * x + a01 * y + t0
-            ys = a10 * x + a11 * y + t1
-            rf = (x0 - xs) / res
-            cf = (y0 - ys) / res
+            rfs[c] = (x0 - (a00 * x + a01 * y + t0)) / res
+            cfs[c] = (y0 - (a10 * x + a11 * y + t1)) / res
+        for c in range(W):
+            rf, cf = rfs[c], cfs[c]
             if not (rf > -1.0 and rf < H and cf > -1.0 and cf < W):  # no tap inside (or NaN)
                 continue
             r0 = np.int64(np.floor(rf))
