@@ -129,7 +129,8 @@ def _fused_segments(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each segment's fused velocity and whether it moves (module doc, steps 2 and 3).
 
-    :param lab: <np.int32: k> the segment of each occupied cell, of ``n_seg`` (0: background).
+    :param lab: <np.uint16 or np.int32: k> the segment of each occupied cell, of ``n_seg`` (0:
+        background).
     :param info: (i00, i01, i11) <np.float64: k> each cell's information matrix (mass-weighted).
     :param w: <np.float32: k> each cell's mass that carries a velocity estimate.
     :param ux, uy: <np.float32: k> each cell's own particle mean velocity (m/s).
@@ -196,7 +197,10 @@ def four_states(
     occupied = m_occ2 > cfg.segment_occupancy
     side = _bridge_cells(grid.resolution) + 1
     bridged = cv2.morphologyEx(occupied.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((side, side), np.uint8))
-    n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
+    # 16-bit labels halve the label image the labelling writes; its provisional labels never
+    # outnumber the foreground pixels, so below 2^16 of those they cannot overflow.
+    ltype = cv2.CV_16U if np.count_nonzero(bridged) < np.iinfo(np.uint16).max else cv2.CV_32S
+    n_seg, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8, ltype=ltype)
     idx = np.flatnonzero(occupied.reshape(-1))
     lab = labels.reshape(-1)[idx]
     # A short segment (a pedestrian's face) has ends that pin its motion along it: project the
