@@ -166,7 +166,7 @@ def grow_ground(cand_r, cand_z, banned, bins, narrow, seed_slope, rules):  # pra
     return accepted
 
 
-@nb.njit(cache=True)
+@nb.njit(parallel=True, cache=True)
 def sector_profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack):  # pragma: no cover
     """<np.float32: n_sec, n_prof> each sector's ground at ranges 0, step, 2 step, ... (m)
 
@@ -178,7 +178,7 @@ def sector_profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack
     n_sec, n_bins = cand_r.shape
     prof = np.empty((n_sec, n_prof), dtype=np.float32)
     r_last = np.zeros(n_sec)
-    for s in range(n_sec):
+    for s in nb.prange(n_sec):  # the sectors are independent, in both passes
         r0, z0 = 0.0, seed_z
         j = 0
         for k in range(n_bins):
@@ -195,7 +195,7 @@ def sector_profiles(cand_r, cand_z, accepted, seed_z, step, n_prof, reach, slack
             j += 1
     out = prof.copy()
     r_far = r_last.max()
-    for s in range(n_sec):
+    for s in nb.prange(n_sec):
         for j in range(n_prof):
             r = j * step - slack  # a sector's last height holds for one more bin
             if r <= r_last[s]:
@@ -242,7 +242,7 @@ def _own_ground_at(row, r, r_last, step):  # pragma: no cover - compiled
     return end + slope * (r - r_last)
 
 
-@nb.njit(cache=True)
+@nb.njit(parallel=True, cache=True)
 def ground_outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # pragma: no cover
     """Accepted bins more than ``thr`` above the ground of their neighbouring sectors at their
     range (never below it: the road is the lowest surface, and a neighbour on a car roof is not).
@@ -260,7 +260,6 @@ def ground_outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # 
     at 60 m stands 0.6 m higher or lower."""
     n_sec, n_bins = cand_r.shape
     out = np.zeros((n_sec, n_bins), dtype=np.bool_)
-    vals = np.empty(4)
     count = np.zeros((n_sec, n_bins + 1), dtype=np.int64)  # accepted bins before bin k, per sector
     r_last = np.zeros(n_sec)  # range of each sector's last accepted bin
     for s in range(n_sec):
@@ -268,7 +267,8 @@ def ground_outliers(cand_r, cand_z, accepted, prof, step, thr, reach, tilt):  # 
             count[s, k + 1] = count[s, k] + accepted[s, k]
             if accepted[s, k]:
                 r_last[s] = cand_r[s, k]
-    for s in range(n_sec):
+    for s in nb.prange(n_sec):  # each sector writes its own row of out
+        vals = np.empty(4)
         for k in range(n_bins):
             if not accepted[s, k]:
                 continue
