@@ -351,14 +351,15 @@ def _lone_returns(points, obstacle, beam, rng, r_own, obstacles, geometry, evide
     return kept, lone
 
 
-@nb.njit(cache=True)
-def _occupied_mass(scan, beam, rng, kept, lone, obstacles, geometry, evidence):  # pragma: no cover
-    """Occupied mass: a Gaussian in range at every obstacle return, first or not; it wins over
-    free mass where both fall (a return's own bins are never claimed free). A lone return writes
-    its Gaussian to channel 2, which is shown and not tracked. Any other return whose nearest
-    kept neighbour in front, in its beam or the spread ones, lies within ``surface_chain`` of its
-    range is the same surface seen at a slant: the mass runs between them, so a grazing wall is a
-    line, not dashes."""
+#: Beams per chunk of :func:`_occupied_mass`'s parallel passes (at least 2 spread + 1, so that
+#: chunks two apart never write the same row).
+OCCUPIED_CHUNK_BEAMS = 16
+
+
+@nb.njit(cache=True, inline="always")
+def _write_occupied(scan, i, beam, rng, kept, obstacles, geometry, evidence):  # pragma: no cover
+    """:func:`_occupied_mass` for one return ``i``: its Gaussian (or the chained run in front of
+    it), as maxima of the occupied channel and minima of the free one."""
     dr, spread = geometry.range_bin, geometry.spread
     sigma, p_occ, p_free, chain = (
         evidence.range_sigma,
@@ -369,25 +370,52 @@ def _occupied_mass(scan, beam, rng, kept, lone, obstacles, geometry, evidence): 
     n_beams, n_range = scan.shape[0] - 2, scan.shape[1] - 2
     reach_bins = int(np.ceil(3.0 * sigma / dr))
     inv2s2 = 0.5 / (sigma * sigma)
-    for i in range(beam.shape[0]):
-        if not (kept[i] or lone[i]):
-            continue
-        kc = int(rng[i] / dr)
-        k_prev = kc
-        channel = 0 if kept[i] else 2  # a lone return's mass is shown, not tracked
-        if kept[i]:
-            r_prev = _surface_before(i, rng, beam[i], spread, obstacles, kept, chain * rng[i])
-            k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
-        for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
-            d = (k + 0.5) * dr - rng[i]
-            v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
-            f = p_free * (1.0 - v / p_occ)
-            for dj in range(-spread, spread + 1):  # max and min: the order of writes is free
-                j = wrap_index(beam[i] + dj, n_beams)
-                if v > scan[j + 1, k + 1, channel]:
-                    scan[j + 1, k + 1, channel] = v
-                if f < scan[j + 1, k + 1, 1]:
-                    scan[j + 1, k + 1, 1] = f
+    kc = int(rng[i] / dr)
+    k_prev = kc
+    channel = 0 if kept[i] else 2  # a lone return's mass is shown, not tracked
+    if kept[i]:
+        r_prev = _surface_before(i, rng, beam[i], spread, obstacles, kept, chain * rng[i])
+        k_prev = int(r_prev / dr) if r_prev < rng[i] else kc
+    for k in range(max(min(kc - reach_bins, k_prev), 0), min(kc + reach_bins + 1, n_range)):
+        d = (k + 0.5) * dr - rng[i]
+        v = p_occ if k_prev <= k < kc else p_occ * np.exp(-d * d * inv2s2)
+        f = p_free * (1.0 - v / p_occ)
+        for dj in range(-spread, spread + 1):
+            j = wrap_index(beam[i] + dj, n_beams)
+            if v > scan[j + 1, k + 1, channel]:
+                scan[j + 1, k + 1, channel] = v
+            if f < scan[j + 1, k + 1, 1]:
+                scan[j + 1, k + 1, 1] = f
+
+
+@nb.njit(parallel=True, cache=True)
+def _occupied_mass(scan, beam, rng, kept, lone, obstacles, geometry, evidence):  # pragma: no cover
+    """Occupied mass: a Gaussian in range at every obstacle return, first or not; it wins over
+    free mass where both fall (a return's own bins are never claimed free). A lone return writes
+    its Gaussian to channel 2, which is shown and not tracked. Any other return whose nearest
+    kept neighbour in front, in its beam or the spread ones, lies within ``surface_chain`` of its
+    range is the same surface seen at a slant: the mass runs between them, so a grazing wall is a
+    line, not dashes.
+
+    Every write is a maximum or a minimum, so their order is free: the returns are taken by
+    chunks of beams, the even chunks in parallel, then the odd ones (a return writes up to
+    ``spread`` beams into its neighbours), then, where the chunks are odd in number, the last
+    one, which borders chunk 0 across the wrap.
+    """
+    first, index = obstacles.first, obstacles.index
+    n_beams = first.shape[0] - 1
+    size = max(OCCUPIED_CHUNK_BEAMS, 2 * geometry.spread + 1)
+    n_chunks = (n_beams + size - 1) // size
+    paired = n_chunks - (n_chunks % 2)  # the chunks that the two parallel phases take
+    for phase in range(3):
+        todo = (paired // 2) if phase < 2 else (n_chunks - paired)
+        for q in nb.prange(todo):
+            ch = 2 * q + phase if phase < 2 else n_chunks - 1
+            for j in range(ch * size, min((ch + 1) * size, n_beams)):
+                for p in range(first[j], first[j + 1]):
+                    i = index[p]
+                    if kept[i] or lone[i]:
+                        _write_occupied(scan, i, beam, rng, kept, obstacles, geometry, evidence)
 
 
 @nb.njit(cache=True)
