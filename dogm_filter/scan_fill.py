@@ -188,7 +188,7 @@ def _face_between(j, r_own, at_own, gap, chain):  # pragma: no cover
 # ---------------------------------------------------------------------------------------------
 # the scan's phases, in the order fill_scan runs them
 # ---------------------------------------------------------------------------------------------
-@nb.njit(cache=True)
+@nb.njit(parallel=True, cache=True)
 def _returns_by_beam(points, obstacle, ground, n_beams, geometry, evidence):  # pragma: no cover
     """Each obstacle or ground return's beam and range, and each beam's first obstacle.
 
@@ -208,19 +208,21 @@ def _returns_by_beam(points, obstacle, ground, n_beams, geometry, evidence):  # 
     r_own = np.full(n_beams, np.inf)
     at_own = np.zeros(n_beams)
     r_far = np.full(n_beams, -1.0)
-    for i in range(n):
+    azimuth = np.zeros(n)
+    for i in nb.prange(n):  # the trigonometry, point by point in parallel ...
         if not (obstacle[i] or ground[i]):
             continue
         x, y = np.float64(points[0, i]), np.float64(points[1, i])
         if not (abs(x - ox) < max_range and abs(y - oy) < max_range):  # also drops NaN
             continue
         j, r, f = _beam_of(x, y, ox, oy, n_beams, dtheta)
-        if not (r < max_range):
-            continue
-        beam[i], rng[i] = j, r
-        if obstacle[i]:
+        if r < max_range:
+            beam[i], rng[i], azimuth[i] = j, r, f
+    for i in range(n):  # ... the beams' nearest and farthest in point order (ties: the first)
+        j, r = beam[i], rng[i]
+        if j >= 0 and obstacle[i]:
             if r < r_own[j]:
-                r_own[j], at_own[j] = r, min(max(f - j, 0.0), 1.0)
+                r_own[j], at_own[j] = r, min(max(azimuth[i] - j, 0.0), 1.0)
             for dj in range(-spread, spread + 1):
                 jj = wrap_index(j + dj, n_beams)
                 r_first[jj] = min(r_first[jj], r)
