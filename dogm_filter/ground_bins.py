@@ -98,7 +98,7 @@ def _is_face_foot(points, rng, order, lo, hi, zc, rc, r_near, h_face):  # pragma
     return above >= 3 or below >= 2
 
 
-@nb.njit(cache=True)
+@nb.njit(parallel=True, cache=True)
 def bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face):  # pragma: no cover
     """Ground candidate per (sector, range bin), and whether it is the foot of a vertical face.
 
@@ -122,7 +122,7 @@ def bin_candidates(points, fsec, rng, use, n_sec, n_bins, cell_m, tol, h_face): 
     cand_z = np.full((n_sec, n_bins), np.nan)
     face = np.zeros((n_sec, n_bins), dtype=np.bool_)
     span = np.full((n_sec, n_bins, 2), np.nan)
-    for b in range(n_sec * n_bins):
+    for b in nb.prange(n_sec * n_bins):  # each bin reads its own points and writes its own cells
         lo, hi = counts[b], counts[b + 1]
         if hi - lo == 0:
             continue
