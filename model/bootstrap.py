@@ -97,10 +97,7 @@ def bootstrap_report(
     if any(sorted(v) != scenes for v in per_scene.values()):
         raise ValueError("every forecaster must be scored on the same scenes")
     draws = resample_indices(len(scenes), n_resamples, seed)
-    sums = {
-        key: {short: scene_sums(acc, name) for short, (name, _) in HEADLINE.items()}
-        for key, acc in per_scene.items()
-    }
+    sums = _headline_sums(per_scene)
     out: dict = {"n_scenes": len(scenes), "n_resamples": n_resamples, "level": level, "seed": seed}
     out["metrics"] = {
         key: {
@@ -109,8 +106,37 @@ def bootstrap_report(
         }
         for key, rows in sums.items()
     }
-    out["diff_ci"] = {}
-    for other, rows in sums.items() if subject is not None else ():
+    out["diff_ci"] = {} if subject is None else _differences(sums, subject, draws, level)
+    return out
+
+
+def subject_differences(
+    per_scene: dict[str, dict[str, MetricAccumulator]],
+    subject: str,
+    n_resamples: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict:
+    """:func:`bootstrap_report`'s ``diff_ci`` for another subject, on the same resamples (the same
+    ``seed``): ``{other: {name: {"diff", "ci", "better"}}}``."""
+    scenes = sorted(next(iter(per_scene.values())))
+    draws = resample_indices(len(scenes), n_resamples, seed)
+    return _differences(_headline_sums(per_scene), subject, draws, level)
+
+
+def _headline_sums(per_scene: dict[str, dict[str, MetricAccumulator]]) -> dict:
+    """``{key: {short: per-scene (num, den) or None}}`` of every headline metric."""
+    return {
+        key: {short: scene_sums(acc, name) for short, (name, _) in HEADLINE.items()}
+        for key, acc in per_scene.items()
+    }
+
+
+def _differences(sums: dict, subject: str, draws: np.ndarray, level: float) -> dict:
+    """``subject - other`` for every other key: the point difference, its interval, and whether
+    the whole interval favours the subject."""
+    diffs = {}
+    for other, rows in sums.items():
         if other == subject:
             continue
         entry = {}
@@ -125,8 +151,8 @@ def bootstrap_report(
                 "ci": ci,
                 "better": bool(ci is not None and (ci[0] > 0 if higher_better else ci[1] < 0)),
             }
-        out["diff_ci"][other] = entry
-    return out
+        diffs[other] = entry
+    return diffs
 
 
 def point(sums: tuple[np.ndarray, np.ndarray]) -> float | None:

@@ -35,11 +35,11 @@ import torch
 from dogmflow.datasets.provenance import provenance
 from dogmflow.datasets.shards import store_grid
 
-from .bootstrap import bootstrap_report
+from .bootstrap import bootstrap_report, subject_differences
 from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
 from .config import ForecastConfig
 from .metrics import MetricConfig
-from .scoring import GROUND_TRUTH, REFERENCES, SceneScores, score_split
+from .scoring import GROUND_TRUTH, REFERENCES, SceneScores, ThresholdedVehicles, score_split, thresholded_label
 from .tables import GROUND_TRUTH_KIND, NETWORK, REFERENCE, all_tables, grid_label, s_source_label
 
 REFUSED_S = ("gt", "mixed")
@@ -149,6 +149,7 @@ def evaluate(
     seed: int = 0,
     allow_gt_s: bool = False,
     n_resamples: int = 2000,
+    veh_threshold: float | None = None,
 ) -> dict:
     """Score ``checkpoints`` (run or checkpoint folders) on ``store``'s ``split``; write the report.
 
@@ -159,6 +160,9 @@ def evaluate(
     :param allow_gt_s: score a store whose S is the ground-truth raster (``gt`` / ``mixed``);
         refused otherwise (:func:`check_s_source`).
     :param n_resamples: bootstrap replicates of the per-scene intervals (seeded by ``seed``).
+    :param veh_threshold: also score every network with P^veh binarised at this threshold
+        (:class:`model.scoring.ThresholdedVehicles`, key ``<key>_thresholded``), with its own
+        differences to every other forecaster (``bootstrap.diff_ci_thresholded``).
     :return: the content of ``metrics.json``, plus ``files`` (the paths written).
     """
     from dogmflow.datasets.shards import ShardDataset
@@ -179,8 +183,14 @@ def evaluate(
     if len(data) == 0:
         raise ValueError(f"split {split!r} of {store} has no samples")
     scores = SceneScores(metric_config)
+    forecasters = dict(zip(labels, models))
+    twins = {}  # label of a thresholded twin -> (its network's label, the threshold)
+    if veh_threshold is not None:
+        for lab, model in zip(labels, models):
+            twins[thresholded_label(lab, veh_threshold)] = (lab, veh_threshold)
+            forecasters[thresholded_label(lab, veh_threshold)] = ThresholdedVehicles(model, veh_threshold)
     total = score_split(
-        dict(zip(labels, models)),
+        forecasters,
         data,
         scores,
         grid,
@@ -194,11 +204,17 @@ def evaluate(
         progress=progress,
         desc=f"evaluate {split}",
     )
-    networks = _forecaster_entries(labels, checkpoints, cfgs, scores, persistence)
+    networks = _forecaster_entries(labels, checkpoints, cfgs, scores, persistence, twins)
     ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
     subject = (ours or [networks[lab]["key"] for lab in labels] or [None])[0]
     run = {"store": store, "split": split, "s_source": s_source, "grid": grid, "checkpoints": checkpoints}
     report = _report(run, scores, networks, total, samples, subject, n_resamples, seed)
+    twin_of_subject = [t for t, (lab, _) in twins.items() if networks[lab]["key"] == subject]
+    if twin_of_subject:
+        report["bootstrap"]["subject_thresholded"] = networks[twin_of_subject[0]]["key"]
+        report["bootstrap"]["diff_ci_thresholded"] = subject_differences(
+            _per_scene(scores, networks), networks[twin_of_subject[0]]["key"], n_resamples, seed=seed
+        )
     report["files"] = write_report(report, out_dir)
     return report
 
@@ -219,9 +235,12 @@ def _forecaster_entries(
     cfgs: list[ForecastConfig],
     scores: SceneScores,
     references: bool,
+    twins: dict[str, tuple[str, float]] | None = None,
 ) -> dict[str, dict]:
     """``networks`` of the report: label -> kind, key, arch, the totals' result and what it is
-    (a network's checkpoint, training and config; a reference's description)."""
+    (a network's checkpoint, training and config; a reference's description). ``twins``: label
+    of a thresholded twin -> (its network's label, the threshold): the network's entry, keyed
+    ``<key>_thresholded``, with ``veh_threshold``."""
     networks: dict[str, dict] = {}
     for lab, ckpt, cfg in zip(labels, checkpoints, cfgs):
         folder = resolve_checkpoint(ckpt)
@@ -233,6 +252,13 @@ def _forecaster_entries(
             "trained": _trained(folder),
             "config": cfg.to_dict(),
             "result": scores.total(lab).result(),
+        }
+    for twin, (lab, threshold) in (twins or {}).items():
+        networks[twin] = {
+            **networks[lab],
+            "key": networks[lab]["key"] + "_thresholded",
+            "veh_threshold": threshold,
+            "result": scores.total(twin).result(),
         }
     if not references:
         return networks
@@ -254,6 +280,11 @@ def _forecaster_entries(
     return networks
 
 
+def _per_scene(scores: SceneScores, networks: dict[str, dict]) -> dict[str, dict]:
+    """The bootstrap's input: key -> {scene: accumulator} of every forecaster but the ground truth."""
+    return {n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND}
+
+
 def _report(
     run: dict,
     scores: SceneScores,
@@ -269,9 +300,7 @@ def _report(
     from dogmflow.datasets.shards import open_store
 
     store = run["store"]
-    forecasters = {
-        n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND
-    }
+    forecasters = _per_scene(scores, networks)
     first = next(iter(networks.values()))["result"]
     report = {
         "provenance": provenance(

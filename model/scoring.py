@@ -43,6 +43,30 @@ REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = 
 }
 
 
+class ThresholdedVehicles(torch.nn.Module):
+    """A forecaster whose P^veh is binarised, ``[P^veh > threshold]``, its other outputs as they
+    are: the network treated as thresholded persistence treats S (a deployed system keeps
+    detections, and the soft metrics of a binary grid are its binary ones)."""
+
+    arch = "thresholded"  # not a dogmflow network: no latent draws to score for diversity
+
+    def __init__(self, model: torch.nn.Module, threshold: float) -> None:
+        super().__init__()
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"the P^veh threshold must lie in (0, 1), got {threshold}")
+        self.model, self.threshold = model, float(threshold)
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        out = dict(self.model(batch))
+        out["veh"] = (out["veh"] > self.threshold).to(out["veh"].dtype)
+        return out
+
+
+def thresholded_label(label: str, threshold: float) -> str:
+    """The report's label of a network's thresholded twin: "Ours, P^veh > 0.5"."""
+    return f"{label}, P^veh > {threshold:g}"
+
+
 def _rows(tensors: dict, idx: list[int], batch_size: int) -> dict[str, torch.Tensor]:
     """The per-sample tensors (first dimension ``batch_size``) at sample indices ``idx``; others
     (names, scalars) are dropped."""

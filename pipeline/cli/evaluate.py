@@ -44,6 +44,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         allow_gt_s=args.allow_gt_s,
         verify=not args.no_verify,
+        veh_threshold=args.veh_threshold,
     ).summary
     for table in all_tables(report).values():
         print(table.markdown())
@@ -112,6 +113,13 @@ def add_commands(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--allow-gt-s", action="store_true", help=ALLOW_GT_S)
     p.add_argument("--no-verify", action="store_true", help=NO_VERIFY_HELP)
+    p.add_argument(
+        "--veh-threshold",
+        type=float,
+        metavar="T",
+        help="also score every network with P^veh binarised at T (rows '<network>, P^veh > T'), as "
+        "thresholded persistence binarises S at 0.5",
+    )
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("ablate", help="train and evaluate the decoder configurations of Table III")

@@ -32,12 +32,14 @@ def run_evaluate(
     progress: bool = True,
     allow_gt_s: bool = False,
     verify: bool | None = True,
+    veh_threshold: float | None = None,
 ) -> StageReport:
     """The paper's tables (``out/metrics.json``, ``tables.md``, ``table_*.csv``) and, with
     ``figures``, its figures (``out/figures/``); the report's ``summary`` is the evaluation report
     (``files``, ``figures``: paths).
     ``verify``: refuse a store that fails verification (see
-    :func:`pipeline.verify.open_sample_store`)."""
+    :func:`pipeline.verify.open_sample_store`). ``veh_threshold``: also score every network with
+    P^veh binarised there (:func:`model.evaluate.evaluate`)."""
     from dogmflow.model.checkpoint import load_config, load_weights
     from dogmflow.model.evaluate import evaluate
     from dogmflow.model.registry import build_model
@@ -59,6 +61,7 @@ def run_evaluate(
             progress=progress,
             workers=workers,
             allow_gt_s=allow_gt_s,
+            veh_threshold=veh_threshold,
         )
     report["figures"] = []
     if figures:

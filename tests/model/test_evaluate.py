@@ -367,3 +367,25 @@ def test_the_command_line_refuses_a_gt_store_unless_allowed(runs, tmp_path, caps
     assert "--allow-gt-s" in capsys.readouterr().err
     assert main(args + ["--no-figures", "--allow-gt-s"]) == 0
     assert "S = ground-truth vehicle raster" in capsys.readouterr().out
+
+
+def test_a_thresholded_twin_scores_the_binary_grid_and_gets_its_own_differences(runs, forecast_store, tmp_path):
+    """--veh-threshold 0.5: the twin's soft-IoU and soft-recall are the network's binary IoU and
+    recall at 0.5 (the soft metrics of a {0, 1} grid), its flow is the network's, and its
+    differences to the references come on the same resamples."""
+    report = evaluate([runs["ours"]], forecast_store, str(tmp_path), progress=False, n_resamples=200, veh_threshold=0.5)
+    raw, twin = report["networks"]["Ours"], report["networks"]["Ours, P^veh > 0.5"]
+    assert twin["key"] == "ours_thresholded" and twin["veh_threshold"] == 0.5 and twin["kind"] == "network"
+    r, t = raw["result"]["metrics"], twin["result"]["metrics"]
+    assert t["veh/soft_iou"]["per_tau"] == pytest.approx(r["veh/iou"]["per_tau"], abs=1e-9)
+    assert t["veh/soft_recall"]["per_tau"] == pytest.approx(r["veh/recall"]["per_tau"], abs=1e-9)
+    assert t["flow/epe"]["per_tau"] == r["flow/epe"]["per_tau"]
+    boot = report["bootstrap"]
+    assert boot["subject"] == "ours" and boot["subject_thresholded"] == "ours_thresholded"
+    assert set(boot["diff_ci_thresholded"]) == set(boot["metrics"]) - {"ours_thresholded"}
+    # the twin minus the raw network is minus the raw network minus the twin, on the same draws
+    a = boot["diff_ci_thresholded"]["ours"]["soft_iou"]
+    b = boot["diff_ci"]["ours_thresholded"]["soft_iou"]
+    assert a["diff"] == pytest.approx(-b["diff"]) and a["ci"] == pytest.approx([-b["ci"][1], -b["ci"][0]])
+    with pytest.raises(ValueError, match="threshold must lie in"):
+        evaluate([runs["ours"]], forecast_store, str(tmp_path / "bad"), progress=False, veh_threshold=1.5)

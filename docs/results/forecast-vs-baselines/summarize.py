@@ -10,6 +10,9 @@ value}}, "ci": {key: {name: [lo, hi]}}, "diff_ci": {reference: {name: [lo, hi]}}
 bootstrap interval, each difference Ours - reference with its interval, and whether the claim
 holds (Ours beats constant velocity and thresholded persistence on soft-IoU, soft-recall,
 soft-recall-dynamic and EPE, each interval clear of 0, with non-zero pedestrian and cyclist recall).
+Where the evaluation scored thresholded twins (``--veh-threshold``), the same for Ours with P^veh
+binarised: ``subject_thresholded``, ``diff_ci_thresholded``, ``diff_thresholded``,
+``claim_thresholded``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,30 @@ RIVALS = ("constant_velocity", "persistence_thresholded")
 CLAIMED = ("soft_iou", "soft_recall", "soft_recall_dyn", "epe_m")
 
 
+def _claim(boot: dict, subject: str, diff_ci: dict) -> dict:
+    """Whether ``subject`` beats every rival on every claimed metric (intervals clear of 0), with
+    non-zero pedestrian and cyclist recall: ``{"holds", check: bool}``."""
+    ours = boot["metrics"][subject]
+    checks = {f"beats_{o}_{m}": diff_ci[o][m]["better"] for o in RIVALS for m in CLAIMED}
+    checks["ped_recall_nonzero"] = bool((ours["ped_recall"] or {}).get("value"))
+    checks["cyc_recall_nonzero"] = bool((ours["cyc_recall"] or {}).get("value"))
+    return {"holds": all(checks.values()), **checks}
+
+
+def _thresholded(boot: dict) -> dict:
+    """The thresholded twin's differences and claim (``dogmflow evaluate --veh-threshold``), if any."""
+    twin = boot.get("subject_thresholded")
+    if twin is None:
+        return {}
+    rows = boot["diff_ci_thresholded"]
+    return {
+        "subject_thresholded": twin,
+        "diff_ci_thresholded": {o: {m: d["ci"] for m, d in r.items()} for o, r in rows.items()},
+        "diff_thresholded": {o: {m: d["diff"] for m, d in r.items()} for o, r in rows.items()},
+        "claim_thresholded": _claim(boot, twin, rows),
+    }
+
+
 def summarize(report: dict, world: str, version: str) -> dict:
     boot = report["bootstrap"]
     subject = boot["subject"]
@@ -35,10 +62,6 @@ def summarize(report: dict, world: str, version: str) -> dict:
     trained = {n["key"]: n.get("trained") for n in report["networks"].values() if n.get("kind") == "network"}
     diff = {o: {m: d["diff"] for m, d in rows.items()} for o, rows in boot["diff_ci"].items()}
     better = {o: {m: d["better"] for m, d in rows.items()} for o, rows in boot["diff_ci"].items()}
-    ours = boot["metrics"][subject]
-    checks = {f"beats_{o}_{m}": better[o][m] for o in RIVALS for m in CLAIMED}
-    checks["ped_recall_nonzero"] = bool((ours["ped_recall"] or {}).get("value"))
-    checks["cyc_recall_nonzero"] = bool((ours["cyc_recall"] or {}).get("value"))
     return {
         "commit": report["provenance"]["commit"],
         "evaluated_at": report["provenance"],
@@ -60,7 +83,8 @@ def summarize(report: dict, world: str, version: str) -> dict:
         "diff": diff,
         "better": better,
         "trained": trained,
-        "claim": {"holds": all(checks.values()), **checks},
+        "claim": _claim(boot, subject, boot["diff_ci"]),
+        **_thresholded(boot),
     }
 
 
@@ -76,7 +100,7 @@ def main() -> None:
     doc = summarize(report, a.world, a.version)
     with open(a.out, "w") as f:
         json.dump(doc, f, indent=1)
-    print(json.dumps(doc["claim"]))
+    print(json.dumps({k: doc[k] for k in ("claim", "claim_thresholded") if k in doc}))
 
 
 if __name__ == "__main__":
