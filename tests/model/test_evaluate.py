@@ -286,11 +286,13 @@ def test_evaluate_command_writes_metrics_tables_and_figures(runs, forecast_store
     assert (
         main(
             ["evaluate", runs["ours"], runs["rnn"], "--store", forecast_store, "--out", out, "--no-progress"]
+            + ["--veh-threshold", "0.5"]
         )
         == 0
     )
     printed = capsys.readouterr().out
     assert "Table I" in printed and "Table II" in printed and os.path.join(out, "tables.md") in printed
+    assert "Ours, P^veh > 0.5" in printed and "PredRNN (4 ch), P^veh > 0.5" in printed  # the twins' rows
     for name in ("metrics.json", "tables.md", "table_1.csv", "table_2.csv"):
         assert os.path.getsize(os.path.join(out, name)) > 0
     figures = os.path.join(out, "figures")
