@@ -326,8 +326,12 @@ def _systematic_cells(mass, n, offset):  # pragma: no cover
     first = np.empty(WALK_BLOCKS + 1, dtype=np.int64)  # the first draw of each block
     first[0], first[WALK_BLOCKS] = 0, n
     for b in nb.prange(1, WALK_BLOCKS):  # the first j whose position reaches the blocks before
+        if b * size >= n_cells:  # no cells: the draws past the last cell's sum stay with it (clamp)
+            first[b] = n
+            continue
         reach = sum_after[b - 1]
-        j = min(max(np.int64(np.ceil(reach / step - offset)), 0), n)
+        guess = np.ceil(reach / step - offset)
+        j = n if not (guess < n) else max(np.int64(guess), 0)  # compared as a float: no int of inf
         while j > 0 and (j - 1 + offset) * step >= reach:
             j -= 1
         while j < n and (j + offset) * step < reach:
@@ -337,7 +341,7 @@ def _systematic_cells(mass, n, offset):  # pragma: no cover
         lo = b * size
         if lo >= n_cells:
             continue
-        hi = n_cells if b == WALK_BLOCKS - 1 else min(lo + size, n_cells)  # the last block takes the rest
+        hi = min(lo + size, n_cells)
         c = lo
         acc = (sum_after[b - 1] if b > 0 else 0.0) + mass[lo]
         for j in range(first[b], first[b + 1]):

@@ -353,9 +353,19 @@ def _lone_returns(points, obstacle, beam, rng, r_own, obstacles, geometry, evide
     return kept, lone
 
 
-#: Beams per chunk of :func:`_occupied_mass`'s parallel passes (at least 2 spread + 1, so that
-#: chunks two apart never write the same row).
+#: Beams per chunk of :func:`_occupied_mass`'s parallel passes, at the least (the last chunk takes
+#: the remainder; at least 2 spread + 1, so that chunks two apart never write the same row).
 OCCUPIED_CHUNK_BEAMS = 16
+
+
+@nb.njit(cache=True)
+def occupied_chunks(n_beams, spread):  # pragma: no cover - compiled
+    """The chunks of beams :func:`_occupied_mass` writes in parallel: (size, count), chunk k being
+    beams ``k * size`` up to ``(k + 1) * size``, the last one up to ``n_beams``. Every chunk holds
+    at least ``size >= 2 spread + 1`` beams (but a lone chunk), so the rows a chunk writes (its
+    beams and ``spread`` on either side, across the wrap) never meet those of a chunk two away."""
+    size = max(OCCUPIED_CHUNK_BEAMS, 2 * spread + 1)
+    return size, max(n_beams // size, 1)
 
 
 @nb.njit(cache=True, inline="always")
@@ -406,14 +416,13 @@ def _occupied_mass(scan, beam, rng, kept, lone, obstacles, geometry, evidence): 
     """
     first, index = obstacles.first, obstacles.index
     n_beams = first.shape[0] - 1
-    size = max(OCCUPIED_CHUNK_BEAMS, 2 * geometry.spread + 1)
-    n_chunks = (n_beams + size - 1) // size
+    size, n_chunks = occupied_chunks(n_beams, geometry.spread)
     paired = n_chunks - (n_chunks % 2)  # the chunks that the two parallel phases take
     for phase in range(3):
         todo = (paired // 2) if phase < 2 else (n_chunks - paired)
         for q in nb.prange(todo):
             ch = 2 * q + phase if phase < 2 else n_chunks - 1
-            for j in range(ch * size, min((ch + 1) * size, n_beams)):
+            for j in range(ch * size, n_beams if ch == n_chunks - 1 else (ch + 1) * size):
                 for p in range(first[j], first[j + 1]):
                     i = index[p]
                     if kept[i] or lone[i]:

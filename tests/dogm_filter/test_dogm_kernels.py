@@ -182,11 +182,14 @@ def test_systematic_draws_match_the_reference(n):
 
 @pytest.mark.parametrize("n_cells", [1, 5, particles.WALK_BLOCKS + 1, 10_007])
 def test_the_blockwise_walk_picks_what_the_serial_one_does_where_draws_tie_with_the_sums(n_cells):
-    """Equal masses put draws exactly on the running sums (a tie must go to the next cell), and
-    fewer cells than blocks leave blocks empty: the parallel walk still matches the reference."""
+    """Equal masses put draws exactly on the running sums (a tie must go to the next cell), fewer
+    cells than blocks leave blocks empty, and an offset just below 1 puts the last positions at
+    the total (the serial walk clamps them to the last cell): the parallel walk matches the
+    reference."""
     for mass in (np.full(n_cells, 1 / 3), np.full(n_cells, 0.125)):
         for n in (1, 3, n_cells, 8 * n_cells + 1):
-            for offset in (0.0, 0.5):
+            # just below 1, the last draws' positions may round up to the total: the last cell's
+            for offset in (0.0, 0.5, np.nextafter(1.0, 0.0)):
                 got, total = particles._systematic_cells(mass, n, offset)
                 want, want_total = reference._systematic_cells(mass, n, offset)
                 assert total == want_total
@@ -278,3 +281,25 @@ def test_the_kernel_settings_are_typed_as_the_kernels_were_compiled():
         hints = typing.get_type_hints(type(got))
         for name, value in zip(got._fields, got):
             assert type(value) is hints[name], (type(got).__name__, name, type(value))
+
+
+def test_the_occupied_mass_chunks_cover_every_beam_once_and_a_phase_never_writes_a_row_twice():
+    """_occupied_mass writes the even chunks in parallel, then the odd ones, then (where the count
+    is odd) the last: within a phase no two chunks may write one scan row, a chunk writing its
+    beams and `spread` more on either side, across the wrap."""
+    from dogmflow.dogm_filter.scan_fill import occupied_chunks
+
+    for n_beams in range(1, 200):
+        for spread in range(0, 9):
+            size, count = occupied_chunks(n_beams, spread)
+            bounds = [(k * size, n_beams if k == count - 1 else (k + 1) * size) for k in range(count)]
+            assert sorted(b for lo, hi in bounds for b in range(lo, hi)) == list(range(n_beams))
+            paired = count - count % 2
+            phases = [range(0, paired, 2), range(1, paired, 2), range(paired, count)]
+            for phase in phases:
+                seen: set[int] = set()
+                for k in phase:
+                    lo, hi = bounds[k]
+                    rows = {(b + d) % n_beams for b in range(lo, hi) for d in range(-spread, spread + 1)}
+                    assert not rows & seen, (n_beams, spread, k)
+                    seen |= rows

@@ -216,3 +216,17 @@ def test_untracked_mass_takes_the_motion_of_what_it_joins():
     assert P[1, parked] > 0.89 and P[2, parked] == 0.0
     np.testing.assert_allclose(P[1:3, half], [0.4, 0.4], atol=1e-6)  # the cell's own split
     assert P[0, half] == np.float32(0.2)  # free mass is not touched
+
+
+def test_16_bit_labels_equal_32_bit_ones_just_below_the_guard():
+    """states.four_states labels with CV_16U below 2^16 foreground pixels, on the ground that the
+    labelling's provisional labels never outnumber them (OpenCV labels 16-bit images serially).
+    62,500 isolated pixels (as many components, the worst case) on the filter's 1000 x 1000 grid
+    must get the 32-bit labelling's labels and stats."""
+    image = np.zeros((1000, 1000), np.uint8)
+    image[::4, ::4] = 1
+    n16, lab16, stats16, _ = cv2.connectedComponentsWithStats(image, connectivity=8, ltype=cv2.CV_16U)
+    n32, lab32, stats32, _ = cv2.connectedComponentsWithStats(image, connectivity=8, ltype=cv2.CV_32S)
+    assert n16 == n32 == 62_501
+    np.testing.assert_array_equal(lab16.astype(np.int32), lab32)
+    np.testing.assert_array_equal(stats16, stats32)
