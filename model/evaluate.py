@@ -39,7 +39,7 @@ from .bootstrap import bootstrap_report, subject_differences
 from .checkpoint import check_trained_grid, load_config, resolve_checkpoint
 from .config import ForecastConfig
 from .metrics import MetricConfig
-from .scoring import GROUND_TRUTH, REFERENCES, SceneScores, ThresholdedVehicles, score_split, thresholded_label
+from .scoring import GROUND_TRUTH, REFERENCES, SceneScores, score_split, thresholded_label
 from .tables import GROUND_TRUTH_KIND, NETWORK, REFERENCE, all_tables, grid_label, s_source_label
 
 REFUSED_S = ("gt", "mixed")
@@ -169,7 +169,7 @@ def evaluate(
 
     from .predict import load_forecaster
 
-    _check_arguments(checkpoints, persistence, samples, batch_size)
+    _check_arguments(checkpoints, persistence, samples, batch_size, veh_threshold)
     s_source = check_s_source(store, allow_gt_s)
     metric_config = metric_config_for(store)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -183,14 +183,14 @@ def evaluate(
     if len(data) == 0:
         raise ValueError(f"split {split!r} of {store} has no samples")
     scores = SceneScores(metric_config)
-    forecasters = dict(zip(labels, models))
-    twins = {}  # label of a thresholded twin -> (its network's label, the threshold)
-    if veh_threshold is not None:
-        for lab, model in zip(labels, models):
-            twins[thresholded_label(lab, veh_threshold)] = (lab, veh_threshold)
-            forecasters[thresholded_label(lab, veh_threshold)] = ThresholdedVehicles(model, veh_threshold)
+    # label of a thresholded twin -> (its network's label, the threshold)
+    twins = (
+        {}
+        if veh_threshold is None
+        else {thresholded_label(lab, veh_threshold): (lab, veh_threshold) for lab in labels}
+    )
     total = score_split(
-        forecasters,
+        dict(zip(labels, models)),
         data,
         scores,
         grid,
@@ -203,6 +203,7 @@ def evaluate(
         seed=seed,
         progress=progress,
         desc=f"evaluate {split}",
+        veh_threshold=veh_threshold,
     )
     networks = _forecaster_entries(labels, checkpoints, cfgs, scores, persistence, twins)
     ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
@@ -213,14 +214,22 @@ def evaluate(
     if twin_of_subject:
         report["bootstrap"]["subject_thresholded"] = networks[twin_of_subject[0]]["key"]
         report["bootstrap"]["diff_ci_thresholded"] = subject_differences(
-            _per_scene(scores, networks), networks[twin_of_subject[0]]["key"], n_resamples, seed=seed
+            _per_scene(scores, networks),
+            networks[twin_of_subject[0]]["key"],
+            n_resamples,
+            level=report["bootstrap"]["level"],
+            seed=seed,
         )
     report["files"] = write_report(report, out_dir)
     return report
 
 
-def _check_arguments(checkpoints: list[str], persistence: bool, samples: int, batch_size: int) -> None:
+def _check_arguments(
+    checkpoints: list[str], persistence: bool, samples: int, batch_size: int, veh_threshold: float | None
+) -> None:
     """Refuse what :func:`evaluate` cannot score, before anything is loaded."""
+    if veh_threshold is not None and not 0.0 < veh_threshold < 1.0:
+        raise ValueError(f"the P^veh threshold must lie in (0, 1), got {veh_threshold}")
     if not checkpoints and not persistence:
         raise ValueError("nothing to evaluate: no checkpoints and no persistence reference")
     if samples == 1 or samples < 0:
@@ -282,7 +291,10 @@ def _forecaster_entries(
 
 def _per_scene(scores: SceneScores, networks: dict[str, dict]) -> dict[str, dict]:
     """The bootstrap's input: key -> {scene: accumulator} of every forecaster but the ground truth."""
-    return {n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND}
+    keyed = {n["key"]: scores.accs[lab] for lab, n in networks.items() if n["kind"] != GROUND_TRUTH_KIND}
+    if len(keyed) != sum(n["kind"] != GROUND_TRUTH_KIND for n in networks.values()):
+        raise ValueError(f"two forecasters share a key: {sorted(n['key'] for n in networks.values())}")
+    return keyed
 
 
 def _report(

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .metrics import dynamic_vehicle_mask
-from .tables import NETWORK, REFERENCE, is_forecaster
+from .tables import NETWORK, REFERENCE, is_forecaster, is_twin
 
 #: line styles of the references, by their report key
 REFERENCE_STYLES = {
@@ -169,6 +169,8 @@ def fig7_dynamic_recall(report: dict, path: str) -> str:
     for ax, agent, name in zip(axes, ("ped", "cyc"), ("pedestrians", "cyclists")):
         drawn = False
         for label, net in report["networks"].items():
+            if is_twin(net):  # its O^dyn and W^dyn are its network's
+                continue
             m = net["result"]["metrics"]
             drawn |= _curve(
                 ax, tau, m.get(f"{agent}_dyn/recall_o_dyn"), f"{label} O^dyn", **_style(net, label)
@@ -232,7 +234,7 @@ def vehicle_recall_curve(report: dict, path: str) -> str:
                 continue
             m = net["result"]["metrics"]
             style = _style(net, label)
-            if net.get("arch") == "dogmflow":
+            if net.get("arch") == "dogmflow" and not is_twin(net):
                 for key, grid, width in (
                     ("veh", "P^veh", 1.5),
                     ("w_veh_p_veh", "W^veh·P^veh", 1.5),
@@ -240,7 +242,7 @@ def vehicle_recall_curve(report: dict, path: str) -> str:
                 ):
                     _curve(ax, tau, m.get(f"{key}/{which}"), f"{label} {grid}", linewidth=width)
             else:
-                _curve(ax, tau, m.get(f"veh/{which}"), f"{label} P^veh", **style)
+                _curve(ax, tau, m.get(f"veh/{which}"), label if is_twin(net) else f"{label} P^veh", **style)
         ax.set(
             title=f"{title}: recall (p > 0.5)",
             xlabel="prediction horizon τ (s)",

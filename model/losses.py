@@ -1,4 +1,5 @@
-"""The composite loss: the paper's eqs. 3-9 (§IV-E), and an optional soft-IoU term (off by default). Computed in float32, outside autocast.
+"""The composite loss: the paper's eqs. 3-9 (§IV-E), and an optional soft-IoU term (off by
+default). Computed in float32, outside autocast.
 
 Every term is a mean over the h x w cells (and the T steps) of one sample, averaged over the
 batch: the ``1 / (hwT)`` of the equations. The flow term keeps that normaliser although it is
@@ -39,10 +40,11 @@ def masked_flow_l1(
 
 
 def soft_iou_loss(prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``1 - soft-IoU`` as :mod:`model.metrics` scores it: per tau, ``sum p g / sum (p + g - p g)``
-    over the batch and the cells, then the mean over tau.
+    """``1 - soft-IoU``, the ratio :mod:`model.metrics` scores: per tau, ``sum p g / sum (p + g -
+    p g)`` over the batch and the cells, then the mean over tau.
 
-    :param prob, target: <B, T, H, W> in [0, 1]. A tau whose union is empty adds 0 (nothing to miss).
+    :param prob, target: <B, T, H, W> in [0, 1]. A tau whose union is empty counts as IoU 1 here
+        (the metric leaves it out; a sigmoid's output is never 0, so it does not arise).
     """
     p, g = prob.float(), target.float()
     inter = (p * g).sum(dim=(0, 2, 3))

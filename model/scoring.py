@@ -43,23 +43,11 @@ REFERENCES: dict[str, tuple[str, str, Callable[[dict, int, GridSpec], dict]]] = 
 }
 
 
-class ThresholdedVehicles(torch.nn.Module):
-    """A forecaster whose P^veh is binarised, ``[P^veh > threshold]``, its other outputs as they
-    are: the network treated as thresholded persistence treats S (a deployed system keeps
-    detections, and the soft metrics of a binary grid are its binary ones)."""
-
-    arch = "thresholded"  # not a dogmflow network: no latent draws to score for diversity
-
-    def __init__(self, model: torch.nn.Module, threshold: float) -> None:
-        super().__init__()
-        if not 0.0 < threshold < 1.0:
-            raise ValueError(f"the P^veh threshold must lie in (0, 1), got {threshold}")
-        self.model, self.threshold = model, float(threshold)
-
-    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        out = dict(self.model(batch))
-        out["veh"] = (out["veh"] > self.threshold).to(out["veh"].dtype)
-        return out
+def thresholded_vehicles(out: dict[str, torch.Tensor], threshold: float) -> dict[str, torch.Tensor]:
+    """A network's output with P^veh binarised, ``[P^veh > threshold]``, the rest as it is: the
+    network treated as thresholded persistence treats S (a deployed system keeps detections, and
+    the soft metrics of a {0, 1} grid are its binary ones)."""
+    return {**out, "veh": (out["veh"] > threshold).to(out["veh"].dtype)}
 
 
 def thresholded_label(label: str, threshold: float) -> str:
@@ -115,6 +103,7 @@ def score_split(
     seed: int = 0,
     progress: bool = True,
     desc: str = "evaluate",
+    veh_threshold: float | None = None,
 ) -> int:
     """Score every forecaster (label -> network) on ``data`` into ``scores``, one batch at a time.
 
@@ -122,6 +111,8 @@ def score_split(
     :param samples: K >= 2: also draw K futures per batch from each dogmflow network's present
         distribution and score their diversity (the draws seeded by ``seed``).
     :param references: also score the references (:data:`REFERENCES`) and the ground truth.
+    :param veh_threshold: also score each network's output with P^veh binarised there
+        (:func:`thresholded_vehicles`), under :func:`thresholded_label`.
     :return: how many batches were scored.
     """
     from tqdm import tqdm
@@ -138,7 +129,12 @@ def score_split(
             draws = None
             if samples >= 2 and getattr(model, "arch", "") == "dogmflow":
                 draws = model.draw_futures(batch, samples)
-            scores.update(label, model(batch), batch, draws)
+            out = model(batch)
+            scores.update(label, out, batch, draws)
+            if veh_threshold is not None:
+                scores.update(
+                    thresholded_label(label, veh_threshold), thresholded_vehicles(out, veh_threshold), batch
+                )
         if references:
             for label, (_, _, forecast) in REFERENCES.items():
                 scores.update(label, forecast(batch, n_future, grid), batch)

@@ -23,6 +23,12 @@ def is_forecaster(net: dict) -> bool:
     return net["kind"] in (NETWORK, REFERENCE)
 
 
+def is_twin(net: dict) -> bool:
+    """A network's thresholded twin (``evaluate --veh-threshold``): its P^veh differs from the
+    network's, nothing else does, so it has P^veh rows only and no training of its own."""
+    return "veh_threshold" in net
+
+
 def s_source_label(info: dict | None) -> str:
     """'S from LSS' / 'S = ground-truth vehicles' / ... for table titles."""
     kind = (info or {}).get("kind", "unknown")
@@ -195,8 +201,8 @@ def table_2(networks: dict, s_label: str = "") -> Table:
         if not is_forecaster(net):
             continue
         grids = [(k, name) for k, name in VEHICLE_GRIDS if f"{k}/iou" in net["result"]["metrics"]]
-        for key, name in grids:
-            row = f"{label} {name}" if net.get("arch") == "dogmflow" else label
+        for key, name in grids[:1] if is_twin(net) else grids:
+            row = f"{label} {name}" if net.get("arch") == "dogmflow" and not is_twin(net) else label
             t.rows.append((row, _cells(net["result"], [(f"{key}/{m}", 1.0) for m in BINARY], undefined)))
     _null_note(t, undefined)
     return t
@@ -220,7 +226,8 @@ def table_beyond(networks: dict, s_label: str = "") -> Table:
     )
     undefined: list[str] = []
     for label, net in networks.items():
-        t.rows.append((label, _cells(net["result"], BEYOND, undefined)))
+        if not is_twin(net):  # its flow, O^dyn and W^dyn are its network's
+            t.rows.append((label, _cells(net["result"], BEYOND, undefined)))
     _null_note(t, undefined)
     t.notes.append(
         "Infeasible: share of cells whose implied speed, acceleration or curvature exceeds the vehicle "
@@ -292,7 +299,7 @@ def table_training(networks: dict, s_label: str = "") -> Table:
         ["Network", "steps", "epochs done", "wall time (min)"],
     )
     for label, net in networks.items():
-        if net["kind"] == NETWORK:
+        if net["kind"] == NETWORK and not is_twin(net):
             trained = net.get("trained") or {}
             t.rows.append((label, [trained.get("steps"), trained.get("epoch"), trained.get("minutes")]))
     t.notes.append("Minutes of training and validation, counted across resumes (trainer_state.json).")

@@ -14,6 +14,7 @@ from helpers import moving_car_samples, tiny_config
 
 from dogmflow.model.config import ForecastConfig
 from dogmflow.model.evaluate import _unique_labels, evaluate, network_label
+from dogmflow.model.tables import all_tables
 from dogmflow.model.scoring import CONSTANT_VELOCITY, GROUND_TRUTH, PERSISTENCE, PERSISTENCE_THRESHOLDED
 from dogmflow.model.train import train
 
@@ -371,11 +372,15 @@ def test_the_command_line_refuses_a_gt_store_unless_allowed(runs, tmp_path, caps
     assert "S = ground-truth vehicle raster" in capsys.readouterr().out
 
 
-def test_a_thresholded_twin_scores_the_binary_grid_and_gets_its_own_differences(runs, forecast_store, tmp_path):
+def test_a_thresholded_twin_scores_the_binary_grid_and_gets_its_own_differences(
+    runs, forecast_store, tmp_path
+):
     """--veh-threshold 0.5: the twin's soft-IoU and soft-recall are the network's binary IoU and
     recall at 0.5 (the soft metrics of a {0, 1} grid), its flow is the network's, and its
     differences to the references come on the same resamples."""
-    report = evaluate([runs["ours"]], forecast_store, str(tmp_path), progress=False, n_resamples=200, veh_threshold=0.5)
+    report = evaluate(
+        [runs["ours"]], forecast_store, str(tmp_path), progress=False, n_resamples=200, veh_threshold=0.5
+    )
     raw, twin = report["networks"]["Ours"], report["networks"]["Ours, P^veh > 0.5"]
     assert twin["key"] == "ours_thresholded" and twin["veh_threshold"] == 0.5 and twin["kind"] == "network"
     r, t = raw["result"]["metrics"], twin["result"]["metrics"]
@@ -389,5 +394,10 @@ def test_a_thresholded_twin_scores_the_binary_grid_and_gets_its_own_differences(
     a = boot["diff_ci_thresholded"]["ours"]["soft_iou"]
     b = boot["diff_ci"]["ours_thresholded"]["soft_iou"]
     assert a["diff"] == pytest.approx(-b["diff"]) and a["ci"] == pytest.approx([-b["ci"][1], -b["ci"][0]])
+    tables = all_tables(report)
+    twin_rows = [row for row, _ in tables["table_2"].rows if row.startswith("Ours, P^veh")]
+    assert twin_rows == ["Ours, P^veh > 0.5"]  # P^veh only: its W^veh is the network's
+    assert [row for row, _ in tables["training"].rows] == ["Ours"]  # it trained nothing of its own
+    assert "Ours, P^veh > 0.5" not in [row for row, _ in tables["beyond"].rows]
     with pytest.raises(ValueError, match="threshold must lie in"):
         evaluate([runs["ours"]], forecast_store, str(tmp_path / "bad"), progress=False, veh_threshold=1.5)

@@ -480,7 +480,9 @@ def test_soft_iou_term_is_one_minus_the_metric_and_off_by_default():
     assert (p.grad[g > 0] < 0).all() and (p.grad[g == 0] > 0).all()  # more mass on the car, less off it
     acc = MetricAccumulator()
     acc.update({"veh": p.detach()}, {"fut_veh": g, "fut_flow": torch.zeros(2, 3, 2, 4, 4)})
-    assert float(soft_iou_loss(p.detach(), g)) == pytest.approx(1 - acc.result()["metrics"]["veh/soft_iou"]["mean"], rel=1e-6)
+    assert float(soft_iou_loss(p.detach(), g)) == pytest.approx(
+        1 - acc.result()["metrics"]["veh/soft_iou"]["mean"], rel=1e-6
+    )
     assert "soft_iou" not in forecast_losses(
         {"veh_logits": torch.zeros(1, 1, 2, 2), "veh": torch.full((1, 1, 2, 2), 0.5)},
         {"fut_veh": torch.zeros(1, 1, 2, 2), "fut_ogm": torch.zeros(1, 1, 3, 2, 2)},

@@ -49,7 +49,9 @@ class _Counts:
 
     def curve(self) -> list[dict]:
         rows = []
-        for t, tp, fp, tp_dyn in zip(self.t.tolist(), self.tp.tolist(), self.fp.tolist(), self.tp_dyn.tolist()):
+        for t, tp, fp, tp_dyn in zip(
+            self.t.tolist(), self.tp.tolist(), self.fp.tolist(), self.tp_dyn.tolist()
+        ):
             rows.append(
                 {
                     "threshold": round(t, 2),
@@ -101,7 +103,9 @@ def draw(curves: dict, path: str, title: str) -> None:
         if r["threshold"] in (0.2, 0.5, 0.8):
             axes[0].annotate(f"{r['threshold']:g}", (r["recall"], r["precision"]), fontsize=8)
     axes[0].set(xlabel="recall of future vehicle cells", ylabel="precision", title="all vehicles")
-    axes[1].set(xlabel="recall of future vehicle cells", ylabel="recall of dynamic vehicle cells", title="moving ones")
+    axes[1].set(
+        xlabel="recall of future vehicle cells", ylabel="recall of dynamic vehicle cells", title="moving ones"
+    )
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_xlim(0, 1)
@@ -122,15 +126,25 @@ def main() -> None:
     parser.add_argument("--figure", help="also draw the curves to this PNG")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    result = {"commit": commit, "run": args.run, "store": args.store, "split": "val", "curves": sweep(args.run, args.store, args.max_batches)}
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    result = {
+        "commit": commit,
+        "run": args.run,
+        "store": args.store,
+        "split": "val",
+        "curves": sweep(args.run, args.store, args.max_batches),
+    }
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
     if args.figure:
         draw(result["curves"], args.figure, f"val split of {args.store}, {args.run} (commit {commit})")
     point = result["curves"]["persistence_thresholded"][0]
     better = [r for r in result["curves"]["ours"] if r["recall"] >= point["recall"]]
-    print(json.dumps({"persistence_thresholded": point, "ours_at_its_recall": better[-1] if better else None}))
+    print(
+        json.dumps({"persistence_thresholded": point, "ours_at_its_recall": better[-1] if better else None})
+    )
 
 
 if __name__ == "__main__":

@@ -59,7 +59,9 @@ def summarize(report: dict, world: str, version: str) -> dict:
     with open(os.path.join(world, version, "splits.json")) as f:
         splits = json.load(f)
     val_scenes = report["scenes"]
-    trained = {n["key"]: n.get("trained") for n in report["networks"].values() if n.get("kind") == "network"}
+    nets = [n for n in report["networks"].values() if n.get("kind") == "network"]
+    trained = {n["key"]: n.get("trained") for n in nets if "veh_threshold" not in n}
+    thresholds = {n["key"]: n["veh_threshold"] for n in nets if "veh_threshold" in n}
     diff = {o: {m: d["diff"] for m, d in rows.items()} for o, rows in boot["diff_ci"].items()}
     better = {o: {m: d["better"] for m, d in rows.items()} for o, rows in boot["diff_ci"].items()}
     return {
@@ -83,6 +85,7 @@ def summarize(report: dict, world: str, version: str) -> dict:
         "diff": diff,
         "better": better,
         "trained": trained,
+        "veh_thresholds": thresholds,
         "claim": _claim(boot, subject, boot["diff_ci"]),
         **_thresholded(boot),
     }

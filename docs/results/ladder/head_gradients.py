@@ -43,11 +43,12 @@ def mean_gradients(checkpoint: str, batches: list[dict]) -> dict[str, dict]:
     """Per head: the mean gradient <parameters> over the batches, the agreement, the weights' size."""
     model = load_forecaster(checkpoint).train()
     torch.manual_seed(0)  # the same latent draws at every checkpoint
-    grads: dict[str, list[torch.Tensor]] = {h: [] for h in HEADS}
+    heads = [h for h in HEADS if getattr(model, h, None) is not None]  # a head switched off has none
+    grads: dict[str, list[torch.Tensor]] = {h: [] for h in heads}
     for batch in batches:
         model.zero_grad(set_to_none=True)
         model.loss(model(batch), batch)["total"].backward()
-        for h in HEADS:
+        for h in heads:
             grads[h].append(torch.cat([p.grad.flatten() for p in _last_conv(model, h)]))
     report = {}
     for h, g in grads.items():
@@ -63,12 +64,16 @@ def mean_gradients(checkpoint: str, batches: list[dict]) -> dict[str, dict]:
 
 def head_gradients(store: str, checkpoints: list[str], n_batches: int) -> dict:
     data = ShardDataset(store, "train")
+    if len(data) < 2 * n_batches:
+        raise ValueError(f"{store}'s train split has {len(data)} samples: too few for {n_batches} batches of 2")
     picks = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[: 2 * n_batches]
     batches = [default_collate([data[i] for i in pair]) for pair in picks.view(-1, 2).tolist()]
     per_ckpt = [mean_gradients(c, batches) for c in checkpoints]
     heads = {}
-    for h in HEADS:
-        rows = [{"agreement": r[h]["agreement"], "weight_abs_mean": r[h]["weight_abs_mean"]} for r in per_ckpt]
+    for h in per_ckpt[0]:
+        rows = [
+            {"agreement": r[h]["agreement"], "weight_abs_mean": r[h]["weight_abs_mean"]} for r in per_ckpt
+        ]
         for prev, cur, row in zip(per_ckpt, per_ckpt[1:], rows[1:]):
             row["cos_mean_grad"] = float(
                 torch.nn.functional.cosine_similarity(prev[h]["mean_grad"], cur[h]["mean_grad"], dim=0)
@@ -86,7 +91,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoints = [resolve_checkpoint(c) for c in args.checkpoints]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
     result = {"commit": commit, "store": args.store, "checkpoints": checkpoints}
     result.update(head_gradients(args.store, checkpoints, args.batches))
     text = json.dumps(result, indent=1)
