@@ -65,7 +65,7 @@ def mean_gradients(checkpoint: str, batches: list[dict]) -> dict[str, dict]:
 def head_gradients(store: str, checkpoints: list[str], n_batches: int) -> dict:
     data = ShardDataset(store, "train")
     if len(data) < 2 * n_batches:
-        raise ValueError(f"{store}'s train split has {len(data)} samples: too few for {n_batches} batches of 2")
+        raise ValueError(f"{store}: {len(data)} train samples, too few for {n_batches} batches of 2")
     picks = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[: 2 * n_batches]
     batches = [default_collate([data[i] for i in pair]) for pair in picks.view(-1, 2).tolist()]
     per_ckpt = [mean_gradients(c, batches) for c in checkpoints]
