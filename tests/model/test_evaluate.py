@@ -14,8 +14,8 @@ from helpers import moving_car_samples, tiny_config
 
 from dogmflow.model.config import ForecastConfig
 from dogmflow.model.evaluate import _unique_labels, evaluate, network_label
-from dogmflow.model.tables import all_tables
 from dogmflow.model.scoring import CONSTANT_VELOCITY, GROUND_TRUTH, PERSISTENCE, PERSISTENCE_THRESHOLDED
+from dogmflow.model.tables import all_tables
 from dogmflow.model.train import train
 
 torch.set_num_threads(1)
