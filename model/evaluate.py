@@ -161,7 +161,7 @@ def evaluate(
         refused otherwise (:func:`check_s_source`).
     :param n_resamples: bootstrap replicates of the per-scene intervals (seeded by ``seed``).
     :param veh_threshold: also score every network with P^veh binarised at this threshold
-        (:class:`model.scoring.ThresholdedVehicles`, key ``<key>_thresholded``), with its own
+        (:func:`model.scoring.thresholded_vehicles`, key ``<key>_thresholded``), with its own
         differences to every other forecaster (``bootstrap.diff_ci_thresholded``).
     :return: the content of ``metrics.json``, plus ``files`` (the paths written).
     """
@@ -209,17 +209,10 @@ def evaluate(
     ours = [networks[lab]["key"] for lab, cfg in zip(labels, cfgs) if cfg.arch == "dogmflow"]
     subject = (ours or [networks[lab]["key"] for lab in labels] or [None])[0]
     run = {"store": store, "split": split, "s_source": s_source, "grid": grid, "checkpoints": checkpoints}
-    report = _report(run, scores, networks, total, samples, subject, n_resamples, seed)
-    twin_of_subject = [t for t, (lab, _) in twins.items() if networks[lab]["key"] == subject]
-    if twin_of_subject:
-        report["bootstrap"]["subject_thresholded"] = networks[twin_of_subject[0]]["key"]
-        report["bootstrap"]["diff_ci_thresholded"] = subject_differences(
-            _per_scene(scores, networks),
-            networks[twin_of_subject[0]]["key"],
-            n_resamples,
-            level=report["bootstrap"]["level"],
-            seed=seed,
-        )
+    twin_subject = next(
+        (networks[t]["key"] for t, (lab, _) in twins.items() if networks[lab]["key"] == subject), None
+    )
+    report = _report(run, scores, networks, total, samples, (subject, twin_subject), n_resamples, seed)
     report["files"] = write_report(report, out_dir)
     return report
 
@@ -303,14 +296,16 @@ def _report(
     networks: dict[str, dict],
     batches: int,
     samples: int,
-    subject: str | None,
+    subjects: tuple[str | None, str | None],
     n_resamples: int,
     seed: int,
 ) -> dict:
     """The content of ``metrics.json``: what was scored (``run``: store, split, s_source, grid,
-    checkpoints) and how, every forecaster's result, and the bootstrap around ``subject``."""
+    checkpoints) and how, every forecaster's result, and the bootstrap around ``subjects``: the
+    subject's key and its thresholded twin's (None: no twin)."""
     from dogmflow.datasets.shards import open_store
 
+    subject, twin_subject = subjects
     store = run["store"]
     forecasters = _per_scene(scores, networks)
     first = next(iter(networks.values()))["result"]
@@ -335,6 +330,11 @@ def _report(
         "bootstrap": bootstrap_report(forecasters, subject, n_resamples=n_resamples, seed=seed),
     }
     report["bootstrap"]["subject"] = subject
+    if twin_subject is not None:  # the subject's thresholded twin, on the same resamples
+        report["bootstrap"]["subject_thresholded"] = twin_subject
+        report["bootstrap"]["diff_ci_thresholded"] = subject_differences(
+            forecasters, twin_subject, n_resamples, level=report["bootstrap"]["level"], seed=seed
+        )
     return report
 
 
