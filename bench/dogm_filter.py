@@ -15,7 +15,8 @@ Prints the per-step breakdown and, as its last line, one JSON object:
   part the NumPy reference re-implements (measurement grid and states are shared code);
 - ``peak_rss_mb``: peak resident memory after the Numba run (before the NumPy one);
 - ``floor_ms``: bytes the cycle must move (per-particle and per-cell traffic of each step,
-  counted below) over the memory bandwidth measured here with a large copy;
+  counted below) over the machine's peak large-copy rate, measured here
+  (:func:`memory_bandwidth_gbs`, ``bandwidth_gbs``);
 - ``particles``, ``cells``, ``points``.
 
 Usage: ``python bench/dogm_filter.py [--quick]`` (``--quick``: fewer sweeps, < 2 min).
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import mmap
 import os
 import resource
 import statistics
@@ -33,6 +35,7 @@ import sys
 import tempfile
 import time
 
+import numba as nb
 import numpy as np
 
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
@@ -42,12 +45,14 @@ from dogmflow.dogm_filter.filter import DogmFilter
 from dogmflow.dogm_filter.measurement import measurement_grid
 
 # Bytes each step reads + writes, per particle and per cell (float32 state, float64 weights,
-# int32 cells, starts and order), counted from the kernels in dogm_filter/particles.py and states.py.
+# int32 cells, starts, order and draws), counted from the kernels in dogm_filter/particles.py and states.py.
 BYTES_PER_PARTICLE = {
     "predict": 16 + 8 + 1 + 16 + 8 + 1 + 4,  # state, w, age read and written; the cell written
     "sort": 4 + 4 + 4,  # the cell read twice (histogram, scatter); the order written
-    "update": 4 + 8 + 4 + 8 + 8 + 8 + 1,  # order and w (sum), order, w (rewritten), v, age
-    "resample": 4 + 8 + 8 + 8 + 25 + 25,  # the weights gathered, written, summed; 25 B a copy
+    "update": 4 + 8 + 4 + 8 + 8 + 8 + 1,  # order and w (sum), again, the weights written in order, v, age
+    # the weights summed and walked, the draw's index written; 25 B read a copy (the index, order,
+    # state, age) and 25 written (state, age, weight)
+    "resample": 8 + 8 + 4 + 25 + 25,
 }
 BYTES_PER_CELL = {
     "sort": 4 * 2 * 2 + 4,  # two chunks' int32 counts, counted then turned to offsets; starts
@@ -60,16 +65,35 @@ BYTES_PER_CELL = {
 }
 
 
+@nb.njit(parallel=True)
+def _stream_copy(src, dst):  # pragma: no cover - compiled
+    for i in nb.prange(src.shape[0]):
+        dst[i] = src[i]
+
+
 def memory_bandwidth_gbs() -> float:
-    """Copy bandwidth (read + write) of a 256 MB array, median of 5, GB/s."""
-    src = np.ones(32 * 1024 * 1024, dtype=np.float64)
-    dst = np.empty_like(src)
-    times = []
-    for _ in range(5):
-        start = time.perf_counter()
-        np.copyto(dst, src)
-        times.append(time.perf_counter() - start)
-    return 2 * src.nbytes / statistics.median(times) / 1e9
+    """The machine's peak large-copy rate (bytes read + written), GB/s: 256 MB arrays, the best of
+    glibc's memcpy and a copy on the kernels' threads, median of 5 each.
+
+    The buffers are mapped afresh, page-aligned, so the figure does not move with the allocator's
+    state: from the heap blocks the filter keeps (``filter._keep_freed_memory``), the two arrays'
+    offsets within a page differ by a few bytes, and memcpy then runs at a third of its speed (8
+    against 25-29 GB/s here), which once made the floor three times too high.
+    """
+    n = 32 * 1024 * 1024
+    src, dst = (np.frombuffer(mmap.mmap(-1, 8 * n), dtype=np.float64) for _ in range(2))
+    src[:] = 1.0
+    dst[:] = 0.0  # fault both in before timing
+    rates = []
+    for copy in (lambda: np.copyto(dst, src), lambda: _stream_copy(src, dst)):
+        copy()  # compile, warm
+        times = []
+        for _ in range(5):
+            start = time.perf_counter()
+            copy()
+            times.append(time.perf_counter() - start)
+        rates.append(2 * src.nbytes / statistics.median(times) / 1e9)
+    return max(rates)
 
 
 COMPILE_PROBE = """
