@@ -9,6 +9,10 @@ Figures (the last line is one JSON object):
 - ``frames_s_per_sweep``, ``shards_s_per_sample``: per-unit costs on one core;
 - ``scene_core_s``: their projection to a nuScenes-size scene (20 s: 201 sweeps at 10 Hz, 33
   samples), in core-seconds; the project's goal is at most 20 s;
+- ``unit_core_s_ratio_2w``: the workers' own seconds on their units with 2 workers over those with
+  1: near 1 where the two workers do not slow each other down (then what ``speedup_2w`` lacks of
+  2 is the pools' start-up and the wait for the last scene), above 1 where they contend (memory,
+  caches, a shared core);
 - ``trainval_16core_min``: what that makes nuScenes trainval (850 scenes) on one 16-core machine,
   one worker per core, at this run's 2-worker scaling per pair of cores (``speedup_2w / 2`` of
   linear), in minutes.
@@ -118,6 +122,9 @@ def main() -> None:
         "samples_per_s_1w": round(one["samples"] / one["wall_s"], 3),
         "samples_per_s_2w": round(two["samples"] / two["wall_s"], 3),
         "speedup_2w": round(one["wall_s"] / two["wall_s"], 2),
+        "unit_core_s_ratio_2w": round(
+            (two["frames_s"] + two["shards_s"]) / (one["frames_s"] + one["shards_s"]), 2
+        ),
         "peak_rss_mb_per_worker": round(max(one["rss_mb"], two["rss_mb"]), 0),
         "bytes_per_sample": int(one["bytes"] / max(one["samples"], 1)),
         "frames_s_per_sweep": round(frames_s_per_sweep, 3),
