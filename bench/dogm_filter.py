@@ -49,10 +49,10 @@ from dogmflow.dogm_filter.measurement import measurement_grid
 BYTES_PER_PARTICLE = {
     "predict": 16 + 8 + 1 + 16 + 8 + 1 + 4,  # state, w, age read and written; the cell written
     "sort": 4 + 4 + 4,  # the cell read twice (histogram, scatter); the order written
-    "update": 4 + 8 + 4 + 8 + 8 + 8 + 1,  # order and w (sum), again, the weights written in order, v, age
-    # the weights summed and walked, the draw's index written; 25 B read a copy (the index, order,
-    # state, age) and 25 written (state, age, weight)
-    "resample": 8 + 8 + 4 + 25 + 25,
+    "update": 4 + 8 + 4 + 8 + 8 + 8 + 1,  # order and w (sum), order, w (rewritten), v, age
+    # the weights gathered (order, w) and written, summed, walked; the draw's index written; 25 B
+    # read a copy (the index, order, state, age) and 25 written (state, age, weight)
+    "resample": 4 + 8 + 8 + 8 + 8 + 4 + 25 + 25,
 }
 BYTES_PER_CELL = {
     "sort": 4 * 2 * 2 + 4,  # two chunks' int32 counts, counted then turned to offsets; starts

@@ -214,27 +214,16 @@ class DogmFilter:
             return np.array([rng.stream_key(cfg.seed, step, s) for s in streams], dtype=np.uint64)
 
         timer = _StepTimer(self.timings)
+        state = (self.px, self.py, self.vx, self.vy, self.w, self.age)  # predict updates them in place
         with timer("predict"):
             noise = keys(rng.POS, rng.POS + 1, rng.VEL, rng.VEL + 1)
-            cell = k.predict(
-                self.px,
-                self.py,
-                self.vx,
-                self.vy,
-                self.w,
-                self.age,
-                new_from_old,
-                noise,
-                MotionModel.of(cfg, dt),
-                grid,
-            )
+            cell = k.predict(*state, new_from_old, noise, MotionModel.of(cfg, dt), grid)
         with timer("sort"):
             starts, order = k.counting_sort(cell, H * W)
         with timer("warp_free"):
             free_prev = k.warp_grid(self.m_free, np.linalg.inv(new_from_old), grid).reshape(-1)
-        n_births = cfg.n_particles if reset else cfg.n_births
         with timer("update"):
-            P, V, cov, rho_b, rho_p, fast, aged, weights = k.update_cells(
+            P, V, cov, rho_b, rho_p, fast, aged = k.update_cells(
                 starts,
                 order,
                 self.w,
@@ -246,7 +235,6 @@ class DogmFilter:
                 np.ascontiguousarray(z_free, np.float32).reshape(-1),
                 MassUpdate.of(cfg, dt),
                 self._moments,
-                n_births,
             )
         offsets = [
             float(rng.uniform_np(rng.stream_key(cfg.seed, step, s), np.zeros(1, np.int64))[0])
@@ -257,7 +245,7 @@ class DogmFilter:
             # births, so that the velocity space is sampled 10x more densely than by V_b alone.
             born = k.births(
                 rho_b,
-                n_births,
+                cfg.n_particles if reset else cfg.n_births,
                 keys(rng.BIRTH_X, rng.BIRTH_Y, rng.BIRTH_VEL, rng.BIRTH_VEL + 1),
                 offsets[0],
                 self._birth,
@@ -269,16 +257,7 @@ class DogmFilter:
             P, V, cov = states.four_states(P, V, cov, rho_p, fast, aged, cfg, past_from_now)
         with timer("resample"):
             self.px, self.py, self.vx, self.vy, self.w, self.age = k.resample(
-                self.px,
-                self.py,
-                self.vx,
-                self.vy,
-                self.age,
-                order,
-                weights,
-                *born,
-                cfg.n_particles,
-                offsets[1],
+                *state, order, *born, cfg.n_particles, offsets[1]
             )
 
         self.m_free = P[0].copy()  # the next warp_free reads it; Dogm.P goes to the caller

@@ -193,17 +193,17 @@ def _updated_masses(w_sum, zo, zf, free_prev, mass):  # pragma: no cover - compi
 
 
 @nb.njit(cache=True, inline="always")
-def _reweight_and_moments(w, vx, vy, age, order, lo, hi, scale, min_age, min2, out):  # pragma: no cover
-    """Scale the weights of one cell's particles ``order[lo:hi]`` by ``scale``, into ``out[lo:hi]``
-    (in the cell's order, as the resampling walks them), and return the moments of the aged ones'
-    velocities: (mean x, mean y, var_x, cov_xy, var_y, share of the cell's weight aged and faster
-    than sqrt(min2), share aged at all), all 0 where no particle is aged."""
+def _reweight_and_moments(w, vx, vy, age, order, lo, hi, scale, min_age, min2):  # pragma: no cover
+    """Scale the weights of one cell's particles ``order[lo:hi]`` by ``scale`` (in place), and
+    return the moments of the aged ones' velocities: (mean x, mean y, var_x, cov_xy, var_y,
+    share of the cell's weight aged and faster than sqrt(min2), share aged at all), all 0 where
+    no particle is aged."""
     mx = my = vxx = vxy = vyy = f_share = a_share = 0.0
     s_all = s = sx = sy = sxx = sxy = syy = sf = 0.0
     for j in range(lo, hi):
         i = order[j]
         wi = w[i] * scale
-        out[j] = wi
+        w[i] = wi
         s_all += wi
         if age[i] < min_age:
             continue
@@ -227,15 +227,13 @@ def _reweight_and_moments(w, vx, vy, age, order, lo, hi, scale, min_age, min2, o
 
 
 @nb.njit(parallel=True, cache=True)
-def update_cells(
-    starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments, n_extra
-):  # pragma: no cover
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments):  # pragma: no cover
     """Per cell, in one pass: predicted masses, Dempster-Shafer update, persistent / newborn split,
-    persistent reweighting ``w rho_p / sum(w)``, the velocity moments, and the DOGM with
+    persistent reweighting ``w <- w rho_p / sum(w)``, the velocity moments, and the DOGM with
     every occupied cell static (states.four_states then splits off the dynamic mass).
 
     :param starts, order: the particles grouped by cell (:func:`counting_sort`); ``w``
-        <np.float64: n> their weights (read only); ``vx, vy`` <np.float32: n>, ``age``
+        <np.float64: n> their weights, rescaled in place; ``vx, vy`` <np.float32: n>, ``age``
         <np.uint8: n>.
     :param free_prev: <np.float32: C> last posterior free mass, already warped into this frame;
         ``z_occ``, ``z_free`` <np.float32: C> the measurement.
@@ -247,7 +245,6 @@ def update_cells(
         ``unobserved_mass``: hidden, occupied, or in an occupied Gaussian's tail). A road cell
         seen free one sweep ago may hold the vehicle that drove onto it and now hides it; kept,
         that memory reads free inside the vehicle's body.
-    :param n_extra: slots to leave after the persistent weights, for the newborns' (:func:`resample`).
     :param moments: :class:`~dogm_filter.kernel_params.VelocityMoments`. Only particles
         ``min_age`` sweeps old carry velocity. A newborn's velocity is a guess that a few sweeps
         of landing on occupied cells have yet to confirm, and counting it biases the mean toward
@@ -257,13 +254,9 @@ def update_cells(
         the mean and covariance of the aged particles' velocities where the persistent mass
         exceeds 1e-6, else 0; rho_b <np.float64: C> newborn and rho_p <np.float32: C>
         persistent occupied mass; fast and aged <np.float32: C>: the share of the cell's
-        persistent mass that is aged and faster than ``min_speed``, and that is aged at all; and
-        weights <np.float64: len(order) + n_extra>: the reweighted particles' weights in
-        ``order`` (written sequentially and walked so by the resampling, which then needs no
-        gather of them), then ``n_extra`` unwritten slots.
+        persistent mass that is aged and faster than ``min_speed``, and that is aged at all.
     """
     n_cells = z_occ.shape[0]
-    weights = np.empty(order.shape[0] + n_extra)
     P = np.empty((4, n_cells), dtype=np.float32)
     V = np.empty((2, n_cells), dtype=np.float32)
     cov = np.empty((3, n_cells), dtype=np.float32)
@@ -288,17 +281,15 @@ def update_cells(
         mx = my = vxx = vxy = vyy = f_share = a_share = 0.0
         if w_sum > 0.0:
             mx, my, vxx, vxy, vyy, f_share, a_share = _reweight_and_moments(
-                w, vx, vy, age, order, lo, hi, (mo - b) / w_sum, min_age, min2, weights
+                w, vx, vy, age, order, lo, hi, (mo - b) / w_sum, min_age, min2
             )
-        else:  # weights that underflowed to 0: they stay 0
-            weights[lo:hi] = 0.0
         if not (mo - b > 1e-6):  # no persistent mass: no velocity to show
             mx = my = vxx = vxy = vyy = 0.0
         V[0, c], V[1, c] = mx, my
         cov[0, c], cov[1, c], cov[2, c] = vxx, vxy, vyy
         fast[c] = f_share
         aged[c] = a_share
-    return P, V, cov, rho_b, rho_p, fast, aged, weights
+    return P, V, cov, rho_b, rho_p, fast, aged
 
 
 #: Blocks of cells that the systematic draws' walk runs over in parallel (any count gives the
@@ -410,21 +401,21 @@ def births(rho_b, n_births, keys, offset, birth, grid):  # pragma: no cover
 
 
 @nb.njit(parallel=True, cache=True)
-def resample(px, py, vx, vy, age, order, weights, bx, by, bvx, bvy, bw, n_out, offset):  # pragma: no cover
+def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset):  # pragma: no cover
     """Systematic resampling of persistent + newborn particles down to ``n_out``, equal weights.
 
     The persistent particles are walked in ``order`` (grouped by cell), so the survivors come out
     grouped by cell too: the next sweep's per-cell loops then read memory almost sequentially.
 
-    :param weights: <np.float64: >= len(order) + len(bw)> the persistent particles' weights in
-        ``order`` (:func:`update_cells`); the newborns' ``bw`` are written after them.
-
     :return: (px, py, vx, vy, w, age) of the ``n_out`` survivors (newborns of age 0); all weights
         0 if nothing is occupied.
     """
     n_p = order.shape[0]
-    weights[n_p : n_p + bw.shape[0]] = bw
-    picks, total = _systematic_cells(weights[: n_p + bw.shape[0]], n_out, offset)
+    weights = np.empty(n_p + bw.shape[0])
+    for j in nb.prange(n_p):
+        weights[j] = w[order[j]]
+    weights[n_p:] = bw
+    picks, total = _systematic_cells(weights, n_out, offset)
     if picks.shape[0] == 0:
         z = np.zeros(n_out, dtype=np.float32)
         return z, z.copy(), z.copy(), z.copy(), np.zeros(n_out), np.zeros(n_out, dtype=np.uint8)

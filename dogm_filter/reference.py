@@ -58,16 +58,15 @@ def _cell_of_sorted(starts):
     return np.repeat(np.arange(starts.shape[0] - 1), np.diff(starts))
 
 
-def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments, n_extra):
+def update_cells(starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments):
     """Masses, split, reweighting and moments: the two vectorised halves of the fused kernel."""
     m_occ, m_free, rho_b, rho_p, w_sum = _masses(starts, order, w, free_prev, z_occ, z_free, mass)
-    mx, my, cxx, cxy, cyy, fast, aged, weights = _reweight_and_moments(
+    mx, my, cxx, cxy, cyy, fast, aged = _reweight_and_moments(
         starts, order, w, vx, vy, age, w_sum, rho_p, moments.min_speed, moments.min_age
     )
     P, V, cov = static_dogm(m_occ, m_free, rho_p, (mx, my), (cxx, cxy, cyy))
     f32 = np.float32
-    weights = np.concatenate((weights, np.zeros(n_extra)))
-    return P, V, cov, rho_b, rho_p.astype(f32), fast.astype(f32), aged.astype(f32), weights
+    return P, V, cov, rho_b, rho_p.astype(f32), fast.astype(f32), aged.astype(f32)
 
 
 def static_dogm(m_occ, m_free, rho_p, mean, var):
@@ -105,8 +104,8 @@ def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed
     n_cells = w_sum.shape[0]
     cell = _cell_of_sorted(starts)
     scale = np.divide(rho_p, w_sum, out=np.zeros(n_cells), where=w_sum > 0)
-    weights = w[order] * scale[cell]
-    wi = weights
+    wi = w[order] * scale[cell]
+    w[order] = wi
     s_all = np.bincount(cell, weights=wi, minlength=n_cells)
     wi = wi * (age[order] >= min_age)
     ax, ay = vx[order].astype(np.float64), vy[order].astype(np.float64)
@@ -124,7 +123,7 @@ def _reweight_and_moments(starts, order, w, vx, vy, age, w_sum, rho_p, min_speed
     cxy = np.where(ok, sums[4] * inv - mx * my, 0.0)
     cyy = np.where(ok, np.maximum(sums[5] * inv - my * my, 0.0), 0.0)
     share = lambda x: np.divide(x, s_all, out=np.zeros(n_cells), where=s_all > 0)  # noqa: E731
-    return mx, my, cxx, cxy, cyy, share(sums[6]), np.where(ok, share(s), 0.0), weights
+    return mx, my, cxx, cxy, cyy, share(sums[6]), np.where(ok, share(s), 0.0)
 
 
 def _systematic_cells(mass, n, offset):
@@ -160,8 +159,8 @@ def births(rho_b, n_births, keys, offset, birth, grid):
     )
 
 
-def resample(px, py, vx, vy, age, order, weights, bx, by, bvx, bvy, bw, n_out, offset):
-    weights = np.concatenate((weights[: order.shape[0]], bw))
+def resample(px, py, vx, vy, w, age, order, bx, by, bvx, bvy, bw, n_out, offset):
+    weights = np.concatenate((w[order], bw))
     picks, total = _systematic_cells(weights, n_out, offset)
     if picks.shape[0] == 0:
         z = np.zeros(n_out, dtype=np.float32)

@@ -289,7 +289,6 @@ def test_free_memory_lasts_only_while_the_sweep_sees_free(k):
         z_free,
         MassUpdate.of(cfg, dt),
         VelocityMoments.of(cfg),
-        0,
     )
     m_free, m_occ = P[0], P[1]
     assert m_free[0] > 0.95  # seen free again

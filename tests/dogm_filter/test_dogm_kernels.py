@@ -16,13 +16,7 @@ from dogmflow.datasets.grid import GridSpec
 from dogmflow.datasets.records import LidarSweep
 from dogmflow.dogm_filter import particles, reference
 from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.dogm_filter.kernel_params import (
-    BirthModel,
-    GridGeometry,
-    MassUpdate,
-    MotionModel,
-    VelocityMoments,
-)
+from dogmflow.dogm_filter.kernel_params import BirthModel, GridGeometry, MotionModel
 from dogmflow.dogm_filter.measurement import measurement_grid
 
 GRIDS = [GridSpec(200, 200, 0.1), GridSpec(121, 87, 0.25), GridSpec(64, 300, 0.3)]
@@ -200,42 +194,6 @@ def test_the_blockwise_walk_picks_what_the_serial_one_does_where_draws_tie_with_
                 want, want_total = reference._systematic_cells(mass, n, offset)
                 assert total == want_total
                 np.testing.assert_array_equal(got, want)
-
-
-def test_the_update_hands_the_resampling_its_weights_in_cell_order_as_the_reference_does():
-    """update_cells writes the reweighted weights in ``order`` (the resampling walks them so,
-    without a gather), then slots for the newborns: the reference's values, bit for bit, also in
-    a cell whose weights underflowed to 0 (they stay 0, never the buffer's garbage); and the
-    resampled particles are the reference's."""
-    cfg = DogmConfig(rows=60, cols=50)
-    rs = np.random.default_rng(7)
-    n, n_cells = 20_000, 60 * 50
-    cell = np.where(rs.random(n) < 0.05, -1, rs.integers(0, n_cells, n) // 3 * 3)
-    w = rs.exponential(1e-3, n)
-    w[cell == 30] = 0.0  # a cell of particles whose weights underflowed
-    vx, vy = (rs.normal(0, 3, n).astype(np.float32) for _ in range(2))
-    age = rs.integers(0, 6, n).astype(np.uint8)
-    z_occ = rs.uniform(1e-3, 0.9, n_cells).astype(np.float32)
-    z_free = (rs.uniform(0, 1, n_cells) * (1 - z_occ) * 0.99).astype(np.float32)
-    free_prev = rs.uniform(0, 0.5, n_cells).astype(np.float32)
-    mass, moments = MassUpdate.of(cfg, 0.1), VelocityMoments.of(cfg)
-    starts, order = particles.counting_sort(cell, n_cells)
-    assert starts[31] > starts[30]  # the zero-weight cell holds particles
-    args = (starts, order, w, vx, vy, age, free_prev, z_occ, z_free, mass, moments, 500)
-    # a first call leaves a freed buffer of the same size full of weights, which the next reuses
-    particles.update_cells(*args[:2], w + 1e-3, *args[3:])
-    got, want = (k.update_cells(*args) for k in (particles, reference))
-    assert got[-1].shape == (order.shape[0] + 500,)
-    np.testing.assert_array_equal(got[-1][: order.shape[0]], want[-1][: order.shape[0]])
-    assert not got[-1][starts[30] : starts[31]].any()
-    born = [rs.uniform(-3, 3, 500).astype(np.float32) for _ in range(4)] + [rs.exponential(1e-3, 500)]
-    px, py = (rs.uniform(-3, 3, n).astype(np.float32) for _ in range(2))
-    picked = [
-        k.resample(px, py, vx, vy, age, order, weights[-1].copy(), *born, 15_000, 0.25)
-        for k, weights in ((particles, got), (reference, want))
-    ]
-    for a, b in zip(*picked):
-        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("k", BACKENDS, ids=["numba", "numpy"])
