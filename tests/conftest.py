@@ -75,6 +75,36 @@ def realdata_dir() -> Path:
     return REALDATA
 
 
+#: The shared small world: ``SynthConfig.small()`` scenes of 6 s (61 sweeps, 13 keyframes each).
+SMALL_WORLD_SCENES, SMALL_WORLD_SEED = 3, 11
+
+
+@pytest.fixture(scope="session")
+def small_world(tmp_path_factory) -> Path:
+    """Three small synthetic scenes (``SynthConfig.small()``, seed 11, nuScenes format, version
+    ``v1.0-synthetic``), written once for the whole run: under pytest-xdist the first worker to
+    ask writes them into the run's shared temporary folder while the other waits on a file lock.
+    Read only: a test that changes the world copies it first (``shutil.copytree``)."""
+    from filelock import FileLock
+
+    from dogmflow.datasets.synthetic import SynthConfig, generate_world
+
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent  # every worker's base temp lies in the run's one folder
+    world = shared / "small-world"
+    with FileLock(str(shared / "small-world.lock")):
+        if not (world / "synth_config.json").is_file():  # generate_world's last file
+            generate_world(
+                str(world),
+                n_scenes=SMALL_WORLD_SCENES,
+                seed=SMALL_WORLD_SEED,
+                cfg=SynthConfig.small(),
+                workers=1,
+            )
+    return world
+
+
 @pytest.fixture(scope="session")
 def forecast_store(tmp_path_factory) -> str:
     """A small sample store of moving-car scenes: 4 training and 2 validation samples."""

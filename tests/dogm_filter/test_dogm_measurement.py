@@ -213,11 +213,8 @@ def test_empty_sweep_is_unknown():
 # the synthetic world: exact solids
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    from dogmflow.datasets.synthetic import SynthConfig, generate_world
-
-    out = tmp_path_factory.mktemp("synth-measurement")
-    generate_world(str(out), n_scenes=1, seed=3, cfg=SynthConfig.small(), workers=1)
+def synth(small_world):
+    out = small_world
     scene = NuScenesAdapter(str(out), "v1.0-synthetic").load_scene("scene-0001")
     truth = json.loads((out / "v1.0-synthetic" / "truth" / "scene-0001.json").read_text())
     frame = scene.frames[0]

@@ -35,15 +35,12 @@ def test_inspect_reads_the_real_nuscenes_keyframe(realdata_dir, tmp_path, capsys
 
 
 @pytest.mark.slow
-def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
+def test_dogm_command_writes_frames_pictures_gif_and_config(small_world, tmp_path, capsys):
     import json
 
     import numpy as np
 
-    world = tmp_path / "world"
-    assert (
-        main(["synth", "--out", str(world), "--scenes", "1", "--small", "--workers", "1", "--seed", "4"]) == 0
-    )
+    world = small_world
     out = tmp_path / "dogm"
     assert (
         main(
@@ -86,9 +83,11 @@ def test_dogm_command_writes_frames_pictures_gif_and_config(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_inspect_skips_a_broken_scene_and_reports_the_others(tmp_path, capsys):
+def test_inspect_skips_a_broken_scene_and_reports_the_others(small_world, tmp_path, capsys):
+    import shutil
+
     world = tmp_path / "world"
-    assert main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1"]) == 0
+    shutil.copytree(small_world, world)
     # scene-0002 loses one LiDAR sweep (a missing camera image fails only the camera stages: it
     # is not a reason to skip the scene here, see tests/integration/test_lidar_only.py)
     sweep = sorted((world / "samples" / "LIDAR_TOP").glob("*scene-0002*"))[0]

@@ -8,7 +8,6 @@ import pytest
 from dogmflow.datasets import geometry
 from dogmflow.datasets.grid import DOGM_GRID, SAMPLE_GRID
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
-from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.pipeline.labels.allocentric import resample_labels, resample_probabilities, resample_vectors
 from dogmflow.pipeline.labels.ground_truth import polygon_cells
 
@@ -19,12 +18,11 @@ def iou(a, b):
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(small_world):
     import json
     import os
 
-    out = str(tmp_path_factory.mktemp("allo") / "world")
-    generate_world(out, n_scenes=1, seed=35, cfg=SynthConfig.small(), workers=1)
+    out = str(small_world)
     scene = NuScenesAdapter(out, "v1.0-synthetic").load_scene("scene-0001")
     truth = json.load(open(os.path.join(out, "v1.0-synthetic", "truth", "scene-0001.json")))
     return scene, truth

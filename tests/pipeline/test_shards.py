@@ -220,19 +220,15 @@ def test_an_old_schema_store_gives_a_clear_error(store, version, change):
     assert any(f"schema version {version}" in p for p in verify_store(store).problems)
 
 
-@pytest.mark.slow  # synth + frames + shards of 3 scenes: about 25 s
-def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path, capsys):
+@pytest.mark.slow  # frames + shards of 3 scenes: about 20 s
+def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(small_world, tmp_path, capsys):
     import signal
     import subprocess
     import sys
 
     import zarr
 
-    world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
-    assert (
-        main(["synth", "--out", str(world), "--scenes", "3", "--small", "--workers", "1", "--seed", "11"])
-        == 0
-    )
+    world, frames, store = small_world, tmp_path / "frames", tmp_path / "store.zarr"
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "60000", "--births", "6000"]
     assert (
         main(
@@ -304,13 +300,9 @@ def test_frames_and_shards_end_to_end_and_a_killed_run_resumes(tmp_path, capsys)
 
 
 @pytest.mark.slow  # starts Ray
-def test_the_ray_backend_on_a_local_instance(tmp_path):
+def test_the_ray_backend_on_a_local_instance(small_world, tmp_path):
     """frames + shards through Ray tasks on a local Ray instance this test starts."""
-    world, frames, store = tmp_path / "world", tmp_path / "frames", tmp_path / "store.zarr"
-    assert (
-        main(["synth", "--out", str(world), "--scenes", "2", "--small", "--workers", "1", "--seed", "12"])
-        == 0
-    )
+    world, frames, store = small_world, tmp_path / "frames", tmp_path / "store.zarr"
     small = ["--extent", "40", "--resolution", "0.2", "--particles", "40000", "--births", "4000"]
     ray_args = ["--backend", "ray", "--workers", "2"]
     import ray
@@ -331,7 +323,7 @@ def test_the_ray_backend_on_a_local_instance(tmp_path):
     finally:
         ray.shutdown()
     report = verify_store(str(store))
-    assert report.ok and sum(report.counts.values()) == 12
+    assert report.ok and sum(report.counts.values()) == 3 * 6
 
 
 def test_a_store_made_another_way_is_detected(tmp_path):

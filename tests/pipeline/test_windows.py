@@ -192,17 +192,14 @@ def test_windows_across_a_recorded_reset_are_left_out_of_the_samples(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_1km_pose_jump_resets_the_filter_and_no_window_spans_it(tmp_path):
+def test_a_1km_pose_jump_resets_the_filter_and_no_window_spans_it(small_world, tmp_path):
     """The frames stage records the filter's reset at the jump; the shards skip the windows across."""
     from dataclasses import replace
 
     from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
-    from dogmflow.datasets.synthetic import SynthConfig, generate_world
     from dogmflow.pipeline.stages.frames import run_frames_scene
 
-    world = str(tmp_path / "world")
-    generate_world(world, n_scenes=1, seed=21, cfg=SynthConfig.small(), workers=1)
-    scene = NuScenesAdapter(world, "v1.0-synthetic").load_scene("scene-0001")
+    scene = NuScenesAdapter(str(small_world), "v1.0-synthetic").load_scene("scene-0001")
     jump_at = scene.frames[0].timestamp_us + 3_000_000
     shift = geometry.transform_from_yaw(0.0, (1000.0, 0.0))
     frames = tuple(
