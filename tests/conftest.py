@@ -21,6 +21,10 @@ licence (CC BY-NC-SA 4.0): a bare clone runs every test.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -37,8 +41,9 @@ TESTS = Path(__file__).resolve().parent
 #: --no-loadscope-reorder, so that pytest-xdist keeps it): the longest ones (seconds of one worker
 #: on the 2-core machine, warm), so that two workers (`--dist loadfile`) finish together. Those that
 #: need the Numba kernels (N) go to one worker and those that need only torch (T) to the other at
-#: first: on a fresh clone the first worker compiles the kernels (about 80 s, then cached on disk
-#: for every later process) while the second trains. The rest keep their order.
+#: first: on a fresh clone the first worker waits for the kernels to compile (pytest_configure,
+#: about 60 s, then cached on disk for every later process) while the second trains. The rest
+#: keep their order.
 FIRST_FILES = [
     "pipeline/test_online.py",  # N 90
     "model/test_model.py",  # T 63
@@ -50,6 +55,81 @@ FIRST_FILES = [
     "datasets/test_synthetic_world.py",  # N 23
     "integration/test_model_gpu_check.py",  # T 21
 ]
+
+
+#: Compiles every Numba kernel into the on-disk cache: a tiny world, and the DOGM filter on two of
+#: its sweeps (measurement grid, particles, states) on a small grid. Run by the xdist controller in
+#: a child process of its own (see pytest_configure).
+WARM_NUMBA = """
+import sys, tempfile
+import numpy as np
+from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
+from dogmflow.datasets.synthetic import SynthConfig, generate_world
+from dogmflow.dogm_filter.config import DogmConfig
+from dogmflow.dogm_filter.filter import DogmFilter
+with tempfile.TemporaryDirectory() as tmp:
+    cfg = SynthConfig.small(scene_duration_s=0.2)
+    generate_world(tmp, n_scenes=1, seed=0, cfg=cfg, workers=1)
+    frames = NuScenesAdapter(tmp, cfg.version).load_scene("scene-0001").frames
+    flt = DogmFilter(DogmConfig(rows=100, cols=100, resolution=0.4, n_particles=4000, n_births=400))
+    for frame in frames[:2]:
+        flt.process(frame)
+"""
+#: The folders whose tests never run a Numba kernel: they need not wait for the warm-up.
+NO_NUMBA = ("model", "lss_seg")
+_WARM_PID, _WARM_MARK = "DOGMFLOW_TEST_WARMUP_PID", "DOGMFLOW_TEST_WARMUP_PENDING"
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist, the controller starts compiling the Numba kernels into their on-disk
+    cache at once, in a child process, and the workers' tests that run kernels wait for it
+    (pytest_runtest_setup): on a fresh clone every process that calls a kernel before it is
+    cached compiles it again (about 60 s of a core each time), and several did, side by side:
+    the two workers, a CLI subprocess, a stage's pool workers. The tests that need only torch
+    run meanwhile."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "numprocesses", None):
+        return
+    mark = Path(tempfile.mkdtemp(prefix="dogmflow-warm-")) / "pending"
+    mark.touch()
+    script = WARM_NUMBA + f"\nimport os\nos.remove({str(mark)!r})\n"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}  # a failure only costs time
+    child = subprocess.Popen([sys.executable, "-c", script], **quiet)
+    os.environ[_WARM_PID], os.environ[_WARM_MARK] = str(child.pid), str(mark)  # the workers inherit it
+    config._dogmflow_warmup = (child, mark.parent)
+
+
+def pytest_unconfigure(config) -> None:
+    import shutil
+
+    child, folder = getattr(config, "_dogmflow_warmup", (None, None))
+    if child is not None:
+        child.wait()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+#: The longest a test waits for the warm-up (it compiles what it calls itself after that).
+WARM_UP_WAIT_S = 300.0
+
+
+def _wait_for_the_warm_up() -> None:
+    """Until the controller's warm-up has finished (its mark removed) or died (a zombie child
+    of the controller still answers a signal: /proc tells its state)."""
+    mark, pid = os.environ.pop(_WARM_MARK, None), os.environ.get(_WARM_PID, "")
+    deadline = time.monotonic() + WARM_UP_WAIT_S
+    while mark and os.path.exists(mark) and time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, ValueError, IndexError):  # no /proc, or gone without finishing
+            return
+        if state == "Z":
+            return
+        time.sleep(0.2)
+
+
+def pytest_runtest_setup(item) -> None:
+    folder = Path(item.path).parent.name
+    if os.environ.get(_WARM_MARK) and folder not in NO_NUMBA:
+        _wait_for_the_warm_up()
 
 
 def pytest_collection_modifyitems(config, items) -> None:
