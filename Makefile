@@ -12,11 +12,9 @@ install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	# torch first, pinned: pip takes the CPU wheel on this machine's disk. --no-compile: Python
-	# compiles a module's bytecode on its first import instead of all of torch's up front (about
-	# 40 s of the install here).
-	$(PY) -m pip install --quiet --no-compile torch==2.13.0
-	$(PY) -m pip install --quiet --no-compile -e '.[dev]'
+	# torch first, pinned: pip takes the CPU wheel on this machine's disk.
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
