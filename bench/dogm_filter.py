@@ -96,25 +96,7 @@ def memory_bandwidth_gbs() -> float:
     return max(rates)
 
 
-COMPILE_PROBE = """
-import time, numpy as np
-from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.dogm_filter.filter import DogmFilter
-from dogmflow.datasets.records import LidarSweep
-cfg = DogmConfig(rows=64, cols=64, n_particles=2000, n_births=200)
-rs = np.random.default_rng(0)
-sweep = LidarSweep(
-    points=rs.uniform(-20, 20, (3, 500)).astype(np.float32),
-    intensity=np.zeros(500, np.float32),
-                   origin=np.array([0.9, 0.0, 1.8]))
-from dogmflow.dogm_filter.measurement import measurement_grid
-start = time.perf_counter()
-flt = DogmFilter(cfg)
-for k in range(2):
-    z = measurement_grid(sweep, cfg)
-    flt.update(z.occ, z.free, np.eye(4), 1 + k * 100000, z.top_surface, z.top_occ)
-print(time.perf_counter() - start)
-"""
+COMPILE_PROBE = "from dogmflow.dogm_filter.warmup import compile_kernels; print(compile_kernels())"
 
 
 def compile_seconds() -> float:

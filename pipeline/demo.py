@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import os
 import time
 
@@ -135,6 +136,7 @@ def run_demo(
     from nuscenes.nuscenes import NuScenes
 
     from dogmflow.datasets.open import open_adapter
+    from dogmflow.dogm_filter.warmup import compile_kernels
 
     from .orchestrate import run_pipeline
     from .overview import inspect_split
@@ -143,6 +145,10 @@ def run_demo(
     start = time.perf_counter()
     seconds: dict[str, float] = {}
     world = os.path.join(out, "world")
+    # On a fresh install the frames stage's workers would each compile the DOGM kernels first;
+    # compiled here, beside the world's writers, they are cached before the frames stage starts.
+    compiling = multiprocessing.get_context("spawn").Process(target=compile_kernels, daemon=True)
+    compiling.start()
     synth = write_world(world, scenes, seed, small, cfg.frames.workers, say)
     seconds["world"] = round(time.perf_counter() - start, 1)
     say(f"[devkit] loading it back with the official nuscenes-devkit: NuScenes({synth.version!r}, ...)")
@@ -173,6 +179,7 @@ def run_demo(
                 "black = free; arrows: 0.5 s of velocity; `dogmflow dogm` draws every sweep)"
             )
 
+    compiling.join()  # a failure only means the frames stage compiles them itself
     result = run_pipeline(
         world, synth.version, out, cfg, "nuscenes", progress=progress, say=say, on_stage=after
     )

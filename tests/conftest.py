@@ -61,8 +61,7 @@ FIRST_FILES = [
 #: its sweeps (measurement grid, particles, states) on a small grid. Run by the xdist controller in
 #: a child process of its own (see pytest_configure).
 WARM_NUMBA = """
-import sys, tempfile
-import numpy as np
+import tempfile
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
 from dogmflow.dogm_filter.config import DogmConfig
@@ -85,8 +84,8 @@ def pytest_configure(config) -> None:
     cache at once, in a child process, and the workers' tests that run kernels wait for it
     (pytest_runtest_setup): on a fresh clone every process that calls a kernel before it is
     cached compiles it again (about 60 s of a core each time), and several did, side by side:
-    the two workers, a CLI subprocess, a stage's pool workers. The tests that need only torch
-    run meanwhile."""
+    the two workers, a CLI subprocess, a stage's pool workers, Ray's workers. The tests that need
+    only torch run meanwhile."""
     if os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "numprocesses", None):
         return
     mark = Path(tempfile.mkdtemp(prefix="dogmflow-warm-")) / "pending"

@@ -303,3 +303,15 @@ def test_the_occupied_mass_chunks_cover_every_beam_once_and_a_phase_never_writes
                     rows = {(b + d) % n_beams for b in range(lo, hi) for d in range(-spread, spread + 1)}
                     assert not rows & seen, (n_beams, spread, k)
                     seen |= rows
+
+
+def test_the_warm_up_compiles_the_kernels_a_sweep_calls():
+    """``warmup.compile_kernels`` (run by the demo beside its world writers, timed by the bench):
+    after it, the kernels of every step hold a compiled version for a later process to load."""
+    from dogmflow.dogm_filter import measurement, scan_fill, states, warmup
+
+    assert warmup.compile_kernels() > 0
+    kernels = [particles.predict, particles.counting_sort, particles.update_cells, particles.births]
+    kernels += [particles.resample, particles.warp_grid, measurement._to_grid, scan_fill.fill_scan]
+    kernels += [states._structure_tensor]
+    assert all(k.signatures for k in kernels), [k.__name__ for k in kernels if not k.signatures]
