@@ -305,13 +305,25 @@ def test_the_occupied_mass_chunks_cover_every_beam_once_and_a_phase_never_writes
                     seen |= rows
 
 
-def test_the_warm_up_compiles_the_kernels_a_sweep_calls():
-    """``warmup.compile_kernels`` (run by the demo beside its world writers, timed by the bench):
-    after it, the kernels of every step hold a compiled version for a later process to load."""
-    from dogmflow.dogm_filter import measurement, scan_fill, states, warmup
+WARM_UP_CHECK = """
+from dogmflow.dogm_filter import measurement, particles, scan_fill, states, warmup
+kernels = [particles.predict, particles.counting_sort, particles.update_cells, particles.births]
+kernels += [particles.resample, particles.warp_grid, measurement._to_grid, scan_fill.fill_scan]
+kernels += [states._structure_tensor]
+assert not any(k.signatures for k in kernels)  # a fresh process: nothing compiled or loaded yet
+assert warmup.compile_kernels() > 0
+print([k.__name__ for k in kernels if not k.signatures])
+"""
 
-    assert warmup.compile_kernels() > 0
-    kernels = [particles.predict, particles.counting_sort, particles.update_cells, particles.births]
-    kernels += [particles.resample, particles.warp_grid, measurement._to_grid, scan_fill.fill_scan]
-    kernels += [states._structure_tensor]
-    assert all(k.signatures for k in kernels), [k.__name__ for k in kernels if not k.signatures]
+
+@pytest.mark.slow  # a process of its own
+def test_the_warm_up_compiles_the_kernels_a_sweep_calls():
+    """``warmup.compile_kernels`` (run by the demo beside its world writers, timed by the bench),
+    in a fresh process: after it, the kernel of every step holds a compiled version (compiled, or
+    loaded from the cache, which is what a later process then finds)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", WARM_UP_CHECK], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[]", f"kernels the warm-up leaves uncompiled: {done.stdout}"
