@@ -79,6 +79,20 @@ NO_NUMBA = ("model", "lss_seg")
 _WARM_PID, _WARM_MARK = "DOGMFLOW_TEST_WARMUP_PID", "DOGMFLOW_TEST_WARMUP_PENDING"
 
 
+def _kernels_look_cached() -> bool:
+    """Whether every source file with Numba kernels has a cache index at least as new as itself
+    (Numba writes ``__pycache__/<file>.<kernel>-<line>.py311.nbi`` when it compiles one): false on a
+    fresh clone and after an edit to a kernel's file."""
+    root = TESTS.parent
+    for source in (p for folder in ("datasets", "dogm_filter") for p in (root / folder).rglob("*.py")):
+        if "nb.njit(" not in source.read_text():
+            continue
+        index = list((source.parent / "__pycache__").glob(f"{source.stem}.*.nbi"))
+        if not index or max(p.stat().st_mtime for p in index) < source.stat().st_mtime:
+            return False
+    return True
+
+
 def pytest_configure(config) -> None:
     """Under pytest-xdist, the controller starts compiling the Numba kernels into their on-disk
     cache at once, in a child process, and the workers' tests that run kernels wait for it
@@ -87,6 +101,8 @@ def pytest_configure(config) -> None:
     the two workers, a CLI subprocess, a stage's pool workers, Ray's workers. The tests that need
     only torch run meanwhile."""
     if os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "numprocesses", None):
+        return
+    if _kernels_look_cached():  # the edit-test loop: no process to start
         return
     mark = Path(tempfile.mkdtemp(prefix="dogmflow-warm-")) / "pending"
     mark.touch()
