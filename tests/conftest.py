@@ -57,9 +57,10 @@ FIRST_FILES = [
 ]
 
 
-#: Compiles every Numba kernel into the on-disk cache: a tiny world, and the DOGM filter on two of
-#: its sweeps (measurement grid, particles, states) on a small grid. Run by the xdist controller in
-#: a child process of its own (see pytest_configure).
+#: Compiles every Numba kernel into the on-disk cache: a tiny world (its own kernels), and the DOGM
+#: filter on two of its sweeps on a small grid. Real sweeps, not ``warmup.compile_kernels``'s random
+#: returns, so that the branches the tests reach (ground, lone top-surface returns) are compiled
+#: too. Run by the xdist controller in a child process of its own (see pytest_configure).
 WARM_NUMBA = """
 import tempfile
 from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
