@@ -57,23 +57,16 @@ FIRST_FILES = [
 ]
 
 
-#: Compiles every Numba kernel into the on-disk cache: a tiny world (its own kernels), and the DOGM
-#: filter on two of its sweeps on a small grid. Real sweeps, not ``warmup.compile_kernels``'s random
-#: returns, so that the branches the tests reach (ground, lone top-surface returns) are compiled
-#: too. Run by the xdist controller in a child process of its own (see pytest_configure).
+#: Compiles every Numba kernel into the on-disk cache: a tiny world (the synthetic world's own
+#: kernels), then ``dogm_filter.warmup.compile_kernels`` (the filter's). Run by the xdist controller
+#: in a child process of its own (see pytest_configure).
 WARM_NUMBA = """
 import tempfile
-from dogmflow.datasets.nuscenes_adapter import NuScenesAdapter
 from dogmflow.datasets.synthetic import SynthConfig, generate_world
-from dogmflow.dogm_filter.config import DogmConfig
-from dogmflow.dogm_filter.filter import DogmFilter
+from dogmflow.dogm_filter.warmup import compile_kernels
 with tempfile.TemporaryDirectory() as tmp:
-    cfg = SynthConfig.small(scene_duration_s=0.2)
-    generate_world(tmp, n_scenes=1, seed=0, cfg=cfg, workers=1)
-    frames = NuScenesAdapter(tmp, cfg.version).load_scene("scene-0001").frames
-    flt = DogmFilter(DogmConfig(rows=100, cols=100, resolution=0.4, n_particles=4000, n_births=400))
-    for frame in frames[:2]:
-        flt.process(frame)
+    generate_world(tmp, n_scenes=1, seed=0, cfg=SynthConfig.small(scene_duration_s=0.2), workers=1)
+compile_kernels()
 """
 #: The folders whose tests never run a Numba kernel: they need not wait for the warm-up.
 NO_NUMBA = ("model", "lss_seg")
@@ -81,17 +74,37 @@ _WARM_PID, _WARM_MARK = "DOGMFLOW_TEST_WARMUP_PID", "DOGMFLOW_TEST_WARMUP_PENDIN
 
 
 def _kernels_look_cached() -> bool:
-    """Whether every source file with Numba kernels has a cache index at least as new as itself
-    (Numba writes ``__pycache__/<file>.<kernel>-<line>.py311.nbi`` when it compiles one): false on a
-    fresh clone and after an edit to a kernel's file."""
+    """Whether Numba would load every kernel file's kernels from its cache: an index of the file
+    (``__pycache__/<file>.<kernel>-<line>.py311.nbi``: Numba's version, then the sha256 of the
+    source it was compiled from, then the compiled versions) written by this Numba from the file
+    as it is now. False on a fresh clone and after an edit; any doubt is False (the warm-up runs)."""
+    import hashlib
+
+    import numba
+
     root = TESTS.parent
     for source in (p for folder in ("datasets", "dogm_filter") for p in (root / folder).rglob("*.py")):
-        if "nb.njit(" not in source.read_text():
+        text = source.read_bytes()
+        if b"nb.njit(" not in text:
             continue
-        index = list((source.parent / "__pycache__").glob(f"{source.stem}.*.nbi"))
-        if not index or max(p.stat().st_mtime for p in index) < source.stat().st_mtime:
+        fresh = (numba.__version__, hashlib.sha256(text).digest())
+        if not any(
+            _index_stamp(p) == fresh for p in (source.parent / "__pycache__").glob(f"{source.stem}.*.nbi")
+        ):
             return False
     return True
+
+
+def _index_stamp(path: Path) -> tuple | None:
+    """(Numba's version, the source's sha256) that a Numba cache index records; None if unreadable."""
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            version = pickle.load(f)
+            return version, pickle.loads(f.read())[0]
+    except Exception:  # another Numba's format, a partial write: not fresh
+        return None
 
 
 def pytest_configure(config) -> None:
