@@ -2,8 +2,8 @@
 
 On a fresh install every process that calls a kernel before it is cached compiles it (about a
 minute of one core for all of them); once cached, a process loads them in about half a second.
-:func:`compile_kernels` runs one small filter cycle, which compiles the kernels a sweep calls
-(kernels behind rarer branches compile where first used, in seconds). ``dogmflow demo`` runs it
+:func:`compile_kernels` runs one small filter cycle, which compiles the kernels a sweep calls (on
+random returns: the same 46 kernels that two sweeps of the synthetic world compile). ``dogmflow demo`` runs it
 in a process of its own while it writes the synthetic world; ``bench/dogm_filter.py`` times it
 with an empty cache.
 """
