@@ -2,10 +2,10 @@
 
 On a fresh install every process that calls a kernel before it is cached compiles it (about a
 minute of one core for all of them); once cached, a process loads them in about half a second.
-:func:`compile_kernels` runs one small filter cycle, which compiles the kernels a sweep calls (on
-random returns: the same 46 kernels that two sweeps of the synthetic world compile). ``dogmflow demo`` runs it
-in a process of its own while it writes the synthetic world; ``bench/dogm_filter.py`` times it
-with an empty cache.
+:func:`compile_kernels` runs one small filter cycle, which compiles the kernels a sweep calls: on
+random returns, the same 46 kernels that two sweeps of the synthetic world compile. ``dogmflow
+demo`` runs it in a process of its own while it writes the synthetic world;
+``bench/dogm_filter.py`` times it with an empty cache.
 """
 
 from __future__ import annotations
